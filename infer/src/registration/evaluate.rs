@@ -1,0 +1,82 @@
+//! Fitness and inlier RMSE, Open3D's definitions: the share of source
+//! points with a target point within `max_distance`, and the RMS distance
+//! of those inliers.
+//!
+//! Sums run over fixed-size chunks added in order, so the serial and the
+//! parallel form give bit-identical numbers on any thread count.
+
+use nalgebra::{Isometry3, Point3};
+use rayon::prelude::*;
+
+use super::neighbors::KdTree;
+
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Fit {
+    pub fitness: f64,
+    pub inlier_rmse: f64,
+    pub inliers: usize,
+}
+
+impl Fit {
+    /// Higher fitness wins; at equal fitness the lower RMSE.
+    pub fn better_than(&self, other: &Fit) -> bool {
+        self.fitness > other.fitness
+            || (self.fitness == other.fitness && self.inlier_rmse < other.inlier_rmse)
+    }
+}
+
+pub const CHUNK: usize = 512;
+
+fn chunk_fit(points: &[[f32; 3]], tree: &KdTree, pose: &Isometry3<f64>, max2: f64) -> (usize, f64) {
+    let mut n = 0;
+    let mut s = 0.0;
+    for p in points {
+        let q = pose * Point3::new(p[0] as f64, p[1] as f64, p[2] as f64);
+        if let Some((_, d2)) = tree.nearest(&[q.x as f32, q.y as f32, q.z as f32]) {
+            let d2 = d2 as f64;
+            if d2 <= max2 {
+                n += 1;
+                s += d2;
+            }
+        }
+    }
+    (n, s)
+}
+
+fn finish(parts: impl Iterator<Item = (usize, f64)>, total: usize) -> Fit {
+    let (mut n, mut s) = (0usize, 0.0f64);
+    for (a, b) in parts {
+        n += a;
+        s += b;
+    }
+    Fit {
+        fitness: if total == 0 { 0.0 } else { n as f64 / total as f64 },
+        inlier_rmse: if n == 0 { 0.0 } else { (s / n as f64).sqrt() },
+        inliers: n,
+    }
+}
+
+/// Fitness of `source` moved by `pose` against the target's tree.
+pub fn evaluate(source: &[[f32; 3]], target: &KdTree, pose: &Isometry3<f64>, max_distance: f64) -> Fit {
+    let max2 = max_distance * max_distance;
+    let parts: Vec<_> = source
+        .par_chunks(CHUNK)
+        .map(|c| chunk_fit(c, target, pose, max2))
+        .collect();
+    finish(parts.into_iter(), source.len())
+}
+
+/// The same as [`evaluate`], on the calling thread (for use inside
+/// parallel loops, where nesting would only add overhead).
+pub fn evaluate_serial(
+    source: &[[f32; 3]],
+    target: &KdTree,
+    pose: &Isometry3<f64>,
+    max_distance: f64,
+) -> Fit {
+    let max2 = max_distance * max_distance;
+    finish(
+        source.chunks(CHUNK).map(|c| chunk_fit(c, target, pose, max2)),
+        source.len(),
+    )
+}

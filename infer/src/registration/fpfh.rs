@@ -1,0 +1,207 @@
+//! Fast Point Feature Histograms (Rusu, Blodow, Beetz 2009).
+//!
+//! The 33-bin variant that Open3D's `ComputeFPFHFeature` computes, bin for
+//! bin (three 11-bin histograms of the Darboux-frame angles, SPFH weighted
+//! by inverse squared distance, each histogram scaled to sum to 100, plus the
+//! point's own SPFH), so that features and parameters carry over between the
+//! two tools and results can be compared like for like.
+
+use rayon::prelude::*;
+
+use super::neighbors::KdTree;
+
+pub const FPFH_BINS: usize = 33;
+pub type Feature = [f32; FPFH_BINS];
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct FpfhConfig {
+    /// Search radius, metres. Default 5·voxel, as in Open3D's examples and
+    /// the Match Policy paper: large enough to see shape, not just a plane.
+    pub radius: f64,
+    /// Neighbour cap. Default 100.
+    pub max_neighbors: usize,
+}
+
+impl FpfhConfig {
+    pub fn for_voxel(voxel: f64) -> Self {
+        Self {
+            radius: 5.0 * voxel,
+            max_neighbors: 100,
+        }
+    }
+}
+
+/// The pair features (alpha-like angle, phi, theta) of Open3D's
+/// `ComputePairFeatures`; `None` where the frame is undefined.
+#[inline]
+fn pair_features(p1: [f64; 3], n1: [f64; 3], p2: [f64; 3], n2: [f64; 3]) -> Option<[f64; 3]> {
+    let mut dp = [p2[0] - p1[0], p2[1] - p1[1], p2[2] - p1[2]];
+    let d = (dp[0] * dp[0] + dp[1] * dp[1] + dp[2] * dp[2]).sqrt();
+    if d == 0.0 {
+        return None;
+    }
+    let dot = |a: [f64; 3], b: [f64; 3]| a[0] * b[0] + a[1] * b[1] + a[2] * b[2];
+    let cross = |a: [f64; 3], b: [f64; 3]| {
+        [
+            a[1] * b[2] - a[2] * b[1],
+            a[2] * b[0] - a[0] * b[2],
+            a[0] * b[1] - a[1] * b[0],
+        ]
+    };
+    let angle1 = dot(n1, dp) / d;
+    let angle2 = dot(n2, dp) / d;
+    let (na, nb, f2);
+    if angle1.abs().acos() > angle2.abs().acos() {
+        na = n2;
+        nb = n1;
+        dp = [-dp[0], -dp[1], -dp[2]];
+        f2 = -angle2;
+    } else {
+        na = n1;
+        nb = n2;
+        f2 = angle1;
+    }
+    let v = cross(dp, na);
+    let vn = dot(v, v).sqrt();
+    if vn == 0.0 {
+        return None;
+    }
+    let v = [v[0] / vn, v[1] / vn, v[2] / vn];
+    let w = cross(na, v);
+    let f1 = dot(v, nb);
+    let f0 = dot(w, nb).atan2(dot(na, nb));
+    Some([f0, f1, f2])
+}
+
+#[inline]
+fn bin(x: f64) -> usize {
+    (x.floor().max(0.0) as usize).min(10)
+}
+
+fn widen(p: [f32; 3]) -> [f64; 3] {
+    [p[0] as f64, p[1] as f64, p[2] as f64]
+}
+
+/// FPFH features of a cloud whose normals are known.
+pub fn compute_fpfh(
+    points: &[[f32; 3]],
+    normals: &[[f32; 3]],
+    tree: &KdTree,
+    config: &FpfhConfig,
+) -> Vec<Feature> {
+    let radius = config.radius as f32;
+    let max_n = config.max_neighbors;
+    // Neighbourhoods are needed twice (SPFH, then the weighted sum); keeping
+    // them costs ~1 KB per point and halves the k-d tree work.
+    let neigh: Vec<Vec<(usize, f32)>> = (0..points.len())
+        .into_par_iter()
+        .map(|i| {
+            let mut nb = Vec::new();
+            tree.neighbors(&points[i], radius, max_n, &mut nb);
+            nb
+        })
+        .collect();
+    let spfh: Vec<[f64; FPFH_BINS]> = (0..points.len())
+        .into_par_iter()
+        .map(|i| {
+            let mut h = [0.0f64; FPFH_BINS];
+            let nb = &neigh[i];
+            if nb.len() <= 1 {
+                return h;
+            }
+            let incr = 100.0 / (nb.len() - 1) as f64;
+            let (p, n) = (widen(points[i]), widen(normals[i]));
+            for &(j, _) in nb.iter().skip(1) {
+                let Some(f) = pair_features(p, n, widen(points[j]), widen(normals[j])) else {
+                    // Open3D counts a degenerate pair in bin 5/5/5 (its
+                    // features are zero); do the same.
+                    h[bin(11.0 * 0.5)] += incr;
+                    h[11 + bin(11.0 * 0.5)] += incr;
+                    h[22 + bin(11.0 * 0.5)] += incr;
+                    continue;
+                };
+                h[bin(11.0 * (f[0] + std::f64::consts::PI) / (2.0 * std::f64::consts::PI))] += incr;
+                h[11 + bin(11.0 * (f[1] + 1.0) * 0.5)] += incr;
+                h[22 + bin(11.0 * (f[2] + 1.0) * 0.5)] += incr;
+            }
+            h
+        })
+        .collect();
+    (0..points.len())
+        .into_par_iter()
+        .map(|i| {
+            let mut out = [0.0f64; FPFH_BINS];
+            let nb = &neigh[i];
+            if nb.len() <= 1 {
+                return [0.0f32; FPFH_BINS];
+            }
+            let mut sum = [0.0f64; 3];
+            for &(j, d2) in nb.iter().skip(1) {
+                if d2 == 0.0 {
+                    continue;
+                }
+                let w = 1.0 / d2 as f64;
+                for (k, o) in out.iter_mut().enumerate() {
+                    let v = spfh[j][k] * w;
+                    sum[k / 11] += v;
+                    *o += v;
+                }
+            }
+            for s in &mut sum {
+                if *s != 0.0 {
+                    *s = 100.0 / *s;
+                }
+            }
+            let mut f = [0.0f32; FPFH_BINS];
+            for k in 0..FPFH_BINS {
+                f[k] = (out[k] * sum[k / 11] + spfh[i][k]) as f32;
+            }
+            f
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn each_histogram_sums_to_two_hundred_and_is_rigidly_invariant() {
+        // A sphere cap: every point has neighbours, histograms are full.
+        let mut pts = Vec::new();
+        let mut nrm = Vec::new();
+        for i in 0..40 {
+            for j in 0..40 {
+                let (th, ph) = (i as f64 * 0.04, j as f64 * 0.157);
+                let n = [th.sin() * ph.cos(), th.sin() * ph.sin(), th.cos()];
+                pts.push([(0.05 * n[0]) as f32, (0.05 * n[1]) as f32, (0.05 * n[2]) as f32]);
+                nrm.push([n[0] as f32, n[1] as f32, n[2] as f32]);
+            }
+        }
+        let cfg = FpfhConfig::for_voxel(0.004);
+        let f = compute_fpfh(&pts, &nrm, &KdTree::new(&pts), &cfg);
+        // SPFH sums to 100 per histogram, the weighted part is scaled to 100.
+        let s: f32 = f[100][..11].iter().sum();
+        assert!((s - 200.0).abs() < 0.01, "{s}");
+        // Rotate and translate: the features must not change.
+        let rot = nalgebra::Rotation3::from_euler_angles(0.3, -0.7, 1.1);
+        let moved: Vec<[f32; 3]> = pts
+            .iter()
+            .map(|p| {
+                let q =
+                    rot * nalgebra::Vector3::new(p[0], p[1], p[2]) + nalgebra::Vector3::new(0.3, 0.1, -0.2);
+                [q.x, q.y, q.z]
+            })
+            .collect();
+        let mn: Vec<[f32; 3]> = nrm
+            .iter()
+            .map(|n| {
+                let q = rot * nalgebra::Vector3::new(n[0], n[1], n[2]);
+                [q.x, q.y, q.z]
+            })
+            .collect();
+        let g = compute_fpfh(&moved, &mn, &KdTree::new(&moved), &cfg);
+        let diff: f32 = f[100].iter().zip(&g[100]).map(|(a, b)| (a - b).abs()).sum();
+        assert!(diff < 1.0, "feature changed by {diff}");
+    }
+}

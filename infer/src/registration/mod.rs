@@ -1,0 +1,120 @@
+//! Point-cloud registration: the engine Match Policy runs thousands of
+//! times per episode.
+//!
+//! A pipeline of few, well-named stages, each with its own config whose
+//! defaults derive from the voxel size:
+//!
+//! 1. [`normals`]: PCA normals, consistently oriented.
+//! 2. [`fpfh`]: 33-bin FPFH features, Open3D's definition.
+//! 3. [`correspondence`]: mutual nearest neighbours in feature space.
+//! 4. [`ransac`]: the global guess, deterministic for a seed.
+//! 5. [`icp`]: multi-scale colored (or point-to-plane) ICP refinement,
+//!    kept only if it does not make the result worse.
+//! 6. [`multistart`]: rotation-grid ICP for small or featureless clouds.
+//!
+//! [`prepared`] caches each cloud's pyramid so that one side can be reused
+//! across many registrations; [`register`] runs the whole pipeline.
+
+pub mod correspondence;
+pub mod evaluate;
+pub mod fpfh;
+pub mod icp;
+pub mod multistart;
+pub mod neighbors;
+pub mod normals;
+pub mod prepared;
+pub mod ransac;
+pub mod rigid;
+
+mod pipeline;
+
+use std::collections::BTreeMap;
+
+use mp_library::{CloudError, Pose};
+
+pub use correspondence::{CorrespondenceConfig, Matcher};
+pub use evaluate::Fit;
+pub use fpfh::FpfhConfig;
+pub use icp::IcpConfig;
+pub use multistart::MultistartConfig;
+pub use normals::NormalConfig;
+pub use pipeline::{register, register_prepared};
+pub use prepared::PreparedCloud;
+pub use ransac::RansacConfig;
+
+/// Every stage's parameters. Build it with [`RegistrationConfig::for_voxel`]
+/// and change what you must.
+#[derive(Clone, Debug, PartialEq)]
+pub struct RegistrationConfig {
+    /// Base voxel size, metres. Default 0.004 (the paper's 4 mm).
+    pub voxel: f64,
+    pub normals: NormalConfig,
+    pub fpfh: FpfhConfig,
+    pub correspondence: CorrespondenceConfig,
+    pub ransac: RansacConfig,
+    pub icp: IcpConfig,
+    pub multistart: MultistartConfig,
+    /// Below this many points at the base voxel, features are computed at
+    /// voxel/2 (if that level is denser): a small part then keeps enough
+    /// points for FPFH to see shape. Default 600.
+    pub fine_features_below: usize,
+    /// Refine with ICP at all. Default true.
+    pub refine: bool,
+}
+
+impl RegistrationConfig {
+    pub fn for_voxel(voxel: f64) -> Self {
+        Self {
+            voxel,
+            normals: NormalConfig::for_voxel(voxel),
+            fpfh: FpfhConfig::for_voxel(voxel),
+            correspondence: CorrespondenceConfig::default(),
+            ransac: RansacConfig::for_voxel(voxel),
+            icp: IcpConfig::for_voxel(voxel),
+            multistart: MultistartConfig::default(),
+            fine_features_below: 600,
+            refine: true,
+        }
+    }
+}
+
+impl Default for RegistrationConfig {
+    fn default() -> Self {
+        Self::for_voxel(0.004)
+    }
+}
+
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum RegistrationError {
+    #[error("voxel size must be a positive, finite number of metres, got {0}")]
+    InvalidVoxel(f64),
+    #[error(transparent)]
+    Cloud(#[from] CloudError),
+}
+
+pub(crate) fn check_voxel(voxel: f64) -> Result<(), RegistrationError> {
+    if voxel.is_finite() && voxel > 0.0 {
+        Ok(())
+    } else {
+        Err(RegistrationError::InvalidVoxel(voxel))
+    }
+}
+
+/// The outcome of one registration.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Registration {
+    /// Maps source points onto the target.
+    pub transform: Pose,
+    /// Share of source points (at voxel/2) with a target point within the
+    /// RANSAC correspondence distance.
+    pub fitness: f64,
+    pub inlier_rmse: f64,
+    pub ransac_iterations: usize,
+    pub icp_iterations: usize,
+    /// Which path produced the transform: "ransac", "ransac+icp",
+    /// "multistart", "multistart+icp".
+    pub strategy: &'static str,
+    /// Wall time per stage, milliseconds. Stages whose inputs were already
+    /// cached report 0.
+    pub timings_ms: BTreeMap<&'static str, f64>,
+}

@@ -1,0 +1,169 @@
+//! The registration pipeline: features → correspondences → RANSAC → ICP,
+//! with the multi-start fallback, as one function.
+
+use std::collections::BTreeMap;
+use std::time::Instant;
+
+use mp_library::{PointCloud, Pose};
+
+use super::correspondence::match_features;
+use super::evaluate::{Fit, evaluate};
+use super::icp::icp_level;
+use super::multistart::multistart;
+use super::prepared::PreparedCloud;
+use super::ransac::{RansacConfig, ransac};
+use super::{Registration, RegistrationConfig, RegistrationError, check_voxel};
+
+/// Registers `source` onto `target`: the returned transform maps source
+/// points onto the target. Clouds may be raw (any density); they are
+/// validated, downsampled and given normals here.
+pub fn register(
+    source: &PointCloud,
+    target: &PointCloud,
+    config: &RegistrationConfig,
+    seed: u64,
+) -> Result<Registration, RegistrationError> {
+    check_voxel(config.voxel)?;
+    let s = PreparedCloud::new(source, config.voxel, &config.normals, None, "source")?;
+    let t = PreparedCloud::new(target, config.voxel, &config.normals, None, "target")?;
+    Ok(register_prepared(&s, &t, config, seed))
+}
+
+fn ms(t: Instant) -> f64 {
+    t.elapsed().as_secs_f64() * 1e3
+}
+
+/// A level with fewer source points than this is skipped: its normals
+/// and color gradients span the whole object and mislead more than help.
+const MIN_LEVEL_POINTS: usize = 60;
+
+/// Runs ICP down the pyramid from `init`. A level whose result has a lower
+/// fitness (at that level) than its start is undone.
+fn refine(src: &PreparedCloud, tgt: &PreparedCloud, init: &Pose, cfg: &RegistrationConfig) -> (Pose, usize) {
+    let mut pose = *init;
+    let mut iterations = 0;
+    for k in 0..3 {
+        let (sl, tl) = (src.level(k), tgt.level(k));
+        if sl.points().len() < MIN_LEVEL_POINTS || tl.points().len() < MIN_LEVEL_POINTS {
+            continue;
+        }
+        let d = cfg.icp.max_correspondence_distance[k];
+        let (p, it) = icp_level(
+            &sl.as_source(),
+            &tl.as_target(d),
+            &pose,
+            d,
+            cfg.icp.max_iterations[k],
+            &cfg.icp,
+        );
+        iterations += it;
+        let before = evaluate(sl.points(), &tl.tree, &pose, d);
+        let after = evaluate(sl.points(), &tl.tree, &p, d);
+        if after.fitness >= before.fitness - 0.01 {
+            pose = p;
+        }
+    }
+    (pose, iterations)
+}
+
+/// [`register`] on clouds prepared beforehand (and possibly shared with
+/// other registrations). Both must have been prepared with `config.voxel`.
+pub fn register_prepared(
+    src: &PreparedCloud,
+    tgt: &PreparedCloud,
+    cfg: &RegistrationConfig,
+    seed: u64,
+) -> Registration {
+    let total = Instant::now();
+    let mut timings = BTreeMap::new();
+
+    let t = Instant::now();
+    let (sb, tb) = (src.level(1), tgt.level(1));
+    let small = sb.points().len().min(tb.points().len()) < cfg.fine_features_below;
+    let fine = small
+        && src.level(2).points().len() * 2 > sb.points().len() * 3
+        && tgt.level(2).points().len() * 2 > tb.points().len() * 3;
+    let k = if fine { 2 } else { 1 };
+    let (sf, tf) = (src.level(k), tgt.level(k));
+    timings.insert("downsample_normals", ms(t));
+
+    let t = Instant::now();
+    let fs = sf.features(&cfg.fpfh, cfg.voxel);
+    let ft = tf.features(&cfg.fpfh, cfg.voxel);
+    timings.insert("fpfh", ms(t));
+
+    let t = Instant::now();
+    let corres = match_features(fs, ft, &cfg.correspondence);
+    timings.insert("correspondences", ms(t));
+
+    let t = Instant::now();
+    let scale = sf.voxel / cfg.voxel;
+    let rcfg = RansacConfig {
+        max_correspondence_distance: cfg.ransac.max_correspondence_distance * scale,
+        ..cfg.ransac.clone()
+    };
+    let global = ransac(sf.points(), tf.points(), &tf.tree, &corres, &rcfg, seed);
+    timings.insert("ransac", ms(t));
+
+    // Candidates are judged on the finest level: at the base voxel the RMSE
+    // is dominated by quantisation and cannot see a sub-voxel improvement.
+    let max_d = cfg.ransac.max_correspondence_distance;
+    let (sj, tj) = (src.level(2), tgt.level(2));
+    let judge = |p: &Pose| evaluate(sj.points(), &tj.tree, p, max_d);
+    let ransac_iterations = global.as_ref().map_or(0, |g| g.iterations);
+    let mut best: Option<(Pose, Fit, &'static str)> = global.map(|g| {
+        let p = g.pose;
+        (p, judge(&p), "ransac")
+    });
+    let mut icp_iterations = 0;
+
+    let t = Instant::now();
+    if cfg.refine
+        && let Some((p0, f0, _)) = best
+    {
+        let (p1, it) = refine(src, tgt, &p0, cfg);
+        icp_iterations += it;
+        let f1 = judge(&p1);
+        if !f0.better_than(&f1) {
+            best = Some((p1, f1, "ransac+icp"));
+        }
+    }
+    timings.insert("icp", ms(t));
+
+    let t = Instant::now();
+    let weak = best
+        .as_ref()
+        .is_none_or(|b| b.1.fitness < cfg.multistart.below_fitness);
+    if (weak || sb.points().len() < cfg.multistart.small_points)
+        && let Some((pm, fm)) = multistart(src, tgt, &cfg.icp, &cfg.multistart, max_d)
+    {
+        let (pose, fit, strategy) = if cfg.refine {
+            let (p1, it) = refine(src, tgt, &pm, cfg);
+            icp_iterations += it;
+            let f1 = judge(&p1);
+            if fm.better_than(&f1) {
+                (pm, fm, "multistart")
+            } else {
+                (p1, f1, "multistart+icp")
+            }
+        } else {
+            (pm, fm, "multistart")
+        };
+        if best.as_ref().is_none_or(|b| fit.better_than(&b.1)) {
+            best = Some((pose, fit, strategy));
+        }
+    }
+    timings.insert("multistart", ms(t));
+    timings.insert("total", ms(total));
+
+    let (transform, fit, strategy) = best.unwrap_or((Pose::identity(), judge(&Pose::identity()), "none"));
+    Registration {
+        transform,
+        fitness: fit.fitness,
+        inlier_rmse: fit.inlier_rmse,
+        ransac_iterations,
+        icp_iterations,
+        strategy,
+        timings_ms: timings,
+    }
+}

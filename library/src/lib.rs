@@ -1,0 +1,20 @@
+//! The shared data model of matchpolicy.
+//!
+//! Every other crate speaks in these types, so that a cloud segmented by
+//! `ingest`, stored in the demo library and registered by `infer` is the
+//! same value throughout:
+//!
+//! - [`cloud`]: [`PointCloud`], positions with optional colors and normals.
+//! - [`voxel`]: voxel-grid downsampling (centroid and mean color per voxel).
+//! - [`pose`]: rigid poses as [`Pose`] (`Isometry3<f64>`) and their 4×4 form.
+//! - [`ply`]: PLY read/write, to exchange clouds with Open3D and other tools.
+
+pub mod cloud;
+pub mod ply;
+pub mod pose;
+pub mod voxel;
+
+pub use cloud::{CloudError, PointCloud};
+pub use ply::PlyError;
+pub use pose::Pose;
+pub use voxel::voxel_downsample;

@@ -1,0 +1,154 @@
+//! Engine properties that do not depend on accuracy statistics: colored
+//! ICP's photometric term, determinism across thread counts, typed errors.
+
+use mp_datasets::pairs::make_pair;
+use mp_infer::registration::icp::{IcpConfig, icp_level};
+use mp_infer::registration::{PreparedCloud, RegistrationConfig, RegistrationError, register};
+use mp_library::{CloudError, PointCloud, Pose};
+
+/// A flat 30×30 cm plane with a smooth texture (wavelength 6 cm).
+fn textured_plane(half: f32, step: f32) -> PointCloud {
+    let mut c = PointCloud::default();
+    let mut colors = Vec::new();
+    let k = 2.0 * std::f32::consts::PI / 0.06;
+    let n = (2.0 * half / step) as i32;
+    for i in 0..=n {
+        for j in 0..=n {
+            let (x, y) = (-half + i as f32 * step, -half + j as f32 * step);
+            c.points.push([x, y, 0.0]);
+            let v = 0.5 + 0.5 * (k * x).sin() * (k * y).cos();
+            let g = (40.0 + 200.0 * v) as u8;
+            colors.push([g, g, g]);
+        }
+    }
+    c.colors = Some(colors);
+    c
+}
+
+#[test]
+fn colored_icp_recovers_a_slide_along_a_textured_plane_that_point_to_plane_cannot() {
+    let voxel = 0.004;
+    let target = textured_plane(0.15, 0.002);
+    // The source is the middle of the plane, slid 1 cm along x and 0.5 cm
+    // along y: geometrically it still lies on the target everywhere.
+    let mut source = textured_plane(0.08, 0.002);
+    for p in &mut source.points {
+        p[0] += 0.01;
+        p[1] += 0.005;
+    }
+    let truth = Pose::translation(-0.01, -0.005, 0.0);
+    let cfg = RegistrationConfig::for_voxel(voxel);
+    let s = PreparedCloud::new(&source, voxel, &cfg.normals, Some([0.0, 0.0, 1.0]), "source").unwrap();
+    let t = PreparedCloud::new(&target, voxel, &cfg.normals, Some([0.0, 0.0, 1.0]), "target").unwrap();
+    let run = |use_color: bool| {
+        let icp = IcpConfig {
+            use_color,
+            max_iterations: [60, 60, 60],
+            ..IcpConfig::for_voxel(voxel)
+        };
+        let mut pose = Pose::identity();
+        for k in 0..3 {
+            let d = icp.max_correspondence_distance[k];
+            pose = icp_level(
+                &s.level(k).as_source(),
+                &t.level(k).as_target(d),
+                &pose,
+                d,
+                icp.max_iterations[k],
+                &icp,
+            )
+            .0;
+        }
+        (pose.translation.vector - truth.translation.vector).norm()
+    };
+    let colored = run(true);
+    let plane = run(false);
+    assert!(colored < 0.001, "colored ICP left {:.2} mm", colored * 1e3);
+    assert!(
+        plane > 0.009,
+        "point-to-plane should not see the slide, moved to {:.2} mm",
+        plane * 1e3
+    );
+}
+
+#[test]
+fn same_seed_gives_bitwise_identical_results_on_one_and_two_threads() {
+    let cfg = RegistrationConfig::default();
+    for (shape, seed) in [("bracket", 1), ("block", 2), ("mug", 3)] {
+        let p = make_pair(shape, seed, 0.001).unwrap();
+        let run = |threads: usize| {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            pool.install(|| register(&p.source, &p.target, &cfg, 42).unwrap())
+        };
+        let (a, b) = (run(1), run(2));
+        let bits = |r: &mp_infer::registration::Registration| {
+            r.transform
+                .to_homogeneous()
+                .iter()
+                .map(|v| v.to_bits())
+                .collect::<Vec<_>>()
+        };
+        assert_eq!(bits(&a), bits(&b), "{shape}: transforms differ");
+        assert_eq!(a.fitness.to_bits(), b.fitness.to_bits());
+        assert_eq!(a.ransac_iterations, b.ransac_iterations);
+        // And a different seed is allowed to differ, but still runs.
+        let c = register(&p.source, &p.target, &cfg, 43).unwrap();
+        assert!(c.fitness > 0.0);
+    }
+}
+
+#[test]
+fn bad_input_gets_a_typed_error_not_a_panic() {
+    let good = make_pair("bracket", 0, 0.0).unwrap().target;
+    let cfg = RegistrationConfig::default();
+    let empty = PointCloud::default();
+    assert_eq!(
+        register(&empty, &good, &cfg, 0).unwrap_err(),
+        RegistrationError::Cloud(CloudError::Empty { what: "source" })
+    );
+    let two = PointCloud::from_points(vec![[0.0; 3], [0.01, 0.0, 0.0]]);
+    assert!(matches!(
+        register(&good, &two, &cfg, 0),
+        Err(RegistrationError::Cloud(CloudError::TooFewPoints {
+            what: "target",
+            got: 2,
+            ..
+        }))
+    ));
+    let mut nan = good.clone();
+    nan.points[10][1] = f32::NAN;
+    assert!(matches!(
+        register(&nan, &good, &cfg, 0),
+        Err(RegistrationError::Cloud(CloudError::NonFinite { index: 10, .. }))
+    ));
+    let mut inf = good.clone();
+    inf.points[3][2] = f32::INFINITY;
+    assert!(matches!(
+        register(&good, &inf, &cfg, 0),
+        Err(RegistrationError::Cloud(CloudError::NonFinite { index: 3, .. }))
+    ));
+    for v in [0.0, -0.004, f64::NAN] {
+        let c = RegistrationConfig {
+            voxel: v,
+            ..RegistrationConfig::default()
+        };
+        assert!(matches!(
+            register(&good, &good, &c, 0),
+            Err(RegistrationError::InvalidVoxel(_))
+        ));
+    }
+    // Stages that need normals say so when a caller hands them none.
+    let bare = PointCloud::from_points(vec![[0.0; 3]; 5]);
+    assert_eq!(
+        mp_infer::registration::icp::refine_point_to_plane(&bare, &bare, &Pose::identity(), 0.01, 10)
+            .unwrap_err(),
+        RegistrationError::Cloud(CloudError::MissingNormals { what: "target" })
+    );
+    // Degenerate but valid: three collinear points, identical clouds.
+    let line = PointCloud::from_points(vec![[0.0; 3], [0.01, 0.0, 0.0], [0.02, 0.0, 0.0]]);
+    let r = register(&line, &line, &cfg, 0).unwrap();
+    assert!(r.transform.translation.vector.iter().all(|v| v.is_finite()));
+}
