@@ -28,13 +28,28 @@ impl Fit {
 pub const CHUNK: usize = 512;
 
 fn chunk_fit(points: &[[f32; 3]], tree: &KdTree, pose: &Isometry3<f64>, max2: f64) -> (usize, f64) {
+    chunk_fit_colored(points, tree, pose, max2, None, 0)
+}
+
+/// With `colors = Some((source intensity, target intensity, tolerance))`,
+/// an inlier must also agree in intensity; `offset` is the chunk's first
+/// source index.
+fn chunk_fit_colored(
+    points: &[[f32; 3]],
+    tree: &KdTree,
+    pose: &Isometry3<f64>,
+    max2: f64,
+    colors: Option<(&[f32], &[f32], f32)>,
+    offset: usize,
+) -> (usize, f64) {
     let mut n = 0;
     let mut s = 0.0;
-    for p in points {
+    for (i, p) in points.iter().enumerate() {
         let q = pose * Point3::new(p[0] as f64, p[1] as f64, p[2] as f64);
-        if let Some((_, d2)) = tree.nearest(&[q.x as f32, q.y as f32, q.z as f32]) {
+        if let Some((j, d2)) = tree.nearest(&[q.x as f32, q.y as f32, q.z as f32]) {
             let d2 = d2 as f64;
-            if d2 <= max2 {
+            let agrees = colors.is_none_or(|(si, ti, tol)| (si[offset + i] - ti[j]).abs() <= tol);
+            if d2 <= max2 && agrees {
                 n += 1;
                 s += d2;
             }
@@ -62,6 +77,32 @@ pub fn evaluate(source: &[[f32; 3]], target: &KdTree, pose: &Isometry3<f64>, max
     let parts: Vec<_> = source
         .par_chunks(CHUNK)
         .map(|c| chunk_fit(c, target, pose, max2))
+        .collect();
+    finish(parts.into_iter(), source.len())
+}
+
+/// Like [`evaluate`], but an inlier must also match the target's intensity
+/// within `tolerance` (0..1). This is what tells a textured object from its
+/// geometric mirror image: both fit the shape, only one fits the print.
+/// Used to choose between candidates; the reported fitness stays
+/// geometric. Falls back to [`evaluate`] when either side has no colors.
+pub fn evaluate_colored(
+    source: &[[f32; 3]],
+    source_intensity: Option<&[f32]>,
+    target: &KdTree,
+    target_intensity: Option<&[f32]>,
+    pose: &Isometry3<f64>,
+    max_distance: f64,
+    tolerance: f32,
+) -> Fit {
+    let (Some(si), Some(ti)) = (source_intensity, target_intensity) else {
+        return evaluate(source, target, pose, max_distance);
+    };
+    let max2 = max_distance * max_distance;
+    let parts: Vec<_> = source
+        .par_chunks(CHUNK)
+        .enumerate()
+        .map(|(k, c)| chunk_fit_colored(c, target, pose, max2, Some((si, ti, tolerance)), k * CHUNK))
         .collect();
     finish(parts.into_iter(), source.len())
 }

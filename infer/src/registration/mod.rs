@@ -60,6 +60,10 @@ pub struct RegistrationConfig {
     pub fine_features_below: usize,
     /// Refine with ICP at all. Default true.
     pub refine: bool,
+    /// Intensity difference (0..1) within which a correspondence counts
+    /// for the color-aware score that chooses between candidates.
+    /// Default 0.1.
+    pub color_tolerance: f32,
 }
 
 impl RegistrationConfig {
@@ -71,9 +75,10 @@ impl RegistrationConfig {
             correspondence: CorrespondenceConfig::default(),
             ransac: RansacConfig::for_voxel(voxel),
             icp: IcpConfig::for_voxel(voxel),
-            multistart: MultistartConfig::default(),
+            multistart: MultistartConfig::for_voxel(voxel),
             fine_features_below: 600,
             refine: true,
+            color_tolerance: 0.1,
         }
     }
 }

@@ -7,7 +7,7 @@
 //! many starting rotations is cheap, and its basin (some 30°) is wide
 //! enough that a grid of ~100 rotations always has one start inside it.
 
-use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
+use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion, Vector3};
 use rayon::prelude::*;
 
 use super::evaluate::{Fit, evaluate_serial};
@@ -26,22 +26,43 @@ pub struct MultistartConfig {
     pub small_points: usize,
     /// Starting rotations. Default 96.
     pub rotations: usize,
-    /// Coarse ICP iterations per start. Default 10.
+    /// Coarse ICP iterations for a start that survives every round of
+    /// successive halving. Default 15.
     pub iterations: usize,
-    /// Starts refined further at the base level. Default 4.
+    /// Starts refined further at the base level. Default 8.
     pub keep: usize,
+    /// Correspondence distance of the coarse ICP from each start, metres.
+    /// Default 6·voxel: a one-sided view's centroid sits several
+    /// centimetres from the whole object's, and the first iterations must
+    /// reach across that gap.
+    pub coarse_distance: f64,
 }
 
-impl Default for MultistartConfig {
-    fn default() -> Self {
+impl MultistartConfig {
+    pub fn for_voxel(voxel: f64) -> Self {
         Self {
-            below_fitness: 0.8,
+            below_fitness: 0.97,
             small_points: 400,
             rotations: 96,
-            iterations: 10,
-            keep: 4,
+            iterations: 15,
+            keep: 8,
+            coarse_distance: 6.0 * voxel,
         }
     }
+}
+
+fn v3(p: [f32; 3]) -> Vector3<f64> {
+    Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64)
+}
+
+/// The direction a one-sided view was seen from: the mean of its outward
+/// normals, if they agree enough (length of the mean ≥ 0.3) to mean one.
+fn mean_normal(normals: &[[f32; 3]]) -> Option<Vector3<f64>> {
+    if normals.is_empty() {
+        return None;
+    }
+    let m = normals.iter().map(|n| v3(*n)).sum::<Vector3<f64>>() / normals.len() as f64;
+    (m.norm() >= 0.3).then(|| m.normalize())
 }
 
 /// `n` rotations spread evenly over SO(3) (Alexa's super-Fibonacci
@@ -66,56 +87,96 @@ pub fn rotation_grid(n: usize) -> Vec<UnitQuaternion<f64>> {
         .collect()
 }
 
-/// Best pose from the rotation grid, aligning centroids first, judged at
-/// the base level with `max_distance`.
+/// The `keep` best poses from the rotation grid (centroids aligned first),
+/// ranked by geometric fitness at the base level with `max_distance`, best
+/// first. The caller makes the final choice, since near-symmetric shapes
+/// leave several candidates with equal geometric fitness.
 pub fn multistart(
     src: &PreparedCloud,
     tgt: &PreparedCloud,
     icp: &IcpConfig,
     cfg: &MultistartConfig,
     max_distance: f64,
-) -> Option<(Isometry3<f64>, Fit)> {
+) -> Vec<(Isometry3<f64>, Fit)> {
     let (sc, tc) = (src.level(1), tgt.level(1));
     let cs = src.raw().centroid();
     let ct = tgt.raw().centroid();
     let coarse_s = src.level(0);
     let coarse_t = tgt.level(0);
     let coarse_target = coarse_t.as_target(icp.max_correspondence_distance[0]);
+    let coarse_distance = cfg.coarse_distance.max(icp.max_correspondence_distance[0]);
     let coarse_source = coarse_s.as_source();
     let point_to_plane = IcpConfig {
         use_color: false,
         ..icp.clone()
     };
     let grid = rotation_grid(cfg.rotations);
-    let mut starts: Vec<(usize, Isometry3<f64>, Fit)> = grid
-        .par_iter()
-        .enumerate()
-        .map(|(k, q)| {
-            let init = Isometry3::from_parts(Translation3::from(ct), UnitQuaternion::identity())
-                * Isometry3::from_parts(Translation3::identity(), *q)
-                * Isometry3::from_parts(Translation3::from(-cs), UnitQuaternion::identity());
-            let (pose, _) = icp_level(
-                &coarse_source,
-                &coarse_target,
-                &init,
-                icp.max_correspondence_distance[0],
-                cfg.iterations,
-                &point_to_plane,
-            );
-            let fit = evaluate_serial(sc.points(), &tc.tree, &pose, max_distance);
-            (k, pose, fit)
+    let view = mean_normal(sc.normals());
+    let target_points = tc.points();
+    // Each rotation starts from two translations: centroids aligned (right
+    // when both clouds see the whole object), and, when the source is a
+    // one-sided view (its normals agree on a direction, the camera's), its
+    // front surface aligned with the target's front in that direction,
+    // since a view's centroid sits well in front of the object's.
+    let inits: Vec<Isometry3<f64>> = grid
+        .iter()
+        .flat_map(|q| {
+            let centred = Isometry3::from_parts(Translation3::from(ct - q * cs), *q);
+            let front = view.map(|n| {
+                let u = q * n;
+                let h_t = target_points
+                    .iter()
+                    .map(|p| v3(*p).dot(&u))
+                    .fold(f64::MIN, f64::max);
+                let h_s = sc
+                    .points()
+                    .iter()
+                    .map(|p| (q * v3(*p)).dot(&u))
+                    .fold(f64::MIN, f64::max);
+                let t = ct - q * cs;
+                let t = t - u * t.dot(&u) + u * (h_t - h_s);
+                Isometry3::from_parts(Translation3::from(t), *q)
+            });
+            std::iter::once(centred).chain(front)
         })
         .collect();
-    starts.sort_by(|a, b| {
-        b.2.fitness
-            .total_cmp(&a.2.fitness)
-            .then(a.2.inlier_rmse.total_cmp(&b.2.inlier_rmse))
-            .then(a.0.cmp(&b.0))
-    });
-    starts.truncate(cfg.keep.max(1));
+    // Successive halving: every start gets a few coarse iterations, the
+    // better half of the survivors gets more, and only `keep` reach the
+    // base level. Most starts are hopeless after three iterations.
+    let coarse_points = coarse_s.points();
+    let mut pool: Vec<(usize, Isometry3<f64>, Fit)> = inits
+        .into_iter()
+        .enumerate()
+        .map(|(k, p)| (k, p, Fit::default()))
+        .collect();
+    let rounds = [3usize, 4, cfg.iterations.saturating_sub(7).max(1)];
+    for (r, &iterations) in rounds.iter().enumerate() {
+        pool = pool
+            .par_iter()
+            .map(|(k, init, _)| {
+                let (pose, _) = icp_level(
+                    &coarse_source,
+                    &coarse_target,
+                    init,
+                    coarse_distance,
+                    iterations,
+                    &point_to_plane,
+                );
+                let fit = evaluate_serial(coarse_points, &coarse_t.tree, &pose, coarse_distance * 0.5);
+                (*k, pose, fit)
+            })
+            .collect();
+        rank(&mut pool);
+        let survivors = if r + 1 == rounds.len() {
+            cfg.keep.max(1)
+        } else {
+            (pool.len() / 4).max(cfg.keep.max(1))
+        };
+        pool.truncate(survivors);
+    }
     let fine_target = tc.as_target(icp.max_correspondence_distance[1]);
     let fine_source = sc.as_source();
-    let refined: Vec<(usize, Isometry3<f64>, Fit)> = starts
+    let mut refined: Vec<(usize, Isometry3<f64>, Fit)> = pool
         .par_iter()
         .map(|(k, pose, _)| {
             let (p, _) = icp_level(
@@ -129,13 +190,18 @@ pub fn multistart(
             (*k, p, evaluate_serial(sc.points(), &tc.tree, &p, max_distance))
         })
         .collect();
-    let mut best: Option<(usize, Isometry3<f64>, Fit)> = None;
-    for r in refined {
-        if best.as_ref().is_none_or(|b| r.2.better_than(&b.2)) {
-            best = Some(r);
-        }
-    }
-    best.map(|(_, p, f)| (p, f))
+    rank(&mut refined);
+    refined.into_iter().map(|(_, p, f)| (p, f)).collect()
+}
+
+/// Best first: fitness, then RMSE, then start index (for determinism).
+fn rank(v: &mut [(usize, Isometry3<f64>, Fit)]) {
+    v.sort_by(|a, b| {
+        b.2.fitness
+            .total_cmp(&a.2.fitness)
+            .then(a.2.inlier_rmse.total_cmp(&b.2.inlier_rmse))
+            .then(a.0.cmp(&b.0))
+    });
 }
 
 #[cfg(test)]

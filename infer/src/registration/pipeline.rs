@@ -7,7 +7,7 @@ use std::time::Instant;
 use mp_library::{PointCloud, Pose};
 
 use super::correspondence::match_features;
-use super::evaluate::{Fit, evaluate};
+use super::evaluate::{Fit, evaluate, evaluate_colored};
 use super::icp::icp_level;
 use super::multistart::multistart;
 use super::prepared::PreparedCloud;
@@ -108,10 +108,24 @@ pub fn register_prepared(
     // Candidates are judged on the finest level: at the base voxel the RMSE
     // is dominated by quantisation and cannot see a sub-voxel improvement.
     let max_d = cfg.ransac.max_correspondence_distance;
+    // Choices are made on a color-aware score (an inlier must also match
+    // the target's intensity), which separates a textured object from its
+    // geometric mirror images; the reported fitness stays geometric.
     let (sj, tj) = (src.level(2), tgt.level(2));
-    let judge = |p: &Pose| evaluate(sj.points(), &tj.tree, p, max_d);
+    let judge = |p: &Pose| {
+        let score = evaluate_colored(
+            sj.points(),
+            sj.intensity.as_deref(),
+            &tj.tree,
+            tj.intensity.as_deref(),
+            p,
+            max_d,
+            cfg.color_tolerance,
+        );
+        (score, evaluate(sj.points(), &tj.tree, p, max_d))
+    };
     let ransac_iterations = global.as_ref().map_or(0, |g| g.iterations);
-    let mut best: Option<(Pose, Fit, &'static str)> = global.map(|g| {
+    let mut best: Option<(Pose, (Fit, Fit), &'static str)> = global.map(|g| {
         let p = g.pose;
         (p, judge(&p), "ransac")
     });
@@ -124,24 +138,34 @@ pub fn register_prepared(
         let (p1, it) = refine(src, tgt, &p0, cfg);
         icp_iterations += it;
         let f1 = judge(&p1);
-        if !f0.better_than(&f1) {
+        if !f0.0.better_than(&f1.0) {
             best = Some((p1, f1, "ransac+icp"));
         }
     }
     timings.insert("icp", ms(t));
 
     let t = Instant::now();
-    let weak = best
-        .as_ref()
-        .is_none_or(|b| b.1.fitness < cfg.multistart.below_fitness);
-    if (weak || sb.points().len() < cfg.multistart.small_points)
-        && let Some((pm, fm)) = multistart(src, tgt, &cfg.icp, &cfg.multistart, max_d)
-    {
+    // Weak: the shape does not fit, or it fits but the print does not (a
+    // near-symmetric object registered to its mirror image).
+    let weak = best.as_ref().is_none_or(|b| {
+        let (color, geometry) = b.1;
+        geometry.fitness < cfg.multistart.below_fitness || color.fitness < 0.9 * geometry.fitness
+    });
+    let candidates = if weak || sb.points().len() < cfg.multistart.small_points {
+        multistart(src, tgt, &cfg.icp, &cfg.multistart, max_d)
+    } else {
+        Vec::new()
+    };
+    let chosen = candidates
+        .iter()
+        .map(|(p, _)| (*p, judge(p)))
+        .reduce(|a, b| if b.1.0.better_than(&a.1.0) { b } else { a });
+    if let Some((pm, fm)) = chosen {
         let (pose, fit, strategy) = if cfg.refine {
             let (p1, it) = refine(src, tgt, &pm, cfg);
             icp_iterations += it;
             let f1 = judge(&p1);
-            if fm.better_than(&f1) {
+            if fm.0.better_than(&f1.0) {
                 (pm, fm, "multistart")
             } else {
                 (p1, f1, "multistart+icp")
@@ -149,14 +173,15 @@ pub fn register_prepared(
         } else {
             (pm, fm, "multistart")
         };
-        if best.as_ref().is_none_or(|b| fit.better_than(&b.1)) {
+        if best.as_ref().is_none_or(|b| fit.0.better_than(&b.1.0)) {
             best = Some((pose, fit, strategy));
         }
     }
     timings.insert("multistart", ms(t));
     timings.insert("total", ms(total));
 
-    let (transform, fit, strategy) = best.unwrap_or((Pose::identity(), judge(&Pose::identity()), "none"));
+    let (transform, (_, fit), strategy) =
+        best.unwrap_or((Pose::identity(), judge(&Pose::identity()), "none"));
     Registration {
         transform,
         fitness: fit.fitness,
