@@ -43,14 +43,20 @@ impl Default for CorrespondenceConfig {
 /// (source index, target index) pairs.
 pub type Correspondences = Vec<(u32, u32)>;
 
+/// Squared distance with eight independent partial sums: a single running
+/// sum is a serial dependency the compiler may not reorder (float addition
+/// is not associative), while eight lanes map onto one SIMD register.
 #[inline]
 fn dist2(a: &Feature, b: &Feature) -> f32 {
-    let mut s = 0.0f32;
-    for k in 0..FPFH_BINS {
-        let d = a[k] - b[k];
-        s += d * d;
+    let mut lanes = [0.0f32; 8];
+    for k in 0..4 {
+        for l in 0..8 {
+            let d = a[k * 8 + l] - b[k * 8 + l];
+            lanes[l] += d * d;
+        }
     }
-    s
+    let d = a[32] - b[32];
+    lanes.iter().sum::<f32>() + d * d
 }
 
 /// Nearest target for every source feature and nearest source for every
@@ -67,6 +73,26 @@ fn nearest_both_ways(src: &[Feature], tgt: &[Feature], matcher: Matcher) -> (Vec
 /// column minima (distance, source index).
 type BlockResult = (Vec<u32>, Vec<(f32, u32)>);
 
+/// Row minima of one block of source rows against every target, and the
+/// block's partial column minima.
+#[inline(never)]
+fn block_minima(rows: &[Feature], base: u32, tgt: &[Feature]) -> BlockResult {
+    let mut row_best = vec![(f32::INFINITY, 0u32); rows.len()];
+    let mut col_best = vec![(f32::INFINITY, 0u32); tgt.len()];
+    for (j, t) in tgt.iter().enumerate() {
+        for (r, s) in rows.iter().enumerate() {
+            let d = dist2(s, t);
+            if d < row_best[r].0 {
+                row_best[r] = (d, j as u32);
+            }
+            if d < col_best[j].0 {
+                col_best[j] = (d, base + r as u32);
+            }
+        }
+    }
+    (row_best.into_iter().map(|x| x.1).collect(), col_best)
+}
+
 fn brute_force(src: &[Feature], tgt: &[Feature]) -> (Vec<u32>, Vec<u32>) {
     const BLOCK: usize = 64;
     // Each block of source rows yields its rows' minima and a partial column
@@ -74,23 +100,7 @@ fn brute_force(src: &[Feature], tgt: &[Feature]) -> (Vec<u32>, Vec<u32>) {
     let blocks: Vec<BlockResult> = src
         .par_chunks(BLOCK)
         .enumerate()
-        .map(|(b, rows)| {
-            let base = (b * BLOCK) as u32;
-            let mut row_best = vec![(f32::INFINITY, 0u32); rows.len()];
-            let mut col_best = vec![(f32::INFINITY, 0u32); tgt.len()];
-            for (j, t) in tgt.iter().enumerate() {
-                for (r, s) in rows.iter().enumerate() {
-                    let d = dist2(s, t);
-                    if d < row_best[r].0 {
-                        row_best[r] = (d, j as u32);
-                    }
-                    if d < col_best[j].0 {
-                        col_best[j] = (d, base + r as u32);
-                    }
-                }
-            }
-            (row_best.into_iter().map(|x| x.1).collect(), col_best)
-        })
+        .map(|(b, rows)| block_minima(rows, (b * BLOCK) as u32, tgt))
         .collect();
     let mut s2t = Vec::with_capacity(src.len());
     let mut t2s = vec![(f32::INFINITY, 0u32); tgt.len()];

@@ -28,12 +28,13 @@ impl Fit {
 pub const CHUNK: usize = 512;
 
 fn chunk_fit(points: &[[f32; 3]], tree: &KdTree, pose: &Isometry3<f64>, max2: f64) -> (usize, f64) {
-    chunk_fit_colored(points, tree, pose, max2, None, 0)
+    let (g, _) = chunk_fit_colored(points, tree, pose, max2, None, 0);
+    g
 }
 
-/// With `colors = Some((source intensity, target intensity, tolerance))`,
-/// an inlier must also agree in intensity; `offset` is the chunk's first
-/// source index.
+/// Geometric (count, squared-distance sum) and, with `colors = Some((source
+/// intensity, target intensity, tolerance))`, the same for inliers that
+/// also agree in intensity; `offset` is the chunk's first source index.
 fn chunk_fit_colored(
     points: &[[f32; 3]],
     tree: &KdTree,
@@ -41,21 +42,23 @@ fn chunk_fit_colored(
     max2: f64,
     colors: Option<(&[f32], &[f32], f32)>,
     offset: usize,
-) -> (usize, f64) {
-    let mut n = 0;
-    let mut s = 0.0;
+) -> ((usize, f64), (usize, f64)) {
+    let (mut n, mut s, mut nc, mut sc) = (0, 0.0, 0, 0.0);
     for (i, p) in points.iter().enumerate() {
         let q = pose * Point3::new(p[0] as f64, p[1] as f64, p[2] as f64);
         if let Some((j, d2)) = tree.nearest(&[q.x as f32, q.y as f32, q.z as f32]) {
             let d2 = d2 as f64;
-            let agrees = colors.is_none_or(|(si, ti, tol)| (si[offset + i] - ti[j]).abs() <= tol);
-            if d2 <= max2 && agrees {
+            if d2 <= max2 {
                 n += 1;
                 s += d2;
+                if colors.is_none_or(|(si, ti, tol)| (si[offset + i] - ti[j]).abs() <= tol) {
+                    nc += 1;
+                    sc += d2;
+                }
             }
         }
     }
-    (n, s)
+    ((n, s), (nc, sc))
 }
 
 fn finish(parts: impl Iterator<Item = (usize, f64)>, total: usize) -> Fit {
@@ -81,11 +84,12 @@ pub fn evaluate(source: &[[f32; 3]], target: &KdTree, pose: &Isometry3<f64>, max
     finish(parts.into_iter(), source.len())
 }
 
-/// Like [`evaluate`], but an inlier must also match the target's intensity
-/// within `tolerance` (0..1). This is what tells a textured object from its
-/// geometric mirror image: both fit the shape, only one fits the print.
-/// Used to choose between candidates; the reported fitness stays
-/// geometric. Falls back to [`evaluate`] when either side has no colors.
+/// (color-aware score, geometric fit) in one pass. For the score an inlier
+/// must also match the target's intensity within `tolerance` (0..1): this
+/// is what tells a textured object from its geometric mirror image, since
+/// both fit the shape and only one fits the print. Used to choose between
+/// candidates; the reported fitness stays geometric. Without colors on
+/// either side the score is the geometric fit.
 pub fn evaluate_colored(
     source: &[[f32; 3]],
     source_intensity: Option<&[f32]>,
@@ -94,17 +98,22 @@ pub fn evaluate_colored(
     pose: &Isometry3<f64>,
     max_distance: f64,
     tolerance: f32,
-) -> Fit {
-    let (Some(si), Some(ti)) = (source_intensity, target_intensity) else {
-        return evaluate(source, target, pose, max_distance);
+) -> (Fit, Fit) {
+    let colors = match (source_intensity, target_intensity) {
+        (Some(si), Some(ti)) => Some((si, ti, tolerance)),
+        _ => None,
     };
     let max2 = max_distance * max_distance;
     let parts: Vec<_> = source
         .par_chunks(CHUNK)
         .enumerate()
-        .map(|(k, c)| chunk_fit_colored(c, target, pose, max2, Some((si, ti, tolerance)), k * CHUNK))
+        .map(|(k, c)| chunk_fit_colored(c, target, pose, max2, colors, k * CHUNK))
         .collect();
-    finish(parts.into_iter(), source.len())
+    let n = source.len();
+    (
+        finish(parts.iter().map(|p| p.1), n),
+        finish(parts.iter().map(|p| p.0), n),
+    )
 }
 
 /// The same as [`evaluate`], on the calling thread (for use inside

@@ -51,7 +51,9 @@ fn pair_features(p1: [f64; 3], n1: [f64; 3], p2: [f64; 3], n2: [f64; 3]) -> Opti
     let angle1 = dot(n1, dp) / d;
     let angle2 = dot(n2, dp) / d;
     let (na, nb, f2);
-    if angle1.abs().acos() > angle2.abs().acos() {
+    // Open3D compares acos(|angle|); acos is decreasing, so compare the
+    // cosines the other way round and skip two acos per pair.
+    if angle1.abs() < angle2.abs() {
         na = n2;
         nb = n1;
         dp = [-dp[0], -dp[1], -dp[2]];
@@ -103,62 +105,69 @@ pub fn compute_fpfh(
         .collect();
     let spfh: Vec<[f64; FPFH_BINS]> = (0..points.len())
         .into_par_iter()
-        .map(|i| {
-            let mut h = [0.0f64; FPFH_BINS];
-            let nb = &neigh[i];
-            if nb.len() <= 1 {
-                return h;
-            }
-            let incr = 100.0 / (nb.len() - 1) as f64;
-            let (p, n) = (widen(points[i]), widen(normals[i]));
-            for &(j, _) in nb.iter().skip(1) {
-                let Some(f) = pair_features(p, n, widen(points[j]), widen(normals[j])) else {
-                    // Open3D counts a degenerate pair in bin 5/5/5 (its
-                    // features are zero); do the same.
-                    h[bin(11.0 * 0.5)] += incr;
-                    h[11 + bin(11.0 * 0.5)] += incr;
-                    h[22 + bin(11.0 * 0.5)] += incr;
-                    continue;
-                };
-                h[bin(11.0 * (f[0] + std::f64::consts::PI) / (2.0 * std::f64::consts::PI))] += incr;
-                h[11 + bin(11.0 * (f[1] + 1.0) * 0.5)] += incr;
-                h[22 + bin(11.0 * (f[2] + 1.0) * 0.5)] += incr;
-            }
-            h
-        })
+        .map(|i| spfh_of(i, points, normals, &neigh[i]))
         .collect();
     (0..points.len())
         .into_par_iter()
-        .map(|i| {
-            let mut out = [0.0f64; FPFH_BINS];
-            let nb = &neigh[i];
-            if nb.len() <= 1 {
-                return [0.0f32; FPFH_BINS];
-            }
-            let mut sum = [0.0f64; 3];
-            for &(j, d2) in nb.iter().skip(1) {
-                if d2 == 0.0 {
-                    continue;
-                }
-                let w = 1.0 / d2 as f64;
-                for (k, o) in out.iter_mut().enumerate() {
-                    let v = spfh[j][k] * w;
-                    sum[k / 11] += v;
-                    *o += v;
-                }
-            }
-            for s in &mut sum {
-                if *s != 0.0 {
-                    *s = 100.0 / *s;
-                }
-            }
-            let mut f = [0.0f32; FPFH_BINS];
-            for k in 0..FPFH_BINS {
-                f[k] = (out[k] * sum[k / 11] + spfh[i][k]) as f32;
-            }
-            f
-        })
+        .map(|i| fpfh_of(i, &spfh, &neigh[i]))
         .collect()
+}
+
+#[inline(never)]
+fn spfh_of(i: usize, points: &[[f32; 3]], normals: &[[f32; 3]], nb: &[(usize, f32)]) -> [f64; FPFH_BINS] {
+    let mut h = [0.0f64; FPFH_BINS];
+    if nb.len() <= 1 {
+        return h;
+    }
+    let incr = 100.0 / (nb.len() - 1) as f64;
+    let (p, n) = (widen(points[i]), widen(normals[i]));
+    for &(j, _) in nb.iter().skip(1) {
+        let Some(f) = pair_features(p, n, widen(points[j]), widen(normals[j])) else {
+            // Open3D counts a degenerate pair in bin 5/5/5 (its
+            // features are zero); do the same.
+            h[bin(11.0 * 0.5)] += incr;
+            h[11 + bin(11.0 * 0.5)] += incr;
+            h[22 + bin(11.0 * 0.5)] += incr;
+            continue;
+        };
+        h[bin(11.0 * (f[0] + std::f64::consts::PI) / (2.0 * std::f64::consts::PI))] += incr;
+        h[11 + bin(11.0 * (f[1] + 1.0) * 0.5)] += incr;
+        h[22 + bin(11.0 * (f[2] + 1.0) * 0.5)] += incr;
+    }
+    h
+}
+
+#[inline(never)]
+fn fpfh_of(i: usize, spfh: &[[f64; FPFH_BINS]], nb: &[(usize, f32)]) -> Feature {
+    let mut out = [0.0f64; FPFH_BINS];
+    if nb.len() <= 1 {
+        return [0.0f32; FPFH_BINS];
+    }
+    for &(j, d2) in nb.iter().skip(1) {
+        if d2 == 0.0 {
+            continue;
+        }
+        let w = 1.0 / d2 as f64;
+        for (o, h) in out.iter_mut().zip(&spfh[j]) {
+            *o += h * w;
+        }
+    }
+    // Each histogram's total, summed after the fact so that the loop
+    // above has no cross-bin dependency and vectorises.
+    let mut sum = [0.0f64; 3];
+    for (k, o) in out.iter().enumerate() {
+        sum[k / 11] += o;
+    }
+    for s in &mut sum {
+        if *s != 0.0 {
+            *s = 100.0 / *s;
+        }
+    }
+    let mut f = [0.0f32; FPFH_BINS];
+    for k in 0..FPFH_BINS {
+        f[k] = (out[k] * sum[k / 11] + spfh[i][k]) as f32;
+    }
+    f
 }
 
 #[cfg(test)]

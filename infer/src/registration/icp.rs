@@ -184,6 +184,7 @@ impl Normal {
     }
 }
 
+#[inline(never)]
 fn accumulate(
     src: &IcpSource<'_>,
     tgt: &IcpTarget<'_>,
@@ -238,6 +239,30 @@ pub fn icp_level(
     max_iterations: usize,
     cfg: &IcpConfig,
 ) -> (Isometry3<f64>, usize) {
+    let r = icp_level_tracked(src, tgt, init, max_correspondence_distance, max_iterations, cfg);
+    (r.pose, r.iterations)
+}
+
+/// What one level of ICP did.
+pub struct LevelOutcome {
+    pub pose: Isometry3<f64>,
+    pub iterations: usize,
+    /// Fitness (at this level's correspondence distance) at the start and at
+    /// the last linearisation, both free by-products of the iterations.
+    pub start_fitness: f64,
+    pub end_fitness: f64,
+}
+
+/// [`icp_level`], also reporting the fitness before and after.
+pub fn icp_level_tracked(
+    src: &IcpSource<'_>,
+    tgt: &IcpTarget<'_>,
+    init: &Isometry3<f64>,
+    max_correspondence_distance: f64,
+    max_iterations: usize,
+    cfg: &IcpConfig,
+) -> LevelOutcome {
+    let mut start_fitness = f64::NAN;
     let colored = cfg.use_color && src.intensity.is_some() && tgt.color.is_some();
     let max2 = max_correspondence_distance * max_correspondence_distance;
     let mut pose = *init;
@@ -269,6 +294,9 @@ pub fn icp_level(
         }
         let fit = sys.n as f64 / n as f64;
         let rmse = (sys.sq / sys.n as f64).sqrt();
+        if start_fitness.is_nan() {
+            start_fitness = fit;
+        }
         if (fit - prev_fit).abs() < cfg.relative_fitness && (rmse - prev_rmse).abs() < cfg.relative_rmse {
             break;
         }
@@ -294,11 +322,22 @@ pub fn icp_level(
         }
         let delta = Isometry3::new(Vector3::new(x[3], x[4], x[5]), Vector3::new(x[0], x[1], x[2]));
         pose = delta * pose;
-        if x.norm() < 1e-9 {
+        // Converged once a step moves the cloud by less than a micrometre
+        // (rotation in radians times the cloud's radius, plus translation).
+        if w.norm() * radius.max(1e-3) + v.norm() < 1e-6 {
             break;
         }
     }
-    (pose, it)
+    LevelOutcome {
+        pose,
+        iterations: it,
+        start_fitness: if start_fitness.is_nan() {
+            0.0
+        } else {
+            start_fitness
+        },
+        end_fitness: if prev_fit < 0.0 { 0.0 } else { prev_fit },
+    }
 }
 
 #[cfg(test)]

@@ -110,8 +110,8 @@ pub(crate) fn check_voxel(voxel: f64) -> Result<(), RegistrationError> {
 pub struct Registration {
     /// Maps source points onto the target.
     pub transform: Pose,
-    /// Share of source points (at voxel/2) with a target point within the
-    /// RANSAC correspondence distance.
+    /// Share of source points (at the base voxel) with a target point (at
+    /// voxel/2) within the RANSAC correspondence distance.
     pub fitness: f64,
     pub inlier_rmse: f64,
     pub ransac_iterations: usize,

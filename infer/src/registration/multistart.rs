@@ -29,8 +29,11 @@ pub struct MultistartConfig {
     /// Coarse ICP iterations for a start that survives every round of
     /// successive halving. Default 15.
     pub iterations: usize,
-    /// Starts refined further at the base level. Default 8.
+    /// Starts refined further at the base level. Default 6.
     pub keep: usize,
+    /// ICP iterations of each kept start at the base level: enough to rank
+    /// them; the winner is refined fully afterwards. Default 10.
+    pub base_iterations: usize,
     /// Correspondence distance of the coarse ICP from each start, metres.
     /// Default 6·voxel: a one-sided view's centroid sits several
     /// centimetres from the whole object's, and the first iterations must
@@ -45,7 +48,8 @@ impl MultistartConfig {
             small_points: 400,
             rotations: 96,
             iterations: 15,
-            keep: 8,
+            keep: 6,
+            base_iterations: 10,
             coarse_distance: 6.0 * voxel,
         }
     }
@@ -184,7 +188,7 @@ pub fn multistart(
                 &fine_target,
                 pose,
                 icp.max_correspondence_distance[1],
-                icp.max_iterations[1],
+                cfg.base_iterations,
                 &point_to_plane,
             );
             (*k, p, evaluate_serial(sc.points(), &tc.tree, &p, max_distance))

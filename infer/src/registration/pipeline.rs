@@ -7,8 +7,8 @@ use std::time::Instant;
 use mp_library::{PointCloud, Pose};
 
 use super::correspondence::match_features;
-use super::evaluate::{Fit, evaluate, evaluate_colored};
-use super::icp::icp_level;
+use super::evaluate::{Fit, evaluate_colored};
+use super::icp::icp_level_tracked;
 use super::multistart::multistart;
 use super::prepared::PreparedCloud;
 use super::ransac::{RansacConfig, ransac};
@@ -43,12 +43,16 @@ fn refine(src: &PreparedCloud, tgt: &PreparedCloud, init: &Pose, cfg: &Registrat
     let mut pose = *init;
     let mut iterations = 0;
     for k in 0..3 {
-        let (sl, tl) = (src.level(k), tgt.level(k));
+        // The finest level moves the base-voxel source against the denser
+        // target: precision comes from the target's surface, and the
+        // source's nearest-neighbour queries (most of ICP's time) stay 4×
+        // fewer.
+        let (sl, tl) = (src.level(k.min(1)), tgt.level(k));
         if sl.points().len() < MIN_LEVEL_POINTS || tl.points().len() < MIN_LEVEL_POINTS {
             continue;
         }
         let d = cfg.icp.max_correspondence_distance[k];
-        let (p, it) = icp_level(
+        let r = icp_level_tracked(
             &sl.as_source(),
             &tl.as_target(d),
             &pose,
@@ -56,11 +60,9 @@ fn refine(src: &PreparedCloud, tgt: &PreparedCloud, init: &Pose, cfg: &Registrat
             cfg.icp.max_iterations[k],
             &cfg.icp,
         );
-        iterations += it;
-        let before = evaluate(sl.points(), &tl.tree, &pose, d);
-        let after = evaluate(sl.points(), &tl.tree, &p, d);
-        if after.fitness >= before.fitness - 0.01 {
-            pose = p;
+        iterations += r.iterations;
+        if r.end_fitness >= r.start_fitness - 0.01 {
+            pose = r.pose;
         }
     }
     (pose, iterations)
@@ -105,15 +107,16 @@ pub fn register_prepared(
     let global = ransac(sf.points(), tf.points(), &tf.tree, &corres, &rcfg, seed);
     timings.insert("ransac", ms(t));
 
-    // Candidates are judged on the finest level: at the base voxel the RMSE
-    // is dominated by quantisation and cannot see a sub-voxel improvement.
+    // Candidates are judged against the finest target level: at the base
+    // voxel the RMSE is dominated by quantisation and cannot see a
+    // sub-voxel improvement.
     let max_d = cfg.ransac.max_correspondence_distance;
     // Choices are made on a color-aware score (an inlier must also match
     // the target's intensity), which separates a textured object from its
     // geometric mirror images; the reported fitness stays geometric.
-    let (sj, tj) = (src.level(2), tgt.level(2));
+    let (sj, tj) = (src.level(1), tgt.level(2));
     let judge = |p: &Pose| {
-        let score = evaluate_colored(
+        evaluate_colored(
             sj.points(),
             sj.intensity.as_deref(),
             &tj.tree,
@@ -121,8 +124,7 @@ pub fn register_prepared(
             p,
             max_d,
             cfg.color_tolerance,
-        );
-        (score, evaluate(sj.points(), &tj.tree, p, max_d))
+        )
     };
     let ransac_iterations = global.as_ref().map_or(0, |g| g.iterations);
     let mut best: Option<(Pose, (Fit, Fit), &'static str)> = global.map(|g| {
