@@ -32,7 +32,9 @@ python3 - "$ours" "$theirs" <<'PY'
 import json, sys
 ours = json.loads(sys.argv[1])["summary"]
 theirs = json.loads(sys.argv[2])["summary"]
-ours_ms = ours["wall_s"] * 1e3 / max(ours["pairs"], 1)
+# Both times run from clouds in memory to the final pose (file reading
+# excluded on both sides).
+ours_ms = ours["mean_stage_ms"]["total"]
 print(f"{'':14}{'success':>12}{'mean ms/pair':>15}")
 print(f"{'matchpolicy':14}{ours['success']:>5}/{ours['pairs']:<3} ({100*ours['success_rate']:5.1f} %){ours_ms:>9.1f}")
 print(f"{'Open3D ' + theirs['open3d']:14}{theirs['success']:>5}/{theirs['pairs']:<3} ({100*theirs['success_rate']:5.1f} %){theirs['mean_ms']:>9.1f}")

@@ -43,20 +43,43 @@ impl Default for CorrespondenceConfig {
 /// (source index, target index) pairs.
 pub type Correspondences = Vec<(u32, u32)>;
 
-/// Squared distance with eight independent partial sums: a single running
-/// sum is a serial dependency the compiler may not reorder (float addition
-/// is not associative), while eight lanes map onto one SIMD register.
+/// Squared distance between two features. On x86_64 with explicit SSE2
+/// (part of the x86_64 baseline, so always present): LLVM leaves the
+/// 33-wide loop scalar, and this is the innermost loop of the matcher.
 #[inline]
 fn dist2(a: &Feature, b: &Feature) -> f32 {
-    let mut lanes = [0.0f32; 8];
-    for k in 0..4 {
-        for l in 0..8 {
-            let d = a[k * 8 + l] - b[k * 8 + l];
-            lanes[l] += d * d;
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::x86_64::{
+            _mm_add_ps, _mm_loadu_ps, _mm_mul_ps, _mm_setzero_ps, _mm_storeu_ps, _mm_sub_ps,
+        };
+        // SAFETY: SSE2 is part of the x86_64 baseline; every load reads
+        // four floats at offsets 0..32, inside the 33-float arrays.
+        unsafe {
+            let (pa, pb) = (a.as_ptr(), b.as_ptr());
+            let mut acc0 = _mm_setzero_ps();
+            let mut acc1 = _mm_setzero_ps();
+            for k in (0..32).step_by(8) {
+                let d0 = _mm_sub_ps(_mm_loadu_ps(pa.add(k)), _mm_loadu_ps(pb.add(k)));
+                let d1 = _mm_sub_ps(_mm_loadu_ps(pa.add(k + 4)), _mm_loadu_ps(pb.add(k + 4)));
+                acc0 = _mm_add_ps(acc0, _mm_mul_ps(d0, d0));
+                acc1 = _mm_add_ps(acc1, _mm_mul_ps(d1, d1));
+            }
+            let mut lanes = [0.0f32; 4];
+            _mm_storeu_ps(lanes.as_mut_ptr(), _mm_add_ps(acc0, acc1));
+            let d = a[32] - b[32];
+            (lanes[0] + lanes[1]) + (lanes[2] + lanes[3]) + d * d
         }
     }
-    let d = a[32] - b[32];
-    lanes.iter().sum::<f32>() + d * d
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        let mut s = 0.0f32;
+        for k in 0..FPFH_BINS {
+            let d = a[k] - b[k];
+            s += d * d;
+        }
+        s
+    }
 }
 
 /// Nearest target for every source feature and nearest source for every
@@ -168,6 +191,14 @@ mod tests {
                 f
             })
             .collect()
+    }
+
+    #[test]
+    fn distance_matches_the_definition() {
+        let (a, b) = (feats(1, 5)[0], feats(1, 6)[0]);
+        let plain: f32 = a.iter().zip(&b).map(|(x, y)| (x - y) * (x - y)).sum();
+        assert!((dist2(&a, &b) - plain).abs() <= 1e-3 * plain.max(1.0));
+        assert_eq!(dist2(&a, &a), 0.0);
     }
 
     #[test]

@@ -25,7 +25,9 @@ impl Fit {
     }
 }
 
-pub const CHUNK: usize = 512;
+/// Points per work item: small enough that a 250-point coarse level still
+/// splits across cores, fixed so that sums do not depend on thread count.
+pub const CHUNK: usize = 256;
 
 fn chunk_fit(points: &[[f32; 3]], tree: &KdTree, pose: &Isometry3<f64>, max2: f64) -> (usize, f64) {
     let (g, _) = chunk_fit_colored(points, tree, pose, max2, None, 0);

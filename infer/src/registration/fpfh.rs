@@ -121,7 +121,7 @@ fn spfh_of(i: usize, points: &[[f32; 3]], normals: &[[f32; 3]], nb: &[(usize, f3
     }
     let incr = 100.0 / (nb.len() - 1) as f64;
     let (p, n) = (widen(points[i]), widen(normals[i]));
-    for &(j, _) in nb.iter().skip(1) {
+    for &(j, _) in nb.iter().filter(|n| n.0 != i) {
         let Some(f) = pair_features(p, n, widen(points[j]), widen(normals[j])) else {
             // Open3D counts a degenerate pair in bin 5/5/5 (its
             // features are zero); do the same.
@@ -143,7 +143,7 @@ fn fpfh_of(i: usize, spfh: &[[f64; FPFH_BINS]], nb: &[(usize, f32)]) -> Feature 
     if nb.len() <= 1 {
         return [0.0f32; FPFH_BINS];
     }
-    for &(j, d2) in nb.iter().skip(1) {
+    for &(j, d2) in nb.iter().filter(|n| n.0 != i) {
         if d2 == 0.0 {
             continue;
         }

@@ -90,7 +90,7 @@ pub fn color_gradients(
             let n = v3(normals[i]);
             let mut ata = nalgebra::Matrix3::<f64>::zeros();
             let mut atb = Vector3::<f64>::zeros();
-            for &(j, _) in nb.iter().skip(1) {
+            for &(j, _) in nb.iter().filter(|n| n.0 != i) {
                 let q = v3(points[j]);
                 let proj = q - n * (q - p).dot(&n);
                 let a = proj - p;

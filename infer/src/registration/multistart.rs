@@ -153,11 +153,16 @@ pub fn multistart(
         .enumerate()
         .map(|(k, p)| (k, p, Fit::default()))
         .collect();
-    let rounds = [3usize, 4, cfg.iterations.saturating_sub(7).max(1)];
+    let rounds = [0usize, 3, 4, cfg.iterations.saturating_sub(7).max(1)];
     for (r, &iterations) in rounds.iter().enumerate() {
         pool = pool
             .par_iter()
             .map(|(k, init, _)| {
+                if iterations == 0 {
+                    // Round 0 only scores the starts as they are.
+                    let fit = evaluate_serial(coarse_points, &coarse_t.tree, init, coarse_distance);
+                    return (*k, *init, fit);
+                }
                 let (pose, _) = icp_level(
                     &coarse_source,
                     &coarse_target,
@@ -171,11 +176,12 @@ pub fn multistart(
             })
             .collect();
         rank(&mut pool);
-        let survivors = if r + 1 == rounds.len() {
-            cfg.keep.max(1)
-        } else {
-            (pool.len() / 4).max(cfg.keep.max(1))
-        };
+        let survivors = match r {
+            0 => pool.len() / 2,
+            _ if r + 1 == rounds.len() => cfg.keep,
+            _ => pool.len() / 4,
+        }
+        .max(cfg.keep.max(1));
         pool.truncate(survivors);
     }
     let fine_target = tc.as_target(icp.max_correspondence_distance[1]);

@@ -30,9 +30,10 @@ impl KdTree {
         Some((r.item as usize, r.distance))
     }
 
-    /// At most `max_n` neighbours within `radius`, nearest first, as
-    /// (index, squared distance). The query point itself is included when it
-    /// belongs to the tree, which is what FPFH and normal estimation expect.
+    /// The (at most) `max_n` nearest neighbours within `radius`, as (index,
+    /// squared distance), in no particular order: every consumer sums over
+    /// the set, and skipping the sort is a measurable share of FPFH's time.
+    /// The query point itself is included when it belongs to the tree.
     pub fn neighbors(&self, q: &[f32; 3], radius: f32, max_n: usize, out: &mut Vec<(usize, f32)>) {
         out.clear();
         let (Some(t), Some(n)) = (self.tree.as_ref(), NonZeroUsize::new(max_n)) else {
@@ -42,6 +43,7 @@ impl KdTree {
             .query(q)
             .nearest_n::<SquaredEuclidean<f32>>(n)
             .within(radius * radius)
+            .unsorted()
             .execute();
         out.extend(res.into_iter().map(|r| (r.item as usize, r.distance)));
     }
@@ -58,9 +60,14 @@ mod tests {
         assert_eq!(t.nearest(&[0.9, 0.0, 0.0]).map(|r| r.0), Some(1));
         let mut out = Vec::new();
         t.neighbors(&[0.0, 0.0, 0.0], 0.5, 10, &mut out);
-        assert_eq!(out.iter().map(|r| r.0).collect::<Vec<_>>(), vec![0, 2, 3]);
+        let mut got: Vec<usize> = out.iter().map(|r| r.0).collect();
+        got.sort();
+        assert_eq!(got, vec![0, 2, 3]);
+        // Capped at the nearest two.
         t.neighbors(&[0.0, 0.0, 0.0], 0.5, 2, &mut out);
-        assert_eq!(out.len(), 2);
+        let mut got: Vec<usize> = out.iter().map(|r| r.0).collect();
+        got.sort();
+        assert_eq!(got, vec![0, 2]);
         assert!(KdTree::new(&[]).nearest(&[0.0; 3]).is_none());
     }
 }

@@ -80,7 +80,10 @@ pub fn register_prepared(
     let mut timings = BTreeMap::new();
 
     let t = Instant::now();
-    let (sb, tb) = (src.level(1), tgt.level(1));
+    // The two clouds are independent until matching: prepare them side by
+    // side (each preparation is itself parallel, but not wide enough to
+    // fill the cores on small clouds).
+    let (sb, tb) = rayon::join(|| src.level(1), || tgt.level(1));
     let small = sb.points().len().min(tb.points().len()) < cfg.fine_features_below;
     let fine = small
         && src.level(2).points().len() * 2 > sb.points().len() * 3
@@ -90,8 +93,10 @@ pub fn register_prepared(
     timings.insert("downsample_normals", ms(t));
 
     let t = Instant::now();
-    let fs = sf.features(&cfg.fpfh, cfg.voxel);
-    let ft = tf.features(&cfg.fpfh, cfg.voxel);
+    let (fs, ft) = rayon::join(
+        || sf.features(&cfg.fpfh, cfg.voxel),
+        || tf.features(&cfg.fpfh, cfg.voxel),
+    );
     timings.insert("fpfh", ms(t));
 
     let t = Instant::now();
