@@ -53,6 +53,7 @@ fn independent_samples_register_within_one_degree_and_two_millimetres() {
         (source.transformed(&g), target, g.inverse())
     });
     let (ok, n, fails) = success_rate(cases, 1.0);
+    println!("independent samples: {ok}/{n} within 1°/2 mm;{fails}");
     assert!(ok * 100 >= 95 * n, "{ok}/{n} within 1°/2 mm;{fails}");
 }
 
