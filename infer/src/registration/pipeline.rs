@@ -68,6 +68,20 @@ fn refine(src: &PreparedCloud, tgt: &PreparedCloud, init: &Pose, cfg: &Registrat
     (pose, iterations)
 }
 
+/// Whether a refined (color-aware score, geometric fit) replaces the one it
+/// started from. Refinement is a local move, so geometry decides (fitness,
+/// then RMSE, which sees sub-voxel gains), unless the colors clearly
+/// improved at no cost in fitness: sliding a mug about its own axis or a
+/// plane along itself changes no distance, only the print lines up.
+fn refinement_kept(before: &(Fit, Fit), after: &(Fit, Fit)) -> bool {
+    let ((c0, g0), (c1, g1)) = (before, after);
+    if c1.fitness > c0.fitness + 0.01 {
+        g1.fitness >= g0.fitness - 0.01
+    } else {
+        !g0.better_than(g1)
+    }
+}
+
 /// [`register`] on clouds prepared beforehand (and possibly shared with
 /// other registrations). Both must have been prepared with `config.voxel`.
 pub fn register_prepared(
@@ -145,7 +159,7 @@ pub fn register_prepared(
         let (p1, it) = refine(src, tgt, &p0, cfg);
         icp_iterations += it;
         let f1 = judge(&p1);
-        if !f0.0.better_than(&f1.0) {
+        if refinement_kept(&f0, &f1) {
             best = Some((p1, f1, "ransac+icp"));
         }
     }
@@ -172,7 +186,7 @@ pub fn register_prepared(
             let (p1, it) = refine(src, tgt, &pm, cfg);
             icp_iterations += it;
             let f1 = judge(&p1);
-            if fm.0.better_than(&f1.0) {
+            if !refinement_kept(&fm, &f1) {
                 (pm, fm, "multistart")
             } else {
                 (p1, f1, "multistart+icp")
