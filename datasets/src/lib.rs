@@ -5,10 +5,17 @@
 //!   area-uniform surface sampling.
 //! - [`views`]: one-sided partial views, noise, random poses.
 //! - [`pairs`]: the fixed registration benchmark set (PLY pairs with truth).
+//! - [`ros`]: ROS 2 CDR payloads and `ros2msg` schemas.
+//! - [`recording`]: MCAP writing, bare or as a rosbag2 directory.
 
 pub mod mesh;
 pub mod pairs;
+pub mod recording;
+pub mod render;
 pub mod rng;
+pub mod ros;
+pub mod session;
+pub mod tasks;
 pub mod views;
 
 pub use mesh::{Mesh, shape, shape_names};

@@ -14,8 +14,66 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
-    /// List the procedural shapes.
+    /// List the tasks (and the registration benchmark's shapes).
     List,
+    /// Simulate scripted demonstrations of a task and record each episode
+    /// as a ROS 2 MCAP file (plain sensor_msgs, tf2_msgs, vision_msgs,
+    /// std_msgs), with a ground-truth JSON sidecar beside it.
+    ///
+    /// Example: mp-datasets generate --task plug-charger --episodes 10 --seed 0 --out demos
+    Generate {
+        /// Task name (see `mp-datasets list`).
+        #[arg(long)]
+        task: String,
+        #[arg(long, default_value_t = 1)]
+        episodes: u64,
+        /// Seed of the first episode; episode k uses seed + k.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Output directory (created).
+        #[arg(long)]
+        out: PathBuf,
+        /// RGB-D cameras around the table, 1 to 4.
+        #[arg(long, default_value_t = 3)]
+        cameras: usize,
+        #[arg(long, default_value_t = 320)]
+        width: u32,
+        #[arg(long, default_value_t = 240)]
+        height: u32,
+        /// Color encoding: rgb8 or bgr8.
+        #[arg(long, default_value = "rgb8", value_parser = ["rgb8", "bgr8"])]
+        color: String,
+        /// Depth encoding: 16UC1 (millimetres) or 32FC1 (metres).
+        #[arg(long, default_value = "16UC1", value_parser = ["16UC1", "32FC1"])]
+        depth: String,
+        /// 16-bit instance masks (mono16) instead of mono8.
+        #[arg(long)]
+        mask16: bool,
+        /// Publish /keyframes annotations (pick, preplace, place).
+        #[arg(long)]
+        keyframes: bool,
+        /// Non-default topics and frames, with a session profile (.profile.toml) beside each file.
+        #[arg(long)]
+        profile: bool,
+        /// Write each episode as a rosbag2 directory (metadata.yaml + .mcap).
+        #[arg(long)]
+        rosbag2: bool,
+        /// Noise-free depth (ground truth for surface tests).
+        #[arg(long)]
+        no_noise: bool,
+    },
+    /// Measure rendering speed: camera frames (color, depth, mask) per
+    /// second for a task's first scene, without writing anything.
+    RenderBench {
+        #[arg(long, default_value = "phone-on-base")]
+        task: String,
+        #[arg(long, default_value_t = 300)]
+        frames: usize,
+        #[arg(long, default_value_t = 320)]
+        width: u32,
+        #[arg(long, default_value_t = 240)]
+        height: u32,
+    },
     /// Write the registration benchmark set: PLY pairs (full model as
     /// target, a noisy partial view moved by a random pose as source) and a
     /// pairs.json manifest with the true source→target transforms.
@@ -37,10 +95,78 @@ enum Command {
 fn main() -> anyhow::Result<()> {
     match Cli::parse().command {
         Command::List => {
+            println!("tasks:");
+            for name in mp_datasets::tasks::task_names() {
+                let t = mp_datasets::tasks::task(name).context("task list out of sync")?;
+                println!(
+                    "  {name:14} {} ({} step{})",
+                    t.description,
+                    t.steps.len(),
+                    if t.steps.len() > 1 { "s" } else { "" }
+                );
+            }
+            println!("registration benchmark shapes:");
             for s in mp_datasets::shape_names() {
                 let m = mp_datasets::shape(s).context("shape list out of sync")?;
-                println!("{s:10} {:6.1} cm² of surface", m.area() * 1e4);
+                println!("  {s:10} {:6.1} cm² of surface", m.area() * 1e4);
             }
+        }
+        Command::Generate {
+            task,
+            episodes,
+            seed,
+            out,
+            cameras,
+            width,
+            height,
+            color,
+            depth,
+            mask16,
+            keyframes,
+            profile,
+            rosbag2,
+            no_noise,
+        } => {
+            let t = mp_datasets::tasks::task(&task).ok_or_else(|| {
+                anyhow::anyhow!("unknown task '{task}'; `mp-datasets list` shows the tasks")
+            })?;
+            let opts = mp_datasets::session::Options {
+                cameras,
+                width,
+                height,
+                color_encoding: color,
+                depth_encoding: depth,
+                mask16,
+                keyframes,
+                profile,
+                rosbag2,
+                noise: !no_noise,
+                ..Default::default()
+            };
+            let started = std::time::Instant::now();
+            for k in 0..episodes {
+                let path = mp_datasets::session::generate(&t, seed + k, &opts, &out)?;
+                eprintln!("[{}/{episodes}] {}", k + 1, path.display());
+            }
+            eprintln!(
+                "{episodes} episode(s) of {task} in {:.1} s",
+                started.elapsed().as_secs_f64()
+            );
+        }
+        Command::RenderBench {
+            task,
+            frames,
+            width,
+            height,
+        } => {
+            let t = mp_datasets::tasks::task(&task).ok_or_else(|| {
+                anyhow::anyhow!("unknown task '{task}'; `mp-datasets list` shows the tasks")
+            })?;
+            let fps = mp_datasets::session::render_benchmark(&t, frames, width, height);
+            println!(
+                "{frames} frames of {width}x{height} (color, depth with noise, mask) at {fps:.1} frames/s on {} threads",
+                rayon::current_num_threads()
+            );
         }
         Command::RegistrationPairs {
             out,

@@ -86,6 +86,20 @@ impl Mesh {
         }
     }
 
+    /// Appends `other` moved by `pose` (to build parts at any angle from
+    /// the axis-aligned primitives).
+    pub fn add_mesh(&mut self, other: &Mesh, pose: &mp_library::Pose) {
+        let base = self.vertices.len() as u32;
+        for v in &other.vertices {
+            let p = pose * Point3::new(v[0] as f64, v[1] as f64, v[2] as f64);
+            self.vertices.push([p.x as f32, p.y as f32, p.z as f32]);
+        }
+        for t in &other.triangles {
+            self.triangles.push([base + t[0], base + t[1], base + t[2]]);
+        }
+        self.colors.extend_from_slice(&other.colors);
+    }
+
     pub fn area(&self) -> f64 {
         self.triangles.iter().map(|t| self.tri(t).2).sum()
     }

@@ -27,6 +27,11 @@ impl Rng {
         lo + (hi - lo) * self.uniform()
     }
 
+    /// Uniform in `0..n` (n > 0).
+    pub fn below(&mut self, n: usize) -> usize {
+        ((self.next_u64() as u128 * n as u128) >> 64) as usize
+    }
+
     /// Standard normal (Box-Muller).
     pub fn normal(&mut self) -> f64 {
         let u = self.uniform().max(1e-300);

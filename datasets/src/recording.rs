@@ -1,0 +1,166 @@
+//! Writing a session as MCAP, the way `ros2 bag record` does: one channel
+//! per topic, `ros2msg` schemas, `cdr` message encoding, header stamps as
+//! log and publish times. Optionally as a rosbag2 directory (the .mcap plus
+//! a `metadata.yaml`).
+
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::io::BufWriter;
+use std::path::{Path, PathBuf};
+
+use crate::ros::{Stamp, schema};
+
+#[derive(Debug, thiserror::Error)]
+pub enum RecordingError {
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{path}: {source}")]
+    Mcap {
+        path: PathBuf,
+        #[source]
+        source: mcap::McapError,
+    },
+    #[error("no ros2msg schema for message type {0}")]
+    UnknownType(String),
+}
+
+struct Topic {
+    channel: u16,
+    type_name: String,
+    count: u64,
+}
+
+/// An MCAP file being written.
+pub struct Recording {
+    path: PathBuf,
+    writer: mcap::Writer<BufWriter<File>>,
+    schemas: BTreeMap<String, u16>,
+    topics: BTreeMap<String, Topic>,
+    sequence: u32,
+    first: Option<Stamp>,
+    last: Stamp,
+}
+
+impl Recording {
+    pub fn create(path: &Path) -> Result<Self, RecordingError> {
+        let io = |source| RecordingError::Io {
+            path: path.to_owned(),
+            source,
+        };
+        let file = File::create(path).map_err(io)?;
+        let writer = mcap::WriteOptions::new()
+            .profile("ros2")
+            .library("matchpolicy mp-datasets")
+            .create(BufWriter::new(file))
+            .map_err(|source| RecordingError::Mcap {
+                path: path.to_owned(),
+                source,
+            })?;
+        Ok(Self {
+            path: path.to_owned(),
+            writer,
+            schemas: BTreeMap::new(),
+            topics: BTreeMap::new(),
+            sequence: 0,
+            first: None,
+            last: Stamp(0),
+        })
+    }
+
+    fn mcap_err(&self, source: mcap::McapError) -> RecordingError {
+        RecordingError::Mcap {
+            path: self.path.clone(),
+            source,
+        }
+    }
+
+    /// Writes one CDR payload on `topic` (created on first use).
+    pub fn write(
+        &mut self,
+        topic: &str,
+        type_name: &str,
+        stamp: Stamp,
+        payload: &[u8],
+    ) -> Result<(), RecordingError> {
+        if !self.topics.contains_key(topic) {
+            let schema_id = match self.schemas.get(type_name) {
+                Some(id) => *id,
+                None => {
+                    let text =
+                        schema(type_name).ok_or_else(|| RecordingError::UnknownType(type_name.into()))?;
+                    let id = self
+                        .writer
+                        .add_schema(type_name, "ros2msg", text.as_bytes())
+                        .map_err(|e| self.mcap_err(e))?;
+                    self.schemas.insert(type_name.to_owned(), id);
+                    id
+                }
+            };
+            let channel = self
+                .writer
+                .add_channel(schema_id, topic, "cdr", &BTreeMap::new())
+                .map_err(|e| self.mcap_err(e))?;
+            self.topics.insert(
+                topic.to_owned(),
+                Topic {
+                    channel,
+                    type_name: type_name.to_owned(),
+                    count: 0,
+                },
+            );
+        }
+        let t = self.topics.get_mut(topic).expect("inserted above");
+        t.count += 1;
+        let header = mcap::records::MessageHeader {
+            channel_id: t.channel,
+            sequence: self.sequence,
+            log_time: stamp.0,
+            publish_time: stamp.0,
+        };
+        self.sequence += 1;
+        self.first = Some(self.first.map_or(stamp, |f| f.min(stamp)));
+        self.last = self.last.max(stamp);
+        self.writer
+            .write_to_known_channel(&header, payload)
+            .map_err(|e| self.mcap_err(e))
+    }
+
+    /// Finishes the file (summary and indexes). With `rosbag2`, also writes
+    /// the `metadata.yaml` that rosbag2 and `rosbags` expect beside it.
+    pub fn finish(mut self, rosbag2: bool) -> Result<(), RecordingError> {
+        self.writer.finish().map_err(|e| self.mcap_err(e))?;
+        if rosbag2 {
+            let dir = self.path.parent().unwrap_or(Path::new("."));
+            let file_name = self
+                .path
+                .file_name()
+                .map(|f| f.to_string_lossy().into_owned())
+                .unwrap_or_default();
+            let first = self.first.unwrap_or(Stamp(0));
+            let total: u64 = self.topics.values().map(|t| t.count).sum();
+            let mut y = String::new();
+            y += "rosbag2_bagfile_information:\n  version: 5\n  storage_identifier: mcap\n";
+            y += &format!("  duration:\n    nanoseconds: {}\n", self.last.0 - first.0);
+            y += &format!("  starting_time:\n    nanoseconds_since_epoch: {}\n", first.0);
+            y += &format!("  message_count: {total}\n  topics_with_message_count:\n");
+            for (name, t) in &self.topics {
+                y += &format!(
+                    "    - topic_metadata:\n        name: {name}\n        type: {}\n        serialization_format: cdr\n        offered_qos_profiles: \"\"\n      message_count: {}\n",
+                    t.type_name, t.count
+                );
+            }
+            y += &format!(
+                "  compression_format: \"\"\n  compression_mode: \"\"\n  relative_file_paths:\n    - {file_name}\n  files:\n    - path: {file_name}\n      starting_time:\n        nanoseconds_since_epoch: {}\n      duration:\n        nanoseconds: {}\n      message_count: {total}\n",
+                first.0,
+                self.last.0 - first.0
+            );
+            let meta = dir.join("metadata.yaml");
+            std::fs::write(&meta, y).map_err(|source| RecordingError::Io { path: meta, source })?;
+        }
+        Ok(())
+    }
+}

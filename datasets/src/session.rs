@@ -1,0 +1,976 @@
+//! One simulated demonstration, start to finish: a randomised scene, a
+//! scripted expert with a floating two-finger gripper, RGB-D cameras, and
+//! everything written as a ROS 2 MCAP recording with a ground-truth sidecar.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use mp_library::Pose;
+use mp_library::pose::to_row_major;
+use nalgebra::{Translation3, UnitQuaternion, Vector3};
+use serde::Serialize;
+
+use crate::recording::{Recording, RecordingError};
+use crate::render::{Camera, Floor, Frame, Instance, SceneMesh};
+use crate::ros::{self, Stamp, Transform};
+use crate::tasks::{Symmetry, Task};
+use crate::{Mesh, Rng};
+
+/// How a session is recorded; every option exercises a part of the
+/// recording contract.
+#[derive(Clone, Debug)]
+pub struct Options {
+    pub cameras: usize,
+    pub width: u32,
+    pub height: u32,
+    /// "rgb8" or "bgr8".
+    pub color_encoding: String,
+    /// "16UC1" (mm) or "32FC1" (m).
+    pub depth_encoding: String,
+    /// 8 or 16-bit instance masks.
+    pub mask16: bool,
+    /// Publish /keyframes annotations.
+    pub keyframes: bool,
+    /// Non-default topic names and frames, with a session profile written
+    /// beside the recording.
+    pub profile: bool,
+    /// rosbag2 directory layout (metadata.yaml + .mcap).
+    pub rosbag2: bool,
+    /// Depth noise and dropouts (off: the ground truth for surface tests).
+    pub noise: bool,
+    pub camera_hz: f64,
+    pub state_hz: f64,
+}
+
+impl Default for Options {
+    fn default() -> Self {
+        Self {
+            cameras: 3,
+            width: 320,
+            height: 240,
+            color_encoding: "rgb8".into(),
+            depth_encoding: "16UC1".into(),
+            mask16: false,
+            keyframes: false,
+            profile: false,
+            rosbag2: false,
+            noise: true,
+            camera_hz: 5.0,
+            state_hz: 30.0,
+        }
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum SessionError {
+    #[error(transparent)]
+    Recording(#[from] RecordingError),
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("unknown task '{0}' (mp-datasets list shows the tasks)")]
+    UnknownTask(String),
+    #[error("invalid option: {0}")]
+    Option(String),
+}
+
+const OPEN: f64 = 0.08;
+const HOLD: f64 = 0.02;
+
+fn t(x: f64, y: f64, z: f64) -> Pose {
+    Pose::from_parts(Translation3::new(x, y, z), UnitQuaternion::identity())
+}
+
+fn yaw(a: f64) -> Pose {
+    Pose::from_parts(
+        Translation3::identity(),
+        UnitQuaternion::from_axis_angle(&Vector3::z_axis(), a),
+    )
+}
+
+fn smooth(s: f64) -> f64 {
+    let s = s.clamp(0.0, 1.0);
+    s * s * (3.0 - 2.0 * s)
+}
+
+fn interpolate(a: &Pose, b: &Pose, s: f64) -> Pose {
+    let s = smooth(s);
+    let tr = a.translation.vector.lerp(&b.translation.vector, s);
+    Pose::from_parts(Translation3::from(tr), a.rotation.slerp(&b.rotation, s))
+}
+
+/// The gripper at a given opening, in the TCP frame (z: approach, y: the
+/// fingers' closing direction).
+pub fn gripper_mesh(opening: f64) -> Mesh {
+    let mut m = Mesh {
+        texture: 0.0,
+        ..Default::default()
+    };
+    m.add_box([0.0, 0.0, -0.075], [0.012, 0.055, 0.02], [70, 70, 75]);
+    for s in [-1.0, 1.0] {
+        m.add_box(
+            [0.0, s * (opening / 2.0 + 0.005), -0.03],
+            [0.009, 0.005, 0.027],
+            [90, 90, 95],
+        );
+    }
+    m
+}
+
+/// What moves during the episode.
+enum Motion {
+    /// TCP from one pose to another.
+    Move(Pose, Pose),
+    /// The held object turns about the step's hinge from one angle share
+    /// to another (0 = start, 1 = goal).
+    Turn(f64, f64),
+    Hold(Pose),
+}
+
+struct Segment {
+    start: f64,
+    duration: f64,
+    motion: Motion,
+    opening: (f64, f64),
+    carrying: Option<(usize, usize)>,
+}
+
+#[derive(Serialize)]
+struct KeyframeTruth {
+    time: f64,
+    tcp_world: Vec<Vec<f64>>,
+}
+
+#[derive(Serialize)]
+struct StepTruth {
+    step: usize,
+    object: String,
+    placement: String,
+    keyframes: BTreeMap<&'static str, KeyframeTruth>,
+}
+
+#[derive(Serialize)]
+struct CameraTruth {
+    name: String,
+    width: u32,
+    height: u32,
+    k: [f64; 9],
+    pose_world: Vec<Vec<f64>>,
+}
+
+#[derive(Serialize)]
+struct Truth {
+    task: String,
+    description: String,
+    seed: u64,
+    recording: String,
+    world_frame: String,
+    gripper_frame: String,
+    symmetry: Symmetry,
+    tolerance_translation_m: f64,
+    tolerance_rotation_deg: f64,
+    labels: BTreeMap<u16, String>,
+    initial_poses_world: BTreeMap<String, Vec<Vec<f64>>>,
+    steps: Vec<StepTruth>,
+    cameras: Vec<CameraTruth>,
+}
+
+fn rows(p: &Pose) -> Vec<Vec<f64>> {
+    to_row_major(p).chunks(4).map(|r| r.to_vec()).collect()
+}
+
+/// Topic and frame names for a session (defaults, or the profile's).
+pub struct Naming {
+    pub world: String,
+    pub tcp: String,
+    pub profile: bool,
+}
+
+impl Naming {
+    fn camera(&self, cam: &str, what: &str) -> String {
+        if self.profile {
+            let short = match what {
+                "color" => "rgb",
+                "depth" => "depth",
+                "info" => "info",
+                _ => "seg",
+            };
+            format!("/sim/{cam}/{short}")
+        } else {
+            match what {
+                "color" => format!("/{cam}/color/image_raw"),
+                "depth" => format!("/{cam}/aligned_depth_to_color/image_raw"),
+                "info" => format!("/{cam}/color/camera_info"),
+                _ => format!("/{cam}/mask"),
+            }
+        }
+    }
+    fn topic(&self, name: &str) -> String {
+        if self.profile {
+            format!("/sim{name}")
+        } else {
+            name.to_owned()
+        }
+    }
+}
+
+/// Simulates one episode of `task` and writes it under `out`; returns the
+/// recording's path (a file, or the rosbag2 directory).
+pub fn generate(task: &Task, seed: u64, opts: &Options, out: &Path) -> Result<PathBuf, SessionError> {
+    if !(1..=4).contains(&opts.cameras) {
+        return Err(SessionError::Option(format!(
+            "--cameras must be 1 to 4, got {}",
+            opts.cameras
+        )));
+    }
+    if !(128..=640).contains(&opts.width) || !(128..=480).contains(&opts.height) {
+        return Err(SessionError::Option(format!(
+            "resolution must be 128x128 to 640x480, got {}x{}",
+            opts.width, opts.height
+        )));
+    }
+    let mut rng = Rng::new(seed.wrapping_mul(0x2545_F491_4F6C_DD1D) ^ task.name.len() as u64);
+    let naming = Naming {
+        world: if opts.profile {
+            "map".into()
+        } else {
+            "world".into()
+        },
+        tcp: if opts.profile {
+            "gripper_tcp".into()
+        } else {
+            "tcp".into()
+        },
+        profile: opts.profile,
+    };
+
+    // Scene: parts at random poses, placements first; attached parts where
+    // their placement is; two distractors.
+    let mut poses: Vec<Pose> = vec![Pose::identity(); task.parts.len()];
+    let mut placed: Vec<[f64; 2]> = Vec::new();
+    let placements: Vec<&str> = task.steps.iter().map(|s| s.placement).collect();
+    let mut order: Vec<usize> = (0..task.parts.len()).collect();
+    order.sort_by_key(|&i| !placements.contains(&task.parts[i].name));
+    for i in order {
+        let name = task.parts[i].name;
+        if let Some((_, parent, rel)) = task.attached.iter().find(|a| a.0 == name) {
+            let p = task.parts.iter().position(|q| q.name == *parent).unwrap_or(0);
+            poses[i] = poses[p] * rel;
+            continue;
+        }
+        // Placements of an earlier step's object (the red block) are placed
+        // like objects; the rest anywhere free.
+        let mut xy = [0.0, 0.0];
+        for _ in 0..200 {
+            xy = [rng.range(-0.2, 0.2), rng.range(-0.2, 0.2)];
+            if placed.iter().all(|q| (q[0] - xy[0]).hypot(q[1] - xy[1]) > 0.17) {
+                break;
+            }
+        }
+        placed.push(xy);
+        let a = if task.name == "open-door" {
+            rng.range(-0.4, 0.4)
+        } else {
+            rng.range(-std::f64::consts::PI, std::f64::consts::PI)
+        };
+        poses[i] = t(xy[0], xy[1], 0.0) * yaw(a);
+    }
+    let mut distractors: Vec<(Mesh, Pose)> = Vec::new();
+    for _ in 0..2 {
+        let mut m = Mesh {
+            texture: 0.025,
+            ..Default::default()
+        };
+        let (sx, sy, sz) = (
+            rng.range(0.015, 0.03),
+            rng.range(0.015, 0.03),
+            rng.range(0.01, 0.03),
+        );
+        let color = [
+            rng.range(40.0, 230.0) as u8,
+            rng.range(40.0, 230.0) as u8,
+            rng.range(40.0, 230.0) as u8,
+        ];
+        m.add_box([0.0, 0.0, sz], [sx, sy, sz], color);
+        let mut xy = [0.0, 0.0];
+        for _ in 0..200 {
+            xy = [rng.range(-0.27, 0.27), rng.range(-0.27, 0.27)];
+            if placed.iter().all(|q| (q[0] - xy[0]).hypot(q[1] - xy[1]) > 0.14) {
+                break;
+            }
+        }
+        placed.push(xy);
+        distractors.push((m, t(xy[0], xy[1], 0.0) * yaw(rng.range(-3.0, 3.0))));
+    }
+    // Instance ids drawn anew per episode, as real segmenters do.
+    let id_max: u16 = if opts.mask16 { 60_000 } else { 250 };
+    let mut ids: Vec<u16> = Vec::new();
+    while ids.len() < task.parts.len() + 3 {
+        let id = 1 + rng.below(id_max as usize) as u16;
+        if !ids.contains(&id) {
+            ids.push(id);
+        }
+    }
+    let gripper_id = ids[task.parts.len()];
+    let distractor_ids = [ids[task.parts.len() + 1], ids[task.parts.len() + 2]];
+
+    // Cameras around the table.
+    let cameras: Vec<Camera> = (0..opts.cameras)
+        .map(|k| {
+            let az = 2.0 * std::f64::consts::PI * k as f64 / opts.cameras as f64 + 0.4 + rng.range(-0.1, 0.1);
+            let (r, z) = (0.78, 0.55 + rng.range(-0.05, 0.05));
+            let names = ["front", "left", "right", "back"];
+            Camera::look_at(
+                names[k],
+                [r * az.cos(), r * az.sin(), z],
+                [0.0, 0.0, 0.05],
+                opts.width,
+                opts.height,
+                58.0,
+            )
+        })
+        .collect();
+
+    // The expert's script.
+    let home = t(0.0, 0.0, 0.42)
+        * Pose::from_parts(
+            Translation3::identity(),
+            UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI),
+        );
+    let mut segs: Vec<Segment> = Vec::new();
+    let mut clock = 0.0;
+    let mut tcp = home;
+    let push = |segs: &mut Vec<Segment>,
+                clock: &mut f64,
+                duration: f64,
+                motion: Motion,
+                opening: (f64, f64),
+                carrying| {
+        segs.push(Segment {
+            start: *clock,
+            duration,
+            motion,
+            opening,
+            carrying,
+        });
+        *clock += duration;
+    };
+    push(&mut segs, &mut clock, 0.5, Motion::Hold(tcp), (OPEN, OPEN), None);
+    let mut step_truth = Vec::new();
+    let mut object_poses = poses.clone();
+    for (si, step) in task.steps.iter().enumerate() {
+        let oi = task.parts.iter().position(|p| p.name == step.object).unwrap_or(0);
+        let pi = task
+            .parts
+            .iter()
+            .position(|p| p.name == step.placement)
+            .unwrap_or(0);
+        let pick = object_poses[oi] * step.grasp;
+        let goal_obj = object_poses[pi] * step.goal;
+        let place = goal_obj * step.grasp;
+        let back = t(0.0, 0.0, -0.1);
+        let mut kf = BTreeMap::new();
+        push(
+            &mut segs,
+            &mut clock,
+            1.5,
+            Motion::Move(tcp, pick * back),
+            (OPEN, OPEN),
+            None,
+        );
+        push(
+            &mut segs,
+            &mut clock,
+            1.0,
+            Motion::Move(pick * back, pick),
+            (OPEN, OPEN),
+            None,
+        );
+        push(&mut segs, &mut clock, 0.3, Motion::Hold(pick), (OPEN, OPEN), None);
+        kf.insert(
+            "pick",
+            KeyframeTruth {
+                time: clock + 0.3,
+                tcp_world: rows(&pick),
+            },
+        );
+        push(&mut segs, &mut clock, 0.6, Motion::Hold(pick), (OPEN, HOLD), None);
+        let carry = Some((oi, si));
+        let preplace;
+        if step.hinge.is_some() {
+            preplace = hinge_tcp(task, si, &object_poses, 0.8);
+            push(
+                &mut segs,
+                &mut clock,
+                2.0,
+                Motion::Turn(0.0, 0.8),
+                (HOLD, HOLD),
+                carry,
+            );
+            push(
+                &mut segs,
+                &mut clock,
+                0.6,
+                Motion::Hold(preplace),
+                (HOLD, HOLD),
+                carry,
+            );
+            kf.insert(
+                "preplace",
+                KeyframeTruth {
+                    time: clock - 0.3,
+                    tcp_world: rows(&preplace),
+                },
+            );
+            push(
+                &mut segs,
+                &mut clock,
+                0.8,
+                Motion::Turn(0.8, 1.0),
+                (HOLD, HOLD),
+                carry,
+            );
+        } else {
+            let lift = t(0.0, 0.0, 0.12) * pick;
+            preplace = t(0.0, 0.0, 0.08) * place;
+            push(
+                &mut segs,
+                &mut clock,
+                1.0,
+                Motion::Move(pick, lift),
+                (HOLD, HOLD),
+                carry,
+            );
+            push(
+                &mut segs,
+                &mut clock,
+                1.5,
+                Motion::Move(lift, preplace),
+                (HOLD, HOLD),
+                carry,
+            );
+            push(
+                &mut segs,
+                &mut clock,
+                0.6,
+                Motion::Hold(preplace),
+                (HOLD, HOLD),
+                carry,
+            );
+            kf.insert(
+                "preplace",
+                KeyframeTruth {
+                    time: clock - 0.3,
+                    tcp_world: rows(&preplace),
+                },
+            );
+            push(
+                &mut segs,
+                &mut clock,
+                1.0,
+                Motion::Move(preplace, place),
+                (HOLD, HOLD),
+                carry,
+            );
+        }
+        kf.insert(
+            "place",
+            KeyframeTruth {
+                time: clock + 0.3,
+                tcp_world: rows(&place),
+            },
+        );
+        push(
+            &mut segs,
+            &mut clock,
+            0.6,
+            Motion::Hold(place),
+            (HOLD, OPEN),
+            None,
+        );
+        push(
+            &mut segs,
+            &mut clock,
+            0.8,
+            Motion::Move(place, place * back),
+            (OPEN, OPEN),
+            None,
+        );
+        tcp = place * back;
+        object_poses[oi] = goal_obj;
+        step_truth.push(StepTruth {
+            step: si + 1,
+            object: step.object.into(),
+            placement: step.placement.into(),
+            keyframes: kf,
+        });
+    }
+    push(&mut segs, &mut clock, 0.5, Motion::Hold(tcp), (OPEN, OPEN), None);
+    let duration = clock;
+
+    // State at time s: TCP pose, opening, and every part's pose.
+    let state = |s: f64| -> (Pose, f64, Vec<Pose>) {
+        let mut parts = poses.clone();
+        let mut tcp = home;
+        let mut opening = OPEN;
+        for seg in &segs {
+            let u = ((s - seg.start) / seg.duration).clamp(0.0, 1.0);
+            if s < seg.start {
+                break;
+            }
+            opening = seg.opening.0 + (seg.opening.1 - seg.opening.0) * u;
+            tcp = match &seg.motion {
+                Motion::Move(a, b) => interpolate(a, b, u),
+                Motion::Hold(p) => *p,
+                Motion::Turn(a, b) => {
+                    let (_, si) = seg.carrying.unwrap_or((0, 0));
+                    hinge_tcp(
+                        task,
+                        si,
+                        &parts_at_step(task, &poses, si),
+                        a + (b - a) * smooth(u),
+                    )
+                }
+            };
+            if let Some((oi, si)) = seg.carrying {
+                parts[oi] = tcp * task.steps[si].grasp.inverse();
+            }
+        }
+        // Objects released earlier stay at their goals.
+        let mut settled = poses.clone();
+        for (si, step) in task.steps.iter().enumerate() {
+            let oi = task.parts.iter().position(|p| p.name == step.object).unwrap_or(0);
+            let pi = task
+                .parts
+                .iter()
+                .position(|p| p.name == step.placement)
+                .unwrap_or(0);
+            // Released when the gripper starts opening, 0.3 s before the
+            // place keyframe (the midpoint of the opening).
+            let release = step_truth[si].keyframes["place"].time - 0.3;
+            if s >= release - 1e-9 {
+                settled[oi] = settled[pi] * step.goal;
+            }
+        }
+        for (i, p) in parts.iter_mut().enumerate() {
+            let carried = segs.iter().any(|seg| {
+                seg.carrying.map(|c| c.0) == Some(i) && s >= seg.start && s <= seg.start + seg.duration
+            });
+            if !carried {
+                *p = settled[i];
+            }
+        }
+        (tcp, opening, parts)
+    };
+
+    // Write.
+    std::fs::create_dir_all(out).map_err(|source| SessionError::Io {
+        path: out.to_owned(),
+        source,
+    })?;
+    let stem = format!("{}-{seed:04}", task.name);
+    let (mcap_path, result_path) = if opts.rosbag2 {
+        let dir = out.join(&stem);
+        std::fs::create_dir_all(&dir).map_err(|source| SessionError::Io {
+            path: dir.clone(),
+            source,
+        })?;
+        (dir.join(format!("{stem}_0.mcap")), dir)
+    } else {
+        let p = out.join(format!("{stem}.mcap"));
+        (p.clone(), p)
+    };
+    let mut rec = Recording::create(&mcap_path)?;
+    let mut labels: BTreeMap<u16, String> = BTreeMap::new();
+    for (i, p) in task.parts.iter().enumerate() {
+        labels.insert(ids[i], p.name.to_owned());
+    }
+    labels.insert(gripper_id, "gripper".into());
+    labels.insert(distractor_ids[0], "distractor box".into());
+    labels.insert(distractor_ids[1], "distractor cube".into());
+    let label_list: Vec<(u16, &str)> = labels.iter().map(|(k, v)| (*k, v.as_str())).collect();
+
+    // Static transforms: cameras (and, under the profile, a chain to the TCP).
+    let statics: Vec<(String, Pose)> = cameras.iter().map(|c| (c.optical_frame(), c.pose)).collect();
+    let tf_of = |parent: &str, child: &str, p: &Pose| -> (String, String, [f64; 3], [f64; 4]) {
+        let q = p.rotation;
+        (
+            parent.to_owned(),
+            child.to_owned(),
+            [p.translation.x, p.translation.y, p.translation.z],
+            [q.i, q.j, q.k, q.w],
+        )
+    };
+    let write_tf =
+        |rec: &mut Recording, topic: &str, stamp: Stamp, items: &[(String, String, [f64; 3], [f64; 4])]| {
+            let tfs: Vec<Transform<'_>> = items
+                .iter()
+                .map(|(p, c, tr, r)| Transform {
+                    parent: p,
+                    child: c,
+                    translation: *tr,
+                    rotation: *r,
+                })
+                .collect();
+            rec.write(
+                topic,
+                "tf2_msgs/msg/TFMessage",
+                stamp,
+                &ros::tf_message(stamp, &tfs),
+            )
+        };
+    let stamp0 = Stamp(1_700_000_000_000_000_000 + seed * 1_000_000_000);
+    let at = |s: f64| Stamp(stamp0.0 + (s * 1e9).round() as u64);
+    let mut static_items: Vec<_> = statics.iter().map(|(f, p)| tf_of(&naming.world, f, p)).collect();
+    if opts.profile {
+        static_items.push(tf_of("base_link", "flange", &t(0.0, 0.0, 0.0)));
+    }
+    write_tf(&mut rec, "/tf_static", at(0.0), &static_items)?;
+    rec.write(
+        &naming.topic("/task"),
+        "std_msgs/msg/String",
+        at(0.0),
+        &ros::string(task.name),
+    )?;
+
+    // Events in time order: states at state_hz, labels at 1 Hz, keyframes,
+    // camera frames at camera_hz (each camera a few ms after the last).
+    #[derive(Clone, Copy)]
+    enum Ev {
+        State,
+        Labels,
+        Keyframe(&'static str),
+        Camera(usize),
+    }
+    let mut events: Vec<(u64, Ev)> = Vec::new();
+    let n_state = (duration * opts.state_hz).floor() as usize;
+    for k in 0..=n_state {
+        events.push((at(k as f64 / opts.state_hz).0, Ev::State));
+    }
+    for k in 0..=(duration.floor() as usize) {
+        events.push((at(k as f64 + 0.001).0, Ev::Labels));
+    }
+    if opts.keyframes {
+        for st in &step_truth {
+            for (name, kf) in &st.keyframes {
+                events.push((at(kf.time).0, Ev::Keyframe(name)));
+            }
+        }
+    }
+    let n_cam = (duration * opts.camera_hz).floor() as usize;
+    for k in 0..=n_cam {
+        for c in 0..cameras.len() {
+            events.push((
+                at(k as f64 / opts.camera_hz + 0.004 + 0.007 * c as f64).0,
+                Ev::Camera(c),
+            ));
+        }
+    }
+    events.sort_by_key(|e| e.0);
+    let joint_names = ["left_finger_joint", "right_finger_joint"];
+    let mut frame_index = 0u64;
+    for (ns, ev) in events {
+        let stamp = Stamp(ns);
+        let s = (ns - stamp0.0) as f64 * 1e-9;
+        match ev {
+            Ev::State => {
+                let (tcp, opening, _) = state(s);
+                let items = if opts.profile {
+                    vec![
+                        tf_of(&naming.world, "base_link", &t(0.0, 0.0, 0.0)),
+                        tf_of("flange", &naming.tcp, &t(0.0, 0.0, 0.0)),
+                        tf_of("base_link", "flange", &tcp),
+                    ]
+                } else {
+                    vec![tf_of(&naming.world, &naming.tcp, &tcp)]
+                };
+                write_tf(&mut rec, "/tf", stamp, &items)?;
+                let js = ros::joint_state(stamp, &joint_names, &[opening / 2.0, opening / 2.0]);
+                rec.write(
+                    &naming.topic("/joint_states"),
+                    "sensor_msgs/msg/JointState",
+                    stamp,
+                    &js,
+                )?;
+            }
+            Ev::Labels => {
+                rec.write(
+                    &naming.topic("/labels"),
+                    "vision_msgs/msg/LabelInfo",
+                    stamp,
+                    &ros::label_info(stamp, &label_list),
+                )?;
+            }
+            Ev::Keyframe(name) => {
+                rec.write(
+                    &naming.topic("/keyframes"),
+                    "std_msgs/msg/String",
+                    stamp,
+                    &ros::string(name),
+                )?;
+            }
+            Ev::Camera(c) => {
+                let (tcp, opening, parts) = state(s);
+                let gripper = gripper_mesh(opening);
+                let mut inst: Vec<Instance<'_>> = Vec::new();
+                for (i, p) in task.parts.iter().enumerate() {
+                    inst.push(Instance {
+                        mesh: &p.mesh,
+                        pose: parts[i],
+                        id: ids[i],
+                    });
+                }
+                for (k, (m, p)) in distractors.iter().enumerate() {
+                    inst.push(Instance {
+                        mesh: m,
+                        pose: *p,
+                        id: distractor_ids[k],
+                    });
+                }
+                inst.push(Instance {
+                    mesh: &gripper,
+                    pose: tcp,
+                    id: gripper_id,
+                });
+                let scene = SceneMesh::with_floor(&inst, Floor::table());
+                let cam = &cameras[c];
+                let mut frng = Rng::new(seed ^ (frame_index.wrapping_mul(0x9E37_79B9) + 17));
+                frame_index += 1;
+                let frame = scene.render(cam, if opts.noise { Some(&mut frng) } else { None });
+                write_frame(&mut rec, &naming, cam, stamp, &frame, opts)?;
+            }
+        }
+    }
+    rec.finish(opts.rosbag2)?;
+
+    let truth = Truth {
+        task: task.name.into(),
+        description: task.description.into(),
+        seed,
+        recording: result_path
+            .file_name()
+            .map(|f| f.to_string_lossy().into_owned())
+            .unwrap_or_default(),
+        world_frame: naming.world.clone(),
+        gripper_frame: naming.tcp.clone(),
+        symmetry: task.symmetry,
+        tolerance_translation_m: task.tolerance.0,
+        tolerance_rotation_deg: task.tolerance.1,
+        labels,
+        initial_poses_world: task
+            .parts
+            .iter()
+            .enumerate()
+            .map(|(i, p)| (p.name.to_owned(), rows(&poses[i])))
+            .collect(),
+        steps: step_truth,
+        cameras: cameras
+            .iter()
+            .map(|c| CameraTruth {
+                name: c.name.clone(),
+                width: c.width,
+                height: c.height,
+                k: c.k(),
+                pose_world: rows(&c.pose),
+            })
+            .collect(),
+    };
+    let sidecar = out.join(format!("{stem}.json"));
+    let text = serde_json::to_string_pretty(&truth).map_err(|e| SessionError::Option(e.to_string()))?;
+    std::fs::write(&sidecar, text).map_err(|source| SessionError::Io {
+        path: sidecar.clone(),
+        source,
+    })?;
+    if opts.profile {
+        let p = out.join(format!("{stem}.profile.toml"));
+        std::fs::write(&p, profile_toml(&naming, &cameras)).map_err(|source| SessionError::Io {
+            path: p.clone(),
+            source,
+        })?;
+    }
+    Ok(result_path)
+}
+
+/// The parts' poses at the start of step `si` (earlier steps' objects at
+/// their goals).
+fn parts_at_step(task: &Task, initial: &[Pose], si: usize) -> Vec<Pose> {
+    let mut p = initial.to_vec();
+    for step in &task.steps[..si] {
+        let oi = task.parts.iter().position(|q| q.name == step.object).unwrap_or(0);
+        let pi = task
+            .parts
+            .iter()
+            .position(|q| q.name == step.placement)
+            .unwrap_or(0);
+        p[oi] = p[pi] * step.goal;
+    }
+    p
+}
+
+/// TCP pose when the hinged object of step `si` has turned share `s` of the
+/// way from its start to its goal.
+fn hinge_tcp(task: &Task, si: usize, parts: &[Pose], s: f64) -> Pose {
+    let step = &task.steps[si];
+    let oi = task.parts.iter().position(|q| q.name == step.object).unwrap_or(0);
+    let pi = task
+        .parts
+        .iter()
+        .position(|q| q.name == step.placement)
+        .unwrap_or(0);
+    let start = parts[pi].inverse() * parts[oi];
+    let goal = step.goal;
+    let (origin, axis) = step.hinge.unwrap_or(([0.0; 3], [0.0, 0.0, 1.0]));
+    let delta = start.inverse() * goal;
+    let angle = delta.rotation.angle()
+        * delta
+            .rotation
+            .axis()
+            .map_or(1.0, |a| a.dot(&Vector3::from(axis)).signum());
+    let turn = Pose::from_parts(
+        Translation3::identity(),
+        UnitQuaternion::from_axis_angle(&nalgebra::Unit::new_normalize(Vector3::from(axis)), angle * s),
+    );
+    let o = t(origin[0], origin[1], origin[2]);
+    parts[pi] * start * o * turn * o.inverse() * step.grasp
+}
+
+fn write_frame(
+    rec: &mut Recording,
+    naming: &Naming,
+    cam: &Camera,
+    stamp: Stamp,
+    f: &Frame,
+    opts: &Options,
+) -> Result<(), SessionError> {
+    let (w, h) = (cam.width, cam.height);
+    let frame_id = cam.optical_frame();
+    let bgr = opts.color_encoding == "bgr8";
+    let mut color = Vec::with_capacity(f.color.len() * 3);
+    for c in &f.color {
+        if bgr {
+            color.extend_from_slice(&[c[2], c[1], c[0]]);
+        } else {
+            color.extend_from_slice(c);
+        }
+    }
+    let enc = if bgr { "bgr8" } else { "rgb8" };
+    rec.write(
+        &naming.camera(&cam.name, "color"),
+        "sensor_msgs/msg/Image",
+        stamp,
+        &ros::image(stamp, &frame_id, w, h, enc, w * 3, &color),
+    )?;
+    let (depth, denc, dstep) = if opts.depth_encoding == "32FC1" {
+        let mut d = Vec::with_capacity(f.depth.len() * 4);
+        for z in &f.depth {
+            d.extend_from_slice(&(if *z > 0.0 { *z } else { f32::NAN }).to_le_bytes());
+        }
+        (d, "32FC1", w * 4)
+    } else {
+        let mut d = Vec::with_capacity(f.depth.len() * 2);
+        for z in &f.depth {
+            d.extend_from_slice(&((z * 1000.0).round().clamp(0.0, 65535.0) as u16).to_le_bytes());
+        }
+        (d, "16UC1", w * 2)
+    };
+    rec.write(
+        &naming.camera(&cam.name, "depth"),
+        "sensor_msgs/msg/Image",
+        stamp,
+        &ros::image(stamp, &frame_id, w, h, denc, dstep, &depth),
+    )?;
+    rec.write(
+        &naming.camera(&cam.name, "info"),
+        "sensor_msgs/msg/CameraInfo",
+        stamp,
+        &ros::camera_info(stamp, &frame_id, w, h, &cam.k()),
+    )?;
+    let (mask, menc, mstep) = if opts.mask16 {
+        let mut m = Vec::with_capacity(f.mask.len() * 2);
+        for v in &f.mask {
+            m.extend_from_slice(&v.to_le_bytes());
+        }
+        (m, "mono16", w * 2)
+    } else {
+        (f.mask.iter().map(|v| (*v).min(255) as u8).collect(), "mono8", w)
+    };
+    rec.write(
+        &naming.camera(&cam.name, "mask"),
+        "sensor_msgs/msg/Image",
+        stamp,
+        &ros::image(stamp, &frame_id, w, h, menc, mstep, &mask),
+    )?;
+    Ok(())
+}
+
+fn profile_toml(naming: &Naming, cameras: &[Camera]) -> String {
+    let mut s = String::from("# Session profile for this recording (see recording-conventions.md)\n");
+    s += &format!(
+        "world_frame = \"{}\"\ngripper_frame = \"{}\"\n",
+        naming.world, naming.tcp
+    );
+    s += "gripper_joints = [\"left_finger_joint\", \"right_finger_joint\"]\n";
+    s += &format!(
+        "joint_states_topic = \"{}\"\nlabels_topic = \"{}\"\nkeyframes_topic = \"{}\"\ntask_topic = \"{}\"\n",
+        naming.topic("/joint_states"),
+        naming.topic("/labels"),
+        naming.topic("/keyframes"),
+        naming.topic("/task")
+    );
+    for c in cameras {
+        s += &format!(
+            "\n[cameras.{n}]\ncolor = \"{}\"\ndepth = \"{}\"\ninfo = \"{}\"\nmask = \"{}\"\n",
+            naming.camera(&c.name, "color"),
+            naming.camera(&c.name, "depth"),
+            naming.camera(&c.name, "info"),
+            naming.camera(&c.name, "mask"),
+            n = c.name
+        );
+    }
+    s
+}
+
+/// Frames per second of rendering `task`'s parts on the table (scene
+/// built once per frame, as a recording does), cycling over 3 cameras.
+pub fn render_benchmark(task: &Task, frames: usize, width: u32, height: u32) -> f64 {
+    let gripper = gripper_mesh(OPEN);
+    let mut inst = Vec::new();
+    for (i, p) in task.parts.iter().enumerate() {
+        inst.push(Instance {
+            mesh: &p.mesh,
+            pose: t(-0.1 + 0.2 * i as f64, 0.05 * i as f64, 0.0),
+            id: 1 + i as u16,
+        });
+    }
+    inst.push(Instance {
+        mesh: &gripper,
+        pose: t(0.0, 0.0, 0.3),
+        id: 100,
+    });
+    let cams: Vec<Camera> = (0..3)
+        .map(|k| {
+            let az = 2.0 * std::f64::consts::PI * k as f64 / 3.0;
+            Camera::look_at(
+                "c",
+                [0.78 * az.cos(), 0.78 * az.sin(), 0.55],
+                [0.0, 0.0, 0.05],
+                width,
+                height,
+                58.0,
+            )
+        })
+        .collect();
+    let mut rng = Rng::new(1);
+    let started = std::time::Instant::now();
+    let mut checksum = 0u64;
+    for f in 0..frames {
+        let scene = SceneMesh::with_floor(&inst, Floor::table());
+        let frame = scene.render(&cams[f % 3], Some(&mut rng));
+        checksum = checksum.wrapping_add(frame.mask.iter().map(|&m| m as u64).sum::<u64>());
+    }
+    std::hint::black_box(checksum);
+    frames as f64 / started.elapsed().as_secs_f64()
+}

@@ -1,0 +1,25 @@
+#!/usr/bin/env bash
+# Interop: recordings written by mp-datasets, read by the official Python
+# readers (mcap + mcap-ros2-support; rosbags for the rosbag2 layout).
+# Needs the packages of requirements.txt (.ci/run installs them).
+set -euo pipefail
+cd "$(dirname "$0")/../.."
+py="${PYTHON:-python3}"
+target_dir="$(cargo metadata --format-version 1 --no-deps | "$py" -c 'import json,sys; print(json.load(sys.stdin)["target_directory"])')"
+cargo build --release -q -p mp-datasets
+gen="$target_dir/release/mp-datasets"
+out="$(mktemp -d)"
+trap 'rm -rf "$out"' EXIT
+
+echo "== generate (the issue's command, defaults)"
+"$gen" generate --task plug-charger --episodes 10 --seed 0 --out "$out/default"
+echo "== generate (contract options)"
+"$gen" generate --task stack-blocks --out "$out/opts" --color bgr8 --depth 32FC1 --mask16 --keyframes --profile --width 160 --height 128
+"$gen" generate --task open-door --out "$out/bag" --rosbag2 --width 160 --height 128
+"$gen" generate --task phone-on-base --out "$out/clean" --no-noise --depth 32FC1 --width 320 --height 240
+
+echo "== decode every message"
+"$py" tests/interop/decode_mcap.py "$out"/default/*.mcap "$out"/opts/*.mcap "$out/bag/open-door-0000"
+echo "== geometry from the recorded messages"
+"$py" tests/interop/check_geometry.py "$out/clean/phone-on-base-0000.mcap"
+echo "interop: 2 passed, 0 failed"
