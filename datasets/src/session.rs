@@ -624,10 +624,7 @@ pub fn generate(task: &Task, seed: u64, opts: &Options, out: &Path) -> Result<Pa
         };
     let stamp0 = Stamp(1_700_000_000_000_000_000 + seed * 1_000_000_000);
     let at = |s: f64| Stamp(stamp0.0 + (s * 1e9).round() as u64);
-    let mut static_items: Vec<_> = statics.iter().map(|(f, p)| tf_of(&naming.world, f, p)).collect();
-    if opts.profile {
-        static_items.push(tf_of("base_link", "flange", &t(0.0, 0.0, 0.0)));
-    }
+    let static_items: Vec<_> = statics.iter().map(|(f, p)| tf_of(&naming.world, f, p)).collect();
     write_tf(&mut rec, "/tf_static", at(0.0), &static_items)?;
     rec.write(
         &naming.topic("/task"),

@@ -1,0 +1,19 @@
+//! Reading robot sessions recorded as plain ROS 2 MCAP (the contract in
+//! `recording-conventions.md`).
+//!
+//! - [`cdr`], [`messages`]: CDR decoding of the contract's message types.
+//! - [`session`]: an MCAP file or rosbag2 directory, read once.
+//! - [`tf`]: the TF buffer (static + dynamic, chained, interpolated).
+//! - [`profile`]: the session profile overriding topics and frames.
+//! - [`keyframes`]: pick / preplace / place, annotated or discovered.
+
+pub mod cdr;
+pub mod keyframes;
+pub mod messages;
+pub mod profile;
+pub mod session;
+pub mod tf;
+
+pub use keyframes::{Origin, Phase, Step, keyframes};
+pub use profile::Profile;
+pub use session::Session;

@@ -1,0 +1,120 @@
+//! The session profile (`--profile FILE`): per-recording overrides of the
+//! contract's default topics, frames and thresholds.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use serde::Deserialize;
+
+#[derive(Clone, Debug, Default, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct CameraTopics {
+    pub color: String,
+    pub depth: String,
+    pub info: String,
+    pub mask: String,
+}
+
+#[derive(Clone, Debug, Default, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct Workspace {
+    pub min: [f64; 3],
+    pub max: [f64; 3],
+}
+
+/// Every key optional; `None` keeps the contract's default.
+#[derive(Clone, Debug, Default, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct Profile {
+    pub world_frame: Option<String>,
+    pub gripper_frame: Option<String>,
+    pub gripper_joints: Option<Vec<String>>,
+    pub closed_below: Option<f64>,
+    pub depth_scale: Option<f64>,
+    pub voxel: Option<f64>,
+    pub joint_states_topic: Option<String>,
+    pub labels_topic: Option<String>,
+    pub keyframes_topic: Option<String>,
+    pub task_topic: Option<String>,
+    pub gripper_mesh: Option<PathBuf>,
+    pub cameras: Option<BTreeMap<String, CameraTopics>>,
+    pub workspace: Option<Workspace>,
+    pub object: Option<String>,
+    pub placement: Option<String>,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum ProfileError {
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{path}: {message}")]
+    Parse { path: PathBuf, message: String },
+}
+
+impl Profile {
+    pub fn load(path: &Path) -> Result<Self, ProfileError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ProfileError::Io {
+            path: path.to_owned(),
+            source,
+        })?;
+        toml::from_str(&text).map_err(|e| ProfileError::Parse {
+            path: path.to_owned(),
+            message: e.to_string(),
+        })
+    }
+
+    pub fn world(&self) -> &str {
+        self.world_frame.as_deref().unwrap_or("world")
+    }
+    pub fn gripper(&self) -> &str {
+        self.gripper_frame.as_deref().unwrap_or("tcp")
+    }
+    pub fn joint_states(&self) -> &str {
+        self.joint_states_topic.as_deref().unwrap_or("/joint_states")
+    }
+    pub fn labels(&self) -> &str {
+        self.labels_topic.as_deref().unwrap_or("/labels")
+    }
+    pub fn keyframes(&self) -> &str {
+        self.keyframes_topic.as_deref().unwrap_or("/keyframes")
+    }
+    pub fn task(&self) -> &str {
+        self.task_topic.as_deref().unwrap_or("/task")
+    }
+    pub fn depth_scale(&self) -> f64 {
+        self.depth_scale.unwrap_or(0.001)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn parses_the_contract_example_and_rejects_typos() {
+        let p: Profile = toml::from_str(
+            r#"
+world_frame = "map"
+gripper_joints = ["a", "b"]
+closed_below = 0.03
+[cameras.front]
+color = "/front/rgb"
+depth = "/front/depth"
+info = "/front/info"
+mask = "/front/seg"
+[workspace]
+min = [-0.6, -0.6, -0.02]
+max = [0.6, 0.6, 0.8]
+"#,
+        )
+        .unwrap();
+        assert_eq!(p.world(), "map");
+        assert_eq!(p.gripper(), "tcp");
+        assert_eq!(p.cameras.unwrap()["front"].depth, "/front/depth");
+        assert!(toml::from_str::<Profile>("wrold_frame = \"x\"").is_err());
+    }
+}

@@ -1,0 +1,307 @@
+//! Opening a recording: an MCAP file or a rosbag2 directory, memory-mapped,
+//! read once for the small topics (TF, joint states, labels, annotations,
+//! camera intrinsics), with image streams discovered and counted.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use memmap2::Mmap;
+
+use crate::messages::{self, CameraInfo, JointState, Nanos};
+use crate::profile::{CameraTopics, Profile};
+use crate::tf::TfBuffer;
+
+#[derive(Debug, thiserror::Error)]
+pub enum SessionError {
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{path}: not an MCAP file or rosbag2 directory ({reason})")]
+    NotMcap { path: PathBuf, reason: String },
+    #[error("{path}: no .mcap file in this directory")]
+    EmptyBag { path: PathBuf },
+}
+
+#[derive(Clone, Debug)]
+pub struct Channel {
+    pub topic: String,
+    pub schema: String,
+    pub encoding: String,
+    pub count: usize,
+    pub first: Nanos,
+    pub last: Nanos,
+}
+
+/// One camera's four streams.
+#[derive(Clone, Debug)]
+pub struct CameraStreams {
+    pub name: String,
+    pub topics: CameraTopics,
+    pub info: Option<CameraInfo>,
+}
+
+pub struct Session {
+    pub path: PathBuf,
+    pub files: Vec<PathBuf>,
+    pub channels: BTreeMap<String, Channel>,
+    pub start: Nanos,
+    pub end: Nanos,
+    pub tf: TfBuffer,
+    pub joints: Vec<JointState>,
+    pub labels: BTreeMap<u32, String>,
+    /// (stamp, text) on the keyframes topic.
+    pub annotations: Vec<(Nanos, String)>,
+    pub task: Option<String>,
+    pub cameras: Vec<CameraStreams>,
+    /// Problems that did not stop reading: bad messages skipped, a cut-off
+    /// file read up to the cut, type mismatches.
+    pub warnings: Vec<String>,
+}
+
+fn mcap_files(path: &Path) -> Result<Vec<PathBuf>, SessionError> {
+    if path.is_dir() {
+        let rd = std::fs::read_dir(path).map_err(|source| SessionError::Io {
+            path: path.to_owned(),
+            source,
+        })?;
+        let mut files: Vec<PathBuf> = rd
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| p.extension().is_some_and(|x| x == "mcap"))
+            .collect();
+        files.sort();
+        if files.is_empty() {
+            return Err(SessionError::EmptyBag {
+                path: path.to_owned(),
+            });
+        }
+        Ok(files)
+    } else {
+        Ok(vec![path.to_owned()])
+    }
+}
+
+/// Schema names are compared without the `/msg/` infix, which ROS 1-style
+/// writers leave out.
+fn same_type(schema: &str, want: &str) -> bool {
+    schema == want || schema.replace("/msg/", "/") == want.replace("/msg/", "/")
+}
+
+/// Camera namespaces from the CameraInfo topics, and their streams by the
+/// contract's default names.
+fn discover_cameras(channels: &BTreeMap<String, Channel>) -> Vec<CameraStreams> {
+    let mut out = Vec::new();
+    for ch in channels.values() {
+        if !same_type(&ch.schema, "sensor_msgs/msg/CameraInfo") {
+            continue;
+        }
+        let ns = ch
+            .topic
+            .strip_suffix("/color/camera_info")
+            .or_else(|| ch.topic.strip_suffix("/camera_info"))
+            .unwrap_or(&ch.topic)
+            .to_owned();
+        let pick = |cands: &[String]| cands.iter().find(|c| channels.contains_key(*c)).cloned();
+        let color = pick(&[
+            format!("{ns}/color/image_raw"),
+            format!("{ns}/image_raw"),
+            format!("{ns}/rgb"),
+        ]);
+        let depth = pick(&[
+            format!("{ns}/aligned_depth_to_color/image_raw"),
+            format!("{ns}/depth/image_raw"),
+            format!("{ns}/depth"),
+        ]);
+        let mask = pick(&[format!("{ns}/mask"), format!("{ns}/segmentation")]);
+        let (Some(color), Some(depth), Some(mask)) = (color, depth, mask) else {
+            continue;
+        };
+        let name = ns.trim_start_matches('/').replace('/', "_");
+        out.push(CameraStreams {
+            name,
+            topics: CameraTopics {
+                color,
+                depth,
+                info: ch.topic.clone(),
+                mask,
+            },
+            info: None,
+        });
+    }
+    out
+}
+
+impl Session {
+    /// Reads `path` (an .mcap file or a rosbag2 directory) under `profile`.
+    pub fn open(path: &Path, profile: &Profile) -> Result<Self, SessionError> {
+        let files = mcap_files(path)?;
+        let mut s = Session {
+            path: path.to_owned(),
+            files: files.clone(),
+            channels: BTreeMap::new(),
+            start: u64::MAX,
+            end: 0,
+            tf: TfBuffer::default(),
+            joints: Vec::new(),
+            labels: BTreeMap::new(),
+            annotations: Vec::new(),
+            task: None,
+            cameras: Vec::new(),
+            warnings: Vec::new(),
+        };
+        let mut infos: BTreeMap<String, CameraInfo> = BTreeMap::new();
+        for file in &files {
+            let f = std::fs::File::open(file).map_err(|source| SessionError::Io {
+                path: file.clone(),
+                source,
+            })?;
+            // SAFETY: the map is read-only and lives only during this read;
+            // a file truncated under us surfaces as a read error, not UB we
+            // act on (the mcap reader bounds-checks every record).
+            let map = unsafe { Mmap::map(&f) }.map_err(|source| SessionError::Io {
+                path: file.clone(),
+                source,
+            })?;
+            if !map.starts_with(b"\x89MCAP0\r\n") {
+                return Err(SessionError::NotMcap {
+                    path: file.clone(),
+                    reason: "it does not start with the MCAP magic bytes".into(),
+                });
+            }
+            let stream =
+                mcap::MessageStream::new_with_options(&map, mcap::read::Options::IgnoreEndMagic.into())
+                    .map_err(|e| SessionError::NotMcap {
+                        path: file.clone(),
+                        reason: e.to_string(),
+                    })?;
+            for msg in stream {
+                let msg = match msg {
+                    Ok(m) => m,
+                    Err(e) => {
+                        s.warnings.push(format!(
+                            "{}: reading stopped at a damaged or cut-off record ({e}); messages up to there were kept",
+                            file.display()
+                        ));
+                        break;
+                    }
+                };
+                let topic = msg.channel.topic.clone();
+                let schema = msg
+                    .channel
+                    .schema
+                    .as_ref()
+                    .map(|x| x.name.clone())
+                    .unwrap_or_default();
+                let stamp = msg.log_time;
+                s.start = s.start.min(stamp);
+                s.end = s.end.max(stamp);
+                let ch = s.channels.entry(topic.clone()).or_insert_with(|| Channel {
+                    topic: topic.clone(),
+                    schema: schema.clone(),
+                    encoding: msg.channel.message_encoding.clone(),
+                    count: 0,
+                    first: stamp,
+                    last: stamp,
+                });
+                ch.count += 1;
+                ch.first = ch.first.min(stamp);
+                ch.last = ch.last.max(stamp);
+                if msg.channel.message_encoding != "cdr" {
+                    continue;
+                }
+                let data = &msg.data;
+                let warn = |w: &mut Vec<String>, what: &str, e: &dyn std::fmt::Display| {
+                    if w.len() < 50 {
+                        w.push(format!(
+                            "{}: {topic} at t = {:.3} s: skipped a {what} message ({e})",
+                            file.display(),
+                            stamp as f64 * 1e-9
+                        ));
+                    }
+                };
+                if same_type(&schema, "tf2_msgs/msg/TFMessage") {
+                    let is_static = topic.ends_with("tf_static");
+                    match messages::tf_message(data) {
+                        Ok(ts) => ts.iter().for_each(|t| s.tf.insert(t, is_static)),
+                        Err(e) => warn(&mut s.warnings, "TFMessage", &e),
+                    }
+                } else if topic == profile.joint_states() && same_type(&schema, "sensor_msgs/msg/JointState")
+                {
+                    match messages::joint_state(data) {
+                        Ok(mut j) => {
+                            if j.stamp == 0 {
+                                j.stamp = stamp;
+                            }
+                            s.joints.push(j)
+                        }
+                        Err(e) => warn(&mut s.warnings, "JointState", &e),
+                    }
+                } else if topic == profile.labels() && same_type(&schema, "vision_msgs/msg/LabelInfo") {
+                    match messages::label_info(data) {
+                        Ok(l) => s.labels.extend(l),
+                        Err(e) => warn(&mut s.warnings, "LabelInfo", &e),
+                    }
+                } else if topic == profile.keyframes() && same_type(&schema, "std_msgs/msg/String") {
+                    match messages::string(data) {
+                        Ok(k) => s.annotations.push((stamp, k.trim().to_lowercase())),
+                        Err(e) => warn(&mut s.warnings, "String", &e),
+                    }
+                } else if topic == profile.task() && same_type(&schema, "std_msgs/msg/String") {
+                    match messages::string(data) {
+                        Ok(t) => s.task = Some(t.trim().to_owned()),
+                        Err(e) => warn(&mut s.warnings, "String", &e),
+                    }
+                } else if same_type(&schema, "sensor_msgs/msg/CameraInfo") && !infos.contains_key(&topic) {
+                    match messages::camera_info(data) {
+                        Ok(i) => {
+                            infos.insert(topic.clone(), i);
+                        }
+                        Err(e) => warn(&mut s.warnings, "CameraInfo", &e),
+                    }
+                }
+            }
+        }
+        s.tf.finish();
+        s.joints.sort_by_key(|j| j.stamp);
+        s.annotations.sort_by_key(|a| a.0);
+        if s.start == u64::MAX {
+            s.start = 0;
+        }
+        s.cameras = match &profile.cameras {
+            Some(map) => map
+                .iter()
+                .map(|(name, topics)| CameraStreams {
+                    name: name.clone(),
+                    topics: topics.clone(),
+                    info: None,
+                })
+                .collect(),
+            None => discover_cameras(&s.channels),
+        };
+        for cam in &mut s.cameras {
+            cam.info = infos.get(&cam.topics.info).cloned();
+            for t in [
+                &cam.topics.color,
+                &cam.topics.depth,
+                &cam.topics.info,
+                &cam.topics.mask,
+            ] {
+                if !s.channels.contains_key(t) {
+                    s.warnings.push(format!(
+                        "{}: camera '{}': topic {t} is not in the recording",
+                        path.display(),
+                        cam.name
+                    ));
+                }
+            }
+        }
+        Ok(s)
+    }
+
+    /// Seconds since the first message.
+    pub fn rel(&self, t: Nanos) -> f64 {
+        t.saturating_sub(self.start) as f64 * 1e-9
+    }
+}

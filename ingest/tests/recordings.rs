@@ -1,0 +1,190 @@
+//! Keyframes from recordings made by another simulator and writer
+//! (`../shared/samples`, with their expected keyframes) and by ours.
+
+use std::path::{Path, PathBuf};
+
+use mp_datasets::session::{Options, generate};
+use mp_ingest::{Origin, Profile, Session, keyframes};
+use mp_library::pose::{from_row_major, pose_error};
+
+fn samples() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/samples")
+}
+
+/// One camera frame at the contract's 5 Hz.
+const FRAME: f64 = 0.2;
+
+fn pose_of(rows: &serde_json::Value) -> mp_library::Pose {
+    let flat: Vec<f64> = rows
+        .as_array()
+        .unwrap()
+        .iter()
+        .flat_map(|r| r.as_array().unwrap().iter().map(|v| v.as_f64().unwrap()))
+        .collect();
+    from_row_major(&flat.try_into().unwrap())
+}
+
+#[test]
+fn foreign_samples_give_the_expected_keyframes() {
+    let dir = samples();
+    let expected: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(dir.join("expected.json")).expect("../shared/samples/expected.json"),
+    )
+    .unwrap();
+    let cases = [
+        ("mug-on-plate.mcap", "mug-on-plate.mcap", None),
+        (
+            "duck-in-tray-profile.mcap",
+            "duck-in-tray-profile.mcap",
+            Some("duck-in-tray-profile.profile.toml"),
+        ),
+        ("stack-two-rosbag2", "stack-two-rosbag2", None),
+    ];
+    for (key, path, profile) in cases {
+        let profile = profile.map_or_else(Profile::default, |p| Profile::load(&dir.join(p)).unwrap());
+        let s = Session::open(&dir.join(path), &profile).unwrap();
+        let e = &expected[key];
+        assert_eq!(s.task.as_deref(), e["task"].as_str(), "{key}");
+        assert_eq!(s.cameras.len(), 3, "{key}");
+        assert!(s.cameras.iter().all(|c| c.info.is_some()), "{key}");
+        let (steps, origin) = keyframes(&s, &profile).unwrap();
+        assert_eq!(origin, Origin::Discovered);
+        let want_steps = e["steps"].as_array().unwrap();
+        assert_eq!(steps.len(), want_steps.len(), "{key}");
+        let times: Vec<f64> = e["keyframe_times"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|t| t[0].as_f64().unwrap())
+            .collect();
+        for (k, (st, want)) in steps.iter().zip(want_steps).enumerate() {
+            for (j, kf) in [&st.pick, &st.preplace, &st.place].into_iter().enumerate() {
+                let dt = (s.rel(kf.time) - times[3 * k + j]).abs();
+                assert!(
+                    dt <= FRAME,
+                    "{key} step {} {}: {dt:.3} s off",
+                    k + 1,
+                    kf.phase.name()
+                );
+                let truth = pose_of(&want["keyframes_tcp_world"][kf.phase.name()]);
+                let (te, re) = pose_error(&truth, &kf.tcp);
+                assert!(
+                    te < 0.005 && re < 2.0,
+                    "{key} step {} {}: {te:.4} m, {re:.2}°",
+                    k + 1,
+                    kf.phase.name()
+                );
+            }
+            // Labels name the step's parts.
+            for part in ["object", "placement"] {
+                let name = want[part].as_str().unwrap();
+                assert!(s.labels.values().any(|l| l == name), "{key}: no label '{name}'");
+            }
+        }
+    }
+}
+
+fn check_against_sidecar(path: &Path, sidecar: &Path, profile: &Profile, origin: Origin) {
+    let truth: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(sidecar).unwrap()).unwrap();
+    let s = Session::open(path, profile).unwrap();
+    let (steps, got_origin) = keyframes(&s, profile).unwrap();
+    assert_eq!(got_origin, origin, "{}", path.display());
+    let want = truth["steps"].as_array().unwrap();
+    assert_eq!(steps.len(), want.len(), "{}", path.display());
+    for (st, w) in steps.iter().zip(want) {
+        for kf in [&st.pick, &st.preplace, &st.place] {
+            let k = &w["keyframes"][kf.phase.name()];
+            let dt = (s.rel(kf.time) - k["time"].as_f64().unwrap()).abs();
+            assert!(
+                dt <= FRAME,
+                "{}: {} {dt:.3} s off",
+                path.display(),
+                kf.phase.name()
+            );
+            let (te, re) = pose_error(&pose_of(&k["tcp_world"]), &kf.tcp);
+            assert!(
+                te < 0.005 && re < 2.0,
+                "{}: {} {te:.4} m {re:.2}°",
+                path.display(),
+                kf.phase.name()
+            );
+        }
+    }
+}
+
+#[test]
+fn our_sessions_round_trip_in_every_layout() {
+    let out = std::env::temp_dir().join(format!("mp-ingest-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&out);
+    let small = Options {
+        cameras: 2,
+        width: 128,
+        height: 128,
+        ..Options::default()
+    };
+    for name in mp_datasets::tasks::task_names() {
+        let t = mp_datasets::tasks::task(name).unwrap();
+        let p = generate(&t, 3, &small, &out).unwrap();
+        check_against_sidecar(
+            &p,
+            &out.join(format!("{name}-0003.json")),
+            &Profile::default(),
+            Origin::Discovered,
+        );
+    }
+    let t = mp_datasets::tasks::task("stack-blocks").unwrap();
+    let opts = Options {
+        profile: true,
+        rosbag2: true,
+        keyframes: true,
+        mask16: true,
+        depth_encoding: "32FC1".into(),
+        color_encoding: "bgr8".into(),
+        ..small.clone()
+    };
+    let p = generate(&t, 4, &opts, &out).unwrap();
+    let profile = Profile::load(&out.join("stack-blocks-0004.profile.toml")).unwrap();
+    check_against_sidecar(
+        &p,
+        &out.join("stack-blocks-0004.json"),
+        &profile,
+        Origin::Annotated,
+    );
+}
+
+#[test]
+fn bad_input_is_an_error_naming_the_file() {
+    let dir = std::env::temp_dir().join(format!("mp-ingest-bad-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let junk = dir.join("junk.mcap");
+    std::fs::write(&junk, b"definitely not an mcap file").unwrap();
+    let e = Session::open(&junk, &Profile::default()).err().unwrap();
+    assert!(e.to_string().contains("junk.mcap"), "{e}");
+    let empty = dir.join("emptybag");
+    std::fs::create_dir_all(&empty).unwrap();
+    assert!(
+        Session::open(&empty, &Profile::default())
+            .err()
+            .unwrap()
+            .to_string()
+            .contains("no .mcap")
+    );
+    // A recording cut in half: what was read is kept, with a warning.
+    let src = samples().join("mug-on-plate.mcap");
+    let bytes = std::fs::read(&src).unwrap();
+    let cut = dir.join("cut.mcap");
+    std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
+    let s = Session::open(&cut, &Profile::default()).unwrap();
+    assert!(!s.warnings.is_empty());
+    assert!(s.channels.values().map(|c| c.count).sum::<usize>() > 0);
+    // A profile with a typo is refused, naming the file.
+    let bad = dir.join("bad.toml");
+    std::fs::write(&bad, "wrold_frame = \"map\"\n").unwrap();
+    assert!(
+        Profile::load(&bad)
+            .err()
+            .unwrap()
+            .to_string()
+            .contains("bad.toml")
+    );
+}
