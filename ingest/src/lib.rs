@@ -6,8 +6,12 @@
 //! - [`tf`]: the TF buffer (static + dynamic, chained, interpolated).
 //! - [`profile`]: the session profile overriding topics and frames.
 //! - [`keyframes`]: pick / preplace / place, annotated or discovered.
+//! - [`clouds`]: segmented world-frame clouds fused over cameras.
+//! - [`demos`]: object and placement, and the demo samples of each step.
 
 pub mod cdr;
+pub mod clouds;
+pub mod demos;
 pub mod keyframes;
 pub mod messages;
 pub mod profile;

@@ -11,12 +11,16 @@ use mp_ingest::{Profile, Session, keyframes};
 /// file, or its rosbag2 directory) and derives the demonstration: cameras,
 /// TF, labels and the pick / preplace / place keyframes of each step.
 ///
-/// This version inspects sessions (--inspect); writing segmented clouds into
-/// the Parquet demo library is the next step and not built yet.
+/// Each step's object and placement are segmented from the instance masks,
+/// fused over cameras into world-frame clouds (4 mm voxels, with colors),
+/// and stored as demo samples (pick, preplace, place) in the Parquet demo
+/// library, partitioned by task. Ingesting the same recording twice adds
+/// nothing (content hash) unless --force.
 ///
 /// Examples:
+///   mp-ingest session.mcap
+///   mp-ingest --library demos/ --profile robot.toml bags/run_*/
 ///   mp-ingest --inspect session.mcap
-///   mp-ingest --inspect --profile robot.toml bags/run_0/
 #[derive(Parser)]
 #[command(version)]
 struct Args {
@@ -32,6 +36,148 @@ struct Args {
     /// Task name, overriding the recording's /task.
     #[arg(long)]
     task: Option<String>,
+    /// The demo library directory.
+    #[arg(long, env = "MP_LIBRARY", default_value = "mp-library")]
+    library: PathBuf,
+    /// Derive everything, write nothing.
+    #[arg(long)]
+    dry_run: bool,
+    /// Ingest even recordings already in the library.
+    #[arg(long)]
+    force: bool,
+}
+
+fn source_hash(path: &Path) -> anyhow::Result<String> {
+    let files: Vec<PathBuf> = if path.is_dir() {
+        let mut v: Vec<PathBuf> = std::fs::read_dir(path)
+            .with_context(|| format!("reading {}", path.display()))?
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| p.extension().is_some_and(|x| x == "mcap"))
+            .collect();
+        v.sort();
+        v
+    } else {
+        vec![path.to_owned()]
+    };
+    let mut all = Vec::new();
+    for f in files {
+        all.extend(std::fs::read(&f).with_context(|| format!("reading {}", f.display()))?);
+    }
+    Ok(mp_ingest::demos::content_hash(&all))
+}
+
+struct Totals {
+    episodes: usize,
+    steps: usize,
+    samples: usize,
+    points: usize,
+    skipped: usize,
+    failed: usize,
+}
+
+fn ingest(args: &Args, profile: &Profile) -> anyhow::Result<Totals> {
+    let started = std::time::Instant::now();
+    let lib = mp_library::store::Library::new(&args.library);
+    let lock = if args.dry_run {
+        None
+    } else {
+        Some(lib.lock(std::time::Duration::from_secs(60))?)
+    };
+    let known = lib.source_hashes()?;
+    let now_ms = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_millis() as i64)
+        .unwrap_or(0);
+    let mut t = Totals {
+        episodes: 0,
+        steps: 0,
+        samples: 0,
+        points: 0,
+        skipped: 0,
+        failed: 0,
+    };
+    for (k, input) in args.inputs.iter().enumerate() {
+        eprintln!("[{}/{}] {}", k + 1, args.inputs.len(), input.display());
+        let result = (|| -> anyhow::Result<Option<(String, Vec<mp_library::DemoSample>, usize)>> {
+            let hash = source_hash(input)?;
+            if known.contains(&hash) && !args.force {
+                eprintln!("  already in the library (content hash {hash}); --force ingests it again");
+                return Ok(None);
+            }
+            let session = Session::open(input, profile)?;
+            let demo = mp_ingest::demos::demonstration(
+                &session,
+                profile,
+                args.task.as_deref(),
+                &input.display().to_string(),
+                &hash,
+                now_ms,
+            )?;
+            for w in session.warnings.iter().chain(&demo.warnings) {
+                eprintln!("  warning: {w}");
+            }
+            for s in demo.samples.iter().filter(|s| s.phase == "pick") {
+                eprintln!(
+                    "  step {}: {} ({} points) onto {}",
+                    s.step,
+                    s.object,
+                    s.part_b.len(),
+                    s.placement
+                );
+            }
+            let name = if known.contains(&hash) {
+                format!("{hash}-{now_ms}")
+            } else {
+                hash
+            };
+            Ok(Some((name, demo.samples, demo.steps.len())))
+        })();
+        match result {
+            Ok(None) => t.skipped += 1,
+            Ok(Some((name, samples, steps))) => {
+                if let Some(lock) = &lock {
+                    let task = samples.first().map(|s| s.task.clone()).unwrap_or_default();
+                    let path = lib.append(&task, &name, &samples, lock)?;
+                    eprintln!("  wrote {} samples to {}", samples.len(), path.display());
+                }
+                t.episodes += 1;
+                t.steps += steps;
+                t.points += samples
+                    .iter()
+                    .map(|s| s.part_a.len() + s.part_b.len())
+                    .sum::<usize>();
+                t.samples += samples.len();
+            }
+            Err(e) => {
+                t.failed += 1;
+                eprintln!("  skipped: {e:#}");
+            }
+        }
+    }
+    eprintln!(
+        "{} episode(s), {} step(s), {} sample(s), {} points in {:.1} s{}{}{}",
+        t.episodes,
+        t.steps,
+        t.samples,
+        t.points,
+        started.elapsed().as_secs_f64(),
+        if t.skipped > 0 {
+            format!("; {} already in the library", t.skipped)
+        } else {
+            String::new()
+        },
+        if t.failed > 0 {
+            format!("; {} failed", t.failed)
+        } else {
+            String::new()
+        },
+        if args.dry_run {
+            " (dry run: nothing written)"
+        } else {
+            ""
+        },
+    );
+    Ok(t)
 }
 
 fn inspect(path: &Path, profile: &Profile, task: Option<&str>) -> anyhow::Result<bool> {
@@ -125,9 +271,9 @@ fn main() -> ExitCode {
             None => Profile::default(),
         };
         if !args.inspect {
-            anyhow::bail!(
-                "writing the demo library is not built yet; run with --inspect to see what would be ingested"
-            );
+            let t = ingest(&args, &profile)?;
+            // Success when something was ingested, or everything already was.
+            return Ok(t.failed == 0 || t.episodes > 0);
         }
         let mut all = true;
         for input in &args.inputs {

@@ -188,3 +188,81 @@ fn bad_input_is_an_error_naming_the_file() {
             .contains("bad.toml")
     );
 }
+
+/// Every task of our simulator: the right object and placement, and clouds
+/// on the true surfaces (mean distance < 1.5 mm).
+#[test]
+fn demo_samples_name_the_right_parts_and_lie_on_the_true_surfaces() {
+    use parry3d::math::Vec3;
+    use parry3d::query::PointQuery;
+    use parry3d::shape::TriMesh;
+
+    let out = std::env::temp_dir().join(format!("mp-ingest-demo-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&out);
+    let opts = Options {
+        cameras: 3,
+        width: 320,
+        height: 240,
+        ..Options::default()
+    };
+    for name in mp_datasets::tasks::task_names() {
+        let t = mp_datasets::tasks::task(name).unwrap();
+        let p = generate(&t, 11, &opts, &out).unwrap();
+        let truth: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(out.join(format!("{name}-0011.json"))).unwrap())
+                .unwrap();
+        let profile = Profile::default();
+        let s = Session::open(&p, &profile).unwrap();
+        let demo = mp_ingest::demos::demonstration(&s, &profile, None, "x", "h", 0).unwrap();
+        assert_eq!(demo.task, *name);
+        for (k, st) in truth["steps"].as_array().unwrap().iter().enumerate() {
+            let pick = demo
+                .samples
+                .iter()
+                .find(|d| d.step == k as u32 + 1 && d.phase == "pick")
+                .unwrap();
+            assert_eq!(
+                pick.object,
+                st["object"].as_str().unwrap(),
+                "{name} step {}",
+                k + 1
+            );
+            assert_eq!(
+                pick.placement,
+                st["placement"].as_str().unwrap(),
+                "{name} step {}",
+                k + 1
+            );
+        }
+        // Step 1's object cloud against the object's mesh at its initial pose.
+        let first = &demo.samples[0];
+        let part = t.parts.iter().find(|p| p.name == first.object).unwrap();
+        let pose = pose_of(&truth["initial_poses_world"][first.object.as_str()]);
+        let verts: Vec<Vec3> = part
+            .mesh
+            .vertices
+            .iter()
+            .map(|v| {
+                let q = pose * nalgebra::Point3::new(v[0] as f64, v[1] as f64, v[2] as f64);
+                Vec3::new(q.x as f32, q.y as f32, q.z as f32)
+            })
+            .collect();
+        let surface = TriMesh::new(verts, part.mesh.triangles.clone()).unwrap();
+        let cloud = &first.part_b;
+        assert!(cloud.len() > 30, "{name}: {} points", cloud.len());
+        let mean = cloud
+            .points
+            .iter()
+            .map(|p| {
+                let q = Vec3::new(p[0], p[1], p[2]);
+                (surface.project_local_point(q, false).point - q).length() as f64
+            })
+            .sum::<f64>()
+            / cloud.len() as f64;
+        assert!(
+            mean < 0.0015,
+            "{name}: object cloud {:.2} mm from its surface",
+            mean * 1e3
+        );
+    }
+}

@@ -8,13 +8,18 @@
 //! - [`voxel`]: voxel-grid downsampling (centroid and mean color per voxel).
 //! - [`pose`]: rigid poses as [`Pose`] (`Isometry3<f64>`) and their 4×4 form.
 //! - [`ply`]: PLY read/write, to exchange clouds with Open3D and other tools.
+//! - [`demo`]: a demonstration sample `(P_a, P_b, T_a, T_b, key)`.
+//! - [`store`]: the Parquet demo library (append-only, locked, atomic).
 
 pub mod cloud;
+pub mod demo;
 pub mod ply;
 pub mod pose;
+pub mod store;
 pub mod voxel;
 
 pub use cloud::{CloudError, PointCloud};
+pub use demo::{DemoSample, key_for};
 pub use ply::PlyError;
 pub use pose::Pose;
 pub use voxel::voxel_downsample;

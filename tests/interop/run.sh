@@ -6,8 +6,9 @@ set -euo pipefail
 cd "$(dirname "$0")/../.."
 py="${PYTHON:-python3}"
 target_dir="$(cargo metadata --format-version 1 --no-deps | "$py" -c 'import json,sys; print(json.load(sys.stdin)["target_directory"])')"
-cargo build --release -q -p mp-datasets
+cargo build --release -q -p mp-datasets -p mp-ingest
 gen="$target_dir/release/mp-datasets"
+ingest="$target_dir/release/mp-ingest"
 out="$(mktemp -d)"
 trap 'rm -rf "$out"' EXIT
 
@@ -22,4 +23,10 @@ echo "== decode every message"
 "$py" tests/interop/decode_mcap.py "$out"/default/*.mcap "$out"/opts/*.mcap "$out/bag/open-door-0000"
 echo "== geometry from the recorded messages"
 "$py" tests/interop/check_geometry.py "$out/clean/phone-on-base-0000.mcap"
-echo "interop: 2 passed, 0 failed"
+echo "== ingest the foreign samples, read the library with pyarrow and DuckDB"
+samples=../shared/samples
+"$ingest" --library "$out/lib" "$samples/mug-on-plate.mcap" "$samples/stack-two-rosbag2"
+"$ingest" --library "$out/lib" --profile "$samples/duck-in-tray-profile.profile.toml" "$samples/duck-in-tray-profile.mcap"
+"$ingest" --library "$out/lib" "$samples/mug-on-plate.mcap"   # again: adds nothing
+"$py" tests/interop/read_library.py "$out/lib" 12
+echo "interop: 3 passed, 0 failed"

@@ -1,0 +1,205 @@
+//! From a session's keyframes and clouds to demo samples, as the contract
+//! defines them: which labelled instance is the object (nearest the TCP at
+//! pick) and which the placement (nearest the moved object at place), and
+//! the three samples of each step.
+
+use mp_library::{DemoSample, PointCloud, Pose, key_for};
+
+use crate::clouds::{cloud_distance, gripper_model, observe};
+use crate::keyframes::{KeyframeError, Step, keyframes};
+use crate::messages::Nanos;
+use crate::profile::Profile;
+use crate::session::Session;
+
+#[derive(Debug, thiserror::Error)]
+pub enum DemoError {
+    #[error(transparent)]
+    Keyframes(#[from] KeyframeError),
+    #[error("no labels (vision_msgs/LabelInfo on {topic}): objects cannot be named")]
+    NoLabels { topic: String },
+    #[error("step {step}: no labelled object in view at t = {at:.3} s")]
+    NoObject { step: usize, at: f64 },
+    #[error("step {step}: no labelled placement near the {object} at the place keyframe")]
+    NoPlacement { step: usize, object: String },
+    #[error("step {step}: the profile names '{name}', which is not among the labels ({known})")]
+    UnknownName {
+        step: usize,
+        name: String,
+        known: String,
+    },
+    #[error("no task name: the recording has none on {topic}; pass --task")]
+    NoTask { topic: String },
+}
+
+/// What one session yields.
+pub struct Demonstration {
+    pub task: String,
+    pub steps: Vec<Step>,
+    pub samples: Vec<DemoSample>,
+    pub warnings: Vec<String>,
+}
+
+fn is_gripper(name: &str) -> bool {
+    name.eq_ignore_ascii_case("gripper")
+}
+
+/// The start of each step's observation: the first frame set of the
+/// episode for step 1, the first after the previous release for later
+/// steps (half a second after the place keyframe, once the fingers are off
+/// the object).
+fn observation_times(session: &Session, steps: &[Step]) -> Vec<Nanos> {
+    let first_frame = session
+        .cameras
+        .iter()
+        .filter_map(|c| session.channels.get(&c.topics.depth).map(|ch| ch.first))
+        .max()
+        .unwrap_or(session.start);
+    let mut out = vec![first_frame];
+    for s in steps.iter().take(steps.len().saturating_sub(1)) {
+        out.push(s.place.time + 500_000_000);
+    }
+    out
+}
+
+/// Derives the demo samples of `session`.
+pub fn demonstration(
+    session: &Session,
+    profile: &Profile,
+    task_override: Option<&str>,
+    source: &str,
+    source_hash: &str,
+    created_at_ms: i64,
+) -> Result<Demonstration, DemoError> {
+    let task = task_override
+        .map(str::to_owned)
+        .or_else(|| session.task.clone())
+        .ok_or_else(|| DemoError::NoTask {
+            topic: profile.task().to_owned(),
+        })?;
+    if session.labels.is_empty() {
+        return Err(DemoError::NoLabels {
+            topic: profile.labels().to_owned(),
+        });
+    }
+    let (steps, _) = keyframes(session, profile)?;
+    let voxel = profile.voxel.unwrap_or(0.004);
+    let mut warnings = Vec::new();
+    let times = observation_times(session, &steps);
+    let views = observe(session, profile, &times, voxel, &mut warnings);
+    let gripper = match &profile.gripper_mesh {
+        Some(p) => mp_library::ply::read_ply(p).unwrap_or_else(|e| {
+            warnings.push(format!("gripper_mesh: {e}; using the built-in gripper"));
+            gripper_model()
+        }),
+        None => gripper_model(),
+    };
+    let known = || session.labels.values().cloned().collect::<Vec<_>>().join(", ");
+    let id_of = |name: &str, step: usize| -> Result<u32, DemoError> {
+        session
+            .labels
+            .iter()
+            .find(|(_, n)| *n == name)
+            .map(|(id, _)| *id)
+            .ok_or_else(|| DemoError::UnknownName {
+                step,
+                name: name.to_owned(),
+                known: known(),
+            })
+    };
+    let mut samples = Vec::new();
+    for (k, step) in steps.iter().enumerate() {
+        let n = k + 1;
+        let view = &views[k];
+        let labelled = |id: &u32| session.labels.get(id).is_some_and(|l| !is_gripper(l));
+        let tcp_pick = PointCloud::from_points(vec![{
+            let t = step.pick.tcp.translation.vector;
+            [t.x as f32, t.y as f32, t.z as f32]
+        }]);
+        let object_id = match &profile.object {
+            Some(name) => id_of(name, n)?,
+            None => view
+                .iter()
+                .filter(|(id, _)| labelled(id))
+                .map(|(id, c)| (*id, cloud_distance(c, &tcp_pick)))
+                .min_by(|a, b| a.1.total_cmp(&b.1))
+                .map(|x| x.0)
+                .ok_or(DemoError::NoObject {
+                    step: n,
+                    at: session.rel(times[k]),
+                })?,
+        };
+        let object_name = session.labels[&object_id].clone();
+        let object = view.get(&object_id).cloned().ok_or(DemoError::NoObject {
+            step: n,
+            at: session.rel(times[k]),
+        })?;
+        let carry: Pose = step.place.tcp * step.pick.tcp.inverse();
+        let moved = object.transformed(&carry);
+        let placement_id = match &profile.placement {
+            Some(name) => id_of(name, n)?,
+            None => view
+                .iter()
+                .filter(|(id, _)| labelled(id) && **id != object_id)
+                .map(|(id, c)| (*id, cloud_distance(c, &moved)))
+                .min_by(|a, b| a.1.total_cmp(&b.1))
+                .map(|x| x.0)
+                .ok_or(DemoError::NoPlacement {
+                    step: n,
+                    object: object_name.clone(),
+                })?,
+        };
+        let placement_name = session.labels[&placement_id].clone();
+        let placement = view.get(&placement_id).cloned().ok_or(DemoError::NoPlacement {
+            step: n,
+            object: object_name.clone(),
+        })?;
+        let strip = |mut c: PointCloud| {
+            c.normals = None;
+            c
+        };
+        let make = |phase: &str, a: &PointCloud, b: &PointCloud, t_a: Pose, t_b: Pose| DemoSample {
+            episode: format!("{source_hash}-{n}"),
+            task: task.clone(),
+            source: source.to_owned(),
+            source_hash: source_hash.to_owned(),
+            step: n as u32,
+            phase: phase.to_owned(),
+            key: key_for(phase, &object_name, &placement_name),
+            object: object_name.clone(),
+            placement: placement_name.clone(),
+            part_a: strip(a.clone()),
+            part_b: strip(b.clone()),
+            t_a,
+            t_b,
+            voxel,
+            created_at_ms,
+            tool_version: env!("CARGO_PKG_VERSION").to_owned(),
+        };
+        samples.push(make("pick", &gripper, &object, step.pick.tcp, Pose::identity()));
+        samples.push(make(
+            "preplace",
+            &placement,
+            &object,
+            Pose::identity(),
+            step.preplace.tcp * step.pick.tcp.inverse(),
+        ));
+        samples.push(make("place", &placement, &object, Pose::identity(), carry));
+    }
+    Ok(Demonstration {
+        task,
+        steps,
+        samples,
+        warnings,
+    })
+}
+
+/// FNV-1a 64 of the bytes: the content hash that makes a second ingest of
+/// the same recording a no-op. (Not cryptographic; it need not be.)
+pub fn content_hash(bytes: &[u8]) -> String {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for b in bytes {
+        h ^= *b as u64;
+        h = h.wrapping_mul(0x0100_0000_01b3);
+    }
+    format!("{h:016x}")
+}

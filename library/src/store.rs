@@ -1,0 +1,464 @@
+//! The demo library: Parquet files, one row per demo sample, partitioned
+//! by task (`task=<name>/`), so DuckDB, pandas, polars and pyarrow read it
+//! as it is. The schema is documented in `library/README.md`.
+//!
+//! Writes never touch existing files: each ingest adds new files, written
+//! to a temporary name and renamed into place, under a lock file so that
+//! two ingests at once cannot interleave. A crash leaves at most a stray
+//! `.tmp` file, never a half-written or lost library.
+
+use std::collections::BTreeSet;
+use std::fs::File;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use arrow::array::{
+    Array, ArrayRef, AsArray, FixedSizeListBuilder, Float32Builder, Float64Builder, ListBuilder, RecordBatch,
+    StringBuilder, TimestampMillisecondBuilder, UInt8Builder, UInt32Builder,
+};
+use arrow::datatypes::{
+    Field, Float32Type, Float64Type, Schema, TimestampMillisecondType, UInt8Type, UInt32Type,
+};
+use parquet::arrow::ArrowWriter;
+use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+use parquet::basic::{Compression, ZstdLevel};
+use parquet::file::properties::WriterProperties;
+
+use crate::pose::{from_row_major, to_row_major};
+use crate::{DemoSample, PointCloud};
+
+#[derive(Debug, thiserror::Error)]
+pub enum StoreError {
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{path}: {message}")]
+    Parquet { path: PathBuf, message: String },
+    #[error(
+        "{path}: the library is locked by another ingest (remove the file if no ingest is running: it is left behind only by a crash)"
+    )]
+    Locked { path: PathBuf },
+    #[error("{path}: column '{column}' is missing or has the wrong type")]
+    Schema { path: PathBuf, column: String },
+    #[error("task name '{0}' cannot be a directory name")]
+    BadTask(String),
+}
+
+/// Holds the library's lock file while alive.
+pub struct Lock {
+    path: PathBuf,
+}
+
+impl Drop for Lock {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_file(&self.path);
+    }
+}
+
+pub struct Library {
+    root: PathBuf,
+}
+
+fn io(path: &Path) -> impl FnOnce(std::io::Error) -> StoreError + '_ {
+    move |source| StoreError::Io {
+        path: path.to_owned(),
+        source,
+    }
+}
+
+fn pq(path: &Path) -> impl FnOnce(parquet::errors::ParquetError) -> StoreError + '_ {
+    move |e| StoreError::Parquet {
+        path: path.to_owned(),
+        message: e.to_string(),
+    }
+}
+
+impl Library {
+    pub fn new(root: impl Into<PathBuf>) -> Self {
+        Self { root: root.into() }
+    }
+
+    pub fn root(&self) -> &Path {
+        &self.root
+    }
+
+    /// Takes the lock, waiting up to `wait` for another ingest to finish.
+    pub fn lock(&self, wait: Duration) -> Result<Lock, StoreError> {
+        std::fs::create_dir_all(&self.root).map_err(io(&self.root))?;
+        let path = self.root.join(".lock");
+        let started = Instant::now();
+        loop {
+            match std::fs::OpenOptions::new()
+                .write(true)
+                .create_new(true)
+                .open(&path)
+            {
+                Ok(_) => return Ok(Lock { path }),
+                Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {
+                    if started.elapsed() >= wait {
+                        return Err(StoreError::Locked { path });
+                    }
+                    std::thread::sleep(Duration::from_millis(100));
+                }
+                Err(e) => return Err(StoreError::Io { path, source: e }),
+            }
+        }
+    }
+
+    /// Every Parquet file of the library.
+    pub fn files(&self) -> Result<Vec<PathBuf>, StoreError> {
+        let mut out = Vec::new();
+        let Ok(rd) = std::fs::read_dir(&self.root) else {
+            return Ok(out);
+        };
+        for part in rd.filter_map(|e| e.ok()) {
+            let p = part.path();
+            if !p.is_dir() || !part.file_name().to_string_lossy().starts_with("task=") {
+                continue;
+            }
+            for f in std::fs::read_dir(&p).map_err(io(&p))?.filter_map(|e| e.ok()) {
+                let fp = f.path();
+                if fp.extension().is_some_and(|x| x == "parquet") {
+                    out.push(fp);
+                }
+            }
+        }
+        out.sort();
+        Ok(out)
+    }
+
+    /// Content hashes of every source already in the library.
+    pub fn source_hashes(&self) -> Result<BTreeSet<String>, StoreError> {
+        let mut out = BTreeSet::new();
+        for f in self.files()? {
+            for s in read_file(&f)? {
+                out.insert(s.source_hash);
+            }
+        }
+        Ok(out)
+    }
+
+    /// Adds `samples` (all of one task) as a new file; the caller holds the
+    /// lock. Returns the file written.
+    pub fn append(
+        &self,
+        task: &str,
+        name: &str,
+        samples: &[DemoSample],
+        _lock: &Lock,
+    ) -> Result<PathBuf, StoreError> {
+        if task.is_empty() || task.contains(['/', '\\', '=']) || task.starts_with('.') {
+            return Err(StoreError::BadTask(task.to_owned()));
+        }
+        let dir = self.root.join(format!("task={task}"));
+        std::fs::create_dir_all(&dir).map_err(io(&dir))?;
+        let path = dir.join(format!("{name}.parquet"));
+        let tmp = dir.join(format!(".{name}.parquet.tmp"));
+        let batch = to_batch(samples).map_err(|e| StoreError::Parquet {
+            path: path.clone(),
+            message: e.to_string(),
+        })?;
+        let file = File::create(&tmp).map_err(io(&tmp))?;
+        let props = WriterProperties::builder()
+            .set_compression(Compression::ZSTD(ZstdLevel::default()))
+            .build();
+        let mut w = ArrowWriter::try_new(file, batch.schema(), Some(props)).map_err(pq(&tmp))?;
+        w.write(&batch).map_err(pq(&tmp))?;
+        let f = w.into_inner().map_err(pq(&tmp))?;
+        f.sync_all().map_err(io(&tmp))?;
+        std::fs::rename(&tmp, &path).map_err(io(&path))?;
+        Ok(path)
+    }
+
+    /// Every sample whose key is `key`, after one scan of the library.
+    pub fn samples_for_key(&self, key: &str) -> Result<Vec<DemoSample>, StoreError> {
+        Ok(self.all()?.into_iter().filter(|s| s.key == key).collect())
+    }
+
+    /// Every sample, in file order.
+    pub fn all(&self) -> Result<Vec<DemoSample>, StoreError> {
+        let mut out = Vec::new();
+        for f in self.files()? {
+            out.extend(read_file(&f)?);
+        }
+        Ok(out)
+    }
+}
+
+fn points_array(clouds: &[&PointCloud]) -> ArrayRef {
+    let mut b = ListBuilder::new(FixedSizeListBuilder::new(Float32Builder::new(), 3));
+    for c in clouds {
+        for p in &c.points {
+            b.values().values().append_slice(p);
+            b.values().append(true);
+        }
+        b.append(true);
+    }
+    Arc::new(b.finish())
+}
+
+fn colors_array(clouds: &[&PointCloud]) -> ArrayRef {
+    let mut b = ListBuilder::new(FixedSizeListBuilder::new(UInt8Builder::new(), 3));
+    for c in clouds {
+        match &c.colors {
+            Some(cs) => {
+                for col in cs {
+                    b.values().values().append_slice(col);
+                    b.values().append(true);
+                }
+                b.append(true);
+            }
+            None => b.append(false),
+        }
+    }
+    Arc::new(b.finish())
+}
+
+fn pose_array(poses: &[&crate::Pose]) -> ArrayRef {
+    let mut b = FixedSizeListBuilder::new(Float64Builder::new(), 16);
+    for p in poses {
+        b.values().append_slice(&to_row_major(p));
+        b.append(true);
+    }
+    Arc::new(b.finish())
+}
+
+fn strings(v: impl Iterator<Item = String>) -> ArrayRef {
+    let mut b = StringBuilder::new();
+    for s in v {
+        b.append_value(s);
+    }
+    Arc::new(b.finish())
+}
+
+/// The samples as one record batch (the task lives in the partition path).
+pub fn to_batch(samples: &[DemoSample]) -> Result<RecordBatch, arrow::error::ArrowError> {
+    let col = |f: fn(&DemoSample) -> String| strings(samples.iter().map(f));
+    let mut step = UInt32Builder::new();
+    let mut voxel = Float64Builder::new();
+    let mut created = TimestampMillisecondBuilder::new().with_timezone("UTC");
+    for s in samples {
+        step.append_value(s.step);
+        voxel.append_value(s.voxel);
+        created.append_value(s.created_at_ms);
+    }
+    let a: Vec<&PointCloud> = samples.iter().map(|s| &s.part_a).collect();
+    let b: Vec<&PointCloud> = samples.iter().map(|s| &s.part_b).collect();
+    let columns: Vec<(&str, ArrayRef)> = vec![
+        ("episode", col(|s| s.episode.clone())),
+        ("source", col(|s| s.source.clone())),
+        ("source_hash", col(|s| s.source_hash.clone())),
+        ("step", Arc::new(step.finish())),
+        ("phase", col(|s| s.phase.clone())),
+        ("key", col(|s| s.key.clone())),
+        ("object", col(|s| s.object.clone())),
+        ("placement", col(|s| s.placement.clone())),
+        ("a_points", points_array(&a)),
+        ("a_colors", colors_array(&a)),
+        ("b_points", points_array(&b)),
+        ("b_colors", colors_array(&b)),
+        (
+            "t_a",
+            pose_array(&samples.iter().map(|s| &s.t_a).collect::<Vec<_>>()),
+        ),
+        (
+            "t_b",
+            pose_array(&samples.iter().map(|s| &s.t_b).collect::<Vec<_>>()),
+        ),
+        ("voxel", Arc::new(voxel.finish())),
+        ("created_at", Arc::new(created.finish())),
+        ("tool_version", col(|s| s.tool_version.clone())),
+    ];
+    let schema = Schema::new(
+        columns
+            .iter()
+            .map(|(n, a)| Field::new(*n, a.data_type().clone(), n.ends_with("colors")))
+            .collect::<Vec<_>>(),
+    );
+    RecordBatch::try_new(Arc::new(schema), columns.into_iter().map(|c| c.1).collect())
+}
+
+fn task_of(path: &Path) -> String {
+    path.parent()
+        .and_then(|p| p.file_name())
+        .map(|n| n.to_string_lossy().trim_start_matches("task=").to_owned())
+        .unwrap_or_default()
+}
+
+/// Reads one library file back into samples.
+pub fn read_file(path: &Path) -> Result<Vec<DemoSample>, StoreError> {
+    let file = File::open(path).map_err(io(path))?;
+    let reader = ParquetRecordBatchReaderBuilder::try_new(file)
+        .map_err(pq(path))?
+        .build()
+        .map_err(pq(path))?;
+    let task = task_of(path);
+    let mut out = Vec::new();
+    for batch in reader {
+        let batch = batch.map_err(|e| StoreError::Parquet {
+            path: path.to_owned(),
+            message: e.to_string(),
+        })?;
+        let missing = |c: &str| StoreError::Schema {
+            path: path.to_owned(),
+            column: c.to_owned(),
+        };
+        let get = |c: &str| batch.column_by_name(c).ok_or_else(|| missing(c));
+        let text = |c: &str| -> Result<Vec<String>, StoreError> {
+            let a = get(c)?.as_string_opt::<i32>().ok_or_else(|| missing(c))?;
+            Ok((0..a.len()).map(|i| a.value(i).to_owned()).collect())
+        };
+        let cloud = |pc: &str, cc: &str, i: usize| -> Result<PointCloud, StoreError> {
+            let l = get(pc)?.as_list_opt::<i32>().ok_or_else(|| missing(pc))?;
+            let v = l.value(i);
+            let f = v.as_fixed_size_list_opt().ok_or_else(|| missing(pc))?;
+            let xs = f
+                .values()
+                .as_primitive_opt::<Float32Type>()
+                .ok_or_else(|| missing(pc))?;
+            let points = xs.values().chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
+            let cl = get(cc)?.as_list_opt::<i32>().ok_or_else(|| missing(cc))?;
+            let colors = if cl.is_null(i) {
+                None
+            } else {
+                let v = cl.value(i);
+                let f = v.as_fixed_size_list_opt().ok_or_else(|| missing(cc))?;
+                let xs = f
+                    .values()
+                    .as_primitive_opt::<UInt8Type>()
+                    .ok_or_else(|| missing(cc))?;
+                Some(xs.values().chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect())
+            };
+            Ok(PointCloud {
+                points,
+                colors,
+                normals: None,
+            })
+        };
+        let pose = |c: &str, i: usize| -> Result<crate::Pose, StoreError> {
+            let f = get(c)?.as_fixed_size_list_opt().ok_or_else(|| missing(c))?;
+            let v = f.value(i);
+            let xs = v.as_primitive_opt::<Float64Type>().ok_or_else(|| missing(c))?;
+            let m: [f64; 16] = xs.values().as_ref().try_into().map_err(|_| missing(c))?;
+            Ok(from_row_major(&m))
+        };
+        let (episode, source, hash) = (text("episode")?, text("source")?, text("source_hash")?);
+        let (phase, key, object, placement, version) = (
+            text("phase")?,
+            text("key")?,
+            text("object")?,
+            text("placement")?,
+            text("tool_version")?,
+        );
+        let step = get("step")?
+            .as_primitive_opt::<UInt32Type>()
+            .ok_or_else(|| missing("step"))?
+            .clone();
+        let voxel = get("voxel")?
+            .as_primitive_opt::<Float64Type>()
+            .ok_or_else(|| missing("voxel"))?
+            .clone();
+        let created = get("created_at")?
+            .as_primitive_opt::<TimestampMillisecondType>()
+            .ok_or_else(|| missing("created_at"))?
+            .clone();
+        for i in 0..batch.num_rows() {
+            out.push(DemoSample {
+                episode: episode[i].clone(),
+                task: task.clone(),
+                source: source[i].clone(),
+                source_hash: hash[i].clone(),
+                step: step.value(i),
+                phase: phase[i].clone(),
+                key: key[i].clone(),
+                object: object[i].clone(),
+                placement: placement[i].clone(),
+                part_a: cloud("a_points", "a_colors", i)?,
+                part_b: cloud("b_points", "b_colors", i)?,
+                t_a: pose("t_a", i)?,
+                t_b: pose("t_b", i)?,
+                voxel: voxel.value(i),
+                created_at_ms: created.value(i),
+                tool_version: version[i].clone(),
+            });
+        }
+    }
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::Vector3;
+
+    fn sample(key: &str, colors: bool) -> DemoSample {
+        let mut a = PointCloud::from_points(vec![[0.0, 0.1, 0.2], [1.0, 2.0, 3.0]]);
+        if colors {
+            a.colors = Some(vec![[1, 2, 3], [4, 5, 6]]);
+        }
+        DemoSample {
+            episode: "abc-0".into(),
+            task: "mug-on-plate".into(),
+            source: "x.mcap".into(),
+            source_hash: "abc".into(),
+            step: 1,
+            phase: "pick".into(),
+            key: key.into(),
+            object: "mug".into(),
+            placement: "plate".into(),
+            part_a: a.clone(),
+            part_b: PointCloud::from_points(vec![[5.0, 5.0, 5.0]]),
+            t_a: crate::Pose::new(Vector3::new(0.1, 0.2, 0.3), Vector3::new(0.0, 0.0, 1.0)),
+            t_b: crate::Pose::identity(),
+            voxel: 0.004,
+            created_at_ms: 1_700_000_000_000,
+            tool_version: "0.1.0".into(),
+        }
+    }
+
+    #[test]
+    fn appends_read_back_and_never_overwrite() {
+        let root = std::env::temp_dir().join(format!("mp-store-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&root);
+        let lib = Library::new(&root);
+        let lock = lib.lock(Duration::from_secs(1)).unwrap();
+        // While locked, a second ingest waits and then gives up.
+        assert!(matches!(
+            lib.lock(Duration::from_millis(200)),
+            Err(StoreError::Locked { .. })
+        ));
+        lib.append("mug-on-plate", "one", &[sample("pick up the mug", true)], &lock)
+            .unwrap();
+        lib.append(
+            "mug-on-plate",
+            "two",
+            &[sample("place the mug on the plate", false)],
+            &lock,
+        )
+        .unwrap();
+        drop(lock);
+        let all = lib.all().unwrap();
+        assert_eq!(all.len(), 2);
+        let back = &lib.samples_for_key("pick up the mug").unwrap()[0];
+        let want = sample("pick up the mug", true);
+        assert_eq!(back.part_a, want.part_a);
+        assert_eq!(back.task, "mug-on-plate");
+        assert!((back.t_a.translation.vector - want.t_a.translation.vector).norm() < 1e-12);
+        assert!(
+            lib.samples_for_key("place the mug on the plate").unwrap()[0]
+                .part_a
+                .colors
+                .is_none()
+        );
+        assert_eq!(lib.source_hashes().unwrap().len(), 1);
+        assert!(lib.lock(Duration::from_millis(10)).is_ok());
+        assert!(matches!(
+            lib.append("../evil", "x", &[], &lib.lock(Duration::from_millis(10)).unwrap()),
+            Err(StoreError::BadTask(_))
+        ));
+    }
+}
