@@ -39,7 +39,7 @@ pub struct Demonstration {
     pub warnings: Vec<String>,
 }
 
-fn is_gripper(name: &str) -> bool {
+pub fn is_gripper(name: &str) -> bool {
     name.eq_ignore_ascii_case("gripper")
 }
 
@@ -47,7 +47,7 @@ fn is_gripper(name: &str) -> bool {
 /// episode for step 1, the first after the previous release for later
 /// steps (half a second after the place keyframe, once the fingers are off
 /// the object).
-fn observation_times(session: &Session, steps: &[Step]) -> Vec<Nanos> {
+pub fn observation_times(session: &Session, steps: &[Step]) -> Vec<Nanos> {
     let first_frame = session
         .cameras
         .iter()

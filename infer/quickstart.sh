@@ -1,0 +1,18 @@
+#!/usr/bin/env bash
+# The whole job on built-in synthetic sessions: generate demonstrations and
+# test episodes for two tasks, ingest the demos into a Parquet library, run
+# the Match Policy on the test episodes, print the per-task table and write
+# the predictions as CSV. No downloads; a few minutes on 2 cores.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+out="${1:-quickstart-out}"
+cargo build --release -q -p mp-datasets -p mp-ingest -p mp-infer
+bin="$(cargo metadata --format-version 1 --no-deps | python3 -c 'import json,sys; print(json.load(sys.stdin)["target_directory"])')/release"
+rm -rf "$out"
+for task in phone-on-base slide-roll; do
+    "$bin/mp-datasets" generate --task "$task" --episodes 3 --seed 0 --out "$out/demos"
+    "$bin/mp-datasets" generate --task "$task" --episodes 2 --seed 100 --out "$out/test"
+done
+"$bin/mp-ingest" --library "$out/library" "$out"/demos/*.mcap
+"$bin/mp-infer" --library "$out/library" --seeds 2 --csv "$out/predictions.csv" "$out"/test/*.mcap
+echo "predictions: $out/predictions.csv; library: $out/library"
