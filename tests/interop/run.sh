@@ -6,7 +6,9 @@ set -euo pipefail
 cd "$(dirname "$0")/../.."
 py="${PYTHON:-python3}"
 target_dir="$(cargo metadata --format-version 1 --no-deps | "$py" -c 'import json,sys; print(json.load(sys.stdin)["target_directory"])')"
-cargo build --release -q -p mp-datasets -p mp-ingest
+# The binaries the test build already made (a `cargo build -p ...` here would
+# re-resolve features without dev-dependencies and rebuild half the graph).
+cargo test --workspace --release --no-run -q 2>/dev/null
 gen="$target_dir/release/mp-datasets"
 ingest="$target_dir/release/mp-ingest"
 out="$(mktemp -d)"
