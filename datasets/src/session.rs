@@ -399,9 +399,11 @@ pub fn generate(task: &Task, seed: u64, opts: &Options, out: &Path) -> Result<Pa
         );
         push(&mut segs, &mut clock, 0.6, Motion::Hold(pick), (OPEN, HOLD), None);
         let carry = Some((oi, si));
-        let preplace;
-        if step.hinge.is_some() {
-            preplace = hinge_tcp(task, si, &object_poses, 0.8);
+        // To the preplace pose (turning about the hinge, or lifting and
+        // flying), a pause there (the preplace keyframe), then the final
+        // approach to the place pose.
+        let (preplace, final_motion, final_duration) = if step.hinge.is_some() {
+            let preplace = hinge_tcp(task, si, &object_poses, 0.8);
             push(
                 &mut segs,
                 &mut clock,
@@ -410,32 +412,10 @@ pub fn generate(task: &Task, seed: u64, opts: &Options, out: &Path) -> Result<Pa
                 (HOLD, HOLD),
                 carry,
             );
-            push(
-                &mut segs,
-                &mut clock,
-                0.6,
-                Motion::Hold(preplace),
-                (HOLD, HOLD),
-                carry,
-            );
-            kf.insert(
-                "preplace",
-                KeyframeTruth {
-                    time: clock - 0.3,
-                    tcp_world: rows(&preplace),
-                },
-            );
-            push(
-                &mut segs,
-                &mut clock,
-                0.8,
-                Motion::Turn(0.8, 1.0),
-                (HOLD, HOLD),
-                carry,
-            );
+            (preplace, Motion::Turn(0.8, 1.0), 0.8)
         } else {
             let lift = t(0.0, 0.0, 0.12) * pick;
-            preplace = t(0.0, 0.0, 0.08) * place;
+            let preplace = t(0.0, 0.0, 0.08) * place;
             push(
                 &mut segs,
                 &mut clock,
@@ -452,30 +432,31 @@ pub fn generate(task: &Task, seed: u64, opts: &Options, out: &Path) -> Result<Pa
                 (HOLD, HOLD),
                 carry,
             );
-            push(
-                &mut segs,
-                &mut clock,
-                0.6,
-                Motion::Hold(preplace),
-                (HOLD, HOLD),
-                carry,
-            );
-            kf.insert(
-                "preplace",
-                KeyframeTruth {
-                    time: clock - 0.3,
-                    tcp_world: rows(&preplace),
-                },
-            );
-            push(
-                &mut segs,
-                &mut clock,
-                1.0,
-                Motion::Move(preplace, place),
-                (HOLD, HOLD),
-                carry,
-            );
-        }
+            (preplace, Motion::Move(preplace, place), 1.0)
+        };
+        push(
+            &mut segs,
+            &mut clock,
+            0.6,
+            Motion::Hold(preplace),
+            (HOLD, HOLD),
+            carry,
+        );
+        kf.insert(
+            "preplace",
+            KeyframeTruth {
+                time: clock - 0.3,
+                tcp_world: rows(&preplace),
+            },
+        );
+        push(
+            &mut segs,
+            &mut clock,
+            final_duration,
+            final_motion,
+            (HOLD, HOLD),
+            carry,
+        );
         kf.insert(
             "place",
             KeyframeTruth {
