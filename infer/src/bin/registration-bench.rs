@@ -2,7 +2,7 @@
 //! per-stage times and success rates.
 //!
 //! The pairs come from `mp-datasets registration-pairs` (or any directory
-//! with the same `pairs.json` manifest); `bench/open3d_compare.py` runs
+//! with the same `pairs.json` manifest); `infer/bench/open3d_compare.sh` runs
 //! Open3D on the same directory and prints both side by side.
 
 use std::collections::BTreeMap;

@@ -3,12 +3,12 @@
 # with the same parameters, and prints success rates, mean time per pair and
 # the speed ratio, in one run on this machine.
 #
-# usage: bench/open3d_compare.sh [PAIRS_DIR] [PER_SHAPE]
+# usage: infer/bench/open3d_compare.sh [PAIRS_DIR] [PER_SHAPE]
 # Needs: cargo, python3 (a venv with open3d-cpu is created under
 # $HOME/.cache/matchpolicy-open3d-venv; Open3D needs libusb-1.0 and libgomp,
 # installed with apt-get when missing).
 set -euo pipefail
-cd "$(dirname "$0")/.."
+cd "$(dirname "$0")/../.."
 pairs="${1:-bench-out/pairs}"
 per_shape="${2:-10}"
 venv="${MP_O3D_VENV:-$HOME/.cache/matchpolicy-open3d-venv}"
@@ -26,7 +26,7 @@ target_dir="$(cargo metadata --format-version 1 --no-deps | python3 -c 'import j
 "$target_dir/release/mp-datasets" registration-pairs --out "$pairs" --per-shape "$per_shape"
 
 ours="$("$target_dir/release/registration-bench" "$pairs" --json | tail -n 1)"
-theirs="$("$venv/bin/python" bench/open3d_registration.py "$pairs" | tail -n 1)"
+theirs="$("$venv/bin/python" infer/bench/open3d_registration.py "$pairs" | tail -n 1)"
 
 python3 - "$ours" "$theirs" <<'PY'
 import json, sys
