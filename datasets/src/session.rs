@@ -217,6 +217,21 @@ impl Naming {
     }
 }
 
+/// A spot in the square of half-width `half` at least `gap` from every
+/// spot taken so far (the last try after 200, if the table is crowded),
+/// recorded as taken.
+fn free_spot(rng: &mut Rng, placed: &mut Vec<[f64; 2]>, half: f64, gap: f64) -> [f64; 2] {
+    let mut xy = [0.0, 0.0];
+    for _ in 0..200 {
+        xy = [rng.range(-half, half), rng.range(-half, half)];
+        if placed.iter().all(|q| (q[0] - xy[0]).hypot(q[1] - xy[1]) > gap) {
+            break;
+        }
+    }
+    placed.push(xy);
+    xy
+}
+
 /// Simulates one episode of `task` and writes it under `out`; returns the
 /// recording's path (a file, or the rosbag2 directory).
 pub fn generate(task: &Task, seed: u64, opts: &Options, out: &Path) -> Result<PathBuf, SessionError> {
@@ -261,16 +276,7 @@ pub fn generate(task: &Task, seed: u64, opts: &Options, out: &Path) -> Result<Pa
             poses[i] = poses[p] * rel;
             continue;
         }
-        // Placements of an earlier step's object (the red block) are placed
-        // like objects; the rest anywhere free.
-        let mut xy = [0.0, 0.0];
-        for _ in 0..200 {
-            xy = [rng.range(-0.2, 0.2), rng.range(-0.2, 0.2)];
-            if placed.iter().all(|q| (q[0] - xy[0]).hypot(q[1] - xy[1]) > 0.17) {
-                break;
-            }
-        }
-        placed.push(xy);
+        let xy = free_spot(&mut rng, &mut placed, 0.2, 0.17);
         let a = if task.name == "open-door" {
             rng.range(-0.4, 0.4)
         } else {
@@ -295,14 +301,7 @@ pub fn generate(task: &Task, seed: u64, opts: &Options, out: &Path) -> Result<Pa
             rng.range(40.0, 230.0) as u8,
         ];
         m.add_box([0.0, 0.0, sz], [sx, sy, sz], color);
-        let mut xy = [0.0, 0.0];
-        for _ in 0..200 {
-            xy = [rng.range(-0.27, 0.27), rng.range(-0.27, 0.27)];
-            if placed.iter().all(|q| (q[0] - xy[0]).hypot(q[1] - xy[1]) > 0.14) {
-                break;
-            }
-        }
-        placed.push(xy);
+        let xy = free_spot(&mut rng, &mut placed, 0.27, 0.14);
         distractors.push((m, t(xy[0], xy[1], 0.0) * yaw(rng.range(-3.0, 3.0))));
     }
     // Instance ids drawn anew per episode, as real segmenters do.

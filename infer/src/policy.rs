@@ -167,14 +167,14 @@ fn best_match(
     Some((best.1, best.2, best.3, demos[best.0].sample.episode.clone()))
 }
 
-/// Runs the policy on one log.
+/// Runs the policy on one log; returns the task it ran and the predictions.
 pub fn infer_log(
     path: &Path,
     profile: &Profile,
     bank: &DemoBank,
     cfg: &PolicyConfig,
     task_override: Option<&str>,
-) -> Result<Vec<Prediction>, String> {
+) -> Result<(String, Vec<Prediction>), String> {
     let session = Session::open(path, profile).map_err(|e| e.to_string())?;
     let task = task_override
         .map(str::to_owned)
@@ -283,5 +283,5 @@ pub fn infer_log(
             }
         }
     }
-    Ok(out)
+    Ok((task, out))
 }

@@ -102,12 +102,8 @@ fn run(args: &Args) -> anyhow::Result<bool> {
         let started = std::time::Instant::now();
         match infer_log(log, &profile, &bank, &cfg, args.task.as_deref()) {
             Err(e) => println!("{}: error: {e}", log.display()),
-            Ok(preds) => {
+            Ok((task, preds)) => {
                 any = true;
-                let task = args
-                    .task
-                    .clone()
-                    .or_else(|| mp_ingest::Session::open(log, &profile).ok().and_then(|s| s.task));
                 for p in &preds {
                     match (&p.tcp, &p.error) {
                         (Some(tcp), _) => {
@@ -135,7 +131,7 @@ fn run(args: &Args) -> anyhow::Result<bool> {
                                 }
                                 writeln!(f)?;
                             }
-                            if let (Some((te, re)), Some(task)) = (err, &task) {
+                            if let Some((te, re)) = err {
                                 let e = table
                                     .entry(task.clone())
                                     .or_default()
