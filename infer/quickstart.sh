@@ -1,8 +1,10 @@
 #!/usr/bin/env bash
 # The whole job on built-in synthetic sessions: generate demonstrations and
 # test episodes for two tasks, ingest the demos into a Parquet library, run
-# the Match Policy on the test episodes, print the per-task table and write
-# the predictions as CSV. No downloads; a few minutes on 2 cores.
+# the Match Policy on the test episodes, print the per-task table, write the
+# predictions (Parquet and CSV) and a Rerun recording, and score the
+# predictions against the ground truth, symmetry-aware. No downloads; a few
+# minutes on 2 cores.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 out="${1:-quickstart-out}"
@@ -14,5 +16,7 @@ for task in phone-on-base slide-roll; do
     "$bin/mp-datasets" generate --task "$task" --episodes 2 --seed 100 --out "$out/test"
 done
 "$bin/mp-ingest" --library "$out/library" "$out"/demos/*.mcap
-"$bin/mp-infer" --library "$out/library" --seeds 2 --csv "$out/predictions.csv" "$out"/test/*.mcap
-echo "predictions: $out/predictions.csv; library: $out/library"
+"$bin/mp-infer" --library "$out/library" --seeds 2 --out "$out/predictions.parquet" \
+    --csv "$out/predictions.csv" --rerun "$out/quickstart.rrd" "$out"/test/*.mcap
+"$bin/mp-datasets" score "$out/predictions.parquet"
+echo "predictions: $out/predictions.parquet (and .csv); library: $out/library; recording: rerun $out/quickstart.rrd"

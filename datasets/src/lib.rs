@@ -7,6 +7,7 @@
 //! - [`pairs`]: the fixed registration benchmark set (PLY pairs with truth).
 //! - [`ros`]: ROS 2 CDR payloads and `ros2msg` schemas.
 //! - [`recording`]: MCAP writing, bare or as a rosbag2 directory.
+//! - [`score`]: predictions judged against the sidecars, symmetry-aware.
 
 pub mod mesh;
 pub mod pairs;
@@ -14,6 +15,7 @@ pub mod recording;
 pub mod render;
 pub mod rng;
 pub mod ros;
+pub mod score;
 pub mod session;
 pub mod tasks;
 pub mod views;

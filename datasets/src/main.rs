@@ -77,6 +77,24 @@ enum Command {
     /// Write the registration benchmark set: PLY pairs (full model as
     /// target, a noisy partial view moved by a random pose as source) and a
     /// pairs.json manifest with the true source→target transforms.
+    /// Judge predictions (mp-infer --out .parquet or --csv .csv) against
+    /// the ground-truth sidecars beside the recordings they name,
+    /// symmetry-aware: a roll turned about its own axis is still right. A
+    /// keyframe without a predicted pose is a failure.
+    ///
+    /// Example: mp-datasets score predictions.parquet
+    Score {
+        predictions: PathBuf,
+        /// Success tolerance, metres.
+        #[arg(long, default_value_t = 0.01)]
+        tol_translation: f64,
+        /// Success tolerance, degrees.
+        #[arg(long, default_value_t = 10.0)]
+        tol_rotation: f64,
+        /// Print one JSON object per scored keyframe instead of the table.
+        #[arg(long)]
+        json: bool,
+    },
     RegistrationPairs {
         /// Output directory (created).
         #[arg(long)]
@@ -167,6 +185,61 @@ fn main() -> anyhow::Result<()> {
                 "{frames} frames of {width}x{height} (color, depth with noise, mask) at {fps:.1} frames/s on {} threads",
                 rayon::current_num_threads()
             );
+        }
+        Command::Score {
+            predictions,
+            tol_translation,
+            tol_rotation,
+            json,
+        } => {
+            let preds = mp_datasets::score::read_predictions(&predictions)
+                .with_context(|| format!("reading {}", predictions.display()))?;
+            let scored = mp_datasets::score::score(&preds, (tol_translation, tol_rotation))?;
+            if json {
+                for s in &scored {
+                    println!(
+                        "{}",
+                        serde_json::json!({
+                            "episode": s.episode, "task": s.task, "step": s.step, "phase": s.phase,
+                            "translation_m": s.error.map(|e| e.0), "rotation_deg": s.error.map(|e| e.1),
+                            "success": s.success,
+                        })
+                    );
+                }
+                return Ok(());
+            }
+            // (task, phase) → successes, count, summed errors, count with a pose.
+            type Tally = (usize, usize, f64, f64, usize);
+            let mut table: std::collections::BTreeMap<(String, String), Tally> = Default::default();
+            for s in &scored {
+                let e = table.entry((s.task.clone(), s.phase.clone())).or_default();
+                e.0 += s.success as usize;
+                e.1 += 1;
+                if let Some((t, r)) = s.error {
+                    e.2 += t;
+                    e.3 += r;
+                    e.4 += 1;
+                }
+            }
+            println!(
+                "symmetry-aware success at {} cm / {}°:",
+                tol_translation * 100.0,
+                tol_rotation
+            );
+            println!(
+                "{:16} {:9} {:>9} {:>9} {:>8}",
+                "task", "phase", "success", "mean mm", "mean °"
+            );
+            for ((task, phase), (ok, n, t, r, m)) in &table {
+                let m = (*m).max(1) as f64;
+                println!(
+                    "{task:16} {phase:9} {ok:>4}/{n:<4} {:>9.1} {:>8.1}",
+                    t / m * 1e3,
+                    r / m
+                );
+            }
+            let ok = scored.iter().filter(|s| s.success).count();
+            println!("all: {ok}/{} keyframes", scored.len());
         }
         Command::RegistrationPairs {
             out,

@@ -9,7 +9,7 @@
 //! of `P_ab`, and for pick the gripper's `T̂_a` is the demo's pick pose,
 //! known exactly. The best (demo, seed) by mean fitness wins.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
 use std::time::Instant;
 
@@ -19,7 +19,19 @@ use mp_ingest::{Profile, Session, keyframes};
 use mp_library::{DemoSample, PointCloud, Pose};
 use rayon::prelude::*;
 
-use crate::registration::{PreparedCloud, RegistrationConfig, register_prepared};
+use crate::registration::{PreparedCloud, Registration, RegistrationConfig, register_seeds};
+
+/// Which cloud each observed part is registered onto.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum Variant {
+    /// Each observed part onto its own part of `P_ab`; for pick the
+    /// gripper's `T̂_a` is the demo's pick pose, known exactly.
+    #[default]
+    PartAware,
+    /// The paper's: each observed part (and for pick the gripper model)
+    /// onto the whole combined cloud `P_ab`.
+    Whole,
+}
 
 #[derive(Clone, Debug)]
 pub struct PolicyConfig {
@@ -29,6 +41,10 @@ pub struct PolicyConfig {
     pub demos: Option<usize>,
     /// Below this mean fitness a step has no confident action. Default 0.3.
     pub min_fitness: f64,
+    pub variant: Variant,
+    /// Leave out demos recorded from this source (content hash): how
+    /// `--holdout` runs a library's own sessions against the rest.
+    pub exclude_source: Option<String>,
     pub registration: RegistrationConfig,
 }
 
@@ -38,16 +54,51 @@ impl Default for PolicyConfig {
             seeds: 5,
             demos: None,
             min_fitness: 0.3,
+            variant: Variant::default(),
+            exclude_source: None,
             registration: RegistrationConfig::default(),
         }
     }
 }
 
-/// A demo sample with its parts prepared for registration, once per run.
+/// Where one part's estimated pose `T̂` comes from.
+#[derive(Clone, Copy, Debug)]
+enum Side {
+    /// Known without registration (the gripper at pick, part-aware).
+    Known(Pose),
+    /// Register `source` onto bank cloud `target`; `T̂ = then · transform`.
+    Register {
+        source: Source,
+        target: usize,
+        then: Pose,
+    },
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+enum Source {
+    /// The observed placement (part a of a (pre)place).
+    ObservedA,
+    /// The observed object (part b).
+    ObservedB,
+    /// A bank cloud: the gripper model, for pick in the whole variant.
+    Bank(usize),
+}
+
+/// A demo sample and how each of its parts is matched.
 pub struct Demo {
     pub sample: DemoSample,
-    a: PreparedCloud,
-    b: PreparedCloud,
+    a: Side,
+    b: Side,
+}
+
+/// The library's samples, grouped by key, with their clouds prepared once
+/// per run. Clouds shared between samples (a demo's object is the same
+/// cloud in its pick, preplace and place samples, only moved) are stored
+/// once, in the demo's recorded frame, so that one registration serves
+/// every sample: registering onto `T P` is registering onto `P`, then `T`.
+pub struct DemoBank {
+    pub by_key: BTreeMap<String, Vec<Demo>>,
+    clouds: Vec<PreparedCloud>,
 }
 
 fn bare(c: &PointCloud) -> PointCloud {
@@ -57,30 +108,96 @@ fn bare(c: &PointCloud) -> PointCloud {
     }
 }
 
-/// The library's samples, grouped by key, prepared.
-pub struct DemoBank {
-    pub by_key: BTreeMap<String, Vec<Demo>>,
+fn cloud_hash(c: &PointCloud) -> u64 {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    let mut eat = |v: u32| {
+        h ^= v as u64;
+        h = h.wrapping_mul(0x0100_0000_01b3);
+    };
+    for p in &c.points {
+        p.iter().for_each(|x| eat(x.to_bits()));
+    }
+    for col in c.colors.iter().flatten() {
+        eat(u32::from_le_bytes([col[0], col[1], col[2], 0]));
+    }
+    h
 }
 
 impl DemoBank {
     pub fn new(samples: Vec<DemoSample>, cfg: &PolicyConfig) -> Self {
         let r = &cfg.registration;
+        let mut clouds = Vec::new();
+        let mut seen: HashMap<(u64, usize), usize> = HashMap::new();
+        let mut intern = |c: &PointCloud, clouds: &mut Vec<PreparedCloud>| -> Option<usize> {
+            let key = (cloud_hash(c), c.len());
+            if let Some(&i) = seen.get(&key) {
+                return Some(i);
+            }
+            let p = PreparedCloud::canonical(&bare(c), r.voxel, &r.normals, "demo part").ok()?;
+            clouds.push(p);
+            seen.insert(key, clouds.len() - 1);
+            Some(clouds.len() - 1)
+        };
         let mut by_key: BTreeMap<String, Vec<Demo>> = BTreeMap::new();
         for s in samples {
-            let a = bare(&s.part_a.transformed(&s.t_a));
-            let b = bare(&s.part_b.transformed(&s.t_b));
-            let (Ok(a), Ok(b)) = (
-                PreparedCloud::new(&a, r.voxel, &r.normals, None, "demo part a"),
-                PreparedCloud::new(&b, r.voxel, &r.normals, None, "demo part b"),
-            ) else {
-                continue;
-            };
             let list = by_key.entry(s.key.clone()).or_default();
-            if cfg.demos.is_none_or(|n| list.len() < n) {
-                list.push(Demo { sample: s, a, b });
+            if cfg.demos.is_some_and(|n| list.len() >= n) {
+                continue;
             }
+            let pick = s.phase == "pick";
+            let sides = match cfg.variant {
+                Variant::PartAware => {
+                    let Some(b) = intern(&s.part_b, &mut clouds) else {
+                        continue;
+                    };
+                    let b = Side::Register {
+                        source: Source::ObservedB,
+                        target: b,
+                        then: s.t_b,
+                    };
+                    let a = if pick {
+                        Side::Known(s.t_a)
+                    } else {
+                        let Some(a) = intern(&s.part_a, &mut clouds) else {
+                            continue;
+                        };
+                        Side::Register {
+                            source: Source::ObservedA,
+                            target: a,
+                            then: s.t_a,
+                        }
+                    };
+                    (a, b)
+                }
+                Variant::Whole => {
+                    let Some(ab) = intern(&s.combined().0, &mut clouds) else {
+                        continue;
+                    };
+                    let source_a = if pick {
+                        // The gripper model in its own (TCP) frame.
+                        let Some(g) = intern(&s.part_a, &mut clouds) else {
+                            continue;
+                        };
+                        Source::Bank(g)
+                    } else {
+                        Source::ObservedA
+                    };
+                    let on = |source| Side::Register {
+                        source,
+                        target: ab,
+                        then: Pose::identity(),
+                    };
+                    (on(source_a), on(Source::ObservedB))
+                }
+            };
+            list.push(Demo {
+                sample: s,
+                a: sides.0,
+                b: sides.1,
+            });
         }
-        Self { by_key }
+        by_key.retain(|_, v| !v.is_empty());
+        Self { by_key, clouds }
     }
 
     /// (step, object, placement) of a task, from its pick samples.
@@ -97,6 +214,28 @@ impl DemoBank {
         }
         out.into_iter().map(|(k, (o, p))| (k, o, p)).collect()
     }
+
+    /// The tasks the library holds.
+    pub fn tasks(&self) -> Vec<String> {
+        let mut t: Vec<String> = self
+            .by_key
+            .values()
+            .flatten()
+            .map(|d| d.sample.task.clone())
+            .collect();
+        t.sort();
+        t.dedup();
+        t
+    }
+}
+
+/// One candidate demo's score for a key.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Candidate {
+    /// The demo sample's episode id.
+    pub demo: String,
+    /// Mean fitness of the two parts (best seed each).
+    pub fitness: f64,
 }
 
 /// One predicted (or refused) action.
@@ -108,7 +247,16 @@ pub struct Prediction {
     /// Predicted TCP pose in the world frame; `None` when no confident action.
     pub tcp: Option<Pose>,
     pub fitness: f64,
+    /// The chosen demo's episode id, and its index in the bank's list for `key`.
     pub demo: String,
+    pub demo_index: Option<usize>,
+    /// The registrations that gave the action: observed part a (or, for
+    /// pick, the gripper) and the object onto the chosen demo's goal
+    /// configuration.
+    pub t_a: Option<Pose>,
+    pub t_b: Option<Pose>,
+    /// Every demo tried, in the bank's order.
+    pub candidates: Vec<Candidate>,
     /// The expert's own keyframe pose, when the log holds one.
     pub expert: Option<Pose>,
     pub error: Option<String>,
@@ -123,58 +271,135 @@ fn refusal(step: u32, phase: &str, key: &str, why: String) -> Prediction {
         tcp: None,
         fitness: 0.0,
         demo: String::new(),
+        demo_index: None,
+        t_a: None,
+        t_b: None,
+        candidates: Vec::new(),
         expert: None,
         error: Some(why),
         ms: 0.0,
     }
 }
 
-/// Best (T̂_a, T̂_b, mean fitness, demo) for a key over demos and seeds.
+/// The observed scene of one step, prepared.
+struct Observed<'a> {
+    a: &'a PreparedCloud,
+    b: &'a PreparedCloud,
+}
+
+fn usable(d: &Demo, cfg: &PolicyConfig) -> bool {
+    cfg.exclude_source
+        .as_ref()
+        .is_none_or(|h| *h != d.sample.source_hash)
+}
+
+/// Registrations by (source, bank cloud), best over the seeds.
+type Cache = HashMap<(Source, usize), Registration>;
+
+/// Registers every (source, target) pair the keys need that is not cached
+/// yet, in parallel, in a fixed order.
+fn fill(bank: &DemoBank, keys: &[&str], obs: &Observed, cfg: &PolicyConfig, cache: &mut Cache) {
+    let mut jobs: Vec<(Source, usize)> = Vec::new();
+    for key in keys {
+        for d in bank
+            .by_key
+            .get(*key)
+            .into_iter()
+            .flatten()
+            .filter(|d| usable(d, cfg))
+        {
+            for side in [d.a, d.b] {
+                if let Side::Register { source, target, .. } = side
+                    && !cache.contains_key(&(source, target))
+                    && !jobs.contains(&(source, target))
+                {
+                    jobs.push((source, target));
+                }
+            }
+        }
+    }
+    let seeds: Vec<u64> = (0..cfg.seeds.max(1)).collect();
+    let done: Vec<Registration> = jobs
+        .par_iter()
+        .map(|&(source, target)| {
+            let src = match source {
+                Source::ObservedA => obs.a,
+                Source::ObservedB => obs.b,
+                Source::Bank(i) => &bank.clouds[i],
+            };
+            register_seeds(src, &bank.clouds[target], &cfg.registration, &seeds)
+        })
+        .collect();
+    cache.extend(jobs.into_iter().zip(done));
+}
+
+/// The best demo for a key by mean fitness: (demo index, T̂_a, T̂_b, fitness, candidates).
 fn best_match(
     bank: &DemoBank,
     key: &str,
-    obs_a: Option<&PreparedCloud>,
-    obs_b: &PreparedCloud,
+    cache: &Cache,
     cfg: &PolicyConfig,
-) -> Option<(Pose, Pose, f64, String)> {
+) -> Option<(usize, Pose, Pose, f64, Vec<Candidate>)> {
     let demos = bank.by_key.get(key)?;
-    let jobs: Vec<(usize, u64)> = (0..demos.len())
-        .flat_map(|d| (0..cfg.seeds).map(move |s| (d, s)))
-        .collect();
-    let results: Vec<(usize, Pose, Pose, f64)> = jobs
-        .par_iter()
-        .map(|&(d, seed)| {
-            let demo = &demos[d];
-            let rb = register_prepared(obs_b, &demo.b, &cfg.registration, seed);
-            let (ta, fa) = match obs_a {
-                Some(a) => {
-                    let ra = register_prepared(a, &demo.a, &cfg.registration, seed);
-                    (ra.transform, ra.fitness)
-                }
-                // Pick: the gripper's pose is the demo's, exactly.
-                None => (demo.sample.t_a, rb.fitness),
-            };
-            (d, ta, rb.transform, 0.5 * (fa + rb.fitness))
-        })
-        .collect();
-    let best = results.into_iter().reduce(|a, b| {
-        if b.3 > a.3 || (b.3 == a.3 && (b.0, 0) < (a.0, 0)) {
-            b
-        } else {
-            a
+    let resolve = |side: Side| -> Option<(Pose, Option<f64>)> {
+        match side {
+            Side::Known(p) => Some((p, None)),
+            Side::Register { source, target, then } => {
+                let r = cache.get(&(source, target))?;
+                Some((then * r.transform, Some(r.fitness)))
+            }
         }
-    })?;
-    Some((best.1, best.2, best.3, demos[best.0].sample.episode.clone()))
+    };
+    let mut best: Option<(usize, Pose, Pose, f64)> = None;
+    let mut candidates = Vec::new();
+    for (i, d) in demos.iter().enumerate().filter(|(_, d)| usable(d, cfg)) {
+        let (Some((ta, fa)), Some((tb, fb))) = (resolve(d.a), resolve(d.b)) else {
+            continue;
+        };
+        let fits: Vec<f64> = [fa, fb].into_iter().flatten().collect();
+        let fit = fits.iter().sum::<f64>() / fits.len().max(1) as f64;
+        candidates.push(Candidate {
+            demo: d.sample.episode.clone(),
+            fitness: fit,
+        });
+        if best.as_ref().is_none_or(|b| fit > b.3) {
+            best = Some((i, ta, tb, fit));
+        }
+    }
+    best.map(|(i, ta, tb, f)| (i, ta, tb, f, candidates))
 }
 
-/// Runs the policy on one log; returns the task it ran and the predictions.
+/// The observed parts of one step, as the policy saw them (world frame).
+#[derive(Clone, Debug)]
+pub struct StepScene {
+    pub step: u32,
+    pub object: (String, PointCloud),
+    pub placement: (String, PointCloud),
+}
+
+/// What the policy made of one log.
+#[derive(Clone, Debug)]
+pub struct Episode {
+    pub task: String,
+    pub predictions: Vec<Prediction>,
+    pub scenes: Vec<StepScene>,
+    /// What was skipped while reading the log.
+    pub warnings: Vec<String>,
+}
+
+/// Runs the policy on one log.
+///
+/// Errors that concern the whole log (unreadable, no task, a task the
+/// library lacks) are returned; a step that cannot be predicted (a part
+/// out of view, no demo for a key) becomes a refusal in the output and
+/// the other steps go on.
 pub fn infer_log(
     path: &Path,
     profile: &Profile,
     bank: &DemoBank,
     cfg: &PolicyConfig,
     task_override: Option<&str>,
-) -> Result<(String, Vec<Prediction>), String> {
+) -> Result<Episode, String> {
     let session = Session::open(path, profile).map_err(|e| e.to_string())?;
     let task = task_override
         .map(str::to_owned)
@@ -182,7 +407,10 @@ pub fn infer_log(
         .ok_or("no task in the log (pass --task)")?;
     let steps = bank.steps_of(&task);
     if steps.is_empty() {
-        return Err(format!("task '{task}' is not in the library"));
+        return Err(format!(
+            "task '{task}' is not in the library (it holds: {})",
+            bank.tasks().join(", ")
+        ));
     }
     let expert = keyframes(&session, profile).ok().map(|k| k.0);
     let times = match &expert {
@@ -193,21 +421,20 @@ pub fn infer_log(
     let mut warnings = Vec::new();
     let views = observe(&session, profile, &times, voxel, &mut warnings);
     let mut out = Vec::new();
+    let mut scenes = Vec::new();
     for (k, (step, object, placement)) in steps.iter().enumerate() {
-        let keys = [
-            ("pick", mp_library::key_for("pick", object, placement)),
-            ("preplace", mp_library::key_for("preplace", object, placement)),
-            ("place", mp_library::key_for("place", object, placement)),
-        ];
-        let Some(view) = views.get(k) else {
-            for (phase, key) in &keys {
-                out.push(refusal(
-                    *step,
-                    phase,
-                    key,
-                    "needs the scene after the previous step, which this log does not show".into(),
-                ));
+        let phases = ["pick", "preplace", "place"];
+        let keys = phases.map(|ph| mp_library::key_for(ph, object, placement));
+        let refuse_all = |out: &mut Vec<Prediction>, why: &str| {
+            for (phase, key) in phases.iter().zip(&keys) {
+                out.push(refusal(*step, phase, key, why.to_owned()));
             }
+        };
+        let Some(view) = views.get(k) else {
+            refuse_all(
+                &mut out,
+                "needs the scene after the previous step, which this log does not show",
+            );
             continue;
         };
         let find = |name: &str| {
@@ -219,69 +446,109 @@ pub fn infer_log(
                 .filter(|c| c.len() >= 3)
                 .map(bare)
         };
-        let (Some(ob), Some(pl)) = (find(object), find(placement)) else {
-            for (phase, key) in &keys {
-                out.push(refusal(
-                    *step,
-                    phase,
-                    key,
-                    format!("the {object} or the {placement} is not in view"),
-                ));
-            }
+        let (ob, pl) = (find(object), find(placement));
+        if let (Some(o), Some(p)) = (&ob, &pl) {
+            scenes.push(StepScene {
+                step: *step,
+                object: (object.clone(), o.clone()),
+                placement: (placement.clone(), p.clone()),
+            });
+        }
+        let (Some(ob), Some(pl)) = (ob, pl) else {
+            let missing = if find(object).is_none() { object } else { placement };
+            refuse_all(&mut out, &format!("the {missing} is not in view"));
             continue;
         };
-        let r = &cfg.registration;
-        let prep = |c: &PointCloud, w| {
-            PreparedCloud::new(c, r.voxel, &r.normals, None, w).map_err(|e| e.to_string())
-        };
-        let (obs_b, obs_a) = (prep(&ob, "observed object")?, prep(&pl, "observed placement")?);
-        let started = Instant::now();
-        let pick = best_match(bank, &keys[0].1, None, &obs_b, cfg);
-        let expert_of = |phase: usize| {
-            expert
+        let mut preds = predict_step(bank, cfg, *step, object, placement, &ob, &pl);
+        for (i, p) in preds.iter_mut().enumerate() {
+            p.expert = expert
                 .as_ref()
                 .and_then(|e| e.get(k))
-                .map(|s| [&s.pick, &s.preplace, &s.place][phase].tcp)
-        };
-        let Some((ta, tb, fit, demo)) = pick else {
-            for (phase, key) in &keys {
-                out.push(refusal(*step, phase, key, format!("no demo for '{key}'")));
-            }
+                .map(|s| [&s.pick, &s.preplace, &s.place][i].tcp);
+        }
+        out.extend(preds);
+    }
+    Ok(Episode {
+        task,
+        predictions: out,
+        scenes,
+        warnings,
+    })
+}
+
+/// The policy on one step's observed object and placement clouds (world
+/// frame): pick, preplace and place predictions, in that order.
+pub fn predict_step(
+    bank: &DemoBank,
+    cfg: &PolicyConfig,
+    step: u32,
+    object: &str,
+    placement: &str,
+    observed_object: &PointCloud,
+    observed_placement: &PointCloud,
+) -> Vec<Prediction> {
+    let phases = ["pick", "preplace", "place"];
+    let keys = phases.map(|ph| mp_library::key_for(ph, object, placement));
+    let r = &cfg.registration;
+    let prep = |c: &PointCloud, name: &str| {
+        PreparedCloud::canonical(&bare(c), r.voxel, &r.normals, "observed part")
+            .map_err(|e| format!("the {name}'s cloud: {e}"))
+    };
+    let (obs_b, obs_a) = match (prep(observed_object, object), prep(observed_placement, placement)) {
+        (Ok(b), Ok(a)) => (b, a),
+        (Err(e), _) | (_, Err(e)) => {
+            return phases
+                .iter()
+                .zip(&keys)
+                .map(|(ph, k)| refusal(step, ph, k, e.clone()))
+                .collect();
+        }
+    };
+    let obs = Observed { a: &obs_a, b: &obs_b };
+    let mut cache = Cache::new();
+    let started = Instant::now();
+    let key_refs: Vec<&str> = keys.iter().map(String::as_str).collect();
+    fill(bank, &key_refs, &obs, cfg, &mut cache);
+    let per_phase_ms = started.elapsed().as_secs_f64() * 1e3 / 3.0;
+    let mut out = Vec::new();
+    let mut a_pick = None;
+    for (i, (phase, key)) in phases.iter().zip(&keys).enumerate() {
+        let Some((index, ta, tb, fit, candidates)) = best_match(bank, key, &cache, cfg) else {
+            out.push(refusal(step, phase, key, format!("no demo for '{key}'")));
             continue;
         };
-        let a_pick = tb.inverse() * ta;
+        let tcp = if i == 0 {
+            let p = tb.inverse() * ta;
+            a_pick = Some(p);
+            Some(p)
+        } else {
+            a_pick.map(|p| ta.inverse() * tb * p)
+        };
+        let confident = fit >= cfg.min_fitness;
         out.push(Prediction {
-            step: *step,
-            phase: "pick".into(),
-            key: keys[0].1.clone(),
-            tcp: (fit >= cfg.min_fitness).then_some(a_pick),
+            step,
+            phase: (*phase).into(),
+            key: key.clone(),
+            tcp: tcp.filter(|_| confident),
             fitness: fit,
-            demo,
-            expert: expert_of(0),
-            error: (fit < cfg.min_fitness).then(|| format!("no confident action (fitness {fit:.2})")),
-            ms: started.elapsed().as_secs_f64() * 1e3,
+            demo: bank.by_key[key][index].sample.episode.clone(),
+            demo_index: Some(index),
+            t_a: Some(ta),
+            t_b: Some(tb),
+            candidates,
+            expert: None,
+            error: if !confident {
+                Some(format!(
+                    "no confident action (fitness {fit:.2} < {})",
+                    cfg.min_fitness
+                ))
+            } else if tcp.is_none() {
+                Some("no pick to place from".into())
+            } else {
+                None
+            },
+            ms: per_phase_ms,
         });
-        for (i, (phase, key)) in keys.iter().enumerate().skip(1) {
-            let t0 = Instant::now();
-            match best_match(bank, key, Some(&obs_a), &obs_b, cfg) {
-                Some((ta, tb, fit, demo)) => {
-                    let a = ta.inverse() * tb;
-                    out.push(Prediction {
-                        step: *step,
-                        phase: (*phase).into(),
-                        key: key.clone(),
-                        tcp: (fit >= cfg.min_fitness).then_some(a * a_pick),
-                        fitness: fit,
-                        demo,
-                        expert: expert_of(i),
-                        error: (fit < cfg.min_fitness)
-                            .then(|| format!("no confident action (fitness {fit:.2})")),
-                        ms: t0.elapsed().as_secs_f64() * 1e3,
-                    });
-                }
-                None => out.push(refusal(*step, phase, key, format!("no demo for '{key}'"))),
-            }
-        }
     }
-    Ok((task, out))
+    out
 }

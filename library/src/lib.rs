@@ -10,11 +10,13 @@
 //! - [`ply`]: PLY read/write, to exchange clouds with Open3D and other tools.
 //! - [`demo`]: a demonstration sample `(P_a, P_b, T_a, T_b, key)`.
 //! - [`store`]: the Parquet demo library (append-only, locked, atomic).
+//! - [`predictions`]: the policy's output as Parquet (`mp-infer --out`).
 
 pub mod cloud;
 pub mod demo;
 pub mod ply;
 pub mod pose;
+pub mod predictions;
 pub mod store;
 pub mod voxel;
 

@@ -11,6 +11,8 @@ target_dir="$(cargo metadata --format-version 1 --no-deps | "$py" -c 'import jso
 cargo test --workspace --release --no-run -q 2>/dev/null
 gen="$target_dir/release/mp-datasets"
 ingest="$target_dir/release/mp-ingest"
+infer="$target_dir/release/mp-infer"
+viz="$target_dir/release/mp-viz"
 out="$(mktemp -d)"
 trap 'rm -rf "$out"' EXIT
 
@@ -31,4 +33,18 @@ samples=../shared/samples
 "$ingest" --library "$out/lib" --profile "$samples/duck-in-tray-profile.profile.toml" "$samples/duck-in-tray-profile.mcap"
 "$ingest" --library "$out/lib" "$samples/mug-on-plate.mcap"   # again: adds nothing
 "$py" tests/interop/read_library.py "$out/lib" 12
-echo "interop: 3 passed, 0 failed"
+echo "== a session written by the official Python writer ingests like ours"
+"$py" tests/interop/rewrite_with_python.py "$out/default/plug-charger-0000.mcap" "$out/python-writer.mcap"
+"$ingest" --library "$out/lib-ours" "$out/default/plug-charger-0000.mcap"
+"$ingest" --library "$out/lib-python" "$out/python-writer.mcap"
+"$py" tests/interop/compare_libraries.py "$out/lib-ours" "$out/lib-python"
+"$py" tests/interop/read_library.py "$out/lib-python" 3
+echo "== Rerun recordings, checked with the Rerun SDK (rerun-sdk, RrdReader)"
+rerun analytics disable >/dev/null 2>&1 || true
+"$gen" generate --task phone-on-base --episodes 2 --seed 0 --out "$out/viz/demos"
+"$gen" generate --task phone-on-base --episodes 1 --seed 50 --out "$out/viz/test"
+"$ingest" --library "$out/viz/lib" "$out"/viz/demos/*.mcap
+"$infer" --library "$out/viz/lib" --seeds 1 --rerun "$out/viz/run.rrd" "$out"/viz/test/*.mcap
+"$viz" library "$out/viz/lib" --out "$out/viz/lib.rrd"
+"$py" tests/interop/check_rrd.py "$out/viz/lib" "$out/viz/run.rrd" "$out/viz/lib.rrd"
+echo "interop: 5 passed, 0 failed"

@@ -4,12 +4,16 @@ use std::collections::BTreeMap;
 use std::io::Write;
 use std::path::PathBuf;
 use std::process::ExitCode;
+use std::time::Instant;
 
 use anyhow::Context;
-use clap::Parser;
-use mp_infer::policy::{DemoBank, PolicyConfig, infer_log};
+use clap::{Parser, ValueEnum};
+use indicatif::{ProgressBar, ProgressStyle};
+use mp_infer::policy::{DemoBank, Episode, PolicyConfig, Variant, infer_log};
 use mp_ingest::Profile;
 use mp_library::pose::{pose_error, to_row_major};
+use mp_library::predictions::PredictionRecord;
+use rayon::prelude::*;
 
 /// Runs the Match Policy on logs (MCAP files or rosbag2 directories): for
 /// each step, the observed object and placement are registered onto the
@@ -17,13 +21,19 @@ use mp_library::pose::{pose_error, to_row_major};
 /// TCP poses are printed (world frame). Where a log holds the expert's own
 /// keyframes, the errors against them and a per-task success table follow.
 ///
-/// Example: mp-infer --library mp-library --csv predictions.csv test/*.mcap
+/// A log that fails (unreadable, a task the library lacks, a part out of
+/// view) is reported on its own line; the rest of the batch goes on.
+///
+/// Examples:
+///   mp-infer --library mp-library --out predictions.parquet test/*.mcap
+///   mp-infer --holdout --demos 10            (leave-one-out over the library)
+///   mp-infer --rerun run.rrd test/ep0.mcap   (then: rerun run.rrd)
 #[derive(Parser)]
-#[command(version)]
+#[command(version, verbatim_doc_comment)]
 struct Args {
-    /// Logs to run on.
-    #[arg(required = true)]
-    logs: Vec<PathBuf>,
+    /// Logs to run on (files, rosbag2 directories, or glob patterns).
+    #[arg(required_unless_present = "holdout")]
+    logs: Vec<String>,
     #[arg(long, env = "MP_LIBRARY", default_value = "mp-library")]
     library: PathBuf,
     /// RANSAC seeds per demo.
@@ -35,13 +45,36 @@ struct Args {
     /// Below this mean fitness a step is reported as "no confident action".
     #[arg(long, default_value_t = 0.3)]
     min_fitness: f64,
+    /// part-aware: each observed part onto its own part of P_ab (the
+    /// default, measured better); whole: onto the whole P_ab (the paper's).
+    #[arg(long, value_enum, default_value_t = VariantArg::PartAware)]
+    variant: VariantArg,
+    /// Leave-one-episode-out over the library's own sessions: each source
+    /// recording is run against the demos of all the others.
+    #[arg(long)]
+    holdout: bool,
     #[arg(long)]
     task: Option<String>,
     #[arg(long)]
     profile: Option<PathBuf>,
+    /// Predictions as Parquet (one row per episode, step and phase).
+    #[arg(long)]
+    out: Option<PathBuf>,
     /// One row per episode, step and phase: episode, step, phase, m00..m33.
     #[arg(long)]
     csv: Option<PathBuf>,
+    /// Write a Rerun recording of the run (open it with `rerun FILE`).
+    #[cfg(feature = "rerun")]
+    #[arg(long)]
+    rerun: Option<PathBuf>,
+    /// Stream the recording to a newly started Rerun viewer.
+    #[cfg(feature = "rerun")]
+    #[arg(long, conflicts_with = "rerun")]
+    spawn: bool,
+    /// Stream the recording to a running viewer (its gRPC URL).
+    #[cfg(feature = "rerun")]
+    #[arg(long, conflicts_with_all = ["rerun", "spawn"])]
+    connect: Option<String>,
     /// Success tolerance: metres.
     #[arg(long, default_value_t = 0.01)]
     tol_translation: f64,
@@ -53,9 +86,35 @@ struct Args {
     jobs: Option<usize>,
 }
 
+#[derive(Clone, Copy, ValueEnum)]
+enum VariantArg {
+    PartAware,
+    Whole,
+}
+
 /// Per task and phase: successes, count, summed translation and rotation
 /// errors.
 type Tally = (usize, usize, f64, f64);
+
+/// Expands glob patterns; a pattern that matches nothing is kept as given
+/// so that its error names it.
+fn expand(patterns: &[String]) -> Vec<String> {
+    let mut out = Vec::new();
+    for p in patterns {
+        match glob::glob(p) {
+            Ok(paths) => {
+                let found: Vec<String> = paths.flatten().map(|p| p.display().to_string()).collect();
+                if found.is_empty() {
+                    out.push(p.clone());
+                } else {
+                    out.extend(found);
+                }
+            }
+            Err(_) => out.push(p.clone()),
+        }
+    }
+    out
+}
 
 fn run(args: &Args) -> anyhow::Result<bool> {
     if let Some(j) = args.jobs {
@@ -79,78 +138,130 @@ fn run(args: &Args) -> anyhow::Result<bool> {
         seeds: args.seeds,
         demos: args.demos,
         min_fitness: args.min_fitness,
+        variant: match args.variant {
+            VariantArg::PartAware => Variant::PartAware,
+            VariantArg::Whole => Variant::Whole,
+        },
         ..PolicyConfig::default()
     };
-    let bank = DemoBank::new(samples, &cfg);
-    let mut csv = match &args.csv {
-        Some(p) => {
-            let mut f = std::fs::File::create(p).with_context(|| format!("creating {}", p.display()))?;
-            write!(f, "episode,step,phase")?;
-            for r in 0..4 {
-                for c in 0..4 {
-                    write!(f, ",m{r}{c}")?;
-                }
-            }
-            writeln!(f)?;
-            Some(f)
+    // (log, demos to leave out)
+    let jobs: Vec<(String, Option<String>)> = if args.holdout {
+        let mut seen = BTreeMap::new();
+        for s in &samples {
+            seen.entry(s.source.clone()).or_insert(s.source_hash.clone());
         }
-        None => None,
+        seen.into_iter().map(|(src, h)| (src, Some(h))).collect()
+    } else {
+        expand(&args.logs).into_iter().map(|l| (l, None)).collect()
     };
+    let gripper = samples
+        .iter()
+        .find(|s| s.phase == "pick")
+        .map(|s| s.part_a.clone());
+    let bank = DemoBank::new(samples, &cfg);
+
+    let bar = ProgressBar::new(jobs.len() as u64).with_style(
+        ProgressStyle::with_template("{bar:30} {pos}/{len} logs {elapsed} (eta {eta}) {msg}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    let started = Instant::now();
+    // Logs run side by side (reading one is sequential); each log's
+    // registrations are parallel too. The output is in the given order.
+    let results: Vec<(Result<Episode, String>, f64)> = jobs
+        .par_iter()
+        .map(|(log, exclude)| {
+            let t = Instant::now();
+            let cfg = PolicyConfig {
+                exclude_source: exclude.clone(),
+                ..cfg.clone()
+            };
+            let r = infer_log(log.as_ref(), &profile, &bank, &cfg, args.task.as_deref());
+            bar.inc(1);
+            (r, t.elapsed().as_secs_f64())
+        })
+        .collect();
+    bar.finish_and_clear();
+    let wall = started.elapsed().as_secs_f64();
+
+    let mut rows: Vec<PredictionRecord> = Vec::new();
     let mut table: BTreeMap<String, BTreeMap<String, Tally>> = BTreeMap::new();
-    let mut any = false;
-    for log in &args.logs {
-        let started = std::time::Instant::now();
-        match infer_log(log, &profile, &bank, &cfg, args.task.as_deref()) {
-            Err(e) => println!("{}: error: {e}", log.display()),
-            Ok((task, preds)) => {
-                any = true;
-                for p in &preds {
-                    match (&p.tcp, &p.error) {
-                        (Some(tcp), _) => {
-                            let t = tcp.translation.vector;
-                            let err = p.expert.map(|e| pose_error(&e, tcp));
-                            println!(
-                                "{} step {} {:8} tcp ({:+.3}, {:+.3}, {:+.3}) fitness {:.3}{}",
-                                log.display(),
-                                p.step,
-                                p.phase,
-                                t.x,
-                                t.y,
-                                t.z,
-                                p.fitness,
-                                err.map_or(String::new(), |(te, re)| format!(
-                                    "  error {:.1} mm {:.1}°",
-                                    te * 1e3,
-                                    re
-                                ))
-                            );
-                            if let Some(f) = csv.as_mut() {
-                                write!(f, "{},{},{}", log.display(), p.step, p.phase)?;
-                                for v in to_row_major(tcp) {
-                                    write!(f, ",{v}")?;
-                                }
-                                writeln!(f)?;
-                            }
-                            if let Some((te, re)) = err {
-                                let e = table
-                                    .entry(task.clone())
-                                    .or_default()
-                                    .entry(p.phase.clone())
-                                    .or_default();
-                                e.0 += (te <= args.tol_translation && re <= args.tol_rotation) as usize;
-                                e.1 += 1;
-                                e.2 += te;
-                                e.3 += re;
-                            }
-                        }
-                        (None, Some(e)) => println!("{} step {} {:8} {e}", log.display(), p.step, p.phase),
-                        (None, None) => {}
-                    }
-                }
-                println!("{}: {:.2} s", log.display(), started.elapsed().as_secs_f64());
+    let mut times: BTreeMap<String, Vec<f64>> = BTreeMap::new();
+    let mut ok_logs = 0;
+    for ((log, _), (result, secs)) in jobs.iter().zip(&results) {
+        let ep = match result {
+            Err(e) => {
+                println!("{log}: error: {e}");
+                continue;
             }
+            Ok(ep) => ep,
+        };
+        ok_logs += 1;
+        times.entry(ep.task.clone()).or_default().push(*secs);
+        for p in &ep.predictions {
+            let err = match (&p.tcp, p.expert) {
+                (Some(tcp), Some(e)) => Some(pose_error(&e, tcp)),
+                _ => None,
+            };
+            match (&p.tcp, &p.error) {
+                (Some(tcp), _) => {
+                    let t = tcp.translation.vector;
+                    println!(
+                        "{log} step {} {:8} tcp ({:+.3}, {:+.3}, {:+.3}) fitness {:.3}{}",
+                        p.step,
+                        p.phase,
+                        t.x,
+                        t.y,
+                        t.z,
+                        p.fitness,
+                        err.map_or(String::new(), |(te, re)| format!(
+                            "  error {:.1} mm {:.1}°",
+                            te * 1e3,
+                            re
+                        ))
+                    );
+                }
+                (None, Some(e)) => println!("{log} step {} {:8} {e}", p.step, p.phase),
+                (None, None) => {}
+            }
+            if let Some((te, re)) = err {
+                let e = table
+                    .entry(ep.task.clone())
+                    .or_default()
+                    .entry(p.phase.clone())
+                    .or_default();
+                e.0 += (te <= args.tol_translation && re <= args.tol_rotation) as usize;
+                e.1 += 1;
+                e.2 += te;
+                e.3 += re;
+            }
+            rows.push(PredictionRecord {
+                episode: log.clone(),
+                task: ep.task.clone(),
+                step: p.step,
+                phase: p.phase.clone(),
+                key: p.key.clone(),
+                tcp: p.tcp,
+                fitness: p.fitness,
+                demo: p.demo.clone(),
+                expert: p.expert,
+                message: p.error.clone(),
+            });
+        }
+        for w in &ep.warnings {
+            println!("{log}: warning: {w}");
         }
     }
+    if let Some(path) = &args.csv {
+        write_csv(path, &rows).with_context(|| format!("writing {}", path.display()))?;
+    }
+    if let Some(path) = &args.out {
+        mp_library::predictions::write(path, &rows)?;
+    }
+    #[cfg(feature = "rerun")]
+    record(args, &jobs, &results, &bank, gripper.as_ref())?;
+    #[cfg(not(feature = "rerun"))]
+    let _ = gripper;
+
     if !table.is_empty() {
         println!(
             "\nsuccess at {} cm / {}° against the expert's keyframes:",
@@ -158,22 +269,133 @@ fn run(args: &Args) -> anyhow::Result<bool> {
             args.tol_rotation
         );
         println!(
-            "{:16} {:9} {:>9} {:>10} {:>9}",
-            "task", "phase", "success", "mean mm", "mean °"
+            "{:16} {:9} {:>9} {:>10} {:>9} {:>11}",
+            "task", "phase", "success", "mean mm", "mean °", "s/episode"
         );
         for (task, phases) in &table {
+            let t = &times[task];
+            let per = t.iter().sum::<f64>() / t.len() as f64;
             for (phase, (ok, n, te, re)) in phases {
                 println!(
-                    "{task:16} {phase:9} {:>4}/{:<4} {:>10.1} {:>9.1}",
+                    "{task:16} {phase:9} {:>4}/{:<4} {:>10.1} {:>9.1} {:>11.2}",
                     ok,
                     n,
                     te / *n as f64 * 1e3,
-                    re / *n as f64
+                    re / *n as f64,
+                    per
                 );
             }
         }
     }
-    Ok(any)
+    println!(
+        "\n{ok_logs} of {} logs inferred in {wall:.1} s ({:.2} s per log)",
+        jobs.len(),
+        wall / jobs.len().max(1) as f64
+    );
+    Ok(ok_logs > 0)
+}
+
+fn write_csv(path: &std::path::Path, rows: &[PredictionRecord]) -> anyhow::Result<()> {
+    let mut f = std::io::BufWriter::new(std::fs::File::create(path)?);
+    write!(f, "episode,step,phase")?;
+    for r in 0..4 {
+        for c in 0..4 {
+            write!(f, ",m{r}{c}")?;
+        }
+    }
+    writeln!(f)?;
+    for r in rows {
+        let Some(tcp) = &r.tcp else { continue };
+        write!(f, "{},{},{}", r.episode, r.step, r.phase)?;
+        for v in to_row_major(tcp) {
+            write!(f, ",{v}")?;
+        }
+        writeln!(f)?;
+    }
+    Ok(())
+}
+
+#[cfg(feature = "rerun")]
+fn record(
+    args: &Args,
+    jobs: &[(String, Option<String>)],
+    results: &[(Result<Episode, String>, f64)],
+    bank: &DemoBank,
+    gripper: Option<&mp_library::PointCloud>,
+) -> anyhow::Result<()> {
+    use mp_viz::{EpisodeView, PhaseView, Sink, StepView};
+    let sink = match (&args.rerun, args.spawn, &args.connect) {
+        (Some(p), _, _) => Sink::File(p.clone()),
+        (None, true, _) => Sink::Spawn,
+        (None, false, Some(u)) => Sink::Connect(u.clone()),
+        (None, false, None) => return Ok(()),
+    };
+    let rec = mp_viz::open("matchpolicy inference", &sink, mp_viz::Layout::Inference)?;
+    let mut tick = 0;
+    for (i, ((log, _), (result, _))) in jobs.iter().zip(results).enumerate() {
+        let view = match result {
+            Err(e) => EpisodeView {
+                name: log,
+                task: "",
+                steps: Vec::new(),
+                error: Some(e),
+                warnings: &[],
+            },
+            Ok(ep) => {
+                let mut steps: Vec<StepView> = Vec::new();
+                for p in &ep.predictions {
+                    if steps.last().is_none_or(|s| s.step != p.step) {
+                        let scene = ep.scenes.iter().find(|s| s.step == p.step);
+                        steps.push(StepView {
+                            step: p.step,
+                            object: scene.map(|s| (s.object.0.as_str(), &s.object.1)),
+                            placement: scene.map(|s| (s.placement.0.as_str(), &s.placement.1)),
+                            phases: Vec::new(),
+                        });
+                    }
+                    let demo = p
+                        .demo_index
+                        .and_then(|i| bank.by_key.get(&p.key).and_then(|d| d.get(i)))
+                        .map(|d| &d.sample);
+                    if let Some(s) = steps.last_mut() {
+                        s.phases.push(PhaseView {
+                            phase: &p.phase,
+                            key: &p.key,
+                            demo,
+                            t_a: p.t_a,
+                            t_b: p.t_b,
+                            tcp: p.tcp,
+                            expert: p.expert,
+                            fitness: p.fitness,
+                            candidates: p
+                                .candidates
+                                .iter()
+                                .map(|c| (c.demo.as_str(), c.fitness))
+                                .collect(),
+                            message: p.error.as_deref(),
+                        });
+                    }
+                }
+                EpisodeView {
+                    name: log,
+                    task: &ep.task,
+                    steps,
+                    error: None,
+                    warnings: &ep.warnings,
+                }
+            }
+        };
+        tick = mp_viz::log_episode(&rec, i, &view, gripper, tick)?;
+    }
+    mp_viz::finish(&rec, "the Rerun recording")?;
+    if let Some(p) = &args.rerun {
+        println!(
+            "recording: {} (open it with `rerun {}`)",
+            p.display(),
+            p.display()
+        );
+    }
+    Ok(())
 }
 
 fn main() -> ExitCode {

@@ -38,7 +38,7 @@ pub use fpfh::FpfhConfig;
 pub use icp::IcpConfig;
 pub use multistart::MultistartConfig;
 pub use normals::NormalConfig;
-pub use pipeline::{register, register_prepared};
+pub use pipeline::{register, register_prepared, register_seeds};
 pub use prepared::PreparedCloud;
 pub use ransac::RansacConfig;
 

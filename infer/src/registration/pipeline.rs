@@ -82,6 +82,9 @@ fn refinement_kept(before: &(Fit, Fit), after: &(Fit, Fit)) -> bool {
     }
 }
 
+/// Distinct RANSAC guesses refined per pair in [`register_seeds`].
+const REFINED_PER_PAIR: usize = 2;
+
 /// [`register`] on clouds prepared beforehand (and possibly shared with
 /// other registrations). Both must have been prepared with `config.voxel`.
 pub fn register_prepared(
@@ -89,6 +92,21 @@ pub fn register_prepared(
     tgt: &PreparedCloud,
     cfg: &RegistrationConfig,
     seed: u64,
+) -> Registration {
+    register_seeds(src, tgt, cfg, &[seed])
+}
+
+/// The best of several RANSAC seeds on one pair, as Match Policy runs
+/// "several seeds per demo". What does not depend on the seed (features,
+/// correspondences, the multi-start grid) is computed once, so `S` seeds
+/// cost far less than `S` calls of [`register_prepared`]; with one seed
+/// the two are the same. Seeds are tried in order and ties keep the
+/// earlier one, so the result does not depend on the thread count.
+pub fn register_seeds(
+    src: &PreparedCloud,
+    tgt: &PreparedCloud,
+    cfg: &RegistrationConfig,
+    seeds: &[u64],
 ) -> Registration {
     let total = Instant::now();
     let mut timings = BTreeMap::new();
@@ -117,15 +135,6 @@ pub fn register_prepared(
     let corres = match_features(fs, ft, &cfg.correspondence);
     timings.insert("correspondences", ms(t));
 
-    let t = Instant::now();
-    let scale = sf.voxel / cfg.voxel;
-    let rcfg = RansacConfig {
-        max_correspondence_distance: cfg.ransac.max_correspondence_distance * scale,
-        ..cfg.ransac.clone()
-    };
-    let global = ransac(sf.points(), tf.points(), &tf.tree, &corres, &rcfg, seed);
-    timings.insert("ransac", ms(t));
-
     // Candidates are judged against the finest target level: at the base
     // voxel the RMSE is dominated by quantisation and cannot see a
     // sub-voxel improvement.
@@ -145,25 +154,66 @@ pub fn register_prepared(
             cfg.color_tolerance,
         )
     };
-    let ransac_iterations = global.as_ref().map_or(0, |g| g.iterations);
-    let mut best: Option<(Pose, (Fit, Fit), &'static str)> = global.map(|g| {
-        let p = g.pose;
-        (p, judge(&p), "ransac")
-    });
-    let mut icp_iterations = 0;
+    type Candidate = (Pose, (Fit, Fit), &'static str);
+    let keep_better = |best: &mut Option<Candidate>, c: Candidate| {
+        if best.as_ref().is_none_or(|b| c.1.0.better_than(&b.1.0)) {
+            *best = Some(c);
+        }
+    };
 
+    let scale = sf.voxel / cfg.voxel;
+    let rcfg = RansacConfig {
+        max_correspondence_distance: cfg.ransac.max_correspondence_distance * scale,
+        ..cfg.ransac.clone()
+    };
+    let mut best: Option<Candidate> = None;
+    let (mut ransac_iterations, mut icp_iterations) = (0, 0);
     let t = Instant::now();
-    if cfg.refine
-        && let Some((p0, f0, _)) = best
-    {
-        let (p1, it) = refine(src, tgt, &p0, cfg);
-        icp_iterations += it;
-        let f1 = judge(&p1);
-        if refinement_kept(&f0, &f1) {
-            best = Some((p1, f1, "ransac+icp"));
+    let mut globals: Vec<(Pose, (Fit, Fit))> = Vec::new();
+    for &seed in seeds {
+        if let Some(g) = ransac(sf.points(), tf.points(), &tf.tree, &corres, &rcfg, seed) {
+            ransac_iterations += g.iterations;
+            globals.push((g.pose, judge(&g.pose)));
         }
     }
-    timings.insert("icp", ms(t));
+    let ransac_ms = ms(t);
+    // Seeds mostly agree: refine the best-scoring guess of each distinct
+    // pose only (at most `REFINED_PER_PAIR`), since refining a guess a
+    // voxel away from one already refined lands in the same place.
+    let t = Instant::now();
+    let mut order: Vec<usize> = (0..globals.len()).collect();
+    order.sort_by(|&a, &b| {
+        let (fa, fb) = (&globals[a].1.0, &globals[b].1.0);
+        if fb.better_than(fa) {
+            std::cmp::Ordering::Greater
+        } else if fa.better_than(fb) {
+            std::cmp::Ordering::Less
+        } else {
+            a.cmp(&b)
+        }
+    });
+    let mut refined: Vec<Pose> = Vec::new();
+    for i in order {
+        let (p0, f0) = globals[i];
+        let mut cand = (p0, f0, "ransac");
+        let near = refined.iter().any(|r| {
+            let d = r.inverse() * p0;
+            d.translation.vector.norm() < 2.0 * cfg.voxel && d.rotation.angle() < 3f64.to_radians()
+        });
+        if cfg.refine && !near && refined.len() < REFINED_PER_PAIR {
+            refined.push(p0);
+            let (p1, it) = refine(src, tgt, &p0, cfg);
+            icp_iterations += it;
+            let f1 = judge(&p1);
+            if refinement_kept(&cand.1, &f1) {
+                cand = (p1, f1, "ransac+icp");
+            }
+        }
+        keep_better(&mut best, cand);
+    }
+    let icp_ms = ms(t);
+    timings.insert("ransac", ransac_ms);
+    timings.insert("icp", icp_ms);
 
     let t = Instant::now();
     // Weak: the shape does not fit, or it fits but the print does not (a
@@ -182,21 +232,16 @@ pub fn register_prepared(
         .map(|(p, _)| (*p, judge(p)))
         .reduce(|a, b| if b.1.0.better_than(&a.1.0) { b } else { a });
     if let Some((pm, fm)) = chosen {
-        let (pose, fit, strategy) = if cfg.refine {
+        let mut cand = (pm, fm, "multistart");
+        if cfg.refine {
             let (p1, it) = refine(src, tgt, &pm, cfg);
             icp_iterations += it;
             let f1 = judge(&p1);
-            if !refinement_kept(&fm, &f1) {
-                (pm, fm, "multistart")
-            } else {
-                (p1, f1, "multistart+icp")
+            if refinement_kept(&fm, &f1) {
+                cand = (p1, f1, "multistart+icp");
             }
-        } else {
-            (pm, fm, "multistart")
-        };
-        if best.as_ref().is_none_or(|b| fit.0.better_than(&b.1.0)) {
-            best = Some((pose, fit, strategy));
         }
+        keep_better(&mut best, cand);
     }
     timings.insert("multistart", ms(t));
     timings.insert("total", ms(total));
@@ -204,7 +249,8 @@ pub fn register_prepared(
     let (transform, (_, fit), strategy) =
         best.unwrap_or((Pose::identity(), judge(&Pose::identity()), "none"));
     Registration {
-        transform,
+        // Back from the clouds' stored frames to the caller's.
+        transform: tgt.frame() * transform * src.frame().inverse(),
         fitness: fit.fitness,
         inlier_rmse: fit.inlier_rmse,
         ransac_iterations,

@@ -9,7 +9,8 @@
 
 use std::sync::OnceLock;
 
-use mp_library::{PointCloud, voxel_downsample};
+use mp_library::{PointCloud, Pose, voxel_downsample};
+use nalgebra::{Matrix3, Point3, Rotation3, SymmetricEigen, Translation3, UnitQuaternion, Vector3};
 
 use super::RegistrationError;
 use super::fpfh::{Feature, FpfhConfig, compute_fpfh};
@@ -92,6 +93,8 @@ impl Level {
 
 /// A validated cloud and its lazily built pyramid.
 pub struct PreparedCloud {
+    /// Maps the stored (local) coordinates back to the caller's.
+    frame: Pose,
     raw: PointCloud,
     voxel: f64,
     normals: NormalConfig,
@@ -111,12 +114,41 @@ impl PreparedCloud {
         super::check_voxel(voxel)?;
         cloud.validate(what, 3)?;
         Ok(Self {
+            frame: Pose::identity(),
             raw: cloud.clone(),
             voxel,
             normals: normals.clone(),
             viewpoint,
             levels: [OnceLock::new(), OnceLock::new(), OnceLock::new()],
         })
+    }
+
+    /// Like [`PreparedCloud::new`], but the cloud is stored in its own
+    /// canonical frame (centroid, principal axes with signs fixed by the
+    /// third moments), and registrations are mapped back. The voxel grid
+    /// then moves with the cloud, so registering a rigidly moved cloud
+    /// gives the moved result to rounding: what makes the policy's
+    /// predictions follow the scene exactly rather than to within the
+    /// grid's ~1-2° (an axis-aligned grid cuts a turned cloud differently).
+    pub fn canonical(
+        cloud: &PointCloud,
+        voxel: f64,
+        normals: &NormalConfig,
+        what: &'static str,
+    ) -> Result<Self, RegistrationError> {
+        super::check_voxel(voxel)?;
+        cloud.validate(what, 3)?;
+        let frame = canonical_frame(cloud);
+        let local = in_frame(cloud, &frame);
+        let mut p = Self::new(&local, voxel, normals, None, what)?;
+        p.frame = frame;
+        Ok(p)
+    }
+
+    /// The pose of the stored coordinates in the caller's (identity unless
+    /// [`PreparedCloud::canonical`]).
+    pub fn frame(&self) -> &Pose {
+        &self.frame
     }
 
     pub fn voxel(&self) -> f64 {
@@ -164,5 +196,60 @@ impl PreparedCloud {
                 features: OnceLock::new(),
             }
         })
+    }
+}
+
+/// Centroid and principal axes (largest variance first), each axis signed
+/// so that the cloud's third moment along it is positive, right-handed.
+/// Every step commutes with a rigid motion of the cloud.
+fn canonical_frame(cloud: &PointCloud) -> Pose {
+    let c = cloud.centroid();
+    let mut cov = Matrix3::<f64>::zeros();
+    for p in &cloud.points {
+        let d = Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64) - c;
+        cov += d * d.transpose();
+    }
+    let eig = SymmetricEigen::new(cov);
+    let mut order = [0usize, 1, 2];
+    order.sort_by(|&a, &b| eig.eigenvalues[b].total_cmp(&eig.eigenvalues[a]));
+    let mut axes: Vec<Vector3<f64>> = order
+        .iter()
+        .map(|&i| eig.eigenvectors.column(i).into_owned())
+        .collect();
+    for a in axes.iter_mut().take(2) {
+        let m3: f64 = cloud
+            .points
+            .iter()
+            .map(|p| {
+                (Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64) - c)
+                    .dot(a)
+                    .powi(3)
+            })
+            .sum();
+        if m3 < 0.0 {
+            *a = -*a;
+        }
+    }
+    let z = axes[0].cross(&axes[1]);
+    let r = Matrix3::from_columns(&[axes[0], axes[1], z]);
+    let rot = Rotation3::from_matrix_unchecked(r);
+    Pose::from_parts(Translation3::from(c), UnitQuaternion::from_rotation_matrix(&rot))
+}
+
+/// The cloud's coordinates in `frame` (f64 arithmetic).
+fn in_frame(cloud: &PointCloud, frame: &Pose) -> PointCloud {
+    let inv = frame.inverse();
+    let map = |p: &[f32; 3]| {
+        let q = inv * Point3::new(p[0] as f64, p[1] as f64, p[2] as f64);
+        [q.x as f32, q.y as f32, q.z as f32]
+    };
+    let turn = |n: &[f32; 3]| {
+        let q = inv.rotation * Vector3::new(n[0] as f64, n[1] as f64, n[2] as f64);
+        [q.x as f32, q.y as f32, q.z as f32]
+    };
+    PointCloud {
+        points: cloud.points.iter().map(map).collect(),
+        colors: cloud.colors.clone(),
+        normals: cloud.normals.as_ref().map(|ns| ns.iter().map(turn).collect()),
     }
 }

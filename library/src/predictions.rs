@@ -1,0 +1,244 @@
+//! The predictions file `mp-infer --out` writes and `mp-datasets score`
+//! reads: one row per episode, step and phase, as Parquet, so that the
+//! same tools that read the demo library read the policy's output.
+//!
+//! Columns: `episode` (the log's path as given), `task`, `step` (1-based),
+//! `phase`, `key`, `tcp` (16 float64, row-major, null when there is no
+//! confident action), `fitness`, `demo` (the chosen demo's episode id),
+//! `expert` (the log's own keyframe pose, when it holds one), `message`
+//! (why there is no pose, null otherwise).
+
+use std::fs::File;
+use std::path::Path;
+use std::sync::Arc;
+
+use arrow::array::{
+    Array, ArrayRef, AsArray, FixedSizeListBuilder, Float64Builder, RecordBatch, StringBuilder, UInt32Builder,
+};
+use arrow::datatypes::{Field, Float64Type, Schema, UInt32Type};
+use parquet::arrow::ArrowWriter;
+use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+
+use crate::Pose;
+use crate::pose::{from_row_major, to_row_major};
+use crate::store::StoreError;
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct PredictionRecord {
+    pub episode: String,
+    pub task: String,
+    pub step: u32,
+    pub phase: String,
+    pub key: String,
+    pub tcp: Option<Pose>,
+    pub fitness: f64,
+    pub demo: String,
+    pub expert: Option<Pose>,
+    pub message: Option<String>,
+}
+
+fn poses(v: impl Iterator<Item = Option<Pose>>) -> ArrayRef {
+    let mut b = FixedSizeListBuilder::new(Float64Builder::new(), 16);
+    for p in v {
+        match p {
+            Some(p) => {
+                b.values().append_slice(&to_row_major(&p));
+                b.append(true);
+            }
+            None => {
+                b.values().append_slice(&[0.0; 16]);
+                b.append(false);
+            }
+        }
+    }
+    Arc::new(b.finish())
+}
+
+fn texts(v: impl Iterator<Item = Option<String>>) -> ArrayRef {
+    let mut b = StringBuilder::new();
+    for s in v {
+        b.append_option(s);
+    }
+    Arc::new(b.finish())
+}
+
+/// Writes `rows` to `path` atomically (a temporary file, then a rename).
+pub fn write(path: &Path, rows: &[PredictionRecord]) -> Result<(), StoreError> {
+    let err = |e: &dyn std::fmt::Display| StoreError::Parquet {
+        path: path.to_owned(),
+        message: e.to_string(),
+    };
+    let some = |f: fn(&PredictionRecord) -> String| texts(rows.iter().map(|r| Some(f(r))));
+    let mut step = UInt32Builder::new();
+    let mut fitness = Float64Builder::new();
+    for r in rows {
+        step.append_value(r.step);
+        fitness.append_value(r.fitness);
+    }
+    let columns: Vec<(&str, ArrayRef, bool)> = vec![
+        ("episode", some(|r| r.episode.clone()), false),
+        ("task", some(|r| r.task.clone()), false),
+        ("step", Arc::new(step.finish()), false),
+        ("phase", some(|r| r.phase.clone()), false),
+        ("key", some(|r| r.key.clone()), false),
+        ("tcp", poses(rows.iter().map(|r| r.tcp)), true),
+        ("fitness", Arc::new(fitness.finish()), false),
+        ("demo", some(|r| r.demo.clone()), false),
+        ("expert", poses(rows.iter().map(|r| r.expert)), true),
+        ("message", texts(rows.iter().map(|r| r.message.clone())), true),
+    ];
+    let schema = Schema::new(
+        columns
+            .iter()
+            .map(|(n, a, null)| Field::new(*n, a.data_type().clone(), *null))
+            .collect::<Vec<_>>(),
+    );
+    let batch = RecordBatch::try_new(Arc::new(schema), columns.into_iter().map(|c| c.1).collect())
+        .map_err(|e| err(&e))?;
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let tmp = path.with_file_name(format!(".{name}.tmp"));
+    let io = |p: &Path| {
+        let p = p.to_owned();
+        move |source| StoreError::Io { path: p, source }
+    };
+    let file = File::create(&tmp).map_err(io(&tmp))?;
+    let mut w = ArrowWriter::try_new(file, batch.schema(), None).map_err(|e| err(&e))?;
+    w.write(&batch).map_err(|e| err(&e))?;
+    w.into_inner().map_err(|e| err(&e))?;
+    std::fs::rename(&tmp, path).map_err(io(path))
+}
+
+/// Reads a predictions file back.
+pub fn read(path: &Path) -> Result<Vec<PredictionRecord>, StoreError> {
+    let file = File::open(path).map_err(|source| StoreError::Io {
+        path: path.to_owned(),
+        source,
+    })?;
+    let pq = |e: parquet::errors::ParquetError| StoreError::Parquet {
+        path: path.to_owned(),
+        message: e.to_string(),
+    };
+    let reader = ParquetRecordBatchReaderBuilder::try_new(file)
+        .map_err(pq)?
+        .build()
+        .map_err(pq)?;
+    let mut out = Vec::new();
+    for batch in reader {
+        let batch = batch.map_err(|e| StoreError::Parquet {
+            path: path.to_owned(),
+            message: e.to_string(),
+        })?;
+        let missing = |c: &str| StoreError::Schema {
+            path: path.to_owned(),
+            column: c.to_owned(),
+        };
+        let get = |c: &str| batch.column_by_name(c).ok_or_else(|| missing(c));
+        let text = |c: &str| -> Result<Vec<Option<String>>, StoreError> {
+            let a = get(c)?.as_string_opt::<i32>().ok_or_else(|| missing(c))?;
+            Ok((0..a.len())
+                .map(|i| (!a.is_null(i)).then(|| a.value(i).to_owned()))
+                .collect())
+        };
+        let pose = |c: &str| -> Result<Vec<Option<Pose>>, StoreError> {
+            let f = get(c)?.as_fixed_size_list_opt().ok_or_else(|| missing(c))?;
+            (0..f.len())
+                .map(|i| {
+                    if f.is_null(i) {
+                        return Ok(None);
+                    }
+                    let v = f.value(i);
+                    let xs = v.as_primitive_opt::<Float64Type>().ok_or_else(|| missing(c))?;
+                    let m: [f64; 16] = xs.values().as_ref().try_into().map_err(|_| missing(c))?;
+                    Ok(Some(from_row_major(&m)))
+                })
+                .collect()
+        };
+        let (episode, task, phase, key, demo, message) = (
+            text("episode")?,
+            text("task")?,
+            text("phase")?,
+            text("key")?,
+            text("demo")?,
+            text("message")?,
+        );
+        let (tcp, expert) = (pose("tcp")?, pose("expert")?);
+        let step = get("step")?
+            .as_primitive_opt::<UInt32Type>()
+            .ok_or_else(|| missing("step"))?
+            .clone();
+        let fitness = get("fitness")?
+            .as_primitive_opt::<Float64Type>()
+            .ok_or_else(|| missing("fitness"))?
+            .clone();
+        for i in 0..batch.num_rows() {
+            out.push(PredictionRecord {
+                episode: episode[i].clone().unwrap_or_default(),
+                task: task[i].clone().unwrap_or_default(),
+                step: step.value(i),
+                phase: phase[i].clone().unwrap_or_default(),
+                key: key[i].clone().unwrap_or_default(),
+                tcp: tcp[i],
+                fitness: fitness.value(i),
+                demo: demo[i].clone().unwrap_or_default(),
+                expert: expert[i],
+                message: message[i].clone(),
+            });
+        }
+    }
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::{Translation3, UnitQuaternion};
+
+    #[test]
+    fn predictions_round_trip_with_nulls() {
+        let p = Pose::from_parts(
+            Translation3::new(0.1, -0.2, 0.3),
+            UnitQuaternion::from_euler_angles(0.1, 0.2, 0.3),
+        );
+        let rows = vec![
+            PredictionRecord {
+                episode: "a.mcap".into(),
+                task: "t".into(),
+                step: 1,
+                phase: "pick".into(),
+                key: "pick up the x".into(),
+                tcp: Some(p),
+                fitness: 0.8,
+                demo: "d-1".into(),
+                expert: None,
+                message: None,
+            },
+            PredictionRecord {
+                episode: "b.mcap".into(),
+                task: "t".into(),
+                step: 2,
+                phase: "place".into(),
+                key: "place the x on the y".into(),
+                tcp: None,
+                fitness: 0.1,
+                demo: String::new(),
+                expert: Some(p),
+                message: Some("no confident action".into()),
+            },
+        ];
+        let dir = std::env::temp_dir().join(format!("mp-pred-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let f = dir.join("p.parquet");
+        write(&f, &rows).unwrap();
+        let back = read(&f).unwrap();
+        assert_eq!(back.len(), 2);
+        assert_eq!(back[1].tcp, None);
+        assert_eq!(back[1].message.as_deref(), Some("no confident action"));
+        let e = back[0].tcp.unwrap().inverse() * p;
+        assert!(e.translation.vector.norm() < 1e-12 && e.rotation.angle() < 1e-9);
+        assert!(back[1].expert.is_some() && back[0].expert.is_none());
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}

@@ -1,0 +1,241 @@
+//! The Match Policy end to end: synthetic sessions → demo samples →
+//! predictions, judged against the sessions' ground truth.
+
+use std::path::{Path, PathBuf};
+
+use mp_datasets::score::score;
+use mp_datasets::session::{Options, generate};
+use mp_infer::policy::{DemoBank, Episode, PolicyConfig, infer_log, predict_step};
+use mp_ingest::{Profile, Session};
+use mp_library::pose::pose_error;
+use mp_library::predictions::PredictionRecord;
+use mp_library::{DemoSample, Pose};
+use nalgebra::{Translation3, UnitQuaternion};
+
+fn scratch(name: &str) -> PathBuf {
+    let d = Path::new(env!("CARGO_TARGET_TMPDIR")).join(format!("policy-{name}"));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+/// Records `n` episodes of `task` from `seed` on.
+fn record(task: &str, n: u64, seed: u64, dir: &Path) -> Vec<PathBuf> {
+    let t = mp_datasets::tasks::task(task).unwrap();
+    (seed..seed + n)
+        .map(|s| generate(&t, s, &Options::default(), dir).unwrap())
+        .collect()
+}
+
+/// What mp-ingest would add to a library for these recordings.
+fn demo_samples(logs: &[PathBuf]) -> Vec<DemoSample> {
+    let profile = Profile::default();
+    logs.iter()
+        .flat_map(|p| {
+            let s = Session::open(p, &profile).unwrap();
+            let name = p.display().to_string();
+            mp_ingest::demos::demonstration(&s, &profile, None, &name, &name, 0)
+                .unwrap()
+                .samples
+        })
+        .collect()
+}
+
+fn records(log: &Path, ep: &Episode) -> Vec<PredictionRecord> {
+    ep.predictions
+        .iter()
+        .map(|p| PredictionRecord {
+            episode: log.display().to_string(),
+            task: ep.task.clone(),
+            step: p.step,
+            phase: p.phase.clone(),
+            key: p.key.clone(),
+            tcp: p.tcp,
+            fitness: p.fitness,
+            demo: p.demo.clone(),
+            expert: p.expert,
+            message: p.error.clone(),
+        })
+        .collect()
+}
+
+/// The floors: with 10 demos, at least 95 % of keyframes within
+/// 1 cm / 10° (symmetry-aware) on the reference tasks.
+#[test]
+fn reference_tasks_meet_their_floors() {
+    let dir = scratch("floors");
+    let mut report = Vec::new();
+    for task in ["phone-on-base", "stack-wine", "slide-roll"] {
+        let demos = record(task, 10, 0, &dir.join("demos"));
+        let tests = record(task, 4, 1000, &dir.join("test"));
+        let cfg = PolicyConfig::default();
+        let bank = DemoBank::new(demo_samples(&demos), &cfg);
+        let mut rows = Vec::new();
+        for log in &tests {
+            let ep = infer_log(log, &Profile::default(), &bank, &cfg, None).unwrap();
+            rows.extend(records(log, &ep));
+        }
+        let scored = score(&rows, (0.01, 10.0)).unwrap();
+        let ok = scored.iter().filter(|s| s.success).count();
+        let rate = ok as f64 / scored.len() as f64;
+        for s in scored.iter().filter(|s| !s.success) {
+            eprintln!(
+                "{task}: miss {} step {} {} {:?}",
+                s.episode, s.step, s.phase, s.error
+            );
+        }
+        report.push((task, ok, scored.len(), rate));
+    }
+    eprintln!("{report:?}");
+    for (task, ok, n, rate) in report {
+        assert!(rate >= 0.95, "{task}: {ok}/{n} within 1 cm / 10°");
+    }
+}
+
+fn moved(g: &Pose, c: &mp_library::PointCloud) -> mp_library::PointCloud {
+    c.transformed(g)
+}
+
+fn close(a: &Pose, b: &Pose, what: &str) {
+    let (t, r) = pose_error(a, b);
+    assert!(t < 1e-3 && r < 0.5, "{what}: {:.2} mm {:.2}°", t * 1e3, r);
+}
+
+/// The paper's properties: the action follows the observed scene
+/// (bi-equivariance) and ignores where the demo happened (invariance).
+#[test]
+fn predictions_follow_the_scene_and_ignore_the_demos_pose() {
+    let dir = scratch("symmetry");
+    let demos = record("phone-on-base", 1, 0, &dir.join("demos"));
+    let test = record("phone-on-base", 1, 500, &dir.join("test"));
+    let cfg = PolicyConfig {
+        seeds: 2,
+        ..PolicyConfig::default()
+    };
+    let samples = demo_samples(&demos);
+    let bank = DemoBank::new(samples.clone(), &cfg);
+    let ep = infer_log(&test[0], &Profile::default(), &bank, &cfg, None).unwrap();
+    let scene = &ep.scenes[0];
+    let base = predict_step(
+        &bank,
+        &cfg,
+        1,
+        &scene.object.0,
+        &scene.placement.0,
+        &scene.object.1,
+        &scene.placement.1,
+    );
+    assert_eq!(base.len(), 3);
+    let g = Pose::from_parts(
+        Translation3::new(0.23, -0.11, 0.05),
+        UnitQuaternion::from_euler_angles(0.0, 0.0, 1.1),
+    );
+
+    // Moving the observed scene by g moves every predicted pose by g.
+    let after = predict_step(
+        &bank,
+        &cfg,
+        1,
+        &scene.object.0,
+        &scene.placement.0,
+        &moved(&g, &scene.object.1),
+        &moved(&g, &scene.placement.1),
+    );
+    for (p, q) in base.iter().zip(&after) {
+        close(
+            &(g * p.tcp.unwrap()),
+            &q.tcp.unwrap(),
+            &format!("moved scene, {}", p.phase),
+        );
+    }
+
+    // Moving the demo's scene by h changes nothing.
+    let h = Pose::from_parts(
+        Translation3::new(-0.3, 0.2, 0.0),
+        UnitQuaternion::from_euler_angles(0.0, 0.0, -2.0),
+    );
+    let shifted: Vec<DemoSample> = samples
+        .iter()
+        .map(|s| {
+            let mut s = s.clone();
+            if s.phase == "pick" {
+                s.part_b = moved(&h, &s.part_b);
+                s.t_a = h * s.t_a;
+            } else {
+                s.part_a = moved(&h, &s.part_a);
+                s.part_b = moved(&h, &s.part_b);
+                s.t_b = h * s.t_b * h.inverse();
+            }
+            s
+        })
+        .collect();
+    let bank2 = DemoBank::new(shifted, &cfg);
+    let again = predict_step(
+        &bank2,
+        &cfg,
+        1,
+        &scene.object.0,
+        &scene.placement.0,
+        &scene.object.1,
+        &scene.placement.1,
+    );
+    for (p, q) in base.iter().zip(&again) {
+        close(
+            &p.tcp.unwrap(),
+            &q.tcp.unwrap(),
+            &format!("moved demo, {}", p.phase),
+        );
+    }
+}
+
+/// Bad logs give a per-episode error naming the cause; the others go on.
+#[test]
+fn bad_logs_get_their_own_errors() {
+    let dir = scratch("bad");
+    let demos = record("phone-on-base", 1, 0, &dir.join("demos"));
+    let cfg = PolicyConfig {
+        seeds: 1,
+        ..PolicyConfig::default()
+    };
+    let bank = DemoBank::new(demo_samples(&demos), &cfg);
+    let profile = Profile::default();
+
+    let other = record("plug-charger", 1, 7, &dir.join("other"));
+    let e = infer_log(&other[0], &profile, &bank, &cfg, None).unwrap_err();
+    assert!(
+        e.contains("plug-charger") && e.contains("not in the library"),
+        "{e}"
+    );
+
+    // Forced onto a task whose objects are not in the scene.
+    let ep = infer_log(&other[0], &profile, &bank, &cfg, Some("phone-on-base")).unwrap();
+    assert_eq!(ep.predictions.len(), 3);
+    for p in &ep.predictions {
+        assert!(p.tcp.is_none());
+        assert!(
+            p.error.as_deref().is_some_and(|e| e.contains("not in view")),
+            "{:?}",
+            p.error
+        );
+    }
+
+    let junk = dir.join("junk.mcap");
+    std::fs::write(&junk, b"not an mcap file at all").unwrap();
+    let e = infer_log(&junk, &profile, &bank, &cfg, None).unwrap_err();
+    assert!(e.contains("junk.mcap"), "{e}");
+
+    // An empty observed cloud is a refusal, not a panic.
+    let empty = mp_library::PointCloud::default();
+    let s = &bank.by_key.values().next().unwrap()[0].sample;
+    let preds = predict_step(&bank, &cfg, 1, &s.object, &s.placement, &empty, &s.part_a);
+    assert!(preds.iter().all(|p| p.tcp.is_none() && p.error.is_some()));
+
+    // And a good log right after still works.
+    let good = record("phone-on-base", 1, 300, &dir.join("test"));
+    let ep = infer_log(&good[0], &profile, &bank, &cfg, None).unwrap();
+    assert!(
+        ep.predictions.iter().all(|p| p.tcp.is_some()),
+        "{:?}",
+        ep.predictions
+    );
+}

@@ -1,0 +1,101 @@
+//! `mp-viz`: Rerun recordings of matchpolicy data.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::Context;
+use clap::{Parser, Subcommand};
+use mp_viz::{Layout, Sink};
+
+/// Writes Rerun recordings (.rrd) of matchpolicy data, or streams them to
+/// a viewer. Open a file with `rerun FILE.rrd`.
+///
+/// Inference runs are recorded by `mp-infer --rerun out.rrd`.
+#[derive(Parser)]
+#[command(version)]
+struct Args {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Every demo sample of a library: P_ab per task and key, parts a
+    /// (blue) and b (orange) told apart; step through a key's demos on
+    /// the `sample` timeline.
+    ///
+    /// Example: mp-viz library mp-library --out library.rrd
+    Library {
+        /// The library directory (as written by mp-ingest).
+        #[arg(env = "MP_LIBRARY", default_value = "mp-library")]
+        dir: PathBuf,
+        /// Write this .rrd file.
+        #[arg(long, conflicts_with_all = ["spawn", "connect"])]
+        out: Option<PathBuf>,
+        /// Start a Rerun viewer (`rerun` on PATH) and stream to it.
+        #[arg(long)]
+        spawn: bool,
+        /// Stream to a running viewer, e.g. rerun+http://127.0.0.1:9876/proxy.
+        #[arg(long)]
+        connect: Option<String>,
+        /// Only this task.
+        #[arg(long)]
+        task: Option<String>,
+    },
+}
+
+fn sink(out: Option<PathBuf>, spawn: bool, connect: Option<String>) -> anyhow::Result<Sink> {
+    match (out, spawn, connect) {
+        (Some(p), _, _) => Ok(Sink::File(p)),
+        (None, true, _) => Ok(Sink::Spawn),
+        (None, false, Some(u)) => Ok(Sink::Connect(u)),
+        (None, false, None) => {
+            anyhow::bail!("say where the recording goes: --out FILE.rrd, --spawn or --connect URL")
+        }
+    }
+}
+
+fn run(args: Args) -> anyhow::Result<()> {
+    match args.command {
+        Command::Library {
+            dir,
+            out,
+            spawn,
+            connect,
+            task,
+        } => {
+            let sink = sink(out, spawn, connect)?;
+            let lib = mp_library::store::Library::new(&dir);
+            let mut samples = lib
+                .all()
+                .with_context(|| format!("reading the library {}", dir.display()))?;
+            if let Some(t) = &task {
+                samples.retain(|s| &s.task == t);
+            }
+            if samples.is_empty() {
+                anyhow::bail!(
+                    "{}: no demo samples{}",
+                    dir.display(),
+                    task.map_or(String::new(), |t| format!(" for task '{t}'"))
+                );
+            }
+            let rec = mp_viz::open("matchpolicy library", &sink, Layout::Library)?;
+            mp_viz::library::log_library(&rec, &samples)?;
+            mp_viz::finish(&rec, "the recording")?;
+            if let Sink::File(p) = &sink {
+                println!("{}: {} samples", p.display(), samples.len());
+            }
+            Ok(())
+        }
+    }
+}
+
+fn main() -> ExitCode {
+    match run(Args::parse()) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("mp-viz: {e:#}");
+            ExitCode::from(1)
+        }
+    }
+}

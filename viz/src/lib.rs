@@ -1,0 +1,25 @@
+//! Rerun recordings of matchpolicy: what the policy saw, what it matched
+//! and what it predicted, so that a failure can be looked at rather than
+//! guessed at.
+//!
+//! - [`sink`]: where a recording goes (an .rrd file, a spawned viewer, a
+//!   running one) and the blueprint it opens with.
+//! - [`episode`]: one inferred episode: observed parts, the chosen demo's
+//!   `P_ab`, the registered parts over it, predicted and expert TCP poses,
+//!   candidate scores and a log of the choices.
+//! - [`library`]: every demo sample of a library, by task and key.
+//!
+//! The world frame follows ROS: right-handed, z up, metres. This crate
+//! speaks only `mp-library` types, so that the engine does not depend on
+//! the viewer.
+
+pub mod episode;
+pub mod library;
+pub mod sink;
+
+pub use episode::{EpisodeView, PhaseView, StepView, log_episode};
+pub use sink::{Layout, Sink, VizError, finish, open};
+
+/// Colors that tell the two parts of a combined cloud apart.
+pub(crate) const PART_A: [u8; 3] = [66, 135, 245];
+pub(crate) const PART_B: [u8; 3] = [245, 130, 48];
