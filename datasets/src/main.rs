@@ -61,6 +61,15 @@ enum Command {
         /// Noise-free depth (ground truth for surface tests).
         #[arg(long)]
         no_noise: bool,
+        /// Extra seconds with the robot at home before the first step:
+        /// long sessions for throughput benchmarks (4 cameras at 640x480
+        /// with --hold 300 make about 2 GB).
+        #[arg(long, default_value_t = 0.0)]
+        hold: f64,
+        /// Uncompressed MCAP chunks (as `ros2 bag record` writes without a
+        /// compression preset) instead of zstd.
+        #[arg(long)]
+        uncompressed: bool,
     },
     /// Measure rendering speed: camera frames (color, depth, mask) per
     /// second for a task's first scene, without writing anything.
@@ -144,6 +153,8 @@ fn main() -> anyhow::Result<()> {
             profile,
             rosbag2,
             no_noise,
+            hold,
+            uncompressed,
         } => {
             let t = mp_datasets::tasks::task(&task).ok_or_else(|| {
                 anyhow::anyhow!("unknown task '{task}'; `mp-datasets list` shows the tasks")
@@ -159,6 +170,8 @@ fn main() -> anyhow::Result<()> {
                 profile,
                 rosbag2,
                 noise: !no_noise,
+                hold,
+                uncompressed,
                 ..Default::default()
             };
             let started = std::time::Instant::now();

@@ -46,7 +46,9 @@ pub struct Recording {
 }
 
 impl Recording {
-    pub fn create(path: &Path) -> Result<Self, RecordingError> {
+    /// `compressed`: zstd chunks (the mcap crate's default), or none, as
+    /// `ros2 bag record` writes without a compression preset.
+    pub fn create(path: &Path, compressed: bool) -> Result<Self, RecordingError> {
         let io = |source| RecordingError::Io {
             path: path.to_owned(),
             source,
@@ -55,6 +57,7 @@ impl Recording {
         let writer = mcap::WriteOptions::new()
             .profile("ros2")
             .library("matchpolicy mp-datasets")
+            .compression(compressed.then_some(mcap::Compression::Zstd))
             .create(BufWriter::new(file))
             .map_err(|source| RecordingError::Mcap {
                 path: path.to_owned(),

@@ -40,6 +40,12 @@ pub struct Options {
     pub noise: bool,
     pub camera_hz: f64,
     pub state_hz: f64,
+    /// Extra seconds with the robot at home before the first step (long
+    /// sessions for throughput benchmarks). Default 0.
+    pub hold: f64,
+    /// Uncompressed chunks (`ros2 bag record` without a compression
+    /// preset) instead of zstd.
+    pub uncompressed: bool,
 }
 
 impl Default for Options {
@@ -57,6 +63,8 @@ impl Default for Options {
             noise: true,
             camera_hz: 5.0,
             state_hz: 30.0,
+            hold: 0.0,
+            uncompressed: false,
         }
     }
 }
@@ -357,7 +365,14 @@ pub fn generate(task: &Task, seed: u64, opts: &Options, out: &Path) -> Result<Pa
         });
         *clock += duration;
     };
-    push(&mut segs, &mut clock, 0.5, Motion::Hold(tcp), (OPEN, OPEN), None);
+    push(
+        &mut segs,
+        &mut clock,
+        0.5 + opts.hold.max(0.0),
+        Motion::Hold(tcp),
+        (OPEN, OPEN),
+        None,
+    );
     let mut step_truth = Vec::new();
     let mut object_poses = poses.clone();
     for (si, step) in task.steps.iter().enumerate() {
@@ -488,7 +503,14 @@ pub fn generate(task: &Task, seed: u64, opts: &Options, out: &Path) -> Result<Pa
             keyframes: kf,
         });
     }
-    push(&mut segs, &mut clock, 0.5, Motion::Hold(tcp), (OPEN, OPEN), None);
+    push(
+        &mut segs,
+        &mut clock,
+        0.5 + opts.hold.max(0.0),
+        Motion::Hold(tcp),
+        (OPEN, OPEN),
+        None,
+    );
     let duration = clock;
 
     // State at time s: TCP pose, opening, and every part's pose.
@@ -563,7 +585,7 @@ pub fn generate(task: &Task, seed: u64, opts: &Options, out: &Path) -> Result<Pa
         let p = out.join(format!("{stem}.mcap"));
         (p.clone(), p)
     };
-    let mut rec = Recording::create(&mcap_path)?;
+    let mut rec = Recording::create(&mcap_path, !opts.uncompressed)?;
     let mut labels: BTreeMap<u16, String> = BTreeMap::new();
     for (i, p) in task.parts.iter().enumerate() {
         labels.insert(ids[i], p.name.to_owned());

@@ -64,15 +64,9 @@ pub fn observe(
         let Ok(map) = (unsafe { memmap2::Mmap::map(&f) }) else {
             continue;
         };
-        let Ok(stream) =
-            mcap::MessageStream::new_with_options(&map, mcap::read::Options::IgnoreEndMagic.into())
-        else {
-            continue;
-        };
-        for msg in stream {
-            let Ok(msg) = msg else { break };
+        let mut take = |msg: &mcap::Message| {
             let Some(&(c, kind)) = wanted.get(msg.channel.topic.as_str()) else {
-                continue;
+                return;
             };
             for (k, &t) in times.iter().enumerate() {
                 if msg.log_time + WINDOW < t || msg.log_time > t + WINDOW {
@@ -88,6 +82,36 @@ pub fn observe(
                     *slot = Some((d, msg.data.to_vec()));
                 }
             }
+        };
+        // With a summary, only the chunks whose time range meets a wanted
+        // frame are decompressed (a handful, not the whole recording);
+        // without one (a recording cut off by a crash), a linear scan.
+        let summary = mcap::Summary::read(&map)
+            .ok()
+            .flatten()
+            .filter(|s| !s.chunk_indexes.is_empty());
+        if let Some(summary) = summary {
+            for ci in &summary.chunk_indexes {
+                let near = times
+                    .iter()
+                    .any(|&t| ci.message_start_time <= t + WINDOW && ci.message_end_time + WINDOW >= t);
+                if !near {
+                    continue;
+                }
+                // A damaged chunk loses its frames; the warning about a
+                // missing image names the camera and time.
+                let _ = crate::session::chunk_messages(&map, &summary, ci, &mut take);
+            }
+            continue;
+        }
+        let Ok(stream) =
+            mcap::MessageStream::new_with_options(&map, mcap::read::Options::IgnoreEndMagic.into())
+        else {
+            continue;
+        };
+        for msg in stream {
+            let Ok(msg) = msg else { break };
+            take(&msg);
         }
     }
     times

@@ -193,13 +193,14 @@ pub fn demonstration(
     })
 }
 
-/// FNV-1a 64 of the bytes: the content hash that makes a second ingest of
-/// the same recording a no-op. (Not cryptographic; it need not be.)
-pub fn content_hash(bytes: &[u8]) -> String {
-    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
-    for b in bytes {
-        h ^= *b as u64;
-        h = h.wrapping_mul(0x0100_0000_01b3);
+/// The content hash that makes a second ingest of the same recording a
+/// no-op: xxh3-64 over the bytes of its files, in order. Not
+/// cryptographic (it need not be); fast enough (~10 GB/s) that hashing a
+/// multi-gigabyte session costs less than reading it.
+pub fn content_hash<'a>(parts: impl IntoIterator<Item = &'a [u8]>) -> String {
+    let mut h = xxhash_rust::xxh3::Xxh3::new();
+    for p in parts {
+        h.update(p);
     }
-    format!("{h:016x}")
+    format!("{:016x}", h.digest())
 }

@@ -24,7 +24,7 @@ use mp_ingest::{Profile, Session, keyframes};
 #[derive(Parser)]
 #[command(version)]
 struct Args {
-    /// MCAP files or rosbag2 directories.
+    /// MCAP files, rosbag2 directories, or glob patterns ("bags/*.mcap").
     #[arg(required = true)]
     inputs: Vec<PathBuf>,
     /// Session profile (TOML) overriding topics, frames and thresholds.
@@ -59,11 +59,15 @@ fn source_hash(path: &Path) -> anyhow::Result<String> {
     } else {
         vec![path.to_owned()]
     };
-    let mut all = Vec::new();
+    let mut maps = Vec::new();
     for f in files {
-        all.extend(std::fs::read(&f).with_context(|| format!("reading {}", f.display()))?);
+        let file = std::fs::File::open(&f).with_context(|| format!("reading {}", f.display()))?;
+        // SAFETY: read-only map of a file we only read; a file changed
+        // under us gives a different hash, not undefined behaviour we act on.
+        let map = unsafe { memmap2::Mmap::map(&file) }.with_context(|| format!("reading {}", f.display()))?;
+        maps.push(map);
     }
-    Ok(mp_ingest::demos::content_hash(&all))
+    Ok(mp_ingest::demos::content_hash(maps.iter().map(|m| &m[..])))
 }
 
 struct Totals {
@@ -96,12 +100,39 @@ fn ingest(args: &Args, profile: &Profile) -> anyhow::Result<Totals> {
         skipped: 0,
         failed: 0,
     };
+    let size = |p: &Path| -> u64 {
+        let files: Vec<PathBuf> = if p.is_dir() {
+            std::fs::read_dir(p)
+                .map(|rd| rd.flatten().map(|e| e.path()).collect())
+                .unwrap_or_default()
+        } else {
+            vec![p.to_owned()]
+        };
+        files
+            .iter()
+            .filter_map(|f| std::fs::metadata(f).ok())
+            .map(|m| m.len())
+            .sum()
+    };
+    let total: u64 = args.inputs.iter().map(|p| size(p)).sum();
+    // Per-file lines go above the bar; the bar is hidden when stderr is
+    // not a terminal (CI logs, pipes).
+    let bar = indicatif::ProgressBar::new(total).with_style(
+        indicatif::ProgressStyle::with_template(
+            "{bar:30} {binary_bytes}/{binary_total_bytes} {binary_bytes_per_sec} eta {eta} {msg}",
+        )
+        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    macro_rules! say {
+        ($($t:tt)*) => { bar.println(format!($($t)*)) };
+    }
     for (k, input) in args.inputs.iter().enumerate() {
-        eprintln!("[{}/{}] {}", k + 1, args.inputs.len(), input.display());
+        say!("[{}/{}] {}", k + 1, args.inputs.len(), input.display());
+        bar.set_message(input.display().to_string());
         let result = (|| -> anyhow::Result<Option<(String, Vec<mp_library::DemoSample>, usize)>> {
             let hash = source_hash(input)?;
             if known.contains(&hash) && !args.force {
-                eprintln!("  already in the library (content hash {hash}); --force ingests it again");
+                say!("  already in the library (content hash {hash}); --force ingests it again");
                 return Ok(None);
             }
             let session = Session::open(input, profile)?;
@@ -114,10 +145,10 @@ fn ingest(args: &Args, profile: &Profile) -> anyhow::Result<Totals> {
                 now_ms,
             )?;
             for w in session.warnings.iter().chain(&demo.warnings) {
-                eprintln!("  warning: {w}");
+                say!("  warning: {w}");
             }
             for s in demo.samples.iter().filter(|s| s.phase == "pick") {
-                eprintln!(
+                say!(
                     "  step {}: {} ({} points) onto {}",
                     s.step,
                     s.object,
@@ -138,7 +169,7 @@ fn ingest(args: &Args, profile: &Profile) -> anyhow::Result<Totals> {
                 if let Some(lock) = &lock {
                     let task = samples.first().map(|s| s.task.clone()).unwrap_or_default();
                     let path = lib.append(&task, &name, &samples, lock)?;
-                    eprintln!("  wrote {} samples to {}", samples.len(), path.display());
+                    say!("  wrote {} samples to {}", samples.len(), path.display());
                 }
                 t.episodes += 1;
                 t.steps += steps;
@@ -150,10 +181,12 @@ fn ingest(args: &Args, profile: &Profile) -> anyhow::Result<Totals> {
             }
             Err(e) => {
                 t.failed += 1;
-                eprintln!("  skipped: {e:#}");
+                say!("  skipped: {e:#}");
             }
         }
+        bar.inc(size(input));
     }
+    bar.finish_and_clear();
     eprintln!(
         "{} episode(s), {} step(s), {} sample(s), {} points in {:.1} s{}{}{}",
         t.episodes,
@@ -263,8 +296,32 @@ fn inspect(path: &Path, profile: &Profile, task: Option<&str>) -> anyhow::Result
     Ok(ok)
 }
 
+/// Expands glob patterns (for shells that do not, and for quoted
+/// patterns); a pattern that matches nothing is kept, so that its error
+/// names it.
+fn expand(inputs: &[PathBuf]) -> Vec<PathBuf> {
+    let mut out = Vec::new();
+    for p in inputs {
+        let text = p.to_string_lossy();
+        let found: Vec<PathBuf> = if text.contains(['*', '?', '[']) {
+            glob::glob(&text)
+                .map(|g| g.flatten().collect())
+                .unwrap_or_default()
+        } else {
+            Vec::new()
+        };
+        if found.is_empty() {
+            out.push(p.clone());
+        } else {
+            out.extend(found);
+        }
+    }
+    out
+}
+
 fn main() -> ExitCode {
-    let args = Args::parse();
+    let mut args = Args::parse();
+    args.inputs = expand(&args.inputs);
     let run = || -> anyhow::Result<bool> {
         let profile = match &args.profile {
             Some(p) => Profile::load(p)?,

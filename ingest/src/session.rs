@@ -6,6 +6,7 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use memmap2::Mmap;
+use rayon::prelude::*;
 
 use crate::messages::{self, CameraInfo, JointState, Nanos};
 use crate::profile::{CameraTopics, Profile};
@@ -170,6 +171,41 @@ impl Session {
                     reason: "it does not start with the MCAP magic bytes".into(),
                 });
             }
+            // With a summary, chunks are decompressed side by side and only
+            // the small messages (everything but images) are kept, in file
+            // order; without one (a cut-off recording), a linear scan that
+            // keeps what it can read.
+            let summary = mcap::Summary::read(&map)
+                .ok()
+                .flatten()
+                .filter(|x| !x.chunk_indexes.is_empty());
+            if let Some(summary) = summary {
+                let per_chunk: Vec<Result<Vec<Record>, String>> = summary
+                    .chunk_indexes
+                    .par_iter()
+                    .map(|ci| {
+                        let mut out = Vec::new();
+                        chunk_messages(&map, &summary, ci, |m| out.push(Record::of(m)))?;
+                        Ok(out)
+                    })
+                    .collect();
+                for chunk in per_chunk {
+                    match chunk {
+                        Ok(records) => {
+                            for r in &records {
+                                s.take(file, profile, &mut infos, r);
+                            }
+                        }
+                        Err(e) => {
+                            s.warnings.push(format!(
+                                "{}: skipped a damaged chunk ({e}); the other chunks were kept",
+                                file.display()
+                            ));
+                        }
+                    }
+                }
+                continue;
+            }
             let stream =
                 mcap::MessageStream::new_with_options(&map, mcap::read::Options::IgnoreEndMagic.into())
                     .map_err(|e| SessionError::NotMcap {
@@ -187,80 +223,7 @@ impl Session {
                         break;
                     }
                 };
-                let topic = msg.channel.topic.clone();
-                let schema = msg
-                    .channel
-                    .schema
-                    .as_ref()
-                    .map(|x| x.name.clone())
-                    .unwrap_or_default();
-                let stamp = msg.log_time;
-                s.start = s.start.min(stamp);
-                s.end = s.end.max(stamp);
-                let ch = s.channels.entry(topic.clone()).or_insert_with(|| Channel {
-                    topic: topic.clone(),
-                    schema: schema.clone(),
-                    encoding: msg.channel.message_encoding.clone(),
-                    count: 0,
-                    first: stamp,
-                    last: stamp,
-                });
-                ch.count += 1;
-                ch.first = ch.first.min(stamp);
-                ch.last = ch.last.max(stamp);
-                if msg.channel.message_encoding != "cdr" {
-                    continue;
-                }
-                let data = &msg.data;
-                let warn = |w: &mut Vec<String>, what: &str, e: &dyn std::fmt::Display| {
-                    if w.len() < 50 {
-                        w.push(format!(
-                            "{}: {topic} at t = {:.3} s: skipped a {what} message ({e})",
-                            file.display(),
-                            stamp as f64 * 1e-9
-                        ));
-                    }
-                };
-                if same_type(&schema, "tf2_msgs/msg/TFMessage") {
-                    let is_static = topic.ends_with("tf_static");
-                    match messages::tf_message(data) {
-                        Ok(ts) => ts.iter().for_each(|t| s.tf.insert(t, is_static)),
-                        Err(e) => warn(&mut s.warnings, "TFMessage", &e),
-                    }
-                } else if topic == profile.joint_states() && same_type(&schema, "sensor_msgs/msg/JointState")
-                {
-                    match messages::joint_state(data) {
-                        Ok(mut j) => {
-                            if j.stamp == 0 {
-                                j.stamp = stamp;
-                            }
-                            s.joints.push(j)
-                        }
-                        Err(e) => warn(&mut s.warnings, "JointState", &e),
-                    }
-                } else if topic == profile.labels() && same_type(&schema, "vision_msgs/msg/LabelInfo") {
-                    match messages::label_info(data) {
-                        Ok(l) => s.labels.extend(l),
-                        Err(e) => warn(&mut s.warnings, "LabelInfo", &e),
-                    }
-                } else if topic == profile.keyframes() && same_type(&schema, "std_msgs/msg/String") {
-                    match messages::string(data) {
-                        Ok(k) => s.annotations.push((stamp, k.trim().to_lowercase())),
-                        Err(e) => warn(&mut s.warnings, "String", &e),
-                    }
-                } else if topic == profile.task() && same_type(&schema, "std_msgs/msg/String") {
-                    match messages::string(data) {
-                        Ok(t) => s.task = Some(t.trim().to_owned()),
-                        Err(e) => warn(&mut s.warnings, "String", &e),
-                    }
-                } else if same_type(&schema, "sensor_msgs/msg/CameraInfo") && !infos.contains_key(&topic) {
-                    match messages::camera_info(data) {
-                        Ok(i) => {
-                            infos.insert(topic.clone(), i);
-                        }
-                        Err(e) => warn(&mut s.warnings, "CameraInfo", &e),
-                    }
-                }
+                s.take(file, profile, &mut infos, &Record::of(&msg));
             }
         }
         s.tf.finish();
@@ -304,4 +267,167 @@ impl Session {
     pub fn rel(&self, t: Nanos) -> f64 {
         t.saturating_sub(self.start) as f64 * 1e-9
     }
+}
+
+/// One message as the first pass needs it: images keep no payload.
+struct Record {
+    topic: String,
+    schema: String,
+    encoding: String,
+    log_time: Nanos,
+    data: Vec<u8>,
+}
+
+impl Record {
+    fn of(m: &mcap::Message) -> Self {
+        let schema = m
+            .channel
+            .schema
+            .as_ref()
+            .map(|x| x.name.clone())
+            .unwrap_or_default();
+        let big = same_type(&schema, "sensor_msgs/msg/Image")
+            || same_type(&schema, "sensor_msgs/msg/CompressedImage");
+        Self {
+            topic: m.channel.topic.clone(),
+            encoding: m.channel.message_encoding.clone(),
+            log_time: m.log_time,
+            data: if big { Vec::new() } else { m.data.to_vec() },
+            schema,
+        }
+    }
+}
+
+impl Session {
+    /// Takes one message of `file` into the session (channel statistics,
+    /// TF, joint states, labels, annotations, task, camera info).
+    fn take(&mut self, file: &Path, profile: &Profile, infos: &mut BTreeMap<String, CameraInfo>, r: &Record) {
+        let topic = r.topic.clone();
+        let schema = r.schema.clone();
+        let stamp = r.log_time;
+        self.start = self.start.min(stamp);
+        self.end = self.end.max(stamp);
+        let ch = self.channels.entry(topic.clone()).or_insert_with(|| Channel {
+            topic: topic.clone(),
+            schema: schema.clone(),
+            encoding: r.encoding.clone(),
+            count: 0,
+            first: stamp,
+            last: stamp,
+        });
+        ch.count += 1;
+        ch.first = ch.first.min(stamp);
+        ch.last = ch.last.max(stamp);
+        if r.encoding != "cdr" {
+            return;
+        }
+        let data = &r.data[..];
+        let warn = |w: &mut Vec<String>, what: &str, e: &dyn std::fmt::Display| {
+            if w.len() < 50 {
+                w.push(format!(
+                    "{}: {topic} at t = {:.3} s: skipped a {what} message ({e})",
+                    file.display(),
+                    stamp as f64 * 1e-9
+                ));
+            }
+        };
+        if same_type(&schema, "tf2_msgs/msg/TFMessage") {
+            let is_static = topic.ends_with("tf_static");
+            match messages::tf_message(data) {
+                Ok(ts) => ts.iter().for_each(|t| self.tf.insert(t, is_static)),
+                Err(e) => warn(&mut self.warnings, "TFMessage", &e),
+            }
+        } else if topic == profile.joint_states() && same_type(&schema, "sensor_msgs/msg/JointState") {
+            match messages::joint_state(data) {
+                Ok(mut j) => {
+                    if j.stamp == 0 {
+                        j.stamp = stamp;
+                    }
+                    self.joints.push(j)
+                }
+                Err(e) => warn(&mut self.warnings, "JointState", &e),
+            }
+        } else if topic == profile.labels() && same_type(&schema, "vision_msgs/msg/LabelInfo") {
+            match messages::label_info(data) {
+                Ok(l) => self.labels.extend(l),
+                Err(e) => warn(&mut self.warnings, "LabelInfo", &e),
+            }
+        } else if topic == profile.keyframes() && same_type(&schema, "std_msgs/msg/String") {
+            match messages::string(data) {
+                Ok(k) => self.annotations.push((stamp, k.trim().to_lowercase())),
+                Err(e) => warn(&mut self.warnings, "String", &e),
+            }
+        } else if topic == profile.task() && same_type(&schema, "std_msgs/msg/String") {
+            match messages::string(data) {
+                Ok(t) => self.task = Some(t.trim().to_owned()),
+                Err(e) => warn(&mut self.warnings, "String", &e),
+            }
+        } else if same_type(&schema, "sensor_msgs/msg/CameraInfo") && !infos.contains_key(&topic) {
+            match messages::camera_info(data) {
+                Ok(i) => {
+                    infos.insert(topic.clone(), i);
+                }
+                Err(e) => warn(&mut self.warnings, "CameraInfo", &e),
+            }
+        }
+    }
+}
+
+/// Calls `f` on every message of one indexed chunk, in order. A chunk
+/// stored uncompressed (what `ros2 bag record` writes without a
+/// compression preset) is walked in place: a message's payload is only
+/// borrowed from the map, so an image the caller skips is never touched
+/// (the mcap crate's own chunk reader copies every record twice).
+/// Compressed chunks go through the mcap crate.
+pub(crate) fn chunk_messages<'a>(
+    map: &'a [u8],
+    summary: &'a mcap::Summary,
+    ci: &mcap::records::ChunkIndex,
+    mut f: impl FnMut(&mcap::Message<'a>),
+) -> Result<(), String> {
+    let start = ci.chunk_start_offset as usize;
+    let end = start.saturating_add(ci.chunk_length as usize);
+    let body = map
+        .get(start.saturating_add(9)..end)
+        .ok_or("the chunk index points past the end of the file")?;
+    let (header, data) = match mcap::parse_record(0x06, body).map_err(|e| e.to_string())? {
+        mcap::records::Record::Chunk { header, data } => (header, data),
+        _ => return Err("the chunk index does not point at a chunk".into()),
+    };
+    let std::borrow::Cow::Borrowed(data) = data else {
+        return Err("chunk data was not borrowed".into());
+    };
+    if !header.compression.is_empty() {
+        for m in summary.stream_chunk(map, ci).map_err(|e| e.to_string())? {
+            f(&m.map_err(|e| e.to_string())?);
+        }
+        return Ok(());
+    }
+    let mut pos = 0;
+    let le = |b: &[u8]| b.iter().rev().fold(0u64, |acc, x| (acc << 8) | *x as u64);
+    while pos < data.len() {
+        let head = data.get(pos..pos + 9).ok_or("a record header is cut off")?;
+        let len = le(&head[1..9]) as usize;
+        let rec = data
+            .get(pos + 9..pos.saturating_add(9).saturating_add(len))
+            .ok_or("a record is cut off")?;
+        pos += 9 + len;
+        if head[0] != 0x05 {
+            continue; // schemas and channels: the summary has them
+        }
+        let fixed = rec.get(..22).ok_or("a message header is cut off")?;
+        let id = le(&fixed[0..2]) as u16;
+        let channel = summary
+            .channels
+            .get(&id)
+            .ok_or_else(|| format!("a message on unknown channel {id}"))?;
+        f(&mcap::Message {
+            channel: channel.clone(),
+            sequence: le(&fixed[2..6]) as u32,
+            log_time: le(&fixed[6..14]),
+            publish_time: le(&fixed[14..22]),
+            data: std::borrow::Cow::Borrowed(&rec[22..]),
+        });
+    }
+    Ok(())
 }

@@ -152,6 +152,48 @@ fn our_sessions_round_trip_in_every_layout() {
     );
 }
 
+/// Uncompressed chunks (`ros2 bag record` without a preset) are walked in
+/// place rather than through the mcap crate: the result must not change.
+#[test]
+fn uncompressed_chunks_read_like_compressed_ones() {
+    let out = std::env::temp_dir().join(format!("mp-ingest-raw-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&out);
+    let t = mp_datasets::tasks::task("plug-charger").unwrap();
+    let small = Options {
+        cameras: 2,
+        width: 128,
+        height: 128,
+        ..Options::default()
+    };
+    let zstd = generate(&t, 5, &small, &out.join("zstd")).unwrap();
+    let raw = generate(
+        &t,
+        5,
+        &Options {
+            uncompressed: true,
+            ..small.clone()
+        },
+        &out.join("raw"),
+    )
+    .unwrap();
+    assert!(std::fs::metadata(&raw).unwrap().len() > std::fs::metadata(&zstd).unwrap().len());
+    let profile = Profile::default();
+    let demo = |p: &Path| {
+        let s = Session::open(p, &profile).unwrap();
+        assert!(s.warnings.is_empty(), "{:?}", s.warnings);
+        mp_ingest::demos::demonstration(&s, &profile, None, "x", "x", 0).unwrap()
+    };
+    let (a, b) = (demo(&zstd), demo(&raw));
+    assert_eq!(a.samples.len(), b.samples.len());
+    for (x, y) in a.samples.iter().zip(&b.samples) {
+        assert_eq!(x.key, y.key);
+        assert_eq!(x.part_b.points, y.part_b.points);
+        assert_eq!(x.part_a.points, y.part_a.points);
+        assert_eq!(x.t_b, y.t_b);
+    }
+    let _ = std::fs::remove_dir_all(&out);
+}
+
 #[test]
 fn bad_input_is_an_error_naming_the_file() {
     let dir = std::env::temp_dir().join(format!("mp-ingest-bad-{}", std::process::id()));

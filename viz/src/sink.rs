@@ -4,8 +4,8 @@ use std::path::PathBuf;
 
 use rerun::RecordingStream;
 use rerun::blueprint::{
-    Blueprint, BlueprintActivation, ContainerLike, Horizontal, Spatial3DView, TextLogView, TimeSeriesView,
-    Vertical,
+    BarChartView, Blueprint, BlueprintActivation, ContainerLike, Horizontal, Spatial3DView, TextLogView,
+    TimeSeriesView, Vertical,
 };
 
 #[derive(Debug, thiserror::Error)]
@@ -85,7 +85,15 @@ fn blueprint(layout: Layout) -> Blueprint {
                 .with_contents(["world/match/**"])
                 .into(),
             Vertical::new([
-                TimeSeriesView::new("fitness").with_origin("fitness").into(),
+                TimeSeriesView::new("fitness of the chosen demo")
+                    .with_origin("fitness")
+                    .into(),
+                BarChartView::new("candidates: pick")
+                    .with_origin("candidates/pick")
+                    .into(),
+                BarChartView::new("candidates: place")
+                    .with_origin("candidates/place")
+                    .into(),
                 TextLogView::new("log").with_origin("log").into(),
             ])
             .into(),

@@ -1,0 +1,57 @@
+#!/usr/bin/env bash
+# The policy benchmark: success per task with 1 and with 10 demos (scored
+# symmetry-aware against the sidecars), the two registration variants, and
+# episodes per second with 1 and 10 demos × 5 seeds on 1 and 2 threads.
+#
+# usage: infer/bench/policy.sh [OUT_DIR] [TEST_EPISODES]   (env TASKS="a b" to choose tasks)
+set -euo pipefail
+cd "$(dirname "$0")/../.."
+out="${1:-bench-out/policy}"
+tests="${2:-4}"
+tasks="${TASKS:-phone-on-base stack-wine plug-charger insert-knife put-plate slide-roll stack-blocks open-door}"
+cargo build --release -q -p mp-datasets -p mp-ingest -p mp-infer
+bin="$(cargo metadata --format-version 1 --no-deps | python3 -c 'import json,sys; print(json.load(sys.stdin)["target_directory"])')/release"
+rm -rf "$out"
+mkdir -p "$out"
+
+rate() {  # per task: successes/keyframes from `mp-datasets score --json`
+    "$bin/mp-datasets" score --json "$1" | python3 -c '
+import json, sys
+rows = [json.loads(l) for l in sys.stdin]
+ok = sum(r["success"] for r in rows)
+print(f"{ok}/{len(rows)}")'
+}
+
+printf "%-14s %10s %10s %12s %10s\n" task "1 demo" "10 demos" "s/ep (10)" "whole (10)"
+for task in $tasks; do
+    "$bin/mp-datasets" generate --task "$task" --episodes 10 --seed 0 --out "$out/$task/demos" 2>/dev/null
+    "$bin/mp-datasets" generate --task "$task" --episodes "$tests" --seed 1000 --out "$out/$task/test" 2>/dev/null
+    "$bin/mp-ingest" --library "$out/$task/lib" "$out/$task"/demos/*.mcap 2>/dev/null
+    "$bin/mp-infer" --library "$out/$task/lib" --demos 1 --out "$out/$task/p1.parquet" "$out/$task"/test/*.mcap > "$out/$task/p1.txt"
+    "$bin/mp-infer" --library "$out/$task/lib" --demos 10 --out "$out/$task/p10.parquet" "$out/$task"/test/*.mcap > "$out/$task/p10.txt"
+    per=$(tail -1 "$out/$task/p10.txt" | sed -E 's/.*\(([0-9.]+) s per log\).*/\1/')
+    whole="-"
+    if [ -n "${VARIANTS:-}" ]; then
+        "$bin/mp-infer" --library "$out/$task/lib" --demos 10 --variant whole --out "$out/$task/pw.parquet" "$out/$task"/test/*.mcap > "$out/$task/pw.txt"
+        whole=$(rate "$out/$task/pw.parquet")
+    fi
+    printf "%-14s %10s %10s %12s %10s\n" "$task" "$(rate "$out/$task/p1.parquet")" "$(rate "$out/$task/p10.parquet")" "$per" "$whole"
+done
+
+echo
+echo "speed (phone-on-base, $tests single-step episodes, 5 seeds; wall time per episode):"
+task=phone-on-base
+[ -d "$out/$task/lib" ] || {
+    "$bin/mp-datasets" generate --task "$task" --episodes 10 --seed 0 --out "$out/$task/demos" 2>/dev/null
+    "$bin/mp-datasets" generate --task "$task" --episodes "$tests" --seed 1000 --out "$out/$task/test" 2>/dev/null
+    "$bin/mp-ingest" --library "$out/$task/lib" "$out/$task"/demos/*.mcap 2>/dev/null
+}
+printf "%-8s %-8s %10s %10s\n" demos threads "s/episode" "episodes/s"
+for demos in 1 10; do
+    for jobs in 1 2; do
+        start=$(date +%s.%N)
+        "$bin/mp-infer" --library "$out/$task/lib" --demos "$demos" --jobs "$jobs" "$out/$task"/test/*.mcap > /dev/null
+        end=$(date +%s.%N)
+        python3 -c "t=($end-$start)/$tests; print(f'{$demos:<8} {$jobs:<8} {t:10.2f} {1/t:10.2f}')"
+    done
+done
