@@ -112,7 +112,7 @@ pub fn symmetric_error(
 ) -> (f64, f64) {
     match symmetry {
         Symmetry::None => pose_error(truth, predicted),
-        Symmetry::AxialZ => {
+        Symmetry::AxialZ | Symmetry::QuarterTurnZ => {
             let axis = Unit::new_normalize(object.rotation * Vector3::z());
             let centre = object.translation.vector;
             let worst = |e: (f64, f64)| (e.0 / tolerance.0).max(e.1 / tolerance.1);
@@ -123,6 +123,15 @@ pub fn symmetric_error(
                 p.translation.vector = q * (truth.translation.vector - centre) + centre;
                 pose_error(&p, predicted)
             };
+            let best = |angles: &mut dyn Iterator<Item = f64>| {
+                angles
+                    .map(turned)
+                    .min_by(|a, b| worst(*a).total_cmp(&worst(*b)))
+                    .unwrap_or_else(|| pose_error(truth, predicted))
+            };
+            if symmetry == Symmetry::QuarterTurnZ {
+                return best(&mut [0.0, 90.0, 180.0, 270.0].into_iter());
+            }
             // A coarse sweep, then a fine one about the best coarse angle.
             let coarse = (0..360)
                 .map(|d| d as f64)
@@ -247,6 +256,21 @@ mod tests {
         assert!(t < 1e-3 && r < 0.2, "{t} {r}");
         let (t, r) = symmetric_error(&truth, &object, &turned, Symmetry::None, tol);
         assert!(t > 0.01 && r > 60.0, "{t} {r}");
+        // Quarter turns: 90° is right, 45° is not.
+        let turn = |deg: f64| {
+            let q = UnitQuaternion::from_axis_angle(
+                &Unit::new_normalize(object.rotation * Vector3::z()),
+                deg.to_radians(),
+            );
+            let mut p = truth;
+            p.rotation = q * truth.rotation;
+            p.translation.vector = q * (truth.translation.vector - c) + c;
+            p
+        };
+        let (t, r) = symmetric_error(&truth, &object, &turn(90.0), Symmetry::QuarterTurnZ, tol);
+        assert!(t < 1e-6 && r < 1e-4, "{t} {r}");
+        let (_, r) = symmetric_error(&truth, &object, &turn(45.0), Symmetry::QuarterTurnZ, tol);
+        assert!(r > 40.0, "{r}");
         // A tilt off the axis is wrong either way.
         let tilted = Pose::from_parts(
             Translation3::identity(),

@@ -14,6 +14,8 @@ pub enum Symmetry {
     None,
     /// Any rotation about the object's own z axis.
     AxialZ,
+    /// Quarter turns about the object's own z axis (a cube on a table).
+    QuarterTurnZ,
 }
 
 /// An object of a task, built in its own frame (z up, origin at the bottom
@@ -336,7 +338,9 @@ pub fn task(name: &str) -> Option<Task> {
                         hinge: None,
                     },
                 ],
-                symmetry: Symmetry::None,
+                // Plain cubes: a quarter turn about the vertical gives the same
+                // grasp and the same stack.
+                symmetry: Symmetry::QuarterTurnZ,
                 tolerance: (0.01, 10.0),
                 attached: vec![],
             }
