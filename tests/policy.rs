@@ -42,21 +42,8 @@ fn demo_samples(logs: &[PathBuf]) -> Vec<DemoSample> {
 }
 
 fn records(log: &Path, ep: &Episode) -> Vec<PredictionRecord> {
-    ep.predictions
-        .iter()
-        .map(|p| PredictionRecord {
-            episode: log.display().to_string(),
-            task: ep.task.clone(),
-            step: p.step,
-            phase: p.phase.clone(),
-            key: p.key.clone(),
-            tcp: p.tcp,
-            fitness: p.fitness,
-            demo: p.demo.clone(),
-            expert: p.expert,
-            message: p.error.clone(),
-        })
-        .collect()
+    let name = log.display().to_string();
+    ep.predictions.iter().map(|p| p.record(&name, &ep.task)).collect()
 }
 
 /// The floors: with 10 demos, at least 95 % of keyframes within

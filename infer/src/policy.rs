@@ -263,6 +263,24 @@ pub struct Prediction {
     pub ms: f64,
 }
 
+impl Prediction {
+    /// The row of the predictions file for this prediction of `episode`.
+    pub fn record(&self, episode: &str, task: &str) -> mp_library::predictions::PredictionRecord {
+        mp_library::predictions::PredictionRecord {
+            episode: episode.to_owned(),
+            task: task.to_owned(),
+            step: self.step,
+            phase: self.phase.clone(),
+            key: self.key.clone(),
+            tcp: self.tcp,
+            fitness: self.fitness,
+            demo: self.demo.clone(),
+            expert: self.expert,
+            message: self.error.clone(),
+        }
+    }
+}
+
 fn refusal(step: u32, phase: &str, key: &str, why: String) -> Prediction {
     Prediction {
         step,

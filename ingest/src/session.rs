@@ -212,17 +212,26 @@ impl Session {
                         path: file.clone(),
                         reason: e.to_string(),
                     })?;
+            let (mut kept, mut last): (usize, Option<Nanos>) = (0, None);
             for msg in stream {
                 let msg = match msg {
                     Ok(m) => m,
                     Err(e) => {
+                        let upto = match last {
+                            Some(t) if s.start != u64::MAX => {
+                                format!("up to t = {:.3} s", t.saturating_sub(s.start) as f64 * 1e-9)
+                            }
+                            _ => "none".into(),
+                        };
                         s.warnings.push(format!(
-                            "{}: reading stopped at a damaged or cut-off record ({e}); messages up to there were kept",
+                            "{}: no summary, and reading stopped at a damaged or cut-off record ({e}): kept {kept} messages ({upto}); whatever was recorded after that is lost",
                             file.display()
                         ));
                         break;
                     }
                 };
+                kept += 1;
+                last = Some(last.map_or(msg.log_time, |l| l.max(msg.log_time)));
                 s.take(file, profile, &mut infos, &Record::of(&msg));
             }
         }

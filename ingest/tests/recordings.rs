@@ -217,8 +217,18 @@ fn bad_input_is_an_error_naming_the_file() {
     let cut = dir.join("cut.mcap");
     std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
     let s = Session::open(&cut, &Profile::default()).unwrap();
-    assert!(!s.warnings.is_empty());
-    assert!(s.channels.values().map(|c| c.count).sum::<usize>() > 0);
+    let kept: usize = s.channels.values().map(|c| c.count).sum();
+    assert!(kept > 0);
+    // The warning says how much was kept and up to when.
+    let w = s
+        .warnings
+        .iter()
+        .find(|w| w.contains("cut-off"))
+        .expect("a warning about the cut");
+    assert!(
+        w.contains(&format!("kept {kept} messages")) && w.contains("up to t = "),
+        "{w}"
+    );
     // A profile with a typo is refused, naming the file.
     let bad = dir.join("bad.toml");
     std::fs::write(&bad, "wrold_frame = \"map\"\n").unwrap();

@@ -234,18 +234,7 @@ fn run(args: &Args) -> anyhow::Result<bool> {
                 e.2 += te;
                 e.3 += re;
             }
-            rows.push(PredictionRecord {
-                episode: log.clone(),
-                task: ep.task.clone(),
-                step: p.step,
-                phase: p.phase.clone(),
-                key: p.key.clone(),
-                tcp: p.tcp,
-                fitness: p.fitness,
-                demo: p.demo.clone(),
-                expert: p.expert,
-                message: p.error.clone(),
-            });
+            rows.push(p.record(log, &ep.task));
         }
         for w in &ep.warnings {
             println!("{log}: warning: {w}");
