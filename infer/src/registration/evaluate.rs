@@ -120,6 +120,32 @@ pub fn evaluate_colored(
 
 /// The same as [`evaluate`], on the calling thread (for use inside
 /// parallel loops, where nesting would only add overhead).
+/// [`evaluate_serial`] that gives up (`None`) as soon as the remaining
+/// points cannot bring the inlier count up to `must_reach`: RANSAC
+/// validates many hypotheses that lose to the best so far, and this one
+/// cannot win or tie, so the answer is the same and most of its queries
+/// are saved.
+pub fn evaluate_bounded(
+    source: &[[f32; 3]],
+    target: &KdTree,
+    pose: &Isometry3<f64>,
+    max_distance: f64,
+    must_reach: usize,
+) -> Option<Fit> {
+    let max2 = max_distance * max_distance;
+    let (mut n, mut s) = (0usize, 0.0f64);
+    for (k, c) in source.chunks(CHUNK).enumerate() {
+        let (a, b) = chunk_fit(c, target, pose, max2);
+        n += a;
+        s += b;
+        let left = source.len().saturating_sub((k + 1) * CHUNK);
+        if n + left < must_reach {
+            return None;
+        }
+    }
+    Some(finish(std::iter::once((n, s)), source.len()))
+}
+
 pub fn evaluate_serial(
     source: &[[f32; 3]],
     target: &KdTree,

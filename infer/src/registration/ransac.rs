@@ -15,7 +15,7 @@ use nalgebra::{Isometry3, Point3, Vector3};
 use rayon::prelude::*;
 
 use super::correspondence::Correspondences;
-use super::evaluate::{Fit, evaluate_serial};
+use super::evaluate::{Fit, evaluate_bounded};
 use super::neighbors::KdTree;
 use super::rigid::{SplitMix64, kabsch};
 
@@ -163,11 +163,24 @@ pub fn ransac(
         hyps.retain(|h| h.corr_inliers >= floor.max(3));
         hyps.truncate(cfg.validations_per_batch.max(1));
         validations += hyps.len();
-        let fits: Vec<Fit> = hyps
+        // A hypothesis that cannot reach the best's inlier count cannot
+        // win; the bound comes from earlier batches only, so the outcome
+        // does not depend on the order within a batch.
+        let must_reach = best.as_ref().map_or(0, |(f, _)| f.inliers);
+        let fits: Vec<Option<Fit>> = hyps
             .par_iter()
-            .map(|h| evaluate_serial(src, tgt_tree, &h.pose, cfg.max_correspondence_distance))
+            .map(|h| {
+                evaluate_bounded(
+                    src,
+                    tgt_tree,
+                    &h.pose,
+                    cfg.max_correspondence_distance,
+                    must_reach,
+                )
+            })
             .collect();
         for (fit, h) in fits.into_iter().zip(hyps) {
+            let Some(fit) = fit else { continue };
             let wins = match &best {
                 None => true,
                 Some((bf, bh)) => fit.better_than(bf) || (fit == *bf && h.index < bh.index),
