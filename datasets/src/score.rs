@@ -161,7 +161,6 @@ pub struct Scored {
 /// a keyframe without a predicted pose counts as a failure.
 pub fn score(predictions: &[PredictionRecord], tolerance: (f64, f64)) -> Result<Vec<Scored>, ScoreError> {
     let mut episodes: Vec<&str> = predictions.iter().map(|p| p.episode.as_str()).collect();
-    episodes.dedup();
     episodes.sort();
     episodes.dedup();
     let mut out = Vec::new();

@@ -462,10 +462,9 @@ pub fn infer_log(
                 .find(|(_, n)| *n == name)
                 .and_then(|(id, _)| view.get(id))
                 .filter(|c| c.len() >= 3)
-                .map(bare)
         };
         let (ob, pl) = (find(object), find(placement));
-        if let (Some(o), Some(p)) = (&ob, &pl) {
+        if let (Some(o), Some(p)) = (ob, pl) {
             scenes.push(StepScene {
                 step: *step,
                 object: (object.clone(), o.clone()),
@@ -473,11 +472,11 @@ pub fn infer_log(
             });
         }
         let (Some(ob), Some(pl)) = (ob, pl) else {
-            let missing = if find(object).is_none() { object } else { placement };
+            let missing = if ob.is_none() { object } else { placement };
             refuse_all(&mut out, &format!("the {missing} is not in view"));
             continue;
         };
-        let mut preds = predict_step(bank, cfg, *step, object, placement, &ob, &pl);
+        let mut preds = predict_step(bank, cfg, *step, object, placement, ob, pl);
         for (i, p) in preds.iter_mut().enumerate() {
             p.expert = expert
                 .as_ref()

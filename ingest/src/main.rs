@@ -296,32 +296,9 @@ fn inspect(path: &Path, profile: &Profile, task: Option<&str>) -> anyhow::Result
     Ok(ok)
 }
 
-/// Expands glob patterns (for shells that do not, and for quoted
-/// patterns); a pattern that matches nothing is kept, so that its error
-/// names it.
-fn expand(inputs: &[PathBuf]) -> Vec<PathBuf> {
-    let mut out = Vec::new();
-    for p in inputs {
-        let text = p.to_string_lossy();
-        let found: Vec<PathBuf> = if text.contains(['*', '?', '[']) {
-            glob::glob(&text)
-                .map(|g| g.flatten().collect())
-                .unwrap_or_default()
-        } else {
-            Vec::new()
-        };
-        if found.is_empty() {
-            out.push(p.clone());
-        } else {
-            out.extend(found);
-        }
-    }
-    out
-}
-
 fn main() -> ExitCode {
     let mut args = Args::parse();
-    args.inputs = expand(&args.inputs);
+    args.inputs = mp_ingest::session::expand_inputs(&args.inputs);
     let run = || -> anyhow::Result<bool> {
         let profile = match &args.profile {
             Some(p) => Profile::load(p)?,

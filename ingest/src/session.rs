@@ -382,6 +382,29 @@ impl Session {
     }
 }
 
+/// Expands glob patterns (for shells that do not, and for quoted
+/// patterns); a pattern that matches nothing is kept, so that its error
+/// names it.
+pub fn expand_inputs(inputs: &[PathBuf]) -> Vec<PathBuf> {
+    let mut out = Vec::new();
+    for p in inputs {
+        let text = p.to_string_lossy();
+        let found: Vec<PathBuf> = if text.contains(['*', '?', '[']) {
+            glob::glob(&text)
+                .map(|g| g.flatten().collect())
+                .unwrap_or_default()
+        } else {
+            Vec::new()
+        };
+        if found.is_empty() {
+            out.push(p.clone());
+        } else {
+            out.extend(found);
+        }
+    }
+    out
+}
+
 /// Calls `f` on every message of one indexed chunk, in order. A chunk
 /// stored uncompressed (what `ros2 bag record` writes without a
 /// compression preset) is walked in place: a message's payload is only

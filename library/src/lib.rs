@@ -13,6 +13,7 @@
 //! - [`predictions`]: the policy's output as Parquet (`mp-infer --out`).
 
 pub mod cloud;
+mod columns;
 pub mod demo;
 pub mod ply;
 pub mod pose;

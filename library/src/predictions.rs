@@ -8,19 +8,14 @@
 //! `expert` (the log's own keyframe pose, when it holds one), `message`
 //! (why there is no pose, null otherwise).
 
-use std::fs::File;
 use std::path::Path;
 use std::sync::Arc;
 
-use arrow::array::{
-    Array, ArrayRef, AsArray, FixedSizeListBuilder, Float64Builder, RecordBatch, StringBuilder, UInt32Builder,
-};
+use arrow::array::{ArrayRef, AsArray, Float64Builder, RecordBatch, UInt32Builder};
 use arrow::datatypes::{Field, Float64Type, Schema, UInt32Type};
-use parquet::arrow::ArrowWriter;
-use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 
 use crate::Pose;
-use crate::pose::{from_row_major, to_row_major};
+use crate::columns::{Columns, poses, read_batches, strings, write_atomic};
 use crate::store::StoreError;
 
 #[derive(Clone, Debug, PartialEq)]
@@ -37,38 +32,9 @@ pub struct PredictionRecord {
     pub message: Option<String>,
 }
 
-fn poses(v: impl Iterator<Item = Option<Pose>>) -> ArrayRef {
-    let mut b = FixedSizeListBuilder::new(Float64Builder::new(), 16);
-    for p in v {
-        match p {
-            Some(p) => {
-                b.values().append_slice(&to_row_major(&p));
-                b.append(true);
-            }
-            None => {
-                b.values().append_slice(&[0.0; 16]);
-                b.append(false);
-            }
-        }
-    }
-    Arc::new(b.finish())
-}
-
-fn texts(v: impl Iterator<Item = Option<String>>) -> ArrayRef {
-    let mut b = StringBuilder::new();
-    for s in v {
-        b.append_option(s);
-    }
-    Arc::new(b.finish())
-}
-
 /// Writes `rows` to `path` atomically (a temporary file, then a rename).
 pub fn write(path: &Path, rows: &[PredictionRecord]) -> Result<(), StoreError> {
-    let err = |e: &dyn std::fmt::Display| StoreError::Parquet {
-        path: path.to_owned(),
-        message: e.to_string(),
-    };
-    let some = |f: fn(&PredictionRecord) -> String| texts(rows.iter().map(|r| Some(f(r))));
+    let some = |f: fn(&PredictionRecord) -> String| strings(rows.iter().map(|r| Some(f(r))));
     let mut step = UInt32Builder::new();
     let mut fitness = Float64Builder::new();
     for r in rows {
@@ -85,7 +51,7 @@ pub fn write(path: &Path, rows: &[PredictionRecord]) -> Result<(), StoreError> {
         ("fitness", Arc::new(fitness.finish()), false),
         ("demo", some(|r| r.demo.clone()), false),
         ("expert", poses(rows.iter().map(|r| r.expert)), true),
-        ("message", texts(rows.iter().map(|r| r.message.clone())), true),
+        ("message", strings(rows.iter().map(|r| r.message.clone())), true),
     ];
     let schema = Schema::new(
         columns
@@ -93,86 +59,42 @@ pub fn write(path: &Path, rows: &[PredictionRecord]) -> Result<(), StoreError> {
             .map(|(n, a, null)| Field::new(*n, a.data_type().clone(), *null))
             .collect::<Vec<_>>(),
     );
-    let batch = RecordBatch::try_new(Arc::new(schema), columns.into_iter().map(|c| c.1).collect())
-        .map_err(|e| err(&e))?;
+    let batch =
+        RecordBatch::try_new(Arc::new(schema), columns.into_iter().map(|c| c.1).collect()).map_err(|e| {
+            StoreError::Parquet {
+                path: path.to_owned(),
+                message: e.to_string(),
+            }
+        })?;
     let name = path
         .file_name()
         .map(|n| n.to_string_lossy().into_owned())
         .unwrap_or_default();
-    let tmp = path.with_file_name(format!(".{name}.tmp"));
-    let io = |p: &Path| {
-        let p = p.to_owned();
-        move |source| StoreError::Io { path: p, source }
-    };
-    let file = File::create(&tmp).map_err(io(&tmp))?;
-    let mut w = ArrowWriter::try_new(file, batch.schema(), None).map_err(|e| err(&e))?;
-    w.write(&batch).map_err(|e| err(&e))?;
-    w.into_inner().map_err(|e| err(&e))?;
-    std::fs::rename(&tmp, path).map_err(io(path))
+    write_atomic(path, &path.with_file_name(format!(".{name}.tmp")), &batch, None)
 }
 
 /// Reads a predictions file back.
 pub fn read(path: &Path) -> Result<Vec<PredictionRecord>, StoreError> {
-    let file = File::open(path).map_err(|source| StoreError::Io {
-        path: path.to_owned(),
-        source,
-    })?;
-    let pq = |e: parquet::errors::ParquetError| StoreError::Parquet {
-        path: path.to_owned(),
-        message: e.to_string(),
-    };
-    let reader = ParquetRecordBatchReaderBuilder::try_new(file)
-        .map_err(pq)?
-        .build()
-        .map_err(pq)?;
     let mut out = Vec::new();
-    for batch in reader {
-        let batch = batch.map_err(|e| StoreError::Parquet {
-            path: path.to_owned(),
-            message: e.to_string(),
-        })?;
-        let missing = |c: &str| StoreError::Schema {
-            path: path.to_owned(),
-            column: c.to_owned(),
-        };
-        let get = |c: &str| batch.column_by_name(c).ok_or_else(|| missing(c));
-        let text = |c: &str| -> Result<Vec<Option<String>>, StoreError> {
-            let a = get(c)?.as_string_opt::<i32>().ok_or_else(|| missing(c))?;
-            Ok((0..a.len())
-                .map(|i| (!a.is_null(i)).then(|| a.value(i).to_owned()))
-                .collect())
-        };
-        let pose = |c: &str| -> Result<Vec<Option<Pose>>, StoreError> {
-            let f = get(c)?.as_fixed_size_list_opt().ok_or_else(|| missing(c))?;
-            (0..f.len())
-                .map(|i| {
-                    if f.is_null(i) {
-                        return Ok(None);
-                    }
-                    let v = f.value(i);
-                    let xs = v.as_primitive_opt::<Float64Type>().ok_or_else(|| missing(c))?;
-                    let m: [f64; 16] = xs.values().as_ref().try_into().map_err(|_| missing(c))?;
-                    Ok(Some(from_row_major(&m)))
-                })
-                .collect()
-        };
+    for batch in read_batches(path)? {
+        let c = Columns { batch: &batch, path };
         let (episode, task, phase, key, demo, message) = (
-            text("episode")?,
-            text("task")?,
-            text("phase")?,
-            text("key")?,
-            text("demo")?,
-            text("message")?,
+            c.strings("episode")?,
+            c.strings("task")?,
+            c.strings("phase")?,
+            c.strings("key")?,
+            c.strings("demo")?,
+            c.strings("message")?,
         );
-        let (tcp, expert) = (pose("tcp")?, pose("expert")?);
-        let step = get("step")?
+        let (tcp, expert) = (c.poses("tcp")?, c.poses("expert")?);
+        let step = c
+            .get("step")?
             .as_primitive_opt::<UInt32Type>()
-            .ok_or_else(|| missing("step"))?
-            .clone();
-        let fitness = get("fitness")?
+            .ok_or_else(|| c.missing("step"))?;
+        let fitness = c
+            .get("fitness")?
             .as_primitive_opt::<Float64Type>()
-            .ok_or_else(|| missing("fitness"))?
-            .clone();
+            .ok_or_else(|| c.missing("fitness"))?;
         for i in 0..batch.num_rows() {
             out.push(PredictionRecord {
                 episode: episode[i].clone().unwrap_or_default(),

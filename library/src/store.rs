@@ -8,24 +8,21 @@
 //! `.tmp` file, never a half-written or lost library.
 
 use std::collections::BTreeSet;
-use std::fs::File;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use arrow::array::{
     Array, ArrayRef, AsArray, FixedSizeListBuilder, Float32Builder, Float64Builder, ListBuilder, RecordBatch,
-    StringBuilder, TimestampMillisecondBuilder, UInt8Builder, UInt32Builder,
+    TimestampMillisecondBuilder, UInt8Builder, UInt32Builder,
 };
 use arrow::datatypes::{
     Field, Float32Type, Float64Type, Schema, TimestampMillisecondType, UInt8Type, UInt32Type,
 };
-use parquet::arrow::ArrowWriter;
-use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use parquet::basic::{Compression, ZstdLevel};
 use parquet::file::properties::WriterProperties;
 
-use crate::pose::{from_row_major, to_row_major};
+use crate::columns::{Columns, poses, read_batches, strings, write_atomic};
 use crate::{DemoSample, PointCloud};
 
 #[derive(Debug, thiserror::Error)]
@@ -67,13 +64,6 @@ fn io(path: &Path) -> impl FnOnce(std::io::Error) -> StoreError + '_ {
     move |source| StoreError::Io {
         path: path.to_owned(),
         source,
-    }
-}
-
-fn pq(path: &Path) -> impl FnOnce(parquet::errors::ParquetError) -> StoreError + '_ {
-    move |e| StoreError::Parquet {
-        path: path.to_owned(),
-        message: e.to_string(),
     }
 }
 
@@ -162,15 +152,10 @@ impl Library {
             path: path.clone(),
             message: e.to_string(),
         })?;
-        let file = File::create(&tmp).map_err(io(&tmp))?;
         let props = WriterProperties::builder()
             .set_compression(Compression::ZSTD(ZstdLevel::default()))
             .build();
-        let mut w = ArrowWriter::try_new(file, batch.schema(), Some(props)).map_err(pq(&tmp))?;
-        w.write(&batch).map_err(pq(&tmp))?;
-        let f = w.into_inner().map_err(pq(&tmp))?;
-        f.sync_all().map_err(io(&tmp))?;
-        std::fs::rename(&tmp, &path).map_err(io(&path))?;
+        write_atomic(&path, &tmp, &batch, Some(props))?;
         Ok(path)
     }
 
@@ -218,26 +203,9 @@ fn colors_array(clouds: &[&PointCloud]) -> ArrayRef {
     Arc::new(b.finish())
 }
 
-fn pose_array(poses: &[&crate::Pose]) -> ArrayRef {
-    let mut b = FixedSizeListBuilder::new(Float64Builder::new(), 16);
-    for p in poses {
-        b.values().append_slice(&to_row_major(p));
-        b.append(true);
-    }
-    Arc::new(b.finish())
-}
-
-fn strings(v: impl Iterator<Item = String>) -> ArrayRef {
-    let mut b = StringBuilder::new();
-    for s in v {
-        b.append_value(s);
-    }
-    Arc::new(b.finish())
-}
-
 /// The samples as one record batch (the task lives in the partition path).
 pub fn to_batch(samples: &[DemoSample]) -> Result<RecordBatch, arrow::error::ArrowError> {
-    let col = |f: fn(&DemoSample) -> String| strings(samples.iter().map(f));
+    let col = |f: fn(&DemoSample) -> String| strings(samples.iter().map(|s| Some(f(s))));
     let mut step = UInt32Builder::new();
     let mut voxel = Float64Builder::new();
     let mut created = TimestampMillisecondBuilder::new().with_timezone("UTC");
@@ -261,14 +229,8 @@ pub fn to_batch(samples: &[DemoSample]) -> Result<RecordBatch, arrow::error::Arr
         ("a_colors", colors_array(&a)),
         ("b_points", points_array(&b)),
         ("b_colors", colors_array(&b)),
-        (
-            "t_a",
-            pose_array(&samples.iter().map(|s| &s.t_a).collect::<Vec<_>>()),
-        ),
-        (
-            "t_b",
-            pose_array(&samples.iter().map(|s| &s.t_b).collect::<Vec<_>>()),
-        ),
+        ("t_a", poses(samples.iter().map(|s| Some(s.t_a)))),
+        ("t_b", poses(samples.iter().map(|s| Some(s.t_b)))),
         ("voxel", Arc::new(voxel.finish())),
         ("created_at", Arc::new(created.finish())),
         ("tool_version", col(|s| s.tool_version.clone())),
@@ -291,26 +253,24 @@ fn task_of(path: &Path) -> String {
 
 /// Reads one library file back into samples.
 pub fn read_file(path: &Path) -> Result<Vec<DemoSample>, StoreError> {
-    let file = File::open(path).map_err(io(path))?;
-    let reader = ParquetRecordBatchReaderBuilder::try_new(file)
-        .map_err(pq(path))?
-        .build()
-        .map_err(pq(path))?;
     let task = task_of(path);
     let mut out = Vec::new();
-    for batch in reader {
-        let batch = batch.map_err(|e| StoreError::Parquet {
-            path: path.to_owned(),
-            message: e.to_string(),
-        })?;
-        let missing = |c: &str| StoreError::Schema {
-            path: path.to_owned(),
-            column: c.to_owned(),
+    for batch in read_batches(path)? {
+        let c = Columns { batch: &batch, path };
+        let missing = |col: &str| c.missing(col);
+        let get = |col: &str| c.get(col);
+        // Required text columns: a null is a schema error.
+        let text = |col: &str| -> Result<Vec<String>, StoreError> {
+            c.strings(col)?
+                .into_iter()
+                .map(|v| v.ok_or_else(|| missing(col)))
+                .collect()
         };
-        let get = |c: &str| batch.column_by_name(c).ok_or_else(|| missing(c));
-        let text = |c: &str| -> Result<Vec<String>, StoreError> {
-            let a = get(c)?.as_string_opt::<i32>().ok_or_else(|| missing(c))?;
-            Ok((0..a.len()).map(|i| a.value(i).to_owned()).collect())
+        let poses_of = |col: &str| -> Result<Vec<crate::Pose>, StoreError> {
+            c.poses(col)?
+                .into_iter()
+                .map(|v| v.ok_or_else(|| missing(col)))
+                .collect()
         };
         let cloud = |pc: &str, cc: &str, i: usize| -> Result<PointCloud, StoreError> {
             let l = get(pc)?.as_list_opt::<i32>().ok_or_else(|| missing(pc))?;
@@ -339,13 +299,7 @@ pub fn read_file(path: &Path) -> Result<Vec<DemoSample>, StoreError> {
                 normals: None,
             })
         };
-        let pose = |c: &str, i: usize| -> Result<crate::Pose, StoreError> {
-            let f = get(c)?.as_fixed_size_list_opt().ok_or_else(|| missing(c))?;
-            let v = f.value(i);
-            let xs = v.as_primitive_opt::<Float64Type>().ok_or_else(|| missing(c))?;
-            let m: [f64; 16] = xs.values().as_ref().try_into().map_err(|_| missing(c))?;
-            Ok(from_row_major(&m))
-        };
+        let (t_a, t_b) = (poses_of("t_a")?, poses_of("t_b")?);
         let (episode, source, hash) = (text("episode")?, text("source")?, text("source_hash")?);
         let (phase, key, object, placement, version) = (
             text("phase")?,
@@ -379,8 +333,8 @@ pub fn read_file(path: &Path) -> Result<Vec<DemoSample>, StoreError> {
                 placement: placement[i].clone(),
                 part_a: cloud("a_points", "a_colors", i)?,
                 part_b: cloud("b_points", "b_colors", i)?,
-                t_a: pose("t_a", i)?,
-                t_b: pose("t_b", i)?,
+                t_a: t_a[i],
+                t_b: t_b[i],
                 voxel: voxel.value(i),
                 created_at_ms: created.value(i),
                 tool_version: version[i].clone(),

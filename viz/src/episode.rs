@@ -138,13 +138,8 @@ pub fn log_episode(
             log_cloud(rec, "world/scene/object", s.object.map(|o| o.1), None)?;
             log_cloud(rec, "world/scene/placement", s.placement.map(|o| o.1), None)?;
             let phase = ph.phase;
-            for other in ["pick", "preplace", "place"] {
-                let path = format!("world/predicted/{other}");
-                if other == phase {
-                    log_tcp(rec, &path, ph.tcp.as_ref(), gripper)?;
-                    log_tcp(rec, &format!("world/expert/{other}"), ph.expert.as_ref(), None)?;
-                }
-            }
+            log_tcp(rec, &format!("world/predicted/{phase}"), ph.tcp.as_ref(), gripper)?;
+            log_tcp(rec, &format!("world/expert/{phase}"), ph.expert.as_ref(), None)?;
             // The match: the demo's parts in goal configuration, told apart
             // by tint, and the observed parts moved onto them.
             let (da, db) = match ph.demo {

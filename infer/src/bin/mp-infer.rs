@@ -33,7 +33,7 @@ use rayon::prelude::*;
 struct Args {
     /// Logs to run on (files, rosbag2 directories, or glob patterns).
     #[arg(required_unless_present = "holdout")]
-    logs: Vec<String>,
+    logs: Vec<PathBuf>,
     #[arg(long, env = "MP_LIBRARY", default_value = "mp-library")]
     library: PathBuf,
     /// RANSAC seeds per demo.
@@ -96,26 +96,6 @@ enum VariantArg {
 /// errors.
 type Tally = (usize, usize, f64, f64);
 
-/// Expands glob patterns; a pattern that matches nothing is kept as given
-/// so that its error names it.
-fn expand(patterns: &[String]) -> Vec<String> {
-    let mut out = Vec::new();
-    for p in patterns {
-        match glob::glob(p) {
-            Ok(paths) => {
-                let found: Vec<String> = paths.flatten().map(|p| p.display().to_string()).collect();
-                if found.is_empty() {
-                    out.push(p.clone());
-                } else {
-                    out.extend(found);
-                }
-            }
-            Err(_) => out.push(p.clone()),
-        }
-    }
-    out
-}
-
 fn run(args: &Args) -> anyhow::Result<bool> {
     if let Some(j) = args.jobs {
         rayon::ThreadPoolBuilder::new().num_threads(j).build_global()?;
@@ -152,7 +132,10 @@ fn run(args: &Args) -> anyhow::Result<bool> {
         }
         seen.into_iter().map(|(src, h)| (src, Some(h))).collect()
     } else {
-        expand(&args.logs).into_iter().map(|l| (l, None)).collect()
+        mp_ingest::session::expand_inputs(&args.logs)
+            .into_iter()
+            .map(|l| (l.display().to_string(), None))
+            .collect()
     };
     let gripper = samples
         .iter()

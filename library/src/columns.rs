@@ -1,0 +1,141 @@
+//! Parquet plumbing shared by the demo library and the predictions file:
+//! atomic writes, reading batches back, and typed access to the columns
+//! both use (strings, 4×4 poses), with errors naming file and column.
+
+use std::fs::File;
+use std::path::Path;
+use std::sync::Arc;
+
+use arrow::array::{
+    Array, ArrayRef, AsArray, FixedSizeListBuilder, Float64Builder, RecordBatch, StringBuilder,
+};
+use arrow::datatypes::Float64Type;
+use parquet::arrow::ArrowWriter;
+use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+use parquet::file::properties::WriterProperties;
+
+use crate::Pose;
+use crate::pose::{from_row_major, to_row_major};
+use crate::store::StoreError;
+
+fn io(path: &Path) -> impl FnOnce(std::io::Error) -> StoreError + '_ {
+    move |source| StoreError::Io {
+        path: path.to_owned(),
+        source,
+    }
+}
+
+fn parquet_error(path: &Path, e: impl std::fmt::Display) -> StoreError {
+    StoreError::Parquet {
+        path: path.to_owned(),
+        message: e.to_string(),
+    }
+}
+
+/// Writes `batch` to `tmp`, syncs it and renames it to `path`: readers see
+/// the whole file or none of it.
+pub(crate) fn write_atomic(
+    path: &Path,
+    tmp: &Path,
+    batch: &RecordBatch,
+    props: Option<WriterProperties>,
+) -> Result<(), StoreError> {
+    let file = File::create(tmp).map_err(io(tmp))?;
+    let mut w = ArrowWriter::try_new(file, batch.schema(), props).map_err(|e| parquet_error(tmp, e))?;
+    w.write(batch).map_err(|e| parquet_error(tmp, e))?;
+    let f = w.into_inner().map_err(|e| parquet_error(tmp, e))?;
+    f.sync_all().map_err(io(tmp))?;
+    std::fs::rename(tmp, path).map_err(io(path))
+}
+
+/// Every record batch of a Parquet file.
+pub(crate) fn read_batches(path: &Path) -> Result<Vec<RecordBatch>, StoreError> {
+    let file = File::open(path).map_err(io(path))?;
+    let reader = ParquetRecordBatchReaderBuilder::try_new(file)
+        .map_err(|e| parquet_error(path, e))?
+        .build()
+        .map_err(|e| parquet_error(path, e))?;
+    reader.map(|b| b.map_err(|e| parquet_error(path, e))).collect()
+}
+
+/// A string column (nulls allowed).
+pub(crate) fn strings(v: impl Iterator<Item = Option<String>>) -> ArrayRef {
+    let mut b = StringBuilder::new();
+    for s in v {
+        b.append_option(s);
+    }
+    Arc::new(b.finish())
+}
+
+/// A column of row-major 4×4 poses (16 float64; nulls allowed).
+pub(crate) fn poses(v: impl Iterator<Item = Option<Pose>>) -> ArrayRef {
+    let mut b = FixedSizeListBuilder::new(Float64Builder::new(), 16);
+    for p in v {
+        match p {
+            Some(p) => {
+                b.values().append_slice(&to_row_major(&p));
+                b.append(true);
+            }
+            None => {
+                b.values().append_slice(&[0.0; 16]);
+                b.append(false);
+            }
+        }
+    }
+    Arc::new(b.finish())
+}
+
+/// Typed reads of one batch's columns.
+pub(crate) struct Columns<'a> {
+    pub batch: &'a RecordBatch,
+    pub path: &'a Path,
+}
+
+impl<'a> Columns<'a> {
+    pub fn missing(&self, column: &str) -> StoreError {
+        StoreError::Schema {
+            path: self.path.to_owned(),
+            column: column.to_owned(),
+        }
+    }
+
+    pub fn get(&self, column: &str) -> Result<&'a ArrayRef, StoreError> {
+        self.batch
+            .column_by_name(column)
+            .ok_or_else(|| self.missing(column))
+    }
+
+    pub fn strings(&self, column: &str) -> Result<Vec<Option<String>>, StoreError> {
+        let a = self
+            .get(column)?
+            .as_string_opt::<i32>()
+            .ok_or_else(|| self.missing(column))?;
+        Ok((0..a.len())
+            .map(|i| (!a.is_null(i)).then(|| a.value(i).to_owned()))
+            .collect())
+    }
+
+    pub fn poses(&self, column: &str) -> Result<Vec<Option<Pose>>, StoreError> {
+        let f = self
+            .get(column)?
+            .as_fixed_size_list_opt()
+            .ok_or_else(|| self.missing(column))?;
+        (0..f.len())
+            .map(|i| {
+                if f.is_null(i) {
+                    return Ok(None);
+                }
+                let v = f.value(i);
+                let xs = v
+                    .as_primitive_opt::<Float64Type>()
+                    .ok_or_else(|| self.missing(column))?;
+                let m: [f64; 16] = xs
+                    .values()
+                    .as_ref()
+                    .try_into()
+                    .map_err(|_| self.missing(column))?;
+                Ok(Some(from_row_major(&m)))
+            })
+            .collect()
+    }
+}
