@@ -46,9 +46,10 @@ fn chunk_fit_colored(
     offset: usize,
 ) -> ((usize, f64), (usize, f64)) {
     let (mut n, mut s, mut nc, mut sc) = (0, 0.0, 0, 0.0);
+    let near = tree.within(max2.sqrt() as f32);
     for (i, p) in points.iter().enumerate() {
         let q = pose * Point3::new(p[0] as f64, p[1] as f64, p[2] as f64);
-        if let Some((j, d2)) = tree.nearest(&[q.x as f32, q.y as f32, q.z as f32]) {
+        if let Some((j, d2)) = near.nearest(&[q.x as f32, q.y as f32, q.z as f32]) {
             let d2 = d2 as f64;
             if d2 <= max2 {
                 n += 1;

@@ -71,13 +71,58 @@ fn pair_features(p1: [f64; 3], n1: [f64; 3], p2: [f64; 3], n2: [f64; 3]) -> Opti
     let v = [v[0] / vn, v[1] / vn, v[2] / vn];
     let w = cross(na, v);
     let f1 = dot(v, nb);
-    let f0 = dot(w, nb).atan2(dot(na, nb));
+    let f0 = atan2(dot(w, nb), dot(na, nb));
     Some([f0, f1, f2])
+}
+
+/// `y.atan2(x)` to within 1e-9 rad, several times faster than libm's
+/// (it ran once per neighbour pair and was a fifth of FPFH's time). A bin
+/// can differ from Open3D's only for an angle within 1e-9 rad of a bin
+/// edge. (0, 0) gives 0, as libm does.
+#[inline]
+fn atan2(y: f64, x: f64) -> f64 {
+    use std::f64::consts::{FRAC_PI_2, FRAC_PI_4, PI};
+    let (ax, ay) = (x.abs(), y.abs());
+    let (lo, hi) = if ax < ay { (ax, ay) } else { (ay, ax) };
+    if hi == 0.0 {
+        return 0.0;
+    }
+    let t = lo / hi;
+    // atan(t) = π/4 + atan(u) with |u| ≤ tan(π/8) ≈ 0.414 once t is past
+    // tan(π/8); the Taylor series then converges to 1e-9 in ten terms.
+    let (base, u) = if t > 0.414_213_562_373_095 {
+        (FRAC_PI_4, (t - 1.0) / (t + 1.0))
+    } else {
+        (0.0, t)
+    };
+    let u2 = u * u;
+    const C: [f64; 10] = {
+        let mut c = [0.0; 10];
+        let mut k = 0;
+        while k < 10 {
+            c[k] = 1.0 / (2 * k + 1) as f64;
+            k += 1;
+        }
+        c
+    };
+    let mut p = C[9];
+    for k in (0..9).rev() {
+        p = C[k] - u2 * p;
+    }
+    let mut a = base + u * p;
+    if ax < ay {
+        a = FRAC_PI_2 - a;
+    }
+    if x < 0.0 {
+        a = PI - a;
+    }
+    if y < 0.0 { -a } else { a }
 }
 
 #[inline]
 fn bin(x: f64) -> usize {
-    (x.floor().max(0.0) as usize).min(10)
+    // Truncation is floor for x ≥ 0; NaN becomes 0, as before.
+    (x.max(0.0) as usize).min(10)
 }
 
 fn widen(p: [f32; 3]) -> [f64; 3] {
@@ -173,6 +218,23 @@ fn fpfh_of(i: usize, spfh: &[[f64; FPFH_BINS]], nb: &[(usize, f32)]) -> Feature 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn fast_atan2_matches_libm() {
+        let mut worst = 0.0f64;
+        for i in 0..2000 {
+            for j in 0..50 {
+                let a = i as f64 * std::f64::consts::TAU / 2000.0 - std::f64::consts::PI;
+                let r = 0.01 + j as f64 * 0.3;
+                let (y, x) = (r * a.sin(), r * a.cos());
+                worst = worst.max((atan2(y, x) - y.atan2(x)).abs());
+            }
+        }
+        assert!(worst < 1e-9, "{worst}");
+        assert_eq!(atan2(0.0, 0.0), 0.0);
+        assert_eq!(atan2(0.0, -1.0), std::f64::consts::PI);
+        assert_eq!(atan2(1.0, 0.0), std::f64::consts::FRAC_PI_2);
+    }
 
     #[test]
     fn each_histogram_sums_to_two_hundred_and_is_rigidly_invariant() {

@@ -197,9 +197,10 @@ fn accumulate(
     let lambda = lambda.unwrap_or(1.0);
     let (sg, sc) = (lambda.sqrt(), (1.0 - lambda).sqrt());
     let mut acc = Normal::zero();
+    let near = tgt.tree.within(max2.sqrt() as f32);
     for i in range {
         let p = (pose * Point3::from(v3(src.points[i]))).coords;
-        let Some((j, d2)) = tgt.tree.nearest(&[p.x as f32, p.y as f32, p.z as f32]) else {
+        let Some((j, d2)) = near.nearest(&[p.x as f32, p.y as f32, p.z as f32]) else {
             continue;
         };
         if d2 as f64 > max2 {

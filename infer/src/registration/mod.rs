@@ -17,6 +17,7 @@
 
 pub mod correspondence;
 pub mod evaluate;
+pub mod fixed_radius;
 pub mod fpfh;
 pub mod icp;
 pub mod multistart;

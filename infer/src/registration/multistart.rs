@@ -11,15 +11,15 @@ use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion, Vector3};
 use rayon::prelude::*;
 
 use super::evaluate::{Fit, evaluate_serial};
-use super::icp::{IcpConfig, icp_level};
+use super::icp::{IcpConfig, IcpSource, icp_level};
 use super::prepared::PreparedCloud;
 
 #[derive(Clone, Debug, PartialEq)]
 pub struct MultistartConfig {
     /// Run when the best fitness after RANSAC and ICP is below this.
-    /// Default 0.8: on one-sided views against a model, a right answer
-    /// scores above 0.9 and RANSAC's wrong ones mostly between 0.5 and 0.9
-    /// (measured on `mp-datasets registration-pairs`).
+    /// Default 0.97: on one-sided views against a model, a right answer
+    /// scores 0.99-1.0 and RANSAC's wrong ones 0.35-0.97 (measured on
+    /// `mp-datasets registration-pairs`).
     pub below_fitness: f64,
     /// Always run when the source has fewer points than this at the base
     /// voxel. Default 400.
@@ -54,6 +54,10 @@ impl MultistartConfig {
         }
     }
 }
+
+/// Coarse clouds at least this large rank their starts on every other
+/// point; a small part's coarse level (a few dozen points) needs them all.
+const SAMPLE_ABOVE: usize = 200;
 
 fn v3(p: [f32; 3]) -> Vector3<f64> {
     Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64)
@@ -148,6 +152,17 @@ pub fn multistart(
     // better half of the survivors gets more, and only `keep` reach the
     // base level. Most starts are hopeless after three iterations.
     let coarse_points = coarse_s.points();
+    // Ranking needs only a sample: every other coarse point scores the
+    // starts, and moves them in the first, widest round, where most are
+    // hopeless. Measured on `registration-pairs`: the same 33/40 successes
+    // and a third less time in this stage. The rounds that decide between
+    // near-equal survivors move every coarse point.
+    let stride = if coarse_points.len() >= SAMPLE_ABOVE { 2 } else { 1 };
+    let sample: Vec<[f32; 3]> = coarse_points.iter().step_by(stride).copied().collect();
+    let sample_source = IcpSource {
+        points: &sample,
+        intensity: None,
+    };
     let mut pool: Vec<(usize, Isometry3<f64>, Fit)> = inits
         .into_iter()
         .enumerate()
@@ -160,18 +175,18 @@ pub fn multistart(
             .map(|(k, init, _)| {
                 if iterations == 0 {
                     // Round 0 only scores the starts as they are.
-                    let fit = evaluate_serial(coarse_points, &coarse_t.tree, init, coarse_distance);
+                    let fit = evaluate_serial(&sample, &coarse_t.tree, init, coarse_distance);
                     return (*k, *init, fit);
                 }
                 let (pose, _) = icp_level(
-                    &coarse_source,
+                    if r == 1 { &sample_source } else { &coarse_source },
                     &coarse_target,
                     init,
                     coarse_distance,
                     iterations,
                     &point_to_plane,
                 );
-                let fit = evaluate_serial(coarse_points, &coarse_t.tree, &pose, coarse_distance * 0.5);
+                let fit = evaluate_serial(&sample, &coarse_t.tree, &pose, coarse_distance * 0.5);
                 (*k, pose, fit)
             })
             .collect();

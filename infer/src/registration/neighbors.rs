@@ -1,15 +1,24 @@
 //! Nearest-neighbour search in 3-D, the one spatial query every stage needs.
 //!
-//! A thin wrapper over kiddo's immutable k-d tree so that the rest of the
+//! kiddo's k-d tree answers neighbourhood queries (normals, FPFH, color
+//! gradients); nearest-within-a-radius queries (ICP, fitness) go to a
+//! [`FixedRadiusGrid`] per radius, built on first use. The rest of the
 //! engine speaks `usize` indices and never has to care that an empty cloud
 //! has no tree.
 
 use std::num::NonZeroUsize;
+use std::sync::{Arc, Mutex};
 
 use kiddo::{ImmutableKdTree, SquaredEuclidean};
 
+use super::fixed_radius::FixedRadiusGrid;
+
 pub struct KdTree {
     tree: Option<ImmutableKdTree<f32, 3>>,
+    points: Vec<[f32; 3]>,
+    /// Fixed-radius grids built so far, one per radius asked (a cloud is
+    /// asked at one or two radii: its level's ICP and fitness distances).
+    grids: Mutex<Vec<Arc<FixedRadiusGrid>>>,
 }
 
 impl KdTree {
@@ -19,7 +28,31 @@ impl KdTree {
         } else {
             ImmutableKdTree::new_from_slice(points).ok()
         };
-        Self { tree }
+        Self {
+            tree,
+            points: points.to_vec(),
+            grids: Mutex::new(Vec::new()),
+        }
+    }
+
+    /// Nearest-within-`radius` queries, answered by a [`FixedRadiusGrid`]
+    /// for that radius (built on first use, then shared), or by the tree
+    /// when no grid can be built. Fetch once, query many times.
+    pub fn within(&self, radius: f32) -> Within<'_> {
+        let grid = {
+            // A poisoned lock only means another registration panicked
+            // mid-build; the grids already listed are complete.
+            let mut grids = self.grids.lock().unwrap_or_else(|e| e.into_inner());
+            match grids.iter().find(|g| g.radius() == radius) {
+                Some(g) => Some(g.clone()),
+                None => FixedRadiusGrid::new(&self.points, radius).map(|g| {
+                    let g = Arc::new(g);
+                    grids.push(g.clone());
+                    g
+                }),
+            }
+        };
+        Within { tree: self, grid }
     }
 
     /// Index and squared distance of the nearest point.
@@ -36,16 +69,41 @@ impl KdTree {
     /// The query point itself is included when it belongs to the tree.
     pub fn neighbors(&self, q: &[f32; 3], radius: f32, max_n: usize, out: &mut Vec<(usize, f32)>) {
         out.clear();
-        let (Some(t), Some(n)) = (self.tree.as_ref(), NonZeroUsize::new(max_n)) else {
+        let (Some(t), Some(max_n)) = (self.tree.as_ref(), NonZeroUsize::new(max_n)) else {
             return;
         };
-        let res = t
-            .query(q)
-            .nearest_n::<SquaredEuclidean<f32>>(n)
-            .within(radius * radius)
+        // Everything within the radius, then the `max_n` nearest of those:
+        // the same set as a bounded nearest-n query (ties to the lower
+        // index), without its heap, which costs more than the selection on
+        // surface clouds.
+        t.query(q)
+            .within::<SquaredEuclidean<f32>>(radius * radius)
             .unsorted()
-            .execute();
-        out.extend(res.into_iter().map(|r| (r.item as usize, r.distance)));
+            .visit(|r| out.push((r.item as usize, r.distance)));
+        if out.len() > max_n.get() {
+            out.select_nth_unstable_by(max_n.get() - 1, |a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)));
+            out.truncate(max_n.get());
+        }
+    }
+}
+
+/// See [`KdTree::within`].
+pub struct Within<'a> {
+    tree: &'a KdTree,
+    grid: Option<Arc<FixedRadiusGrid>>,
+}
+
+impl Within<'_> {
+    /// The nearest point if one lies within the radius (index, squared
+    /// distance); a point a few ulps beyond it may be returned, and without
+    /// a grid the plain nearest point is: callers apply their own
+    /// threshold.
+    #[inline]
+    pub fn nearest(&self, q: &[f32; 3]) -> Option<(usize, f32)> {
+        match &self.grid {
+            Some(g) => g.nearest(q),
+            None => self.tree.nearest(q),
+        }
     }
 }
 

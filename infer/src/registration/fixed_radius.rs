@@ -1,0 +1,273 @@
+//! "The nearest point within r": the query ICP and every fitness
+//! evaluation ask hundreds of thousands of times per registration, always
+//! with one of a few radii per cloud.
+//!
+//! A k-d tree answers it by descending and then proving the candidate
+//! nearest, visiting two to four 32-point leaves one point at a time
+//! (200-450 ns here). With the radius known in advance the search can be
+//! done once, at build time: space is cut into cubes of side 2r and each
+//! cube lists every point within r of it (a point lands in at most 2×2×2
+//! cubes). A query then reads one list, one contiguous run of points
+//! padded to whole vector lanes, with no branch to mispredict.
+//!
+//! Answers are exact and ties go to the lower index, so results do not
+//! depend on the layout, on which thread built a grid, or on whether a grid
+//! was used at all.
+
+/// Lanes of the distance scan: two SSE registers or one AVX register.
+const LANES: usize = 8;
+
+/// Relative slack on the radius, so that float rounding never hides a
+/// point a caller's own distance test would accept.
+const SLACK: f32 = 1e-5;
+
+pub struct FixedRadiusGrid {
+    radius: f32,
+    origin: [f32; 3],
+    inv_cell: f32,
+    /// Open-addressing table: cell key → (first entry, entries), `EMPTY`
+    /// marks a free slot.
+    keys: Vec<u64>,
+    runs: Vec<(u32, u32)>,
+    shift: u32,
+    x: Vec<f32>,
+    y: Vec<f32>,
+    z: Vec<f32>,
+    index: Vec<u32>,
+}
+
+const EMPTY: u64 = u64::MAX;
+
+/// Cells per axis at most, so that a key packs three coordinates.
+const AXIS_CELLS: f32 = (1u32 << 21) as f32;
+
+#[inline]
+fn slot(key: u64, shift: u32) -> usize {
+    (key.wrapping_mul(0x9E37_79B9_7F4A_7C15) >> shift) as usize
+}
+
+impl FixedRadiusGrid {
+    /// `None` for an empty cloud, a radius that is not positive and finite,
+    /// or a cloud so wide against the radius that cells cannot be numbered
+    /// (callers then use the tree).
+    pub fn new(points: &[[f32; 3]], radius: f32) -> Option<Self> {
+        if points.is_empty() || !(radius > 0.0 && radius.is_finite()) {
+            return None;
+        }
+        let r = radius * (1.0 + SLACK);
+        let cell = 2.0 * r;
+        let mut lo = [f32::INFINITY; 3];
+        let mut hi = [f32::NEG_INFINITY; 3];
+        for p in points {
+            for a in 0..3 {
+                lo[a] = lo[a].min(p[a]);
+                hi[a] = hi[a].max(p[a]);
+            }
+        }
+        // One spare cell below the lowest point, so that every cell a point
+        // reaches into has a non-negative coordinate.
+        let origin = [lo[0] - cell, lo[1] - cell, lo[2] - cell];
+        if (0..3).any(|a| (hi[a] - origin[a]) / cell + 2.0 >= AXIS_CELLS) {
+            return None;
+        }
+        let inv_cell = 1.0 / cell;
+        let coord = |v: f32, a: usize| ((v - origin[a]) * inv_cell) as u64;
+        let key = |c: [u64; 3]| (c[2] << 42) | (c[1] << 21) | c[0];
+
+        // Every (cell, point) pair with the point within r of the cell.
+        let mut pairs: Vec<(u64, u32)> = Vec::with_capacity(points.len() * 4);
+        for (i, p) in points.iter().enumerate() {
+            let span = |a: usize| (coord(p[a] - r, a), coord(p[a] + r, a));
+            let (sx, sy, sz) = (span(0), span(1), span(2));
+            for cz in sz.0..=sz.1 {
+                for cy in sy.0..=sy.1 {
+                    for cx in sx.0..=sx.1 {
+                        pairs.push((key([cx, cy, cz]), i as u32));
+                    }
+                }
+            }
+        }
+        pairs.sort_unstable();
+
+        let cells = pairs.chunk_by(|a, b| a.0 == b.0).count();
+        let bits = (2 * cells).next_power_of_two().trailing_zeros().max(4);
+        let shift = 64 - bits;
+        let mut keys = vec![EMPTY; 1 << bits];
+        let mut runs = vec![(0u32, 0u32); 1 << bits];
+        let padded = pairs.len() + cells * (LANES - 1);
+        let (mut x, mut y, mut z) = (
+            Vec::with_capacity(padded),
+            Vec::with_capacity(padded),
+            Vec::with_capacity(padded),
+        );
+        let mut index = Vec::with_capacity(padded);
+        for run in pairs.chunk_by(|a, b| a.0 == b.0) {
+            let first = x.len() as u32;
+            for &(_, i) in run {
+                let p = points[i as usize];
+                x.push(p[0]);
+                y.push(p[1]);
+                z.push(p[2]);
+                index.push(i);
+            }
+            // Pad to whole lanes with points at infinity, which never win.
+            while x.len() % LANES != 0 {
+                x.push(f32::INFINITY);
+                y.push(f32::INFINITY);
+                z.push(f32::INFINITY);
+                index.push(u32::MAX);
+            }
+            let mut s = slot(run[0].0, shift);
+            while keys[s] != EMPTY {
+                s = (s + 1) & ((1 << bits) - 1);
+            }
+            keys[s] = run[0].0;
+            runs[s] = (first, x.len() as u32 - first);
+        }
+        Some(Self {
+            radius,
+            origin,
+            inv_cell,
+            keys,
+            runs,
+            shift,
+            x,
+            y,
+            z,
+            index,
+        })
+    }
+
+    /// The radius the grid answers for.
+    pub fn radius(&self) -> f32 {
+        self.radius
+    }
+
+    /// The nearest point within the grid's radius (index, squared
+    /// distance), ties to the lower index. A point up to a few ulps beyond
+    /// the radius may be returned: callers apply their own threshold.
+    #[inline]
+    pub fn nearest(&self, q: &[f32; 3]) -> Option<(usize, f32)> {
+        let mut c = [0u64; 3];
+        for a in 0..3 {
+            let v = (q[a] - self.origin[a]) * self.inv_cell;
+            // Also false for NaN: no answer rather than a wrong one.
+            if !(0.0..AXIS_CELLS).contains(&v) {
+                return None;
+            }
+            c[a] = v as u64;
+        }
+        let key = (c[2] << 42) | (c[1] << 21) | c[0];
+        let mask = self.keys.len() - 1;
+        let mut s = slot(key, self.shift);
+        loop {
+            match self.keys[s] {
+                k if k == key => break,
+                EMPTY => return None,
+                _ => s = (s + 1) & mask,
+            }
+        }
+        let (first, len) = self.runs[s];
+        let (a, b) = (first as usize, (first + len) as usize);
+        let r = self.radius * (1.0 + SLACK);
+        scan(
+            q,
+            &self.x[a..b],
+            &self.y[a..b],
+            &self.z[a..b],
+            &self.index[a..b],
+            r * r,
+        )
+    }
+}
+
+/// Nearest of a run (a whole number of lanes), kept per lane so that the
+/// loop is a vector compare-and-select, then reduced across lanes.
+#[inline]
+fn scan(q: &[f32; 3], x: &[f32], y: &[f32], z: &[f32], index: &[u32], max_d2: f32) -> Option<(usize, f32)> {
+    let mut best_d2 = [max_d2; LANES];
+    let mut best_i = [u32::MAX; LANES];
+    let lanes = x
+        .chunks_exact(LANES)
+        .zip(y.chunks_exact(LANES))
+        .zip(z.chunks_exact(LANES).zip(index.chunks_exact(LANES)));
+    for ((xc, yc), (zc, ic)) in lanes {
+        for l in 0..LANES {
+            let (dx, dy, dz) = (xc[l] - q[0], yc[l] - q[1], zc[l] - q[2]);
+            let d2 = dx * dx + dy * dy + dz * dz;
+            // `|` and `&`, not `||` and `&&`: no branch, so it vectorises.
+            let take = (d2 < best_d2[l]) | ((d2 == best_d2[l]) & (ic[l] < best_i[l]));
+            best_d2[l] = if take { d2 } else { best_d2[l] };
+            best_i[l] = if take { ic[l] } else { best_i[l] };
+        }
+    }
+    let (mut d2, mut i) = (best_d2[0], best_i[0]);
+    for l in 1..LANES {
+        if best_d2[l] < d2 || (best_d2[l] == d2 && best_i[l] < i) {
+            d2 = best_d2[l];
+            i = best_i[l];
+        }
+    }
+    (i != u32::MAX).then_some((i as usize, d2))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::registration::neighbors::KdTree;
+    use crate::registration::rigid::SplitMix64;
+
+    #[test]
+    fn answers_exactly_what_the_tree_answers() {
+        // A noisy curved sheet, queried near it and far from it, at radii
+        // below and above the point spacing.
+        let mut rng = SplitMix64::for_item(7, 0);
+        let mut uniform = move || (rng.next_u64() >> 40) as f32 / (1u64 << 24) as f32;
+        let mut pts = Vec::new();
+        for _ in 0..3000 {
+            let (u, v) = (uniform() * 0.2, uniform() * 0.1);
+            pts.push([u, v, 0.05 * (20.0 * u).sin() + 0.002 * uniform()]);
+        }
+        // Exact duplicates: ties must go to the lower index.
+        pts.push(pts[10]);
+        pts.push(pts[20]);
+        let tree = KdTree::new(&pts);
+        let (mut hits, mut misses) = (0, 0);
+        for radius in [0.002f32, 0.006, 0.02] {
+            let grid = FixedRadiusGrid::new(&pts, radius).expect("grid");
+            for _ in 0..3000 {
+                let q = [
+                    uniform() * 0.24 - 0.02,
+                    uniform() * 0.14 - 0.02,
+                    uniform() * 0.14 - 0.07,
+                ];
+                let (j, d2) = tree.nearest(&q).expect("tree");
+                match grid.nearest(&q) {
+                    Some((g, gd2)) if d2 <= radius * radius => {
+                        hits += 1;
+                        assert_eq!(gd2, d2);
+                        assert!(g == j || pts[g] == pts[j], "{g} vs {j}");
+                    }
+                    Some((_, gd2)) => assert!(gd2 > radius * radius * 0.9999, "beyond r: {gd2}"),
+                    None => {
+                        misses += 1;
+                        assert!(d2 > radius * radius, "missed a point at {} < {radius}", d2.sqrt());
+                    }
+                }
+            }
+            let g = FixedRadiusGrid::new(&pts, radius).expect("grid");
+            assert_eq!(g.nearest(&pts[3000]), Some((10, 0.0)));
+            assert_eq!(g.nearest(&pts[3001]), Some((20, 0.0)));
+        }
+        assert!(
+            hits > 1000 && misses > 1000,
+            "the test must see both: {hits} hits, {misses} misses"
+        );
+        let grid = FixedRadiusGrid::new(&pts, 0.01).expect("grid");
+        assert!(grid.nearest(&[f32::NAN, 0.0, 0.0]).is_none());
+        assert!(grid.nearest(&[5.0, 5.0, 5.0]).is_none());
+        assert!(FixedRadiusGrid::new(&[], 0.01).is_none());
+        assert!(FixedRadiusGrid::new(&pts, 0.0).is_none());
+        assert!(FixedRadiusGrid::new(&pts, f32::NAN).is_none());
+    }
+}
