@@ -8,6 +8,8 @@
 //! The photometric term is what pins down slides along flat or
 //! rotationally symmetric surfaces, where geometry alone has no gradient.
 
+use std::sync::OnceLock;
+
 use nalgebra::{Isometry3, Matrix6, Point3, Vector3, Vector6};
 use rayon::prelude::*;
 
@@ -48,10 +50,69 @@ impl IcpConfig {
 /// What ICP needs of the target at one level.
 pub struct IcpTarget<'a> {
     pub points: &'a [[f32; 3]],
-    pub normals: &'a [[f32; 3]],
+    pub normals: TargetNormals<'a>,
     pub tree: &'a KdTree,
-    /// Intensity in 0..1 and its tangent-plane gradient, per point.
-    pub color: Option<(&'a [f32], &'a [[f32; 3]])>,
+    /// Intensity in 0..1 and its tangent-plane gradients.
+    pub color: Option<(&'a [f32], &'a Gradients)>,
+}
+
+/// The target's normals: given, or a pyramid level's, estimated as ICP
+/// reaches them.
+#[derive(Clone, Copy)]
+pub enum TargetNormals<'a> {
+    Given(&'a [[f32; 3]]),
+    Lazy(&'a super::prepared::Level),
+}
+
+impl TargetNormals<'_> {
+    #[inline]
+    fn get(&self, j: usize) -> [f32; 3] {
+        match self {
+            TargetNormals::Given(n) => n[j],
+            TargetNormals::Lazy(level) => level.normal(j),
+        }
+    }
+}
+
+/// Tangent-plane intensity gradients, each computed the first time ICP
+/// matches its point. ICP only ever reads the gradients of the target
+/// points some source point lands on (a few thousand of a fine level's
+/// tens of thousands), and computing all of them up front was an eighth of
+/// a registration's time. Each value is a function of the cloud alone, so
+/// which thread computes it first changes nothing.
+pub struct Gradients {
+    radius: f64,
+    max_neighbors: usize,
+    values: Vec<OnceLock<[f32; 3]>>,
+}
+
+impl Gradients {
+    /// Gradients over `radius` (at most `max_neighbors` neighbours) for a
+    /// cloud of `len` points.
+    pub fn new(len: usize, radius: f64, max_neighbors: usize) -> Self {
+        Self {
+            radius,
+            max_neighbors,
+            values: (0..len).map(|_| OnceLock::new()).collect(),
+        }
+    }
+
+    #[inline]
+    fn get(&self, tgt: &IcpTarget<'_>, intensity: &[f32], j: usize) -> [f32; 3] {
+        *self.values[j].get_or_init(|| {
+            let mut nb = Vec::new();
+            gradient_at(
+                tgt.points,
+                &|i| tgt.normals.get(i),
+                intensity,
+                tgt.tree,
+                self.radius,
+                self.max_neighbors,
+                j,
+                &mut nb,
+            )
+        })
+    }
 }
 
 /// What ICP needs of the source at one level.
@@ -82,34 +143,58 @@ pub fn color_gradients(
     (0..points.len())
         .into_par_iter()
         .map_init(Vec::new, |nb, i| {
-            tree.neighbors(&points[i], radius as f32, max_neighbors, nb);
-            if nb.len() < 4 {
-                return [0.0; 3];
-            }
-            let p = v3(points[i]);
-            let n = v3(normals[i]);
-            let mut ata = nalgebra::Matrix3::<f64>::zeros();
-            let mut atb = Vector3::<f64>::zeros();
-            for &(j, _) in nb.iter().filter(|n| n.0 != i) {
-                let q = v3(points[j]);
-                let proj = q - n * (q - p).dot(&n);
-                let a = proj - p;
-                let b = (intensity[j] - intensity[i]) as f64;
-                ata += a * a.transpose();
-                atb += a * b;
-            }
-            let w = (nb.len() - 1) as f64;
-            let a = n * w;
-            ata += a * a.transpose();
-            match ata.cholesky() {
-                Some(ch) => {
-                    let g = ch.solve(&atb);
-                    [g.x as f32, g.y as f32, g.z as f32]
-                }
-                None => [0.0; 3],
-            }
+            gradient_at(
+                points,
+                &|j| normals[j],
+                intensity,
+                tree,
+                radius,
+                max_neighbors,
+                i,
+                nb,
+            )
         })
         .collect()
+}
+
+/// [`color_gradients`] of point `i` alone; `nb` is scratch space.
+#[allow(clippy::too_many_arguments)]
+fn gradient_at(
+    points: &[[f32; 3]],
+    normal: &dyn Fn(usize) -> [f32; 3],
+    intensity: &[f32],
+    tree: &KdTree,
+    radius: f64,
+    max_neighbors: usize,
+    i: usize,
+    nb: &mut Vec<(usize, f32)>,
+) -> [f32; 3] {
+    tree.neighbors(&points[i], radius as f32, max_neighbors, nb);
+    if nb.len() < 4 {
+        return [0.0; 3];
+    }
+    let p = v3(points[i]);
+    let n = v3(normal(i));
+    let mut ata = nalgebra::Matrix3::<f64>::zeros();
+    let mut atb = Vector3::<f64>::zeros();
+    for &(j, _) in nb.iter().filter(|n| n.0 != i) {
+        let q = v3(points[j]);
+        let proj = q - n * (q - p).dot(&n);
+        let a = proj - p;
+        let b = (intensity[j] - intensity[i]) as f64;
+        ata += a * a.transpose();
+        atb += a * b;
+    }
+    let w = (nb.len() - 1) as f64;
+    let a = n * w;
+    ata += a * a.transpose();
+    match ata.cholesky() {
+        Some(ch) => {
+            let g = ch.solve(&atb);
+            [g.x as f32, g.y as f32, g.z as f32]
+        }
+        None => [0.0; 3],
+    }
 }
 
 /// Point-to-plane ICP of raw clouds at a single scale, using the target's
@@ -132,7 +217,7 @@ pub fn refine_point_to_plane(
     let tree = KdTree::new(&target.points);
     let tgt = IcpTarget {
         points: &target.points,
-        normals,
+        normals: TargetNormals::Given(normals),
         tree: &tree,
         color: None,
     };
@@ -207,7 +292,7 @@ fn accumulate(
             continue;
         }
         let q = v3(tgt.points[j]);
-        let n = v3(tgt.normals[j]);
+        let n = v3(tgt.normals.get(j));
         acc.n += 1;
         acc.sq += d2 as f64;
         let mut add = |jac: Vector6<f64>, r: f64| {
@@ -219,7 +304,7 @@ fn accumulate(
         let wg = if colored { sg } else { 1.0 };
         add(Vector6::new(pn.x, pn.y, pn.z, n.x, n.y, n.z) * wg, rg * wg);
         if colored && let (Some(si), Some((ti, tg))) = (src.intensity, tgt.color) {
-            let grad = v3(tg[j]);
+            let grad = v3(tg.get(tgt, ti, j));
             let proj = p - n * (p - q).dot(&n);
             let predicted = ti[j] as f64 + grad.dot(&(proj - q));
             let rc = predicted - si[i] as f64;

@@ -51,35 +51,46 @@ pub fn estimate_normals(
     config: &NormalConfig,
     orientation: Orientation<'_>,
 ) -> Vec<[f32; 3]> {
-    let radius = config.radius as f32;
     (0..points.len())
         .into_par_iter()
         .map_init(Vec::new, |nb, i| {
-            let p = points[i];
-            tree.neighbors(&p, radius, config.max_neighbors, nb);
-            let pv = Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64);
-            let reference = match orientation {
-                Orientation::Hint(h) => Vector3::new(h[i][0] as f64, h[i][1] as f64, h[i][2] as f64),
-                Orientation::Toward(v) => Vector3::from(v) - pv,
-                Orientation::AwayFrom(v) => pv - Vector3::from(v),
-            };
-            let mut n = if nb.len() >= 3 {
-                smallest_axis(points, nb)
-            } else {
-                reference
-            };
-            if n.dot(&reference) < 0.0 {
-                n = -n;
-            }
-            let l = n.norm();
-            if l > 0.0 && l.is_finite() {
-                n /= l;
-            } else {
-                n = Vector3::z();
-            }
-            [n.x as f32, n.y as f32, n.z as f32]
+            normal_at(points, tree, config, orientation, i, nb)
         })
         .collect()
+}
+
+/// [`estimate_normals`] of point `i` alone; `nb` is scratch space.
+pub fn normal_at(
+    points: &[[f32; 3]],
+    tree: &KdTree,
+    config: &NormalConfig,
+    orientation: Orientation<'_>,
+    i: usize,
+    nb: &mut Vec<(usize, f32)>,
+) -> [f32; 3] {
+    let p = points[i];
+    tree.neighbors(&p, config.radius as f32, config.max_neighbors, nb);
+    let pv = Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64);
+    let reference = match orientation {
+        Orientation::Hint(h) => Vector3::new(h[i][0] as f64, h[i][1] as f64, h[i][2] as f64),
+        Orientation::Toward(v) => Vector3::from(v) - pv,
+        Orientation::AwayFrom(v) => pv - Vector3::from(v),
+    };
+    let mut n = if nb.len() >= 3 {
+        smallest_axis(points, nb)
+    } else {
+        reference
+    };
+    if n.dot(&reference) < 0.0 {
+        n = -n;
+    }
+    let l = n.norm();
+    if l > 0.0 && l.is_finite() {
+        n /= l;
+    } else {
+        n = Vector3::z();
+    }
+    [n.x as f32, n.y as f32, n.z as f32]
 }
 
 fn smallest_axis(points: &[[f32; 3]], nb: &[(usize, f32)]) -> Vector3<f64> {

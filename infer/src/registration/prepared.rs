@@ -9,14 +9,16 @@
 
 use std::sync::OnceLock;
 
+use rayon::prelude::*;
+
 use mp_library::{PointCloud, Pose, voxel_downsample};
 use nalgebra::{Matrix3, Point3, Rotation3, SymmetricEigen, Translation3, UnitQuaternion, Vector3};
 
 use super::RegistrationError;
 use super::fpfh::{Feature, FpfhConfig, compute_fpfh};
-use super::icp::{IcpSource, IcpTarget, color_gradients, intensity};
+use super::icp::{Gradients, IcpSource, IcpTarget, TargetNormals, intensity};
 use super::neighbors::KdTree;
-use super::normals::{NormalConfig, Orientation, estimate_normals};
+use super::normals::{NormalConfig, Orientation, normal_at};
 
 /// Voxel of each pyramid level, as a multiple of the base voxel.
 pub const LEVEL_FACTORS: [f64; 3] = [2.0, 1.0, 0.5];
@@ -24,11 +26,29 @@ pub const LEVEL_FACTORS: [f64; 3] = [2.0, 1.0, 0.5];
 /// One pyramid level: downsampled points with normals and a k-d tree.
 pub struct Level {
     pub voxel: f64,
-    pub cloud: PointCloud,
+    /// The downsampled cloud; its normals, if any, are the input's (the
+    /// sensor's), used only to orient the estimated ones.
+    cloud: PointCloud,
     pub tree: KdTree,
     pub intensity: Option<Vec<f32>>,
-    gradients: OnceLock<Option<Vec<[f32; 3]>>>,
+    normal_config: NormalConfig,
+    /// Where normals point when the input has none (see [`Orientation`]).
+    orient_from: OrientFrom,
+    /// Each normal is estimated the first time it is asked for: ICP and
+    /// color gradients read only the target points some source point lands
+    /// on, and estimating all of a fine level's normals up front was a
+    /// twelfth of a registration's time. FPFH and the multi-start ask for
+    /// all of them ([`Level::normals`]), through the same cells.
+    normal_cells: Vec<OnceLock<[f32; 3]>>,
+    normals: OnceLock<Vec<[f32; 3]>>,
+    gradients: OnceLock<Gradients>,
     features: OnceLock<Vec<Feature>>,
+}
+
+#[derive(Clone, Copy)]
+enum OrientFrom {
+    Toward([f64; 3]),
+    AwayFrom([f64; 3]),
 }
 
 impl Level {
@@ -36,8 +56,44 @@ impl Level {
         &self.cloud.points
     }
 
+    fn orientation(&self) -> Orientation<'_> {
+        match (&self.cloud.normals, self.orient_from) {
+            (Some(h), _) => Orientation::Hint(h),
+            (None, OrientFrom::Toward(v)) => Orientation::Toward(v),
+            (None, OrientFrom::AwayFrom(v)) => Orientation::AwayFrom(v),
+        }
+    }
+
+    fn normal_with(&self, i: usize, nb: &mut Vec<(usize, f32)>) -> [f32; 3] {
+        *self.normal_cells[i].get_or_init(|| {
+            normal_at(
+                self.points(),
+                &self.tree,
+                &self.normal_config,
+                self.orientation(),
+                i,
+                nb,
+            )
+        })
+    }
+
+    /// The (unit, oriented) normal of point `i`.
+    #[inline]
+    pub fn normal(&self, i: usize) -> [f32; 3] {
+        match self.normal_cells[i].get() {
+            Some(n) => *n,
+            None => self.normal_with(i, &mut Vec::new()),
+        }
+    }
+
+    /// Every point's normal.
     pub fn normals(&self) -> &[[f32; 3]] {
-        self.cloud.normals.as_deref().unwrap_or(&[])
+        self.normals.get_or_init(|| {
+            (0..self.points().len())
+                .into_par_iter()
+                .map_init(Vec::new, |nb, i| self.normal_with(i, nb))
+                .collect()
+        })
     }
 
     /// FPFH features at this level (radius scaled from `base` to this
@@ -67,26 +123,16 @@ impl Level {
     /// The level as an ICP target; color gradients are computed on first use
     /// with a radius of twice the correspondence distance (Open3D's choice).
     pub fn as_target(&self, max_correspondence_distance: f64) -> IcpTarget<'_> {
-        let grads = self.gradients.get_or_init(|| {
-            self.intensity.as_ref().map(|inten| {
-                color_gradients(
-                    self.points(),
-                    self.normals(),
-                    inten,
-                    &self.tree,
-                    2.0 * max_correspondence_distance,
-                    30,
-                )
-            })
-        });
         IcpTarget {
             points: self.points(),
-            normals: self.normals(),
+            normals: TargetNormals::Lazy(self),
             tree: &self.tree,
-            color: match (&self.intensity, grads) {
-                (Some(i), Some(g)) => Some((i.as_slice(), g.as_slice())),
-                _ => None,
-            },
+            color: self.intensity.as_deref().map(|i| {
+                let g = self.gradients.get_or_init(|| {
+                    Gradients::new(self.points().len(), 2.0 * max_correspondence_distance, 30)
+                });
+                (i, g)
+            }),
         }
     }
 }
@@ -174,24 +220,23 @@ impl PreparedCloud {
                 radius: self.normals.radius * s,
                 max_neighbors: self.normals.max_neighbors,
             };
-            let orientation = match (&cloud.normals, self.viewpoint) {
-                (Some(h), _) => Orientation::Hint(h),
-                (None, Some(v)) => Orientation::Toward(v),
-                (None, None) => {
+            let orient_from = match self.viewpoint {
+                Some(v) => OrientFrom::Toward(v),
+                None => {
                     let c = self.raw.centroid();
-                    Orientation::AwayFrom([c.x, c.y, c.z])
+                    OrientFrom::AwayFrom([c.x, c.y, c.z])
                 }
             };
-            let normals = estimate_normals(&cloud.points, &tree, &cfg, orientation);
             let intensity = cloud.colors.as_deref().map(intensity);
             Level {
                 voxel: v,
-                cloud: PointCloud {
-                    normals: Some(normals),
-                    ..cloud
-                },
+                normal_cells: (0..cloud.points.len()).map(|_| OnceLock::new()).collect(),
+                cloud,
                 tree,
                 intensity,
+                normal_config: cfg,
+                orient_from,
+                normals: OnceLock::new(),
                 gradients: OnceLock::new(),
                 features: OnceLock::new(),
             }
