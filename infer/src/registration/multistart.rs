@@ -11,7 +11,7 @@ use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion, Vector3};
 use rayon::prelude::*;
 
 use super::evaluate::{Fit, evaluate_serial};
-use super::icp::{IcpConfig, IcpSource, icp_level};
+use super::icp::{IcpConfig, icp_level};
 use super::prepared::PreparedCloud;
 
 #[derive(Clone, Debug, PartialEq)]
@@ -54,10 +54,6 @@ impl MultistartConfig {
         }
     }
 }
-
-/// Coarse clouds at least this large rank their starts on every other
-/// point; a small part's coarse level (a few dozen points) needs them all.
-const SAMPLE_ABOVE: usize = 200;
 
 fn v3(p: [f32; 3]) -> Vector3<f64> {
     Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64)
@@ -152,17 +148,6 @@ pub fn multistart(
     // better half of the survivors gets more, and only `keep` reach the
     // base level. Most starts are hopeless after three iterations.
     let coarse_points = coarse_s.points();
-    // Ranking needs only a sample: every other coarse point scores the
-    // starts, and moves them in the first, widest round, where most are
-    // hopeless. Measured on `registration-pairs`: the same 33/40 successes
-    // and a third less time in this stage. The rounds that decide between
-    // near-equal survivors move every coarse point.
-    let stride = if coarse_points.len() >= SAMPLE_ABOVE { 2 } else { 1 };
-    let sample: Vec<[f32; 3]> = coarse_points.iter().step_by(stride).copied().collect();
-    let sample_source = IcpSource {
-        points: &sample,
-        intensity: None,
-    };
     let mut pool: Vec<(usize, Isometry3<f64>, Fit)> = inits
         .into_iter()
         .enumerate()
@@ -175,18 +160,18 @@ pub fn multistart(
             .map(|(k, init, _)| {
                 if iterations == 0 {
                     // Round 0 only scores the starts as they are.
-                    let fit = evaluate_serial(&sample, &coarse_t.tree, init, coarse_distance);
+                    let fit = evaluate_serial(coarse_points, &coarse_t.tree, init, coarse_distance);
                     return (*k, *init, fit);
                 }
                 let (pose, _) = icp_level(
-                    if r == 1 { &sample_source } else { &coarse_source },
+                    &coarse_source,
                     &coarse_target,
                     init,
                     coarse_distance,
                     iterations,
                     &point_to_plane,
                 );
-                let fit = evaluate_serial(&sample, &coarse_t.tree, &pose, coarse_distance * 0.5);
+                let fit = evaluate_serial(coarse_points, &coarse_t.tree, &pose, coarse_distance * 0.5);
                 (*k, pose, fit)
             })
             .collect();
