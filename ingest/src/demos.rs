@@ -87,7 +87,7 @@ pub fn demonstration(
     let times = observation_times(session, &steps);
     let views = observe(session, profile, &times, voxel, &mut warnings);
     let gripper = match &profile.gripper_mesh {
-        Some(p) => mp_library::ply::read_ply(p).unwrap_or_else(|e| {
+        Some(p) => crate::gripper_mesh::load(p).unwrap_or_else(|e| {
             warnings.push(format!("gripper_mesh: {e}; using the built-in gripper"));
             gripper_model()
         }),

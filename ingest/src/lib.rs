@@ -7,11 +7,13 @@
 //! - [`profile`]: the session profile overriding topics and frames.
 //! - [`keyframes`]: pick / preplace / place, annotated or discovered.
 //! - [`clouds`]: segmented world-frame clouds fused over cameras.
+//! - [`gripper_mesh`]: the profile's gripper mesh (OBJ, STL, PLY) as a cloud.
 //! - [`demos`]: object and placement, and the demo samples of each step.
 
 pub mod cdr;
 pub mod clouds;
 pub mod demos;
+pub mod gripper_mesh;
 pub mod keyframes;
 pub mod messages;
 pub mod profile;

@@ -123,8 +123,16 @@ fn ingest(args: &Args, profile: &Profile) -> anyhow::Result<Totals> {
         )
         .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
     );
+    // A hidden bar drops what `println` gives it: print those lines
+    // ourselves, or warnings and per-file errors vanish from logs.
     macro_rules! say {
-        ($($t:tt)*) => { bar.println(format!($($t)*)) };
+        ($($t:tt)*) => {
+            if bar.is_hidden() {
+                eprintln!($($t)*);
+            } else {
+                bar.println(format!($($t)*));
+            }
+        };
     }
     for (k, input) in args.inputs.iter().enumerate() {
         say!("[{}/{}] {}", k + 1, args.inputs.len(), input.display());

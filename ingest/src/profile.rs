@@ -61,10 +61,18 @@ impl Profile {
             path: path.to_owned(),
             source,
         })?;
-        toml::from_str(&text).map_err(|e| ProfileError::Parse {
+        let mut profile: Self = toml::from_str(&text).map_err(|e| ProfileError::Parse {
             path: path.to_owned(),
             message: e.to_string(),
-        })
+        })?;
+        // A relative mesh path is the profile's neighbour, wherever the
+        // tool is run from.
+        if let (Some(mesh), Some(dir)) = (&profile.gripper_mesh, path.parent())
+            && mesh.is_relative()
+        {
+            profile.gripper_mesh = Some(dir.join(mesh));
+        }
+        Ok(profile)
     }
 
     pub fn world(&self) -> &str {
@@ -93,6 +101,25 @@ impl Profile {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_relative_gripper_mesh_is_the_profiles_neighbour() {
+        let dir = std::env::temp_dir().join(format!("mp-profile-mesh-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).expect("dir");
+        let rel = dir.join("rel.toml");
+        std::fs::write(&rel, "gripper_mesh = \"meshes/hand.stl\"\n").expect("write");
+        assert_eq!(
+            Profile::load(&rel).expect("load").gripper_mesh,
+            Some(dir.join("meshes/hand.stl"))
+        );
+        let abs = dir.join("abs.toml");
+        std::fs::write(&abs, "gripper_mesh = \"/opt/robot/hand.obj\"\n").expect("write");
+        assert_eq!(
+            Profile::load(&abs).expect("load").gripper_mesh,
+            Some(PathBuf::from("/opt/robot/hand.obj"))
+        );
+        std::fs::remove_dir_all(&dir).ok();
+    }
 
     #[test]
     fn parses_the_contract_example_and_rejects_typos() {

@@ -3,8 +3,9 @@
 //!
 //! Reads `ascii` and `binary_little_endian` / `binary_big_endian` files:
 //! the `vertex` element's `x y z` (any numeric type), `red green blue`
-//! (`uchar`, or floats in 0..1 as some tools write) and `nx ny nz`; other
-//! properties and elements (faces, ...) are skipped. Writes
+//! (`uchar`, or floats in 0..1 as some tools write) and `nx ny nz`, and
+//! (with [`read_ply_mesh`]) the `face` element's vertex index lists; other
+//! properties and elements are skipped. Writes
 //! `binary_little_endian` (or `ascii`) with float positions and normals and
 //! uchar colors, which is what Open3D writes and reads.
 
@@ -128,16 +129,27 @@ enum Format {
 
 /// Reads the vertices of a PLY file as a cloud.
 pub fn read_ply(path: impl AsRef<Path>) -> Result<PointCloud, PlyError> {
+    read_ply_mesh(path).map(|(cloud, _)| cloud)
+}
+
+/// Reads a PLY file's vertices and its faces as triangles (polygons split
+/// into fans); a point cloud has no faces.
+pub fn read_ply_mesh(path: impl AsRef<Path>) -> Result<(PointCloud, Vec<[u32; 3]>), PlyError> {
     let path = path.as_ref();
     let bytes = std::fs::read(path).map_err(|source| PlyError::Io {
         path: path.to_owned(),
         source,
     })?;
-    parse_ply(&bytes, path)
+    parse_ply_mesh(&bytes, path)
 }
 
 /// Parses PLY bytes; `path` only names the source in errors.
 pub fn parse_ply(bytes: &[u8], path: &Path) -> Result<PointCloud, PlyError> {
+    parse_ply_mesh(bytes, path).map(|(cloud, _)| cloud)
+}
+
+/// [`parse_ply`], with the faces as triangles.
+pub fn parse_ply_mesh(bytes: &[u8], path: &Path) -> Result<(PointCloud, Vec<[u32; 3]>), PlyError> {
     let header_err = |line: usize, reason: &str| PlyError::Header {
         path: path.to_owned(),
         line,
@@ -276,10 +288,29 @@ pub fn parse_ply(bytes: &[u8], path: &Path) -> Result<PointCloud, PlyError> {
     let mut normals = Vec::with_capacity(if normal_idx.is_some() { nv } else { 0 });
     cloud.points.reserve(nv);
     let mut values = Vec::new();
+    let mut list = Vec::new();
+    let mut triangles = Vec::new();
     for (ei, el) in elements.iter().enumerate() {
+        let faces = el.name == "face";
         for row in 0..el.count {
             values.clear();
-            reader.row(el, row, &mut values)?;
+            list.clear();
+            reader.row(el, row, &mut values, &mut list)?;
+            if faces {
+                let bad = |v: f64| !(v >= 0.0 && v < nv as f64 && v.fract() == 0.0);
+                if let Some(&v) = list.iter().find(|&&v| bad(v)) {
+                    return Err(PlyError::BadValue {
+                        path: path.to_owned(),
+                        element: el.name.clone(),
+                        row,
+                        value: format!("vertex index {v} (the file has {nv} vertices)"),
+                    });
+                }
+                for k in 2..list.len() {
+                    triangles.push([list[0] as u32, list[k - 1] as u32, list[k] as u32]);
+                }
+                continue;
+            }
             if ei != vertex_idx {
                 continue;
             }
@@ -310,7 +341,7 @@ pub fn parse_ply(bytes: &[u8], path: &Path) -> Result<PointCloud, PlyError> {
     if normal_idx.is_some() {
         cloud.normals = Some(normals);
     }
-    Ok(cloud)
+    Ok((cloud, triangles))
 }
 
 struct Rows<'a> {
@@ -322,9 +353,16 @@ struct Rows<'a> {
 }
 
 impl<'a> Rows<'a> {
-    /// Reads one row; scalar property values are pushed in order (lists
-    /// push nothing, so indices match the scalar property order).
-    fn row(&mut self, el: &Element, row: usize, out: &mut Vec<f64>) -> Result<(), PlyError> {
+    /// Reads one row; scalar property values are pushed to `out` in order
+    /// (a list pushes NaN there, so indices match the property order), the
+    /// items of every list to `list`.
+    fn row(
+        &mut self,
+        el: &Element,
+        row: usize,
+        out: &mut Vec<f64>,
+        list: &mut Vec<f64>,
+    ) -> Result<(), PlyError> {
         let truncated = || PlyError::Truncated {
             path: self.path.to_owned(),
             element: el.name.clone(),
@@ -344,10 +382,9 @@ impl<'a> Rows<'a> {
                             let end = self.pos + count.size();
                             let b = self.bytes.get(self.pos..end).ok_or_else(truncated)?;
                             let n = count.read(b, *big).max(0.0) as usize;
+                            let items = self.bytes.get(end..end + n * item.size()).ok_or_else(truncated)?;
+                            list.extend(items.chunks_exact(item.size()).map(|c| item.read(c, *big)));
                             self.pos = end + n * item.size();
-                            if self.pos > self.bytes.len() {
-                                return Err(truncated());
-                            }
                             out.push(f64::NAN);
                         }
                     }
@@ -380,7 +417,7 @@ impl<'a> Rows<'a> {
                         Property::List { .. } => {
                             let n = next(toks)?.max(0.0) as usize;
                             for _ in 0..n {
-                                next(toks)?;
+                                list.push(next(toks)?);
                             }
                             out.push(f64::NAN);
                         }
@@ -484,6 +521,52 @@ mod tests {
         assert_eq!(c.points, vec![[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]]);
         assert_eq!(c.colors, Some(vec![[255, 0, 0], [0, 255, 0]]));
         assert!(c.normals.is_none());
+    }
+
+    #[test]
+    fn binary_faces_become_triangle_fans() {
+        // A big-endian quad (one 4-gon face) and a little-endian triangle
+        // with 16-bit indices: both list layouts, both byte orders.
+        let mut quad = b"ply\nformat binary_big_endian 1.0\nelement vertex 4\nproperty float x\nproperty float y\nproperty float z\nelement face 1\nproperty list uchar int vertex_indices\nend_header\n".to_vec();
+        for p in [
+            [0.0f32, 0.0, 0.0],
+            [1.0, 0.0, 0.0],
+            [1.0, 1.0, 0.0],
+            [0.0, 1.0, 0.0],
+        ] {
+            for v in p {
+                quad.extend(v.to_be_bytes());
+            }
+        }
+        quad.push(4);
+        for i in [0i32, 1, 2, 3] {
+            quad.extend(i.to_be_bytes());
+        }
+        let (cloud, tris) = parse_ply_mesh(&quad, Path::new("quad.ply")).unwrap();
+        assert_eq!(cloud.len(), 4);
+        assert_eq!(tris, vec![[0, 1, 2], [0, 2, 3]]);
+
+        let mut tri = b"ply\nformat binary_little_endian 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\nelement face 1\nproperty list uchar ushort vertex_index\nend_header\n".to_vec();
+        for p in [[0.0f32, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]] {
+            for v in p {
+                tri.extend(v.to_le_bytes());
+            }
+        }
+        tri.push(3);
+        for i in [2u16, 1, 0] {
+            tri.extend(i.to_le_bytes());
+        }
+        let (_, tris) = parse_ply_mesh(&tri, Path::new("tri.ply")).unwrap();
+        assert_eq!(tris, vec![[2, 1, 0]]);
+        // A face past the vertices is an error naming file and index.
+        let n = tri.len();
+        tri[n - 6..n - 4].copy_from_slice(&9u16.to_le_bytes());
+        let e = parse_ply_mesh(&tri, Path::new("tri.ply"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("tri.ply") && e.contains("vertex index 9"), "{e}");
+        // Cut inside the face list: truncated, not a panic.
+        assert!(parse_ply_mesh(&tri[..n - 1], Path::new("tri.ply")).is_err());
     }
 
     #[test]

@@ -1,0 +1,86 @@
+//! `mp-ingest` as a user runs it, output piped (as in CI or a script).
+
+use std::path::Path;
+use std::process::Command;
+
+use mp_datasets::session::{Options, generate};
+
+fn ingest(library: &Path, profile: &Path, session: &Path) -> (bool, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_mp-ingest"))
+        .arg("--library")
+        .arg(library)
+        .arg("--profile")
+        .arg(profile)
+        .arg(session)
+        .output()
+        .expect("run mp-ingest");
+    (
+        out.status.success(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+/// The gripper cloud of the library's pick sample (step 1).
+fn pick_gripper_points(library: &Path) -> usize {
+    let lib = mp_library::store::Library::new(library);
+    let files = lib.files().expect("library files");
+    let samples: Vec<_> = files
+        .iter()
+        .flat_map(|f| mp_library::store::read_file(f).expect("samples"))
+        .collect();
+    let pick = samples.iter().find(|s| s.phase == "pick").expect("a pick sample");
+    pick.part_a.len()
+}
+
+#[test]
+fn the_profiles_gripper_mesh_is_used_and_a_bad_one_is_reported() {
+    let dir = std::env::temp_dir().join(format!("mp-ingest-cli-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).expect("dir");
+    let opts = Options {
+        cameras: 2,
+        width: 320,
+        height: 240,
+        ..Options::default()
+    };
+    let task = mp_datasets::tasks::task("phone-on-base").expect("task");
+    let session = generate(&task, 3, &opts, &dir).expect("session");
+
+    // A 2 × 10 cm plate as one OBJ quad, beside the profile that names it.
+    std::fs::write(
+        dir.join("plate.obj"),
+        "o plate\nv -0.01 -0.05 -0.1\nv 0.01 -0.05 -0.1\nv 0.01 0.05 -0.1\nv -0.01 0.05 -0.1\nf 1 2 3 4\n",
+    )
+    .expect("obj");
+    std::fs::write(dir.join("mesh.toml"), "gripper_mesh = \"plate.obj\"\n").expect("profile");
+    std::fs::write(dir.join("none.toml"), "").expect("profile");
+    std::fs::write(dir.join("bad.toml"), "gripper_mesh = \"gone.stl\"\n").expect("profile");
+
+    let (ok, log) = ingest(&dir.join("lib-mesh"), &dir.join("mesh.toml"), &session);
+    assert!(ok, "{log}");
+    let (ok, log_builtin) = ingest(&dir.join("lib-builtin"), &dir.join("none.toml"), &session);
+    assert!(ok, "{log_builtin}");
+    // The plate sampled on its surface, one point per 2 mm voxel: about
+    // 10 × 50 of them.
+    let plate = pick_gripper_points(&dir.join("lib-mesh"));
+    assert!((500..1300).contains(&plate), "{plate} points from the plate mesh");
+    assert_ne!(plate, pick_gripper_points(&dir.join("lib-builtin")));
+
+    // A missing mesh: ingest goes on with the built-in gripper and says so
+    // on a piped stderr, naming the file.
+    let (ok, log) = ingest(&dir.join("lib-bad"), &dir.join("bad.toml"), &session);
+    assert!(ok, "{log}");
+    assert!(
+        log.contains("warning: gripper_mesh") && log.contains("gone.stl"),
+        "{log}"
+    );
+    assert!(
+        log.contains("wrote 3 samples"),
+        "per-file lines must reach a pipe: {log}"
+    );
+    assert_eq!(
+        pick_gripper_points(&dir.join("lib-bad")),
+        pick_gripper_points(&dir.join("lib-builtin"))
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}
