@@ -82,6 +82,92 @@ fn dist2(a: &Feature, b: &Feature) -> f32 {
     }
 }
 
+/// [`dist2`] of four rows against one target, bit for bit the same sums:
+/// the target is loaded once for all four, and the four horizontal sums
+/// are done as one 4×4 transpose and two vector adds.
+#[inline(always)]
+fn dist2_x4(rows: [&Feature; 4], b: &Feature) -> [f32; 4] {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::x86_64::{_mm_add_ps, _mm_loadu_ps, _mm_mul_ps, _mm_setzero_ps, _mm_sub_ps};
+        // SAFETY: SSE2 is part of the x86_64 baseline; every load reads
+        // four floats at offsets 0..32, inside the 33-float arrays.
+        unsafe {
+            let pb = b.as_ptr();
+            let sums = rows.map(|a| {
+                let pa = a.as_ptr();
+                let mut acc0 = _mm_setzero_ps();
+                let mut acc1 = _mm_setzero_ps();
+                for k in (0..32).step_by(8) {
+                    let d0 = _mm_sub_ps(_mm_loadu_ps(pa.add(k)), _mm_loadu_ps(pb.add(k)));
+                    let d1 = _mm_sub_ps(_mm_loadu_ps(pa.add(k + 4)), _mm_loadu_ps(pb.add(k + 4)));
+                    acc0 = _mm_add_ps(acc0, _mm_mul_ps(d0, d0));
+                    acc1 = _mm_add_ps(acc1, _mm_mul_ps(d1, d1));
+                }
+                _mm_add_ps(acc0, acc1)
+            });
+            reduce_x4(sums, rows, b)
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        rows.map(|a| dist2(a, b))
+    }
+}
+
+/// [`dist2_x4`] with AVX: one 8-lane register holds exactly the two 4-lane
+/// accumulators of the SSE form (same products, added in the same order),
+/// so the distances are bit for bit the same on machines with and without
+/// AVX, in half the instructions.
+///
+/// # Safety
+/// The CPU must support AVX.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx")]
+#[inline]
+unsafe fn dist2_x4_avx(rows: [&Feature; 4], b: &Feature) -> [f32; 4] {
+    use std::arch::x86_64::{
+        _mm_add_ps, _mm256_add_ps, _mm256_castps256_ps128, _mm256_extractf128_ps, _mm256_loadu_ps,
+        _mm256_mul_ps, _mm256_setzero_ps, _mm256_sub_ps,
+    };
+    let pb = b.as_ptr();
+    let sums = rows.map(|a| {
+        let pa = a.as_ptr();
+        let mut acc = _mm256_setzero_ps();
+        for k in (0..32).step_by(8) {
+            // SAFETY: eight floats at offsets 0..32, inside the arrays.
+            let d = unsafe { _mm256_sub_ps(_mm256_loadu_ps(pa.add(k)), _mm256_loadu_ps(pb.add(k))) };
+            acc = _mm256_add_ps(acc, _mm256_mul_ps(d, d));
+        }
+        _mm_add_ps(_mm256_castps256_ps128(acc), _mm256_extractf128_ps(acc, 1))
+    });
+    reduce_x4(sums, rows, b)
+}
+
+/// Lane sums of four rows' accumulators, plus the 33rd bin: the same
+/// `(l0 + l1) + (l2 + l3) + d²` as [`dist2`], four rows at a time.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+fn reduce_x4(sums: [std::arch::x86_64::__m128; 4], rows: [&Feature; 4], b: &Feature) -> [f32; 4] {
+    use std::arch::x86_64::{_MM_TRANSPOSE4_PS, _mm_add_ps, _mm_set_ps, _mm_storeu_ps};
+    let [mut l0, mut l1, mut l2, mut l3] = sums;
+    let last = |a: &Feature| {
+        let d = a[32] - b[32];
+        d * d
+    };
+    let mut out = [0.0f32; 4];
+    // SAFETY: SSE2 is part of the x86_64 baseline; the store writes the
+    // four floats of `out`.
+    unsafe {
+        // Lane r of `lk` is now lane k of row r's sum.
+        _MM_TRANSPOSE4_PS(&mut l0, &mut l1, &mut l2, &mut l3);
+        let tail = _mm_set_ps(last(rows[3]), last(rows[2]), last(rows[1]), last(rows[0]));
+        let total = _mm_add_ps(_mm_add_ps(_mm_add_ps(l0, l1), _mm_add_ps(l2, l3)), tail);
+        _mm_storeu_ps(out.as_mut_ptr(), total);
+    }
+    out
+}
+
 /// Nearest target for every source feature and nearest source for every
 /// target feature. Ties go to the lower index, so the answer does not
 /// depend on how the work was split.
@@ -98,19 +184,51 @@ type BlockResult = (Vec<u32>, Vec<(f32, u32)>);
 
 /// Row minima of one block of source rows against every target, and the
 /// block's partial column minima.
-#[inline(never)]
 fn block_minima(rows: &[Feature], base: u32, tgt: &[Feature]) -> BlockResult {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx") {
+        // SAFETY: AVX was just detected.
+        return unsafe { block_minima_avx(rows, base, tgt) };
+    }
+    block_minima_with(rows, base, tgt, dist2_x4)
+}
+
+/// # Safety
+/// The CPU must support AVX.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx")]
+unsafe fn block_minima_avx(rows: &[Feature], base: u32, tgt: &[Feature]) -> BlockResult {
+    // SAFETY: this function only runs where AVX is present.
+    block_minima_with(rows, base, tgt, |r, b| unsafe { dist2_x4_avx(r, b) })
+}
+
+#[inline(always)]
+fn block_minima_with(
+    rows: &[Feature],
+    base: u32,
+    tgt: &[Feature],
+    dist_x4: impl Fn([&Feature; 4], &Feature) -> [f32; 4],
+) -> BlockResult {
     let mut row_best = vec![(f32::INFINITY, 0u32); rows.len()];
     let mut col_best = vec![(f32::INFINITY, 0u32); tgt.len()];
+    let quads = rows.len() / 4 * 4;
     for (j, t) in tgt.iter().enumerate() {
-        for (r, s) in rows.iter().enumerate() {
-            let d = dist2(s, t);
+        let mut visit = |r: usize, d: f32| {
             if d < row_best[r].0 {
                 row_best[r] = (d, j as u32);
             }
             if d < col_best[j].0 {
                 col_best[j] = (d, base + r as u32);
             }
+        };
+        for r in (0..quads).step_by(4) {
+            let d = dist_x4([&rows[r], &rows[r + 1], &rows[r + 2], &rows[r + 3]], t);
+            for (k, d) in d.into_iter().enumerate() {
+                visit(r + k, d);
+            }
+        }
+        for (r, s) in rows.iter().enumerate().skip(quads) {
+            visit(r, dist2(s, t));
         }
     }
     (row_best.into_iter().map(|x| x.1).collect(), col_best)
@@ -199,6 +317,25 @@ mod tests {
         let plain: f32 = a.iter().zip(&b).map(|(x, y)| (x - y) * (x - y)).sum();
         assert!((dist2(&a, &b) - plain).abs() <= 1e-3 * plain.max(1.0));
         assert_eq!(dist2(&a, &a), 0.0);
+    }
+
+    #[test]
+    fn four_row_kernels_give_dist2_bit_for_bit() {
+        // The matcher's four-row forms (SSE, and AVX where the CPU has it)
+        // must equal one-pair `dist2` exactly, or results would depend on
+        // the block layout and on the machine.
+        let rows = feats(4, 9);
+        let quad = [&rows[0], &rows[1], &rows[2], &rows[3]];
+        for t in feats(50, 10) {
+            let one = quad.map(|r| dist2(r, &t).to_bits());
+            assert_eq!(dist2_x4(quad, &t).map(f32::to_bits), one);
+            #[cfg(target_arch = "x86_64")]
+            if std::arch::is_x86_feature_detected!("avx") {
+                // SAFETY: AVX was just detected.
+                let avx = unsafe { dist2_x4_avx(quad, &t) };
+                assert_eq!(avx.map(f32::to_bits), one);
+            }
+        }
     }
 
     #[test]
