@@ -17,8 +17,9 @@ pub struct KdTree {
     tree: Option<ImmutableKdTree<f32, 3>>,
     points: Vec<[f32; 3]>,
     /// Fixed-radius grids built so far, one per radius asked (a cloud is
-    /// asked at one or two radii: its level's ICP and fitness distances).
-    grids: Mutex<Vec<Arc<FixedRadiusGrid>>>,
+    /// asked at one or two radii: its level's ICP and fitness distances);
+    /// `None` where none could be built, so that it is not tried again.
+    grids: Mutex<Vec<(f32, Option<Arc<FixedRadiusGrid>>)>>,
 }
 
 impl KdTree {
@@ -39,17 +40,23 @@ impl KdTree {
     /// for that radius (built on first use, then shared), or by the tree
     /// when no grid can be built. Fetch once, query many times.
     pub fn within(&self, radius: f32) -> Within<'_> {
+        if !(radius > 0.0 && radius.is_finite()) {
+            return Within {
+                tree: self,
+                grid: None,
+            };
+        }
         let grid = {
             // A poisoned lock only means another registration panicked
             // mid-build; the grids already listed are complete.
             let mut grids = self.grids.lock().unwrap_or_else(|e| e.into_inner());
-            match grids.iter().find(|g| g.radius() == radius) {
-                Some(g) => Some(g.clone()),
-                None => FixedRadiusGrid::new(&self.points, radius).map(|g| {
-                    let g = Arc::new(g);
-                    grids.push(g.clone());
+            match grids.iter().find(|(r, _)| *r == radius) {
+                Some((_, g)) => g.clone(),
+                None => {
+                    let g = FixedRadiusGrid::new(&self.points, radius).map(Arc::new);
+                    grids.push((radius, g.clone()));
                     g
-                }),
+                }
             }
         };
         Within { tree: self, grid }
