@@ -50,26 +50,13 @@ pub type Correspondences = Vec<(u32, u32)>;
 fn dist2(a: &Feature, b: &Feature) -> f32 {
     #[cfg(target_arch = "x86_64")]
     {
-        use std::arch::x86_64::{
-            _mm_add_ps, _mm_loadu_ps, _mm_mul_ps, _mm_setzero_ps, _mm_storeu_ps, _mm_sub_ps,
-        };
-        // SAFETY: SSE2 is part of the x86_64 baseline; every load reads
-        // four floats at offsets 0..32, inside the 33-float arrays.
-        unsafe {
-            let (pa, pb) = (a.as_ptr(), b.as_ptr());
-            let mut acc0 = _mm_setzero_ps();
-            let mut acc1 = _mm_setzero_ps();
-            for k in (0..32).step_by(8) {
-                let d0 = _mm_sub_ps(_mm_loadu_ps(pa.add(k)), _mm_loadu_ps(pb.add(k)));
-                let d1 = _mm_sub_ps(_mm_loadu_ps(pa.add(k + 4)), _mm_loadu_ps(pb.add(k + 4)));
-                acc0 = _mm_add_ps(acc0, _mm_mul_ps(d0, d0));
-                acc1 = _mm_add_ps(acc1, _mm_mul_ps(d1, d1));
-            }
-            let mut lanes = [0.0f32; 4];
-            _mm_storeu_ps(lanes.as_mut_ptr(), _mm_add_ps(acc0, acc1));
-            let d = a[32] - b[32];
-            (lanes[0] + lanes[1]) + (lanes[2] + lanes[3]) + d * d
-        }
+        use std::arch::x86_64::_mm_storeu_ps;
+        let mut lanes = [0.0f32; 4];
+        // SAFETY: SSE2 is part of the x86_64 baseline; the store writes the
+        // four floats of `lanes`.
+        unsafe { _mm_storeu_ps(lanes.as_mut_ptr(), lane_sums(a, b)) };
+        let d = a[32] - b[32];
+        (lanes[0] + lanes[1]) + (lanes[2] + lanes[3]) + d * d
     }
     #[cfg(not(target_arch = "x86_64"))]
     {
@@ -82,32 +69,37 @@ fn dist2(a: &Feature, b: &Feature) -> f32 {
     }
 }
 
+/// The squared differences of bins 0..32, summed into four lanes (two
+/// accumulators, added at the end): the part of [`dist2`] that the SSE
+/// forms share, so that they all add the same products in the same order.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+fn lane_sums(a: &Feature, b: &Feature) -> std::arch::x86_64::__m128 {
+    use std::arch::x86_64::{_mm_add_ps, _mm_loadu_ps, _mm_mul_ps, _mm_setzero_ps, _mm_sub_ps};
+    let (pa, pb) = (a.as_ptr(), b.as_ptr());
+    // SAFETY: SSE2 is part of the x86_64 baseline; every load reads four
+    // floats at offsets 0..32, inside the 33-float arrays.
+    unsafe {
+        let mut acc0 = _mm_setzero_ps();
+        let mut acc1 = _mm_setzero_ps();
+        for k in (0..32).step_by(8) {
+            let d0 = _mm_sub_ps(_mm_loadu_ps(pa.add(k)), _mm_loadu_ps(pb.add(k)));
+            let d1 = _mm_sub_ps(_mm_loadu_ps(pa.add(k + 4)), _mm_loadu_ps(pb.add(k + 4)));
+            acc0 = _mm_add_ps(acc0, _mm_mul_ps(d0, d0));
+            acc1 = _mm_add_ps(acc1, _mm_mul_ps(d1, d1));
+        }
+        _mm_add_ps(acc0, acc1)
+    }
+}
+
 /// [`dist2`] of four rows against one target, bit for bit the same sums:
-/// the target is loaded once for all four, and the four horizontal sums
+/// the target stays in cache for all four, and the four horizontal sums
 /// are done as one 4×4 transpose and two vector adds.
 #[inline(always)]
 fn dist2_x4(rows: [&Feature; 4], b: &Feature) -> [f32; 4] {
     #[cfg(target_arch = "x86_64")]
     {
-        use std::arch::x86_64::{_mm_add_ps, _mm_loadu_ps, _mm_mul_ps, _mm_setzero_ps, _mm_sub_ps};
-        // SAFETY: SSE2 is part of the x86_64 baseline; every load reads
-        // four floats at offsets 0..32, inside the 33-float arrays.
-        unsafe {
-            let pb = b.as_ptr();
-            let sums = rows.map(|a| {
-                let pa = a.as_ptr();
-                let mut acc0 = _mm_setzero_ps();
-                let mut acc1 = _mm_setzero_ps();
-                for k in (0..32).step_by(8) {
-                    let d0 = _mm_sub_ps(_mm_loadu_ps(pa.add(k)), _mm_loadu_ps(pb.add(k)));
-                    let d1 = _mm_sub_ps(_mm_loadu_ps(pa.add(k + 4)), _mm_loadu_ps(pb.add(k + 4)));
-                    acc0 = _mm_add_ps(acc0, _mm_mul_ps(d0, d0));
-                    acc1 = _mm_add_ps(acc1, _mm_mul_ps(d1, d1));
-                }
-                _mm_add_ps(acc0, acc1)
-            });
-            reduce_x4(sums, rows, b)
-        }
+        reduce_x4(rows.map(|a| lane_sums(a, b)), rows, b)
     }
     #[cfg(not(target_arch = "x86_64"))]
     {
