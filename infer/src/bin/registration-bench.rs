@@ -1,20 +1,22 @@
 //! `registration-bench`: the engine over a fixed set of PLY pairs, with
-//! per-stage times and success rates.
+//! symmetry-aware success per object and per-stage times.
 //!
-//! The pairs come from `mp-datasets registration-pairs` (or any directory
-//! with the same `pairs.json` manifest); `infer/bench/open3d_compare.sh` runs
-//! Open3D on the same directory and prints both side by side.
+//! Reads either pair format (see `mp_infer::pair_set`): the project's own
+//! (`mp-datasets registration-pairs`) or the foreign development set's
+//! (`../shared/pairs-dev`). `--results` writes the transforms in
+//! `score_pairs.py`'s input format; `--score` judges another engine's
+//! results file with the same scorer, which is how
+//! `infer/bench/open3d_compare.sh` puts Open3D beside us.
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
-use std::time::Instant;
 
 use anyhow::Context;
 use clap::{Parser, ValueEnum};
+use mp_infer::pair_set::{Pair, read_pair_set};
 use mp_infer::registration::{Matcher, RegistrationConfig, register};
-use mp_library::ply::read_ply;
-use mp_library::pose::pose_error;
-use serde::Deserialize;
+use mp_library::Pose;
+use mp_library::pose::{from_row_major, to_row_major};
 
 #[derive(Clone, Copy, ValueEnum)]
 enum MatcherArg {
@@ -23,7 +25,8 @@ enum MatcherArg {
 }
 
 /// Runs the registration engine on every pair of a pairs.json manifest and
-/// reports accuracy (rotation/translation error against the truth) and time.
+/// reports symmetry-aware success (at 5°/5 mm, 2°/2 mm and a threshold of
+/// your own) per object and overall, and the time of each stage.
 #[derive(Parser)]
 #[command(version)]
 struct Args {
@@ -39,23 +42,92 @@ struct Args {
     /// Rayon threads (default: all cores).
     #[arg(long)]
     threads: Option<usize>,
-    /// Success: rotation error below this many degrees...
+    /// Register the clouds without their colors (geometry only).
+    #[arg(long)]
+    no_color: bool,
+    /// Override the candidate score's cap, metres (default 2.5·voxel).
+    #[arg(long)]
+    score_cap: Option<f64>,
+    /// Override the cap of the score's target-to-source direction, metres.
+    #[arg(long)]
+    score_cap_target: Option<f64>,
+    /// Override how far the last refinement's scale may move from 1.
+    #[arg(long)]
+    max_scale_change: Option<f64>,
+    /// Only pairs whose id or object contains this.
+    #[arg(long)]
+    only: Option<String>,
+    /// A third success column: rotation error below this many degrees...
     #[arg(long, default_value_t = 1.0)]
     max_rotation_deg: f64,
     /// ...and translation error below this many metres.
     #[arg(long, default_value_t = 0.002)]
     max_translation: f64,
+    /// Write the transforms as score_pairs.py reads them
+    /// (`{"results": [{"id", "T", "ms"}]}`).
+    #[arg(long)]
+    results: Option<PathBuf>,
+    /// Do not register: score this results file (another engine's, in
+    /// score_pairs.py's format) against the pairs.
+    #[arg(long)]
+    score: Option<PathBuf>,
     /// Print one JSON object per pair and a summary object.
     #[arg(long)]
     json: bool,
 }
 
-#[derive(Deserialize)]
-struct Entry {
-    name: String,
-    source: String,
-    target: String,
-    transform: Vec<Vec<f64>>,
+struct Row {
+    object: String,
+    rot_deg: f64,
+    trans_m: f64,
+    ms: f64,
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    v.sort_by(f64::total_cmp);
+    let n = v.len();
+    if n % 2 == 1 { v[n / 2] } else { 0.5 * (v[n / 2 - 1] + v[n / 2]) }
+}
+
+fn rate(rows: &[&Row], deg: f64, m: f64) -> f64 {
+    let ok = rows.iter().filter(|r| r.rot_deg < deg && r.trans_m < m).count();
+    100.0 * ok as f64 / rows.len().max(1) as f64
+}
+
+fn summary(rows: &[&Row], args: &Args) -> serde_json::Value {
+    serde_json::json!({
+        "pairs": rows.len(),
+        "success_5deg_5mm": rate(rows, 5.0, 0.005),
+        "success_2deg_2mm": rate(rows, 2.0, 0.002),
+        "success_custom": rate(rows, args.max_rotation_deg, args.max_translation),
+        "median_ms": median(rows.iter().map(|r| r.ms).collect()),
+        "median_rot_deg": median(rows.iter().map(|r| r.rot_deg).collect()),
+        "median_trans_mm": median(rows.iter().map(|r| r.trans_m * 1e3).collect()),
+    })
+}
+
+/// Another engine's transforms, by pair id.
+fn read_results(path: &PathBuf) -> anyhow::Result<BTreeMap<String, (Pose, f64)>> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let v: serde_json::Value = serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
+    let mut out = BTreeMap::new();
+    for r in v["results"].as_array().into_iter().flatten() {
+        let id = r["id"].as_str().unwrap_or_default().to_owned();
+        let flat: Vec<f64> = r["T"]
+            .as_array()
+            .into_iter()
+            .flatten()
+            .flat_map(|row| row.as_array().into_iter().flatten().filter_map(|x| x.as_f64()))
+            .collect();
+        let arr: [f64; 16] = flat
+            .try_into()
+            .map_err(|_| anyhow::anyhow!("{}: pair {id}: T is not 4x4", path.display()))?;
+        out.insert(id, (from_row_major(&arr), r["ms"].as_f64().unwrap_or(f64::NAN)));
+    }
+    Ok(out)
 }
 
 fn main() -> anyhow::Result<()> {
@@ -63,83 +135,142 @@ fn main() -> anyhow::Result<()> {
     if let Some(n) = args.threads {
         rayon::ThreadPoolBuilder::new().num_threads(n).build_global()?;
     }
-    let manifest_path = args.pairs.join("pairs.json");
-    let text = std::fs::read_to_string(&manifest_path)
-        .with_context(|| format!("reading {}", manifest_path.display()))?;
-    let entries: Vec<Entry> =
-        serde_json::from_str(&text).with_context(|| format!("parsing {}", manifest_path.display()))?;
+    let pairs: Vec<Pair> = read_pair_set(&args.pairs)?
+        .into_iter()
+        .filter(|p| args.only.as_ref().is_none_or(|s| p.id.contains(s) || p.object.contains(s)))
+        .collect();
+    let theirs = args.score.as_ref().map(read_results).transpose()?;
     let mut cfg = RegistrationConfig::for_voxel(args.voxel);
+    if let Some(c) = args.score_cap {
+        cfg.score_cap = c;
+    }
+    if let Some(c) = args.max_scale_change {
+        cfg.symmetric.max_scale_change = c;
+    }
+    if let Some(c) = args.score_cap_target {
+        cfg.score_cap_target = c;
+    }
     cfg.correspondence.matcher = match args.matcher {
         MatcherArg::Brute => Matcher::BruteForce,
         MatcherArg::Kdtree => Matcher::KdTree,
     };
-    let mut stage_sum: BTreeMap<&'static str, f64> = BTreeMap::new();
-    let (mut ok, mut n) = (0usize, 0usize);
-    let started = Instant::now();
+    let mut stages: BTreeMap<&'static str, Vec<f64>> = BTreeMap::new();
+    let mut rows = Vec::new();
+    let mut results = Vec::new();
     if !args.json {
         println!(
-            "{:18} {:>8} {:>9} {:>8} {:>9} {:16}",
-            "pair", "rot°", "trans mm", "fitness", "ms", "strategy"
+            "{:24} {:>5} {:>8} {:>9} {:>8} {:>8} {:16}",
+            "pair", "n", "rot°", "trans mm", "fitness", "ms", "strategy"
         );
     }
-    for e in &entries {
-        let source = read_ply(args.pairs.join(&e.source))?;
-        let target = read_ply(args.pairs.join(&e.target))?;
-        let flat: Vec<f64> = e.transform.iter().flatten().copied().collect();
-        let arr: [f64; 16] = flat
-            .try_into()
-            .map_err(|_| anyhow::anyhow!("{}: transform is not 4x4", e.name))?;
-        let truth = mp_library::pose::from_row_major(&arr);
-        let r = register(&source, &target, &cfg, args.seed).with_context(|| format!("pair {}", e.name))?;
-        // Error of the composed motion, measured in the target's frame, so
-        // that it does not grow with the distance to the origin.
-        let (te, re) = pose_error(&(truth * r.transform.inverse()), &mp_library::Pose::identity());
-        let success = re < args.max_rotation_deg && te < args.max_translation;
-        ok += success as usize;
-        n += 1;
-        for (k, v) in &r.timings_ms {
-            *stage_sum.entry(k).or_default() += v;
+    for p in &pairs {
+        let (mut source, mut target) = p.load()?;
+        if args.no_color {
+            source.colors = None;
+            target.colors = None;
         }
-        let total = r.timings_ms.get("total").copied().unwrap_or(0.0);
+        let (transform, ms, fitness, strategy) = match &theirs {
+            Some(t) => {
+                let (pose, ms) = t.get(&p.id).copied().unwrap_or((Pose::identity(), f64::NAN));
+                (pose, ms, f64::NAN, "-".to_owned())
+            }
+            None => {
+                let r = register(&source, &target, &cfg, args.seed).with_context(|| format!("pair {}", p.id))?;
+                for (k, v) in &r.timings_ms {
+                    stages.entry(k).or_default().push(*v);
+                }
+                let ms = r.timings_ms.get("total").copied().unwrap_or(f64::NAN);
+                (r.transform, ms, r.fitness, r.strategy.to_string())
+            }
+        };
+        let (rot_deg, trans_m) = p.error(&transform, &source.centroid());
+        let ok5 = rot_deg < 5.0 && trans_m < 0.005;
+        let ok2 = rot_deg < 2.0 && trans_m < 0.002;
         if args.json {
             println!(
                 "{}",
-                serde_json::json!({"pair": e.name, "rotation_deg": re, "translation_m": te, "fitness": r.fitness,
-                    "success": success, "strategy": r.strategy, "timings_ms": r.timings_ms})
+                serde_json::json!({"pair": p.id, "object": p.object, "rotation_deg": rot_deg, "translation_m": trans_m,
+                    "fitness": fitness, "ms": ms, "success_5deg_5mm": ok5, "success_2deg_2mm": ok2, "strategy": strategy})
             );
         } else {
             println!(
-                "{:18} {:8.3} {:9.3} {:8.4} {:9.1} {:16}{}",
-                e.name,
-                re,
-                te * 1e3,
-                r.fitness,
-                total,
-                r.strategy,
-                if success { "" } else { "  FAIL" }
+                "{:24} {:5} {:8.3} {:9.3} {:8.4} {:8.1} {:16}{}",
+                p.id,
+                source.len(),
+                rot_deg,
+                trans_m * 1e3,
+                fitness,
+                ms,
+                strategy,
+                if ok5 {
+                    if ok2 { "" } else { "  (5/5 only)" }
+                } else {
+                    "  FAIL"
+                }
             );
         }
+        let m = to_row_major(&transform);
+        results.push(serde_json::json!({"id": p.id, "T": m.chunks(4).collect::<Vec<_>>(), "ms": ms}));
+        rows.push(Row {
+            object: p.object.clone(),
+            rot_deg,
+            trans_m,
+            ms,
+        });
     }
-    let wall = started.elapsed().as_secs_f64();
-    let mean: BTreeMap<&str, f64> = stage_sum.iter().map(|(k, v)| (*k, v / n.max(1) as f64)).collect();
+    if let Some(path) = &args.results {
+        let text = serde_json::to_string(&serde_json::json!({"results": results}))?;
+        std::fs::write(path, text).with_context(|| format!("writing {}", path.display()))?;
+    }
+    let mut by_object: BTreeMap<&str, Vec<&Row>> = BTreeMap::new();
+    for r in &rows {
+        by_object.entry(&r.object).or_default().push(r);
+    }
+    let all: Vec<&Row> = rows.iter().collect();
+    let overall = summary(&all, &args);
+    let stage_median: BTreeMap<&str, f64> = stages.iter().map(|(k, v)| (*k, median(v.clone()))).collect();
+    let stage_mean: BTreeMap<&str, f64> = stages
+        .iter()
+        .map(|(k, v)| (*k, v.iter().sum::<f64>() / v.len().max(1) as f64))
+        .collect();
     if args.json {
+        let objects: BTreeMap<&str, serde_json::Value> =
+            by_object.iter().map(|(k, v)| (*k, summary(v, &args))).collect();
         println!(
             "{}",
-            serde_json::json!({"summary": {"pairs": n, "success": ok, "success_rate": ok as f64 / n.max(1) as f64,
-                "wall_s": wall, "mean_stage_ms": mean, "threads": rayon::current_num_threads()}})
+            serde_json::json!({"summary": {"overall": overall, "objects": objects,
+                "median_stage_ms": stage_median, "mean_stage_ms": stage_mean,
+                "threads": rayon::current_num_threads()}})
         );
-    } else {
+        return Ok(());
+    }
+    let custom = format!("{}°/{}mm", args.max_rotation_deg, args.max_translation * 1e3);
+    println!(
+        "\n{:28} {:>4} {:>8} {:>8} {:>10} {:>8} {:>8} {:>8}",
+        "object", "n", "5°/5mm", "2°/2mm", custom, "med ms", "med °", "med mm"
+    );
+    let line = |name: &str, s: &serde_json::Value| {
         println!(
-            "\n{ok}/{n} succeeded ({:.1} %) at < {}° and < {} mm; {:.2} s wall on {} threads",
-            100.0 * ok as f64 / n.max(1) as f64,
-            args.max_rotation_deg,
-            args.max_translation * 1e3,
-            wall,
-            rayon::current_num_threads()
-        );
-        println!("mean per pair (ms):");
-        for (k, v) in &mean {
-            println!("  {k:20} {v:9.2}");
+            "{:28} {:4} {:7.1}% {:7.1}% {:9.1}% {:8.1} {:8.2} {:8.2}",
+            name,
+            s["pairs"].as_u64().unwrap_or(0),
+            s["success_5deg_5mm"].as_f64().unwrap_or(f64::NAN),
+            s["success_2deg_2mm"].as_f64().unwrap_or(f64::NAN),
+            s["success_custom"].as_f64().unwrap_or(f64::NAN),
+            s["median_ms"].as_f64().unwrap_or(f64::NAN),
+            s["median_rot_deg"].as_f64().unwrap_or(f64::NAN),
+            s["median_trans_mm"].as_f64().unwrap_or(f64::NAN),
+        )
+    };
+    for (k, v) in &by_object {
+        line(k, &summary(v, &args));
+    }
+    line("overall", &overall);
+    if !stages.is_empty() {
+        println!("\nper pair on {} threads (ms):", rayon::current_num_threads());
+        println!("  {:20} {:>9} {:>9}", "stage", "median", "mean");
+        for (k, v) in &stage_median {
+            println!("  {k:20} {v:9.2} {:9.2}", stage_mean[k]);
         }
     }
     Ok(())

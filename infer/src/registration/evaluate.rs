@@ -159,3 +159,88 @@ pub fn evaluate_serial(
         source.len(),
     )
 }
+
+/// Mean distance (metres) from each point of `points`, moved by `pose`, to
+/// its nearest in `tree`, capped at `cap`; chunk sums added in order.
+fn mean_capped(points: &[[f32; 3]], tree: &KdTree, pose: &Isometry3<f64>, cap: f64) -> f64 {
+    if points.is_empty() {
+        return cap;
+    }
+    // The k-d tree, not a fixed-radius grid: the cap spans several voxels,
+    // and a grid cell of that size would list most of a small cloud.
+    let parts: Vec<f64> = points
+        .par_chunks(CHUNK)
+        .map(|c| {
+            c.iter()
+                .map(|p| {
+                    let q = pose * Point3::new(p[0] as f64, p[1] as f64, p[2] as f64);
+                    tree.nearest(&[q.x as f32, q.y as f32, q.z as f32])
+                        .map_or(cap, |(_, d2)| (d2 as f64).sqrt().min(cap))
+                })
+                .sum::<f64>()
+        })
+        .collect();
+    parts.iter().sum::<f64>() / points.len() as f64
+}
+
+/// Two-way truncated Chamfer distance of a pose, metres: the mean of (each
+/// moved source point's distance to the target) and (each target point's
+/// distance to the moved source), every distance capped at `cap`.
+///
+/// This is the score that tells candidates apart. Fitness at 1.5 voxels
+/// asks only whether the source lands on *some* surface, and a one-sided
+/// view of a small cube, a bar lying instead of standing or a mug turned
+/// so its handle is in the air all land on some surface: 0.95-1.0 for
+/// right and wrong alike. The reverse direction asks whether the target is
+/// explained, which the handle, the bar's length and the cube's far faces
+/// decide; the continuous distance sees sub-voxel differences that a
+/// count at a threshold does not.
+pub fn truncated_chamfer(
+    source: &[[f32; 3]],
+    source_tree: &KdTree,
+    target: &[[f32; 3]],
+    target_tree: &KdTree,
+    pose: &Isometry3<f64>,
+    cap: f64,
+    target_cap: f64,
+) -> f64 {
+    let forward = mean_capped(source, target_tree, pose, cap);
+    let backward = mean_capped(target, source_tree, &pose.inverse(), target_cap);
+    0.5 * (forward + backward)
+}
+
+/// Mean intensity difference over the geometric inliers (moved source
+/// points with a target point within `max_distance`), or `None` without
+/// colors or inliers. Intensities are normalised per cloud (see
+/// `icp::normalised_intensity`), so a change of light does not count.
+pub fn color_disagreement(
+    source: &[[f32; 3]],
+    source_intensity: Option<&[f32]>,
+    target: &KdTree,
+    target_intensity: Option<&[f32]>,
+    pose: &Isometry3<f64>,
+    max_distance: f64,
+) -> Option<f64> {
+    let (si, ti) = (source_intensity?, target_intensity?);
+    let near = target.within(max_distance as f32);
+    let max2 = max_distance * max_distance;
+    let parts: Vec<(usize, f64)> = source
+        .par_chunks(CHUNK)
+        .enumerate()
+        .map(|(k, c)| {
+            let (mut n, mut s) = (0usize, 0.0f64);
+            for (i, p) in c.iter().enumerate() {
+                let q = pose * Point3::new(p[0] as f64, p[1] as f64, p[2] as f64);
+                if let Some((j, d2)) = near.nearest(&[q.x as f32, q.y as f32, q.z as f32])
+                    && (d2 as f64) <= max2
+                {
+                    n += 1;
+                    s += (si[k * CHUNK + i] - ti[j]).abs() as f64;
+                }
+            }
+            (n, s)
+        })
+        .collect();
+    let (n, s) = parts.iter().fold((0, 0.0), |a, b| (a.0 + b.0, a.1 + b.1));
+    (n > 0).then(|| s / n as f64)
+}

@@ -26,6 +26,7 @@ pub mod normals;
 pub mod prepared;
 pub mod ransac;
 pub mod rigid;
+pub mod symmetric;
 
 mod pipeline;
 
@@ -42,6 +43,7 @@ pub use normals::NormalConfig;
 pub use pipeline::{register, register_prepared, register_seeds};
 pub use prepared::PreparedCloud;
 pub use ransac::RansacConfig;
+pub use symmetric::SymmetricConfig;
 
 /// Every stage's parameters. Build it with [`RegistrationConfig::for_voxel`]
 /// and change what you must.
@@ -55,16 +57,22 @@ pub struct RegistrationConfig {
     pub ransac: RansacConfig,
     pub icp: IcpConfig,
     pub multistart: MultistartConfig,
+    pub symmetric: SymmetricConfig,
     /// Below this many points at the base voxel, features are computed at
     /// voxel/2 (if that level is denser): a small part then keeps enough
     /// points for FPFH to see shape. Default 600.
     pub fine_features_below: usize,
     /// Refine with ICP at all. Default true.
     pub refine: bool,
-    /// Intensity difference (0..1) within which a correspondence counts
-    /// for the color-aware score that chooses between candidates.
-    /// Default 0.1.
-    pub color_tolerance: f32,
+    /// Distance at which the score that chooses between candidates (the
+    /// two-way truncated Chamfer distance) stops counting, metres.
+    /// Default 10·voxel (4 cm at 4 mm): far enough that a mug's handle
+    /// turned into the air costs more than a view's coverage lined up with
+    /// the other view's (at 1 cm the wrong yaw won on 7 of 8 mug pairs).
+    pub score_cap: f64,
+    /// The same cap for the other direction (target points to the moved
+    /// source). Default 2.5·voxel.
+    pub score_cap_target: f64,
 }
 
 impl RegistrationConfig {
@@ -77,9 +85,11 @@ impl RegistrationConfig {
             ransac: RansacConfig::for_voxel(voxel),
             icp: IcpConfig::for_voxel(voxel),
             multistart: MultistartConfig::for_voxel(voxel),
+            symmetric: SymmetricConfig::for_voxel(voxel),
             fine_features_below: 600,
             refine: true,
-            color_tolerance: 0.1,
+            score_cap: 10.0 * voxel,
+            score_cap_target: 2.5 * voxel,
         }
     }
 }
@@ -115,6 +125,14 @@ pub struct Registration {
     /// voxel/2) within the RANSAC correspondence distance.
     pub fitness: f64,
     pub inlier_rmse: f64,
+    /// The score the transform was chosen on: the two-way truncated
+    /// Chamfer distance between the clouds at the base voxel, metres
+    /// (lower is better). Comparable across seeds and demos of one
+    /// observation, which is how the policy uses it.
+    pub score: f64,
+    /// Target size over source size, as the last (scaled, symmetric)
+    /// refinement estimated it; the transform itself is rigid.
+    pub scale: f64,
     pub ransac_iterations: usize,
     pub icp_iterations: usize,
     /// Which path produced the transform: "ransac", "ransac+icp",

@@ -7,11 +7,12 @@ use std::time::Instant;
 use mp_library::{PointCloud, Pose};
 
 use super::correspondence::match_features;
-use super::evaluate::{Fit, evaluate_colored};
-use super::icp::icp_level_tracked;
+use super::evaluate::{color_disagreement, evaluate, truncated_chamfer};
+use super::icp::{IcpConfig, icp_level_tracked};
 use super::multistart::multistart;
 use super::prepared::PreparedCloud;
 use super::ransac::{RansacConfig, ransac};
+use super::symmetric::refine_symmetric;
 use super::{Registration, RegistrationConfig, RegistrationError, check_voxel};
 
 /// Registers `source` onto `target`: the returned transform maps source
@@ -39,7 +40,11 @@ const MIN_LEVEL_POINTS: usize = 60;
 
 /// Runs ICP down the pyramid from `init`. A level whose result has a lower
 /// fitness (at that level) than its start is undone.
-fn refine(src: &PreparedCloud, tgt: &PreparedCloud, init: &Pose, cfg: &RegistrationConfig) -> (Pose, usize) {
+fn refine(src: &PreparedCloud, tgt: &PreparedCloud, init: &Pose, cfg: &RegistrationConfig, color: bool) -> (Pose, usize) {
+    let icp = IcpConfig {
+        use_color: color && cfg.icp.use_color,
+        ..cfg.icp.clone()
+    };
     let mut pose = *init;
     let mut iterations = 0;
     for k in 0..3 {
@@ -58,7 +63,7 @@ fn refine(src: &PreparedCloud, tgt: &PreparedCloud, init: &Pose, cfg: &Registrat
             &pose,
             d,
             cfg.icp.max_iterations[k],
-            &cfg.icp,
+            &icp,
         );
         iterations += r.iterations;
         if r.end_fitness >= r.start_fitness - 0.01 {
@@ -68,19 +73,67 @@ fn refine(src: &PreparedCloud, tgt: &PreparedCloud, init: &Pose, cfg: &Registrat
     (pose, iterations)
 }
 
-/// Whether a refined (color-aware score, geometric fit) replaces the one it
-/// started from. Refinement is a local move, so geometry decides (fitness,
-/// then RMSE, which sees sub-voxel gains), unless the colors clearly
-/// improved at no cost in fitness: sliding a mug about its own axis or a
-/// plane along itself changes no distance, only the print lines up.
-fn refinement_kept(before: &(Fit, Fit), after: &(Fit, Fit)) -> bool {
-    let ((c0, g0), (c1, g1)) = (before, after);
-    if c1.fitness > c0.fitness + 0.01 {
-        g1.fitness >= g0.fitness - 0.01
-    } else {
-        !g0.better_than(g1)
-    }
+/// A pose and its cost (two-way truncated Chamfer distance, metres).
+#[derive(Clone, Copy)]
+struct Candidate {
+    pose: Pose,
+    cost: f64,
+    strategy: &'static str,
 }
+
+/// The colored refinement may raise the score by this many voxels.
+const COLOR_SLACK: f64 = 0.02;
+/// Candidates within this many voxels of the best score fit the shape
+/// equally well; colors choose among them.
+const EQUAL_FIT: f64 = 0.03;
+/// ...when their color disagreement is lower by at least this much
+/// (normalised intensity; see `icp::normalised_intensity`).
+const COLOR_MARGIN: f64 = 0.02;
+
+/// The candidate with the lowest score (the first of equals).
+fn lowest(all: &[Candidate]) -> Option<&Candidate> {
+    all.iter().fold(None, |b: Option<&Candidate>, c| match b {
+        Some(b) if b.cost <= c.cost => Some(b),
+        _ => Some(c),
+    })
+}
+
+/// The lowest score, or among candidates that fit the shape as well but
+/// sit elsewhere (another turn of a symmetric shape), the one whose
+/// colors agree clearly best.
+fn choose(
+    all: &[Candidate],
+    cfg: &RegistrationConfig,
+    color_off: &dyn Fn(&Pose) -> Option<f64>,
+) -> Option<Candidate> {
+    let best = *lowest(all)?;
+    let Some(base) = color_off(&best.pose) else {
+        return Some(best);
+    };
+    let mut chosen = (best, base);
+    if std::env::var("MP_DEBUG").is_ok() {
+        for c in all {
+            eprintln!("cand {} cost {:.4} off {:?} rot {:.1}", c.strategy, c.cost * 1e3, color_off(&c.pose), (best.pose.inverse() * c.pose).rotation.angle().to_degrees());
+        }
+    }
+    for c in all {
+        let d = best.pose.inverse() * c.pose;
+        let elsewhere = d.rotation.angle() > 10f64.to_radians() || d.translation.vector.norm() > 2.0 * cfg.voxel;
+        if !elsewhere || c.cost > best.cost + EQUAL_FIT * cfg.voxel {
+            continue;
+        }
+        if let Some(off) = color_off(&c.pose)
+            && off < chosen.1 - COLOR_MARGIN
+        {
+            chosen = (*c, off);
+        }
+    }
+    Some(chosen.0)
+}
+
+/// The symmetric refinement is kept unless it raises the score by more
+/// than this many voxels.
+const SYMMETRIC_SLACK: f64 = 1e9;
 
 /// Distinct RANSAC guesses refined per pair in [`register_seeds`].
 const REFINED_PER_PAIR: usize = 2;
@@ -135,45 +188,44 @@ pub fn register_seeds(
     let corres = match_features(fs, ft, &cfg.correspondence);
     timings.insert("correspondences", ms(t));
 
-    // Candidates are judged against the finest target level: at the base
-    // voxel the RMSE is dominated by quantisation and cannot see a
-    // sub-voxel improvement.
+    // Candidates are judged on the two-way truncated Chamfer distance
+    // between the base levels (see `truncated_chamfer`): lower is better,
+    // ties keep the earlier candidate.
     let max_d = cfg.ransac.max_correspondence_distance;
-    // Choices are made on a color-aware score (an inlier must also match
-    // the target's intensity), which separates a textured object from its
-    // geometric mirror images; the reported fitness stays geometric.
-    let (sj, tj) = (src.level(1), tgt.level(2));
-    let judge = |p: &Pose| {
-        evaluate_colored(
+    let (sj, tj) = (src.level(1), tgt.level(1));
+    let color_off = |p: &Pose| {
+        color_disagreement(sj.points(), sj.albedo(), &tj.tree, tj.albedo(), p, max_d)
+    };
+    let judge = |p: &Pose| truncated_chamfer(
             sj.points(),
-            sj.intensity.as_deref(),
+            &sj.tree,
+            tj.points(),
             &tj.tree,
-            tj.intensity.as_deref(),
             p,
-            max_d,
-            cfg.color_tolerance,
-        )
-    };
-    type Candidate = (Pose, (Fit, Fit), &'static str);
-    let keep_better = |best: &mut Option<Candidate>, c: Candidate| {
-        if best.as_ref().is_none_or(|b| c.1.0.better_than(&b.1.0)) {
-            *best = Some(c);
-        }
-    };
+            cfg.score_cap,
+            cfg.score_cap_target,
+        );
+    // Every candidate is kept: the best by geometry is chosen, unless
+    // others fit the shape as well and the colors tell them apart.
+    let keep_better = |all: &mut Vec<Candidate>, c: Candidate| all.push(c);
 
     let scale = sf.voxel / cfg.voxel;
     let rcfg = RansacConfig {
         max_correspondence_distance: cfg.ransac.max_correspondence_distance * scale,
         ..cfg.ransac.clone()
     };
-    let mut best: Option<Candidate> = None;
+    let mut best: Vec<Candidate> = Vec::new();
     let (mut ransac_iterations, mut icp_iterations) = (0, 0);
     let t = Instant::now();
-    let mut globals: Vec<(Pose, (Fit, Fit))> = Vec::new();
+    let mut globals: Vec<Candidate> = Vec::new();
     for &seed in seeds {
         if let Some(g) = ransac(sf.points(), tf.points(), &tf.tree, &corres, &rcfg, seed) {
             ransac_iterations += g.iterations;
-            globals.push((g.pose, judge(&g.pose)));
+            globals.push(Candidate {
+                pose: g.pose,
+                cost: judge(&g.pose),
+                strategy: "ransac",
+            });
         }
     }
     let ransac_ms = ms(t);
@@ -181,78 +233,107 @@ pub fn register_seeds(
     // pose only (at most `REFINED_PER_PAIR`), since refining a guess a
     // voxel away from one already refined lands in the same place.
     let t = Instant::now();
-    let mut order: Vec<usize> = (0..globals.len()).collect();
-    order.sort_by(|&a, &b| {
-        let (fa, fb) = (&globals[a].1.0, &globals[b].1.0);
-        if fb.better_than(fa) {
-            std::cmp::Ordering::Greater
-        } else if fa.better_than(fb) {
-            std::cmp::Ordering::Less
-        } else {
-            a.cmp(&b)
-        }
-    });
-    let mut refined: Vec<Pose> = Vec::new();
-    for i in order {
-        let (p0, f0) = globals[i];
-        let mut cand = (p0, f0, "ransac");
-        let near = refined.iter().any(|r| {
-            let d = r.inverse() * p0;
-            d.translation.vector.norm() < 2.0 * cfg.voxel && d.rotation.angle() < 3f64.to_radians()
-        });
-        if cfg.refine && !near && refined.len() < REFINED_PER_PAIR {
-            refined.push(p0);
-            let (p1, it) = refine(src, tgt, &p0, cfg);
-            icp_iterations += it;
-            let f1 = judge(&p1);
-            if refinement_kept(&cand.1, &f1) {
-                cand = (p1, f1, "ransac+icp");
+    let mut refine_distinct = |cands: Vec<Candidate>, strategy: &'static str, best: &mut Vec<Candidate>| {
+        let mut cands = cands;
+        // Stable: equal costs keep their order.
+        cands.sort_by(|a, b| a.cost.total_cmp(&b.cost));
+        let mut refined: Vec<Pose> = Vec::new();
+        for c0 in cands {
+            let mut cand = c0;
+            let near = refined.iter().any(|r| {
+                let d = r.inverse() * c0.pose;
+                d.translation.vector.norm() < 2.0 * cfg.voxel && d.rotation.angle() < 3f64.to_radians()
+            });
+            if cfg.refine && !near && refined.len() < REFINED_PER_PAIR {
+                refined.push(c0.pose);
+                let (p1, it) = refine(src, tgt, &c0.pose, cfg, false);
+                icp_iterations += it;
+                let c1 = judge(&p1);
+                if c1 <= c0.cost {
+                    cand = Candidate {
+                        pose: p1,
+                        cost: c1,
+                        strategy,
+                    };
+                }
             }
+            keep_better(best, cand);
         }
-        keep_better(&mut best, cand);
-    }
+    };
+    refine_distinct(globals, "ransac+icp", &mut best);
     let icp_ms = ms(t);
     timings.insert("ransac", ransac_ms);
     timings.insert("icp", icp_ms);
 
     let t = Instant::now();
-    // Weak: the shape does not fit, or it fits but the print does not (a
-    // near-symmetric object registered to its mirror image).
-    let weak = best.as_ref().is_none_or(|b| {
-        let (color, geometry) = b.1;
-        geometry.fitness < cfg.multistart.below_fitness || color.fitness < 0.9 * geometry.fitness
+    // Weak: the shape does not fit well enough to trust features alone.
+    let weak = lowest(&best).is_none_or(|b| {
+        evaluate(sj.points(), &tgt.level(2).tree, &b.pose, max_d).fitness < cfg.multistart.below_fitness
+            || b.cost > cfg.multistart.above_cost
     });
-    let candidates = if weak || sb.points().len() < cfg.multistart.small_points {
-        multistart(src, tgt, &cfg.icp, &cfg.multistart, max_d)
-    } else {
-        Vec::new()
-    };
-    let chosen = candidates
-        .iter()
-        .map(|(p, _)| (*p, judge(p)))
-        .reduce(|a, b| if b.1.0.better_than(&a.1.0) { b } else { a });
-    if let Some((pm, fm)) = chosen {
-        let mut cand = (pm, fm, "multistart");
-        if cfg.refine {
-            let (p1, it) = refine(src, tgt, &pm, cfg);
-            icp_iterations += it;
-            let f1 = judge(&p1);
-            if refinement_kept(&fm, &f1) {
-                cand = (p1, f1, "multistart+icp");
-            }
-        }
-        keep_better(&mut best, cand);
+    if weak || sb.points().len() < cfg.multistart.small_points {
+        let starts: Vec<Candidate> = multistart(src, tgt, &cfg.icp, &cfg.multistart, max_d)
+            .into_iter()
+            .map(|(p, _)| Candidate {
+                pose: p,
+                cost: judge(&p),
+                strategy: "multistart",
+            })
+            .collect();
+        refine_distinct(starts, "multistart+icp", &mut best);
     }
     timings.insert("multistart", ms(t));
-    timings.insert("total", ms(total));
 
-    let (transform, (_, fit), strategy) =
-        best.unwrap_or((Pose::identity(), judge(&Pose::identity()), "none"));
+    let Candidate {
+        pose: mut transform,
+        mut cost,
+        strategy,
+    } = choose(&best, cfg, &color_off).unwrap_or(Candidate {
+        pose: Pose::identity(),
+        cost: judge(&Pose::identity()),
+        strategy: "none",
+    });
+    let t = Instant::now();
+    let mut scale = 1.0;
+    if cfg.refine && strategy != "none" {
+        // The finer target level only where it is finer: a cloud that
+        // arrives voxelised at the base voxel has the same points at
+        // voxel/2, with normals from half the neighbourhood.
+        let finer = tgt.level(2).points().len() * 2 > tgt.level(1).points().len() * 3;
+        let front = tgt.level(if finer { 2 } else { 1 });
+        let r = refine_symmetric(src.level(1), front, tgt.level(1), &transform, &cfg.symmetric);
+        icp_iterations += r.iterations;
+        let c1 = judge(&r.pose);
+        if c1 <= cost + SYMMETRIC_SLACK * cfg.voxel {
+            (transform, cost, scale) = (r.pose, c1, r.scale);
+        }
+    }
+    // Color refines only where it measurably helps: a colored ICP from the
+    // geometric result is kept if the colors now agree better and the
+    // shape fits as well (a print pins a slide along a symmetric surface
+    // that geometry leaves free; under other light it must not pull).
+    if cfg.refine && cfg.icp.use_color && strategy != "none" {
+        if let Some(before) = color_off(&transform) {
+            let (p1, it) = refine(src, tgt, &transform, cfg, true);
+            icp_iterations += it;
+            let c1 = judge(&p1);
+            if c1 <= cost + COLOR_SLACK * cfg.voxel && color_off(&p1).is_some_and(|after| after < before) {
+                (transform, cost) = (p1, c1);
+            }
+        }
+    }
+    timings.insert("symmetric", ms(t));
+    // The reported fitness is Open3D's (geometric, at the RANSAC distance),
+    // against the finest target level, where RMSE sees sub-voxel gains.
+    let fit = evaluate(sj.points(), &tgt.level(2).tree, &transform, max_d);
+    timings.insert("total", ms(total));
     Registration {
         // Back from the clouds' stored frames to the caller's.
         transform: tgt.frame() * transform * src.frame().inverse(),
         fitness: fit.fitness,
         inlier_rmse: fit.inlier_rmse,
+        score: cost,
+        scale,
         ransac_iterations,
         icp_iterations,
         strategy,

@@ -16,7 +16,7 @@ use nalgebra::{Matrix3, Point3, Rotation3, SymmetricEigen, Translation3, UnitQua
 
 use super::RegistrationError;
 use super::fpfh::{Feature, FpfhConfig, compute_fpfh};
-use super::icp::{Gradients, IcpSource, IcpTarget, TargetNormals, intensity};
+use super::icp::{Gradients, IcpSource, IcpTarget, TargetNormals, normalised_intensity};
 use super::neighbors::KdTree;
 use super::normals::{NormalConfig, Orientation, normal_at};
 
@@ -43,6 +43,7 @@ pub struct Level {
     normals: OnceLock<Vec<[f32; 3]>>,
     gradients: OnceLock<Gradients>,
     features: OnceLock<Vec<Feature>>,
+    albedo: OnceLock<Option<Vec<f32>>>,
 }
 
 #[derive(Clone, Copy)]
@@ -107,6 +108,40 @@ impl Level {
             };
             compute_fpfh(self.points(), self.normals(), &self.tree, &cfg)
         })
+    }
+
+    /// The intensity with the shading taken out: per cloud, the part of
+    /// the gray level that a linear function of the normal (light from
+    /// fixed directions on a matte surface) explains is removed, and the
+    /// rest normalised (mean 0.5, deviation 0.15). Shading stays with the
+    /// world's lights while the object turns, so it would pull a
+    /// symmetric object to the pose that lines the shading up; a print
+    /// moves with the object. `None` without colors, or when the rest is
+    /// flat (deviation below 0.04, what shadows and highlights leave on an evenly colored object): an evenly colored object, whose colors
+    /// say nothing about its pose.
+    pub fn albedo(&self) -> Option<&[f32]> {
+        self.albedo
+            .get_or_init(|| {
+                let colors = self.cloud.colors.as_deref()?;
+                let raw = super::icp::intensity(colors);
+                let normals = self.normals();
+                let mut ata = nalgebra::Matrix4::<f64>::zeros();
+                let mut atb = nalgebra::Vector4::<f64>::zeros();
+                for (i, n) in raw.iter().zip(normals) {
+                    let a = nalgebra::Vector4::new(1.0, n[0] as f64, n[1] as f64, n[2] as f64);
+                    ata += a * a.transpose();
+                    atb += a * *i as f64;
+                }
+                let x = ata.cholesky()?.solve(&atb);
+                let rest: Vec<f64> = raw
+                    .iter()
+                    .zip(normals)
+                    .map(|(i, n)| *i as f64 - (x[0] + x[1] * n[0] as f64 + x[2] * n[1] as f64 + x[3] * n[2] as f64))
+                    .collect();
+                let sd = (rest.iter().map(|r| r * r).sum::<f64>() / rest.len().max(1) as f64).sqrt();
+                (sd >= 0.04).then(|| rest.iter().map(|r| (0.5 + 0.15 * r / sd) as f32).collect())
+            })
+            .as_deref()
     }
 
     pub fn features_ready(&self) -> bool {
@@ -227,7 +262,7 @@ impl PreparedCloud {
                     OrientFrom::AwayFrom([c.x, c.y, c.z])
                 }
             };
-            let intensity = cloud.colors.as_deref().map(intensity);
+            let intensity = cloud.colors.as_deref().map(normalised_intensity);
             Level {
                 voxel: v,
                 normal_cells: (0..cloud.points.len()).map(|_| OnceLock::new()).collect(),
@@ -239,6 +274,7 @@ impl PreparedCloud {
                 normals: OnceLock::new(),
                 gradients: OnceLock::new(),
                 features: OnceLock::new(),
+                albedo: OnceLock::new(),
             }
         })
     }

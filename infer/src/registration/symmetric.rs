@@ -1,0 +1,203 @@
+//! The last refinement: symmetric point-to-plane ICP with a free scale.
+//!
+//! One-way ICP (source onto target) is biased whenever the two clouds are
+//! not the same surface seen the same way, which is always the case in
+//! Match Policy: the observed object is a few percent larger or smaller
+//! than the demo's (another instance, another episode's segmentation), and
+//! one-way ICP then slides the smaller copy against one side of the larger
+//! (a plate ends millimetres off centre, a mug rim pulls the handle round).
+//! Here every correspondence counts both ways (each source point against
+//! the target's tangent plane, each target point against the source's),
+//! and a scale about the source's centroid absorbs the size difference, so
+//! the rigid part that is returned places the centroid and the axes where
+//! both clouds agree.
+//!
+//! Sums run over fixed chunks added in order: bit-identical on any thread
+//! count.
+
+use nalgebra::{Isometry3, Point3, SMatrix, SVector, Translation3, UnitQuaternion, Vector3};
+use rayon::prelude::*;
+
+use super::evaluate::CHUNK;
+use super::prepared::Level;
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct SymmetricConfig {
+    /// Correspondence distance, metres. Default 1.5·voxel.
+    pub max_correspondence_distance: f64,
+    /// Gauss-Newton iterations. Default 30.
+    pub max_iterations: usize,
+    /// How far the scale may go from 1 (either way). Default 0.12: object
+    /// instances differ by a few percent, and a larger free scale would let
+    /// a one-sided view shrink into a corner.
+    pub max_scale_change: f64,
+}
+
+impl SymmetricConfig {
+    pub fn for_voxel(voxel: f64) -> Self {
+        Self {
+            max_correspondence_distance: 1.5 * voxel,
+            max_iterations: 30,
+            max_scale_change: 0.12,
+        }
+    }
+}
+
+/// What the refinement found.
+#[derive(Clone, Copy, Debug)]
+pub struct SymmetricOutcome {
+    /// The rigid part: the source's centroid goes where the scaled fit puts
+    /// it, with the fit's rotation.
+    pub pose: Isometry3<f64>,
+    /// Target size over source size.
+    pub scale: f64,
+    pub iterations: usize,
+}
+
+type M7 = SMatrix<f64, 7, 7>;
+type V7 = SVector<f64, 7>;
+
+#[inline]
+fn v3(p: [f32; 3]) -> Vector3<f64> {
+    Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64)
+}
+
+/// The model: `y = s·R·(x − c) + t`.
+#[derive(Clone, Copy)]
+struct Similarity {
+    r: UnitQuaternion<f64>,
+    s: f64,
+    t: Vector3<f64>,
+    c: Vector3<f64>,
+}
+
+impl Similarity {
+    #[inline]
+    fn apply(&self, x: &Vector3<f64>) -> Vector3<f64> {
+        self.r * (x - self.c) * self.s + self.t
+    }
+    #[inline]
+    fn invert(&self, y: &Vector3<f64>) -> Vector3<f64> {
+        self.r.inverse() * (y - self.t) / self.s + self.c
+    }
+}
+
+/// One correspondence's row: the residual `n·(y − q)` and its Jacobian in
+/// (rotation about `t`, translation, log-scale).
+#[inline]
+fn add_row(h: &mut M7, g: &mut V7, y: &Vector3<f64>, q: &Vector3<f64>, n: &Vector3<f64>, t: &Vector3<f64>) {
+    let d = y - t;
+    let dn = d.cross(n);
+    let j = V7::from_column_slice(&[dn.x, dn.y, dn.z, n.x, n.y, n.z, n.dot(&d)]);
+    let r = n.dot(&(y - q));
+    *h += j * j.transpose();
+    *g += j * r;
+}
+
+/// Refines `init` (source → target). Source points are matched to the
+/// planes of `target` (the finer level: precision comes from its
+/// surface), and the points of `target_back` (the base level, as many as
+/// the source's) to the source's planes.
+pub fn refine_symmetric(
+    source: &Level,
+    target: &Level,
+    target_back: &Level,
+    init: &Isometry3<f64>,
+    cfg: &SymmetricConfig,
+) -> SymmetricOutcome {
+    let (sp, tp) = (source.points(), target.points());
+    let bp = target_back.points();
+    let n = sp.len();
+    if n < 6 || tp.len() < 6 {
+        return SymmetricOutcome {
+            pose: *init,
+            scale: 1.0,
+            iterations: 0,
+        };
+    }
+    let c = sp.iter().map(|p| v3(*p)).sum::<Vector3<f64>>() / n as f64;
+    let mut m = Similarity {
+        r: init.rotation,
+        s: 1.0,
+        t: init * Point3::from(c) - Point3::origin(),
+        c,
+    };
+    let radius = sp.iter().map(|p| (v3(*p) - c).norm()).fold(0.0, f64::max);
+    let d = cfg.max_correspondence_distance;
+    let (to_target, to_source) = (target.tree.within(d as f32), source.tree.within(d as f32));
+    let mut iterations = 0;
+    while iterations < cfg.max_iterations {
+        iterations += 1;
+        let forward: Vec<(M7, V7, usize)> = sp
+            .par_chunks(CHUNK)
+            .map(|chunk| {
+                let (mut h, mut g, mut k) = (M7::zeros(), V7::zeros(), 0);
+                for p in chunk {
+                    let y = m.apply(&v3(*p));
+                    if let Some((j, d2)) = to_target.nearest(&[y.x as f32, y.y as f32, y.z as f32])
+                        && (d2 as f64) <= d * d
+                    {
+                        add_row(&mut h, &mut g, &y, &v3(tp[j]), &v3(target.normal(j)), &m.t);
+                        k += 1;
+                    }
+                }
+                (h, g, k)
+            })
+            .collect();
+        let backward: Vec<(M7, V7, usize)> = bp
+            .par_chunks(CHUNK)
+            .map(|chunk| {
+                let (mut h, mut g, mut k) = (M7::zeros(), V7::zeros(), 0);
+                for q in chunk {
+                    let q = v3(*q);
+                    let x = m.invert(&q);
+                    if let Some((i, d2)) = to_source.nearest(&[x.x as f32, x.y as f32, x.z as f32])
+                        && (d2 as f64) * m.s * m.s <= d * d
+                    {
+                        let y = m.apply(&v3(sp[i]));
+                        let nrm = m.r * v3(source.normal(i));
+                        add_row(&mut h, &mut g, &y, &q, &nrm, &m.t);
+                        k += 1;
+                    }
+                }
+                (h, g, k)
+            })
+            .collect();
+        let (mut h, mut g, mut k) = (M7::zeros(), V7::zeros(), 0);
+        for (hh, gg, kk) in forward.iter().chain(&backward) {
+            h += hh;
+            g += gg;
+            k += kk;
+        }
+        if k < 12 {
+            break;
+        }
+        // A light prior on each parameter keeps a degenerate direction (a
+        // plane's slide, a sphere's spin) where it is instead of letting
+        // rounding move it.
+        for i in 0..7 {
+            h[(i, i)] += 1e-9 * k as f64;
+        }
+        let Some(ch) = h.cholesky() else { break };
+        let x = -ch.solve(&g);
+        if !x.iter().all(|v| v.is_finite()) {
+            break;
+        }
+        let w = Vector3::new(x[0], x[1], x[2]);
+        let v = Vector3::new(x[3], x[4], x[5]);
+        m.r = UnitQuaternion::from_scaled_axis(w) * m.r;
+        m.t += v;
+        let lo = 1.0 - cfg.max_scale_change;
+        let hi = 1.0 + cfg.max_scale_change;
+        m.s = (m.s * x[6].exp()).clamp(lo, hi);
+        if w.norm() * radius.max(1e-3) + v.norm() + x[6].abs() * radius < 1e-7 {
+            break;
+        }
+    }
+    let pose = Isometry3::from_parts(Translation3::from(m.t - m.r * m.c), m.r);
+    SymmetricOutcome {
+        pose,
+        scale: m.s,
+        iterations,
+    }
+}
