@@ -53,7 +53,13 @@ fn upright(yaw: f64, x: f64, y: f64) -> Pose {
 /// (rotation °, translation m at the source centroid) of `estimate`
 /// against the closest of `truth · turn` over the object's symmetry
 /// `turns` (rotations in the object's frame, which is the target's here).
-fn error(truth: &Pose, object_in_target: &Pose, turns: &[UnitQuaternion<f64>], estimate: &Pose, c: Point3<f64>) -> (f64, f64) {
+fn error(
+    truth: &Pose,
+    object_in_target: &Pose,
+    turns: &[UnitQuaternion<f64>],
+    estimate: &Pose,
+    c: Point3<f64>,
+) -> (f64, f64) {
     turns
         .iter()
         .map(|q| {
@@ -84,7 +90,9 @@ fn case(mesh: &Mesh, seed: u64, source_cams: usize, sigma: f64) -> Case {
     let b = upright(rng.range(0.0, tau), rng.range(-0.1, 0.1), rng.range(-0.1, 0.1));
     let az0 = rng.range(0.0, tau);
     let cams = |k: usize, rng: &mut Rng| -> Vec<f64> {
-        (0..k).map(|i| az0 + tau * i as f64 / 3.0 + rng.range(-0.3, 0.3)).collect()
+        (0..k)
+            .map(|i| az0 + tau * i as f64 / 3.0 + rng.range(-0.3, 0.3))
+            .collect()
     };
     let sc = cams(source_cams, &mut rng);
     let source = observe(mesh, &a, &sc, sigma, &mut rng);
@@ -125,7 +133,8 @@ fn box_mesh(half: [f64; 3], color: [u8; 3]) -> Mesh {
 
 /// The 8 turns that map a square bar along z onto itself.
 fn bar_turns() -> Vec<UnitQuaternion<f64>> {
-    let quarter = |k: i32| UnitQuaternion::from_axis_angle(&Vector3::z_axis(), k as f64 * std::f64::consts::FRAC_PI_2);
+    let quarter =
+        |k: i32| UnitQuaternion::from_axis_angle(&Vector3::z_axis(), k as f64 * std::f64::consts::FRAC_PI_2);
     let flip = UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI);
     (0..4).flat_map(|k| [quarter(k), quarter(k) * flip]).collect()
 }
@@ -180,7 +189,11 @@ fn a_mug_whose_handle_is_a_few_percent_of_its_points_keeps_its_yaw() {
                 q.x.hypot(q.y) > 0.044
             })
             .count();
-        assert!(handle * 20 <= c.target.len(), "handle {handle} of {}", c.target.len());
+        assert!(
+            handle * 20 <= c.target.len(),
+            "handle {handle} of {}",
+            c.target.len()
+        );
     }
     let (ok, misses) = run(&cases, &[UnitQuaternion::identity()], 5.0, 0.005);
     println!("mug: {ok}/10 within 5°/5 mm;{misses}");

@@ -17,8 +17,8 @@
 
 use std::path::{Path, PathBuf};
 
-use mp_library::pose::from_row_major;
 use mp_library::ply::{PlyError, read_ply};
+use mp_library::pose::from_row_major;
 use mp_library::{PointCloud, Pose};
 use nalgebra::{Matrix3, Point3, Rotation3, Unit, UnitQuaternion, Vector3};
 use serde::Deserialize;
@@ -159,7 +159,9 @@ pub fn cube_turns() -> Vec<UnitQuaternion<f64>> {
                 m[(i, j)] = if signs >> i & 1 == 1 { -1.0 } else { 1.0 };
             }
             if m.determinant() > 0.0 {
-                out.push(UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(m)));
+                out.push(UnitQuaternion::from_rotation_matrix(
+                    &Rotation3::from_matrix_unchecked(m),
+                ));
             }
         }
     }
@@ -190,54 +192,62 @@ pub fn read_pair_set(dir: &Path) -> Result<Vec<Pair>, PairSetError> {
                 })
             })
             .collect(),
-        Manifest::Foreign(set) => set
-            .pairs
-            .into_iter()
-            .map(|e| {
-                let gt = matrix(&e.gt, &path, &e.id, "gt")?;
-                let cube = e.size_source.len() == 3 && {
-                    let (lo, hi) = e.size_source.iter().fold((f64::MAX, f64::MIN), |(lo, hi), &v| {
-                        (lo.min(v), hi.max(v))
-                    });
-                    hi - lo < 1e-9
-                };
-                let turns: Vec<UnitQuaternion<f64>> = if cube {
-                    cube_turns()
-                } else if let Some(s) = &e.symmetry {
-                    let axis = Unit::new_normalize(Vector3::from(s.axis));
-                    let n = if s.order == 0 { 3600 } else { s.order };
-                    (0..n)
-                        .map(|k| {
-                            UnitQuaternion::from_axis_angle(&axis, std::f64::consts::TAU * k as f64 / n as f64)
-                        })
-                        .collect()
-                } else {
-                    Vec::new()
-                };
-                let equivalents = match (&e.t_obj_source, &e.t_obj_target, turns.is_empty()) {
-                    (Some(ts), Some(tt), false) => {
-                        let ts = matrix(ts, &path, &e.id, "T_obj_source")?;
-                        let tt = matrix(tt, &path, &e.id, "T_obj_target")?;
-                        // The truth first, then every turn of the object.
-                        std::iter::once(gt)
-                            .chain(turns.iter().map(|q| tt * Pose::from_parts(Default::default(), *q) * ts.inverse()))
+        Manifest::Foreign(set) => {
+            set.pairs
+                .into_iter()
+                .map(|e| {
+                    let gt = matrix(&e.gt, &path, &e.id, "gt")?;
+                    let cube = e.size_source.len() == 3 && {
+                        let (lo, hi) = e
+                            .size_source
+                            .iter()
+                            .fold((f64::MAX, f64::MIN), |(lo, hi), &v| (lo.min(v), hi.max(v)));
+                        hi - lo < 1e-9
+                    };
+                    let turns: Vec<UnitQuaternion<f64>> = if cube {
+                        cube_turns()
+                    } else if let Some(s) = &e.symmetry {
+                        let axis = Unit::new_normalize(Vector3::from(s.axis));
+                        let n = if s.order == 0 { 3600 } else { s.order };
+                        (0..n)
+                            .map(|k| {
+                                UnitQuaternion::from_axis_angle(
+                                    &axis,
+                                    std::f64::consts::TAU * k as f64 / n as f64,
+                                )
+                            })
                             .collect()
-                    }
-                    _ => vec![gt],
-                };
-                Ok(Pair {
-                    id: e.id,
-                    object: if e.task.is_empty() {
-                        e.object
                     } else {
-                        format!("{}/{}", e.task, e.object)
-                    },
-                    source: dir.join(e.source),
-                    target: dir.join(e.target),
-                    equivalents,
+                        Vec::new()
+                    };
+                    let equivalents =
+                        match (&e.t_obj_source, &e.t_obj_target, turns.is_empty()) {
+                            (Some(ts), Some(tt), false) => {
+                                let ts = matrix(ts, &path, &e.id, "T_obj_source")?;
+                                let tt = matrix(tt, &path, &e.id, "T_obj_target")?;
+                                // The truth first, then every turn of the object.
+                                std::iter::once(gt)
+                                    .chain(turns.iter().map(|q| {
+                                        tt * Pose::from_parts(Default::default(), *q) * ts.inverse()
+                                    }))
+                                    .collect()
+                            }
+                            _ => vec![gt],
+                        };
+                    Ok(Pair {
+                        id: e.id,
+                        object: if e.task.is_empty() {
+                            e.object
+                        } else {
+                            format!("{}/{}", e.task, e.object)
+                        },
+                        source: dir.join(e.source),
+                        target: dir.join(e.target),
+                        equivalents,
+                    })
                 })
-            })
-            .collect(),
+                .collect()
+        }
     }
 }
 

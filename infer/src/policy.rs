@@ -7,7 +7,8 @@
 //! `a_place = T̂_a⁻¹ T̂_b` (gripper place pose `a_place · a_pick`). This is
 //! the part-aware variant: each observed part is registered to its own part
 //! of `P_ab`, and for pick the gripper's `T̂_a` is the demo's pick pose,
-//! known exactly. The best (demo, seed) by mean fitness wins.
+//! known exactly. The best (demo, seed) by mean registration score (the
+//! two-way truncated Chamfer distance, see `registration`) wins.
 
 use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
@@ -236,6 +237,10 @@ pub struct Candidate {
     pub demo: String,
     /// Mean fitness of the two parts (best seed each).
     pub fitness: f64,
+    /// Mean registration score of the registered parts (two-way truncated
+    /// Chamfer distance, metres; lower is better): what the demo is
+    /// chosen on.
+    pub score: f64,
 }
 
 /// One predicted (or refused) action.
@@ -351,7 +356,7 @@ fn fill(bank: &DemoBank, keys: &[&str], obs: &Observed, cfg: &PolicyConfig, cach
     cache.extend(jobs.into_iter().zip(done));
 }
 
-/// The best demo for a key by mean fitness: (demo index, T̂_a, T̂_b, fitness, candidates).
+/// The best demo for a key by mean registration score: (demo index, T̂_a, T̂_b, fitness, candidates).
 fn best_match(
     bank: &DemoBank,
     key: &str,
@@ -359,32 +364,37 @@ fn best_match(
     cfg: &PolicyConfig,
 ) -> Option<(usize, Pose, Pose, f64, Vec<Candidate>)> {
     let demos = bank.by_key.get(key)?;
-    let resolve = |side: Side| -> Option<(Pose, Option<f64>)> {
+    let resolve = |side: Side| -> Option<(Pose, Option<(f64, f64)>)> {
         match side {
             Side::Known(p) => Some((p, None)),
             Side::Register { source, target, then } => {
                 let r = cache.get(&(source, target))?;
-                Some((then * r.transform, Some(r.fitness)))
+                Some((then * r.transform, Some((r.fitness, r.score))))
             }
         }
     };
-    let mut best: Option<(usize, Pose, Pose, f64)> = None;
+    // Demos are ranked on the registration score, not on fitness: at 1.5
+    // voxels a small part fits 0.95-1.0 under right and wrong poses alike.
+    let mut best: Option<(usize, Pose, Pose, f64, f64)> = None;
     let mut candidates = Vec::new();
     for (i, d) in demos.iter().enumerate().filter(|(_, d)| usable(d, cfg)) {
         let (Some((ta, fa)), Some((tb, fb))) = (resolve(d.a), resolve(d.b)) else {
             continue;
         };
-        let fits: Vec<f64> = [fa, fb].into_iter().flatten().collect();
-        let fit = fits.iter().sum::<f64>() / fits.len().max(1) as f64;
+        let fits: Vec<(f64, f64)> = [fa, fb].into_iter().flatten().collect();
+        let k = fits.len().max(1) as f64;
+        let fit = fits.iter().map(|f| f.0).sum::<f64>() / k;
+        let score = fits.iter().map(|f| f.1).sum::<f64>() / k;
         candidates.push(Candidate {
             demo: d.sample.episode.clone(),
             fitness: fit,
+            score,
         });
-        if best.as_ref().is_none_or(|b| fit > b.3) {
-            best = Some((i, ta, tb, fit));
+        if best.as_ref().is_none_or(|b| score < b.4) {
+            best = Some((i, ta, tb, fit, score));
         }
     }
-    best.map(|(i, ta, tb, f)| (i, ta, tb, f, candidates))
+    best.map(|(i, ta, tb, f, _)| (i, ta, tb, f, candidates))
 }
 
 /// The observed parts of one step, as the policy saw them (world frame).

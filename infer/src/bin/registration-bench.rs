@@ -89,7 +89,11 @@ fn median(mut v: Vec<f64>) -> f64 {
     }
     v.sort_by(f64::total_cmp);
     let n = v.len();
-    if n % 2 == 1 { v[n / 2] } else { 0.5 * (v[n / 2 - 1] + v[n / 2]) }
+    if n % 2 == 1 {
+        v[n / 2]
+    } else {
+        0.5 * (v[n / 2 - 1] + v[n / 2])
+    }
 }
 
 fn rate(rows: &[&Row], deg: f64, m: f64) -> f64 {
@@ -112,7 +116,8 @@ fn summary(rows: &[&Row], args: &Args) -> serde_json::Value {
 /// Another engine's transforms, by pair id.
 fn read_results(path: &PathBuf) -> anyhow::Result<BTreeMap<String, (Pose, f64)>> {
     let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-    let v: serde_json::Value = serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
+    let v: serde_json::Value =
+        serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
     let mut out = BTreeMap::new();
     for r in v["results"].as_array().into_iter().flatten() {
         let id = r["id"].as_str().unwrap_or_default().to_owned();
@@ -137,7 +142,11 @@ fn main() -> anyhow::Result<()> {
     }
     let pairs: Vec<Pair> = read_pair_set(&args.pairs)?
         .into_iter()
-        .filter(|p| args.only.as_ref().is_none_or(|s| p.id.contains(s) || p.object.contains(s)))
+        .filter(|p| {
+            args.only
+                .as_ref()
+                .is_none_or(|s| p.id.contains(s) || p.object.contains(s))
+        })
         .collect();
     let theirs = args.score.as_ref().map(read_results).transpose()?;
     let mut cfg = RegistrationConfig::for_voxel(args.voxel);
@@ -175,7 +184,8 @@ fn main() -> anyhow::Result<()> {
                 (pose, ms, f64::NAN, "-".to_owned())
             }
             None => {
-                let r = register(&source, &target, &cfg, args.seed).with_context(|| format!("pair {}", p.id))?;
+                let r =
+                    register(&source, &target, &cfg, args.seed).with_context(|| format!("pair {}", p.id))?;
                 for (k, v) in &r.timings_ms {
                     stages.entry(k).or_default().push(*v);
                 }

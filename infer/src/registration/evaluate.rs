@@ -211,8 +211,8 @@ pub fn truncated_chamfer(
 
 /// Mean intensity difference over the geometric inliers (moved source
 /// points with a target point within `max_distance`), or `None` without
-/// colors or inliers. Intensities are normalised per cloud (see
-/// `icp::normalised_intensity`), so a change of light does not count.
+/// colors or inliers. The caller passes intensities with the shading
+/// taken out (`Level::albedo`), so a change of light does not count.
 pub fn color_disagreement(
     source: &[[f32; 3]],
     source_intensity: Option<&[f32]>,

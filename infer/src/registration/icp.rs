@@ -74,19 +74,6 @@ impl TargetNormals<'_> {
     }
 }
 
-/// Intensity normalised per cloud: mean 0.5, standard deviation 0.15
-/// (a flat cloud stays flat). Two recordings under other light differ
-/// in gain and offset, which this removes; what is left is the print and
-/// the shading, which move with the object.
-pub fn normalised_intensity(colors: &[[u8; 3]]) -> Vec<f32> {
-    let raw = intensity(colors);
-    let n = raw.len().max(1) as f64;
-    let mean = raw.iter().map(|&v| v as f64).sum::<f64>() / n;
-    let var = raw.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / n;
-    let k = 0.15 / var.sqrt().max(0.01);
-    raw.iter().map(|&v| (0.5 + (v as f64 - mean) * k) as f32).collect()
-}
-
 /// Tangent-plane intensity gradients, each computed the first time ICP
 /// matches its point. ICP only ever reads the gradients of the target
 /// points some source point lands on (a few thousand of a fine level's

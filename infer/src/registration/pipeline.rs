@@ -40,7 +40,13 @@ const MIN_LEVEL_POINTS: usize = 60;
 
 /// Runs ICP down the pyramid from `init`. A level whose result has a lower
 /// fitness (at that level) than its start is undone.
-fn refine(src: &PreparedCloud, tgt: &PreparedCloud, init: &Pose, cfg: &RegistrationConfig, color: bool) -> (Pose, usize) {
+fn refine(
+    src: &PreparedCloud,
+    tgt: &PreparedCloud,
+    init: &Pose,
+    cfg: &RegistrationConfig,
+    color: bool,
+) -> (Pose, usize) {
     let icp = IcpConfig {
         use_color: color && cfg.icp.use_color,
         ..cfg.icp.clone()
@@ -82,12 +88,12 @@ struct Candidate {
 }
 
 /// The colored refinement may raise the score by this many voxels.
-const COLOR_SLACK: f64 = 0.02;
+const COLOR_SLACK: f64 = 0.05;
 /// Candidates within this many voxels of the best score fit the shape
 /// equally well; colors choose among them.
 const EQUAL_FIT: f64 = 0.03;
 /// ...when their color disagreement is lower by at least this much
-/// (normalised intensity; see `icp::normalised_intensity`).
+/// (normalised albedo; see `Level::albedo`).
 const COLOR_MARGIN: f64 = 0.02;
 
 /// The candidate with the lowest score (the first of equals).
@@ -111,14 +117,10 @@ fn choose(
         return Some(best);
     };
     let mut chosen = (best, base);
-    if std::env::var("MP_DEBUG").is_ok() {
-        for c in all {
-            eprintln!("cand {} cost {:.4} off {:?} rot {:.1}", c.strategy, c.cost * 1e3, color_off(&c.pose), (best.pose.inverse() * c.pose).rotation.angle().to_degrees());
-        }
-    }
     for c in all {
         let d = best.pose.inverse() * c.pose;
-        let elsewhere = d.rotation.angle() > 10f64.to_radians() || d.translation.vector.norm() > 2.0 * cfg.voxel;
+        let elsewhere =
+            d.rotation.angle() > 10f64.to_radians() || d.translation.vector.norm() > 2.0 * cfg.voxel;
         if !elsewhere || c.cost > best.cost + EQUAL_FIT * cfg.voxel {
             continue;
         }
@@ -193,10 +195,9 @@ pub fn register_seeds(
     // ties keep the earlier candidate.
     let max_d = cfg.ransac.max_correspondence_distance;
     let (sj, tj) = (src.level(1), tgt.level(1));
-    let color_off = |p: &Pose| {
-        color_disagreement(sj.points(), sj.albedo(), &tj.tree, tj.albedo(), p, max_d)
-    };
-    let judge = |p: &Pose| truncated_chamfer(
+    let color_off = |p: &Pose| color_disagreement(sj.points(), sj.albedo(), &tj.tree, tj.albedo(), p, max_d);
+    let judge = |p: &Pose| {
+        truncated_chamfer(
             sj.points(),
             &sj.tree,
             tj.points(),
@@ -204,7 +205,8 @@ pub fn register_seeds(
             p,
             cfg.score_cap,
             cfg.score_cap_target,
-        );
+        )
+    };
     // Every candidate is kept: the best by geometry is chosen, unless
     // others fit the shape as well and the colors tell them apart.
     let keep_better = |all: &mut Vec<Candidate>, c: Candidate| all.push(c);
@@ -295,7 +297,24 @@ pub fn register_seeds(
     });
     let t = Instant::now();
     let mut scale = 1.0;
-    if cfg.refine && strategy != "none" {
+    // Color refines only where it measurably helps: where both clouds
+    // carry a print (see `Level::albedo`), a colored ICP from the chosen
+    // pose is kept if the print now agrees better and the shape fits as
+    // well; a print pins what geometry leaves loose (a slide along a
+    // symmetric surface), and it sees finer than the voxel.
+    let mut colored = false;
+    if cfg.refine && cfg.icp.use_color && strategy != "none" {
+        if let Some(before) = color_off(&transform) {
+            let (p1, it) = refine(src, tgt, &transform, cfg, true);
+            icp_iterations += it;
+            let c1 = judge(&p1);
+            if c1 <= cost + COLOR_SLACK * cfg.voxel && color_off(&p1).is_some_and(|after| after < before) {
+                (transform, cost, colored) = (p1, c1, true);
+            }
+        }
+    }
+    // Otherwise geometry refines, both ways and with a free scale.
+    if cfg.refine && !colored && strategy != "none" {
         // The finer target level only where it is finer: a cloud that
         // arrives voxelised at the base voxel has the same points at
         // voxel/2, with normals from half the neighbourhood.
@@ -306,20 +325,6 @@ pub fn register_seeds(
         let c1 = judge(&r.pose);
         if c1 <= cost + SYMMETRIC_SLACK * cfg.voxel {
             (transform, cost, scale) = (r.pose, c1, r.scale);
-        }
-    }
-    // Color refines only where it measurably helps: a colored ICP from the
-    // geometric result is kept if the colors now agree better and the
-    // shape fits as well (a print pins a slide along a symmetric surface
-    // that geometry leaves free; under other light it must not pull).
-    if cfg.refine && cfg.icp.use_color && strategy != "none" {
-        if let Some(before) = color_off(&transform) {
-            let (p1, it) = refine(src, tgt, &transform, cfg, true);
-            icp_iterations += it;
-            let c1 = judge(&p1);
-            if c1 <= cost + COLOR_SLACK * cfg.voxel && color_off(&p1).is_some_and(|after| after < before) {
-                (transform, cost) = (p1, c1);
-            }
         }
     }
     timings.insert("symmetric", ms(t));

@@ -16,7 +16,7 @@ use nalgebra::{Matrix3, Point3, Rotation3, SymmetricEigen, Translation3, UnitQua
 
 use super::RegistrationError;
 use super::fpfh::{Feature, FpfhConfig, compute_fpfh};
-use super::icp::{Gradients, IcpSource, IcpTarget, TargetNormals, normalised_intensity};
+use super::icp::{Gradients, IcpSource, IcpTarget, TargetNormals, intensity};
 use super::neighbors::KdTree;
 use super::normals::{NormalConfig, Orientation, normal_at};
 
@@ -136,7 +136,9 @@ impl Level {
                 let rest: Vec<f64> = raw
                     .iter()
                     .zip(normals)
-                    .map(|(i, n)| *i as f64 - (x[0] + x[1] * n[0] as f64 + x[2] * n[1] as f64 + x[3] * n[2] as f64))
+                    .map(|(i, n)| {
+                        *i as f64 - (x[0] + x[1] * n[0] as f64 + x[2] * n[1] as f64 + x[3] * n[2] as f64)
+                    })
                     .collect();
                 let sd = (rest.iter().map(|r| r * r).sum::<f64>() / rest.len().max(1) as f64).sqrt();
                 (sd >= 0.04).then(|| rest.iter().map(|r| (0.5 + 0.15 * r / sd) as f32).collect())
@@ -262,7 +264,7 @@ impl PreparedCloud {
                     OrientFrom::AwayFrom([c.x, c.y, c.z])
                 }
             };
-            let intensity = cloud.colors.as_deref().map(normalised_intensity);
+            let intensity = cloud.colors.as_deref().map(intensity);
             Level {
                 voxel: v,
                 normal_cells: (0..cloud.points.len()).map(|_| OnceLock::new()).collect(),
