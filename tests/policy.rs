@@ -83,9 +83,14 @@ fn moved(g: &Pose, c: &mp_library::PointCloud) -> mp_library::PointCloud {
     c.transformed(g)
 }
 
+/// Within 1 mm and 1°: canonical frames make the registrations follow a
+/// moved cloud to rounding, but the engine chooses between refinements
+/// (colored or symmetric, kept or not) on score thresholds, and rounding
+/// can tip one of those choices, which moves the result by a fraction of
+/// a degree.
 fn close(a: &Pose, b: &Pose, what: &str) {
     let (t, r) = pose_error(a, b);
-    assert!(t < 1e-3 && r < 0.5, "{what}: {:.2} mm {:.2}°", t * 1e3, r);
+    assert!(t < 1e-3 && r < 1.0, "{what}: {:.2} mm {:.2}°", t * 1e3, r);
 }
 
 /// The paper's properties: the action follows the observed scene

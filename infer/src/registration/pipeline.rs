@@ -87,11 +87,19 @@ struct Candidate {
     strategy: &'static str,
 }
 
+/// The finest level that is finer than the base level: a cloud that
+/// arrives voxelised at the base voxel has the same points at voxel/2,
+/// with normals from half the neighbourhood.
+fn finest(c: &PreparedCloud) -> &super::prepared::Level {
+    let finer = c.level(2).points().len() * 2 > c.level(1).points().len() * 3;
+    c.level(if finer { 2 } else { 1 })
+}
+
 /// The colored refinement may raise the score by this many voxels.
 const COLOR_SLACK: f64 = 0.05;
 /// Candidates within this many voxels of the best score fit the shape
 /// equally well; colors choose among them.
-const EQUAL_FIT: f64 = 0.03;
+const EQUAL_FIT: f64 = 0.3;
 /// ...when their color disagreement is lower by at least this much
 /// (normalised albedo; see `Level::albedo`).
 const COLOR_MARGIN: f64 = 0.02;
@@ -135,7 +143,7 @@ fn choose(
 
 /// The symmetric refinement is kept unless it raises the score by more
 /// than this many voxels.
-const SYMMETRIC_SLACK: f64 = 1e9;
+const SYMMETRIC_SLACK: f64 = 0.1;
 
 /// Distinct RANSAC guesses refined per pair in [`register_seeds`].
 const REFINED_PER_PAIR: usize = 2;
@@ -303,24 +311,21 @@ pub fn register_seeds(
     // well; a print pins what geometry leaves loose (a slide along a
     // symmetric surface), and it sees finer than the voxel.
     let mut colored = false;
-    if cfg.refine && cfg.icp.use_color && strategy != "none" {
-        if let Some(before) = color_off(&transform) {
-            let (p1, it) = refine(src, tgt, &transform, cfg, true);
-            icp_iterations += it;
-            let c1 = judge(&p1);
-            if c1 <= cost + COLOR_SLACK * cfg.voxel && color_off(&p1).is_some_and(|after| after < before) {
-                (transform, cost, colored) = (p1, c1, true);
-            }
+    if cfg.refine
+        && cfg.icp.use_color
+        && strategy != "none"
+        && let Some(before) = color_off(&transform)
+    {
+        let (p1, it) = refine(src, tgt, &transform, cfg, true);
+        icp_iterations += it;
+        let c1 = judge(&p1);
+        if c1 <= cost + COLOR_SLACK * cfg.voxel && color_off(&p1).is_some_and(|after| after < before) {
+            (transform, cost, colored) = (p1, c1, true);
         }
     }
     // Otherwise geometry refines, both ways and with a free scale.
     if cfg.refine && !colored && strategy != "none" {
-        // The finer target level only where it is finer: a cloud that
-        // arrives voxelised at the base voxel has the same points at
-        // voxel/2, with normals from half the neighbourhood.
-        let finer = tgt.level(2).points().len() * 2 > tgt.level(1).points().len() * 3;
-        let front = tgt.level(if finer { 2 } else { 1 });
-        let r = refine_symmetric(src.level(1), front, tgt.level(1), &transform, &cfg.symmetric);
+        let r = refine_symmetric(finest(src), finest(tgt), tgt.level(1), &transform, &cfg.symmetric);
         icp_iterations += r.iterations;
         let c1 = judge(&r.pose);
         if c1 <= cost + SYMMETRIC_SLACK * cfg.voxel {

@@ -111,7 +111,7 @@ impl Level {
     }
 
     /// The intensity with the shading taken out: per cloud, the part of
-    /// the gray level that a linear function of the normal (light from
+    /// the gray level that a quadratic function of the normal (light from
     /// fixed directions on a matte surface) explains is removed, and the
     /// rest normalised (mean 0.5, deviation 0.15). Shading stays with the
     /// world's lights while the object turns, so it would pull a
@@ -125,10 +125,27 @@ impl Level {
                 let colors = self.cloud.colors.as_deref()?;
                 let raw = super::icp::intensity(colors);
                 let normals = self.normals();
-                let mut ata = nalgebra::Matrix4::<f64>::zeros();
-                let mut atb = nalgebra::Vector4::<f64>::zeros();
+                // Shading as a quadratic function of the normal: a
+                // clamped Lambertian term and a few lights are close to one.
+                let basis = |n: &[f32; 3]| {
+                    let (x, y, z) = (n[0] as f64, n[1] as f64, n[2] as f64);
+                    nalgebra::SVector::<f64, 10>::from_column_slice(&[
+                        1.0,
+                        x,
+                        y,
+                        z,
+                        x * x,
+                        y * y,
+                        x * y,
+                        x * z,
+                        y * z,
+                        z * z - 1.0 / 3.0,
+                    ])
+                };
+                let mut ata = nalgebra::SMatrix::<f64, 10, 10>::identity() * 1e-6;
+                let mut atb = nalgebra::SVector::<f64, 10>::zeros();
                 for (i, n) in raw.iter().zip(normals) {
-                    let a = nalgebra::Vector4::new(1.0, n[0] as f64, n[1] as f64, n[2] as f64);
+                    let a = basis(n);
                     ata += a * a.transpose();
                     atb += a * *i as f64;
                 }
@@ -136,9 +153,7 @@ impl Level {
                 let rest: Vec<f64> = raw
                     .iter()
                     .zip(normals)
-                    .map(|(i, n)| {
-                        *i as f64 - (x[0] + x[1] * n[0] as f64 + x[2] * n[1] as f64 + x[3] * n[2] as f64)
-                    })
+                    .map(|(i, n)| *i as f64 - x.dot(&basis(n)))
                     .collect();
                 let sd = (rest.iter().map(|r| r * r).sum::<f64>() / rest.len().max(1) as f64).sqrt();
                 (sd >= 0.04).then(|| rest.iter().map(|r| (0.5 + 0.15 * r / sd) as f32).collect())

@@ -1,16 +1,18 @@
-//! The last refinement: symmetric point-to-plane ICP with a free scale.
+//! The last refinement: symmetric point-to-plane ICP, optionally with a
+//! free scale.
 //!
 //! One-way ICP (source onto target) is biased whenever the two clouds are
 //! not the same surface seen the same way, which is always the case in
 //! Match Policy: the observed object is a few percent larger or smaller
 //! than the demo's (another instance, another episode's segmentation), and
 //! one-way ICP then slides the smaller copy against one side of the larger
-//! (a plate ends millimetres off centre, a mug rim pulls the handle round).
-//! Here every correspondence counts both ways (each source point against
-//! the target's tangent plane, each target point against the source's),
-//! and a scale about the source's centroid absorbs the size difference, so
-//! the rigid part that is returned places the centroid and the axes where
-//! both clouds agree.
+//! (a plate ends millimetres off centre). Here every correspondence counts
+//! both ways (each source point against the target's tangent plane, each
+//! target point against the source's), so the smaller copy is pulled from
+//! both sides and ends centred. Pairs whose surfaces face apart (across an
+//! edge, where a one-sided view meets faces it never saw) are dropped.
+//! A scale about the source's centroid can absorb the size difference too
+//! ([`SymmetricConfig::max_scale_change`]); the returned pose is rigid.
 //!
 //! Sums run over fixed chunks added in order: bit-identical on any thread
 //! count.
@@ -27,9 +29,11 @@ pub struct SymmetricConfig {
     pub max_correspondence_distance: f64,
     /// Gauss-Newton iterations. Default 30.
     pub max_iterations: usize,
-    /// How far the scale may go from 1 (either way). Default 0.12: object
-    /// instances differ by a few percent, and a larger free scale would let
-    /// a one-sided view shrink into a corner.
+    /// How far the scale may go from 1 (either way). Default 0 (rigid):
+    /// measured on `../shared/pairs-dev`, a free scale of 0.05 adds plates
+    /// at 2°/2 mm but loses as many elsewhere, and on one-sided views it
+    /// trades against the translation along the line of sight (the
+    /// project's own pairs lose 5 points at 2°/2 mm).
     pub max_scale_change: f64,
 }
 
@@ -38,7 +42,7 @@ impl SymmetricConfig {
         Self {
             max_correspondence_distance: 1.5 * voxel,
             max_iterations: 30,
-            max_scale_change: 0.12,
+            max_scale_change: 0.0,
         }
     }
 }
@@ -80,6 +84,15 @@ impl Similarity {
     fn invert(&self, y: &Vector3<f64>) -> Vector3<f64> {
         self.r.inverse() * (y - self.t) / self.s + self.c
     }
+}
+
+/// Whether two matched points lie on surfaces facing alike (within 45°,
+/// either sign): where a one-sided view meets the other cloud's unseen
+/// faces at an edge, nearest points pair across the edge, and those pairs
+/// would drag the view round the corner.
+#[inline]
+fn compatible(a: &Vector3<f64>, b: &Vector3<f64>) -> bool {
+    a.dot(b).abs() >= std::f64::consts::FRAC_1_SQRT_2
 }
 
 /// One correspondence's row: the residual `n·(y − q)` and its Jacobian in
@@ -130,15 +143,20 @@ pub fn refine_symmetric(
         iterations += 1;
         let forward: Vec<(M7, V7, usize)> = sp
             .par_chunks(CHUNK)
-            .map(|chunk| {
+            .enumerate()
+            .map(|(ci, chunk)| {
                 let (mut h, mut g, mut k) = (M7::zeros(), V7::zeros(), 0);
-                for p in chunk {
+                for (off, p) in chunk.iter().enumerate() {
                     let y = m.apply(&v3(*p));
                     if let Some((j, d2)) = to_target.nearest(&[y.x as f32, y.y as f32, y.z as f32])
                         && (d2 as f64) <= d * d
                     {
-                        add_row(&mut h, &mut g, &y, &v3(tp[j]), &v3(target.normal(j)), &m.t);
-                        k += 1;
+                        let nt = v3(target.normal(j));
+                        let ns = m.r * v3(source.normal(ci * CHUNK + off));
+                        if compatible(&ns, &nt) {
+                            add_row(&mut h, &mut g, &y, &v3(tp[j]), &nt, &m.t);
+                            k += 1;
+                        }
                     }
                 }
                 (h, g, k)
@@ -146,9 +164,10 @@ pub fn refine_symmetric(
             .collect();
         let backward: Vec<(M7, V7, usize)> = bp
             .par_chunks(CHUNK)
-            .map(|chunk| {
+            .enumerate()
+            .map(|(ci, chunk)| {
                 let (mut h, mut g, mut k) = (M7::zeros(), V7::zeros(), 0);
-                for q in chunk {
+                for (off, q) in chunk.iter().enumerate() {
                     let q = v3(*q);
                     let x = m.invert(&q);
                     if let Some((i, d2)) = to_source.nearest(&[x.x as f32, x.y as f32, x.z as f32])
@@ -156,8 +175,10 @@ pub fn refine_symmetric(
                     {
                         let y = m.apply(&v3(sp[i]));
                         let nrm = m.r * v3(source.normal(i));
-                        add_row(&mut h, &mut g, &y, &q, &nrm, &m.t);
-                        k += 1;
+                        if compatible(&nrm, &v3(target_back.normal(ci * CHUNK + off))) {
+                            add_row(&mut h, &mut g, &y, &q, &nrm, &m.t);
+                            k += 1;
+                        }
                     }
                 }
                 (h, g, k)
