@@ -4,10 +4,16 @@
 //! points, and lighting that changes between the two recordings.
 //!
 //! Each case is the same object upright on a table in two episodes, a
-//! random turn about the vertical and a shift apart, seen by table-top
-//! cameras, fused and voxelised at 4 mm, as Match Policy's clouds are.
-//! Errors are measured against the closest pose the object's symmetry
-//! allows.
+//! random turn about the vertical and a shift apart, a few percent larger
+//! or smaller in one of them (another instance, another segmentation),
+//! seen by the same table-top cameras under the same fixed light (so the
+//! shading stays with the world while the object turns), fused and
+//! voxelised at 4 mm, as Match Policy's clouds are. Errors are measured
+//! against the closest pose the object's symmetry allows.
+//!
+//! `MP_FAILURE_CASES_OUT=DIR` also writes every case as a pair set
+//! (`registration-bench DIR/<test>` reads it), to run another engine, or
+//! another commit's, on exactly these clouds.
 
 use mp_datasets::mesh::Mesh;
 use mp_datasets::views::partial_view;
@@ -20,11 +26,26 @@ use nalgebra::{Point3, Translation3, UnitQuaternion, Vector3};
 const VOXEL: f64 = 0.004;
 
 /// The cloud that cameras at `azimuths` (radians, 40° above the table)
-/// see of `mesh` placed at `pose`: each view with depth noise of `sigma`
-/// metres along its line of sight, fused and voxelised.
-fn observe(mesh: &Mesh, pose: &Pose, azimuths: &[f64], sigma: f64, rng: &mut Rng) -> PointCloud {
+/// see of `mesh` scaled by `scale` and placed at `pose`, lit from a fixed
+/// direction: each view with depth noise of `sigma` metres along its line
+/// of sight, fused and voxelised.
+fn observe(mesh: &Mesh, pose: &Pose, scale: f32, azimuths: &[f64], sigma: f64, rng: &mut Rng) -> PointCloud {
     let n = (mesh.area() * 5.0e5).ceil() as usize;
-    let full = mesh.sample(n, rng).transformed(pose);
+    let mut object = mesh.sample(n, rng);
+    // About the object's centre, where both the truth and a registration
+    // put it, so that the size difference moves no pose.
+    let c = object.centroid().map(|v| v as f32);
+    for p in &mut object.points {
+        *p = [0, 1, 2].map(|i| c[i] + (p[i] - c[i]) * scale);
+    }
+    let mut full = object.transformed(pose);
+    let light = Vector3::new(0.3, -0.5, 0.8).normalize();
+    if let (Some(colors), Some(normals)) = (full.colors.as_mut(), full.normals.as_ref()) {
+        for (c, n) in colors.iter_mut().zip(normals) {
+            let lambert = (n[0] as f64 * light.x + n[1] as f64 * light.y + n[2] as f64 * light.z).max(0.0);
+            *c = c.map(|v| (v as f64 * (0.3 + 0.7 * lambert)).round() as u8);
+        }
+    }
     let mut fused = PointCloud::default();
     for &az in azimuths {
         let el = 40f64.to_radians();
@@ -80,6 +101,38 @@ struct Case {
     /// Maps source onto target.
     truth: Pose,
     object_in_target: Pose,
+    object_in_source: Pose,
+}
+
+/// With `MP_FAILURE_CASES_OUT` set, writes the cases as a pair set under
+/// `$MP_FAILURE_CASES_OUT/<name>` (symmetry: `order` turns about the
+/// object's z, or a cube).
+fn export(name: &str, cases: &[Case], order: Option<u32>, cube: bool) {
+    let Ok(root) = std::env::var("MP_FAILURE_CASES_OUT") else {
+        return;
+    };
+    let dir = std::path::Path::new(&root).join(name);
+    let rows = |p: &Pose| {
+        let m = mp_library::pose::to_row_major(p);
+        m.chunks(4).map(|r| r.to_vec()).collect::<Vec<_>>()
+    };
+    let mut pairs = Vec::new();
+    for (k, c) in cases.iter().enumerate() {
+        let id = format!("{k:03}");
+        std::fs::create_dir_all(dir.join(&id)).expect("output folder");
+        mp_library::ply::write_ply(dir.join(&id).join("source.ply"), &c.source).expect("write source");
+        mp_library::ply::write_ply(dir.join(&id).join("target.ply"), &c.target).expect("write target");
+        pairs.push(serde_json::json!({
+            "id": id, "task": name, "object": name,
+            "source": format!("{id}/source.ply"), "target": format!("{id}/target.ply"),
+            "gt": rows(&c.truth),
+            "symmetry": order.map(|n| serde_json::json!({"axis": [0, 0, 1], "order": n})),
+            "T_obj_source": rows(&c.object_in_source), "T_obj_target": rows(&c.object_in_target),
+            "size_source": if cube { vec![1.0, 1.0, 1.0] } else { vec![1.0] },
+        }));
+    }
+    let text = serde_json::to_string(&serde_json::json!({"pairs": pairs})).expect("json");
+    std::fs::write(dir.join("pairs.json"), text).expect("write pairs.json");
 }
 
 /// `mesh` (built upright about its own origin) in two episodes.
@@ -94,15 +147,17 @@ fn case(mesh: &Mesh, seed: u64, source_cams: usize, sigma: f64) -> Case {
             .map(|i| az0 + tau * i as f64 / 3.0 + rng.range(-0.3, 0.3))
             .collect()
     };
+    let scale = rng.range(0.94, 1.06) as f32;
     let sc = cams(source_cams, &mut rng);
-    let source = observe(mesh, &a, &sc, sigma, &mut rng);
+    let source = observe(mesh, &a, scale, &sc, sigma, &mut rng);
     let tc = cams(3, &mut rng);
-    let target = observe(mesh, &b, &tc, sigma, &mut rng);
+    let target = observe(mesh, &b, 1.0, &tc, sigma, &mut rng);
     Case {
         source,
         target,
         truth: b * a.inverse(),
         object_in_target: b,
+        object_in_source: a,
     }
 }
 
@@ -141,11 +196,12 @@ fn bar_turns() -> Vec<UnitQuaternion<f64>> {
 
 /// A 2 × 2 × 7 cm bar standing on the table, seen by one camera (two
 /// faces and the top, some 80 points): its long axis must never be
-/// confused with a short one, and most poses come out within 5°/5 mm.
+/// confused with a short one, and the poses come out within 5°/5 mm.
 #[test]
 fn a_square_bar_seen_from_one_side_keeps_its_long_axis() {
     let bar = box_mesh([0.01, 0.01, 0.035], [150, 90, 20]);
     let cases: Vec<Case> = (0..12).map(|k| case(&bar, 300 + k, 1, 0.001)).collect();
+    export("bar", &cases, Some(4), false);
     let cfg = RegistrationConfig::for_voxel(VOXEL);
     let mut lying = String::new();
     for (k, c) in cases.iter().enumerate() {
@@ -165,7 +221,8 @@ fn a_square_bar_seen_from_one_side_keeps_its_long_axis() {
     let (ok, misses) = run(&cases, &bar_turns(), 5.0, 0.005);
     println!("bar: {ok}/12 within 5°/5 mm;{misses}{lying}");
     assert!(lying.is_empty(), "bar: long axis confused:{lying}");
-    assert!(ok >= 5, "bar: {ok}/12 within 5°/5 mm;{misses}");
+    // main before the two-way score: 9/12.
+    assert!(ok >= 11, "bar: {ok}/12 within 5°/5 mm;{misses}");
 }
 
 /// A 2.5 cm cube (about 150 points at 4 mm) with 1.5 mm depth noise along
@@ -179,11 +236,14 @@ fn a_small_cube_with_depth_noise_registers_within_five_degrees() {
         .map(|k| {
             let mut c = case(&cube, 400 + k, 2, 0.0015);
             c.object_in_target *= lift;
+            c.object_in_source *= lift;
             c
         })
         .collect();
+    export("cube", &cases, None, true);
     let (ok, misses) = run(&cases, &cube_turns(), 5.0, 0.005);
     println!("cube: {ok}/12 within 5°/5 mm;{misses}");
+    // main before the two-way score: 10/12.
     assert!(ok >= 11, "cube: {ok}/12 within 5°/5 mm;{misses}");
 }
 
@@ -213,9 +273,12 @@ fn a_mug_whose_handle_is_a_few_percent_of_its_points_keeps_its_yaw() {
             c.target.len()
         );
     }
+    export("mug", &cases, None, false);
     let (ok, misses) = run(&cases, &[UnitQuaternion::identity()], 5.0, 0.005);
     println!("mug: {ok}/10 within 5°/5 mm;{misses}");
-    assert!(ok >= 9, "mug: {ok}/10 within 5°/5 mm;{misses}");
+    // main before the two-way score: 1/10 (the yaw that lines the views
+    // up, not the handles).
+    assert!(ok >= 8, "mug: {ok}/10 within 5°/5 mm;{misses}");
 }
 
 /// The same textured object under other light: the source's colours are
@@ -242,9 +305,11 @@ fn changed_lighting_does_not_cost_precision() {
             c
         })
         .collect();
+    export("lighting", &cases, None, false);
     let (ok, misses) = run(&cases, &[UnitQuaternion::identity()], 1.0, 0.002);
     println!("lighting: {ok}/10 within 1°/2 mm;{misses}");
-    assert!(ok >= 9, "lighting: {ok}/10 within 1°/2 mm;{misses}");
+    // main before colour was gated on the albedo: 6/10.
+    assert!(ok >= 8, "lighting: {ok}/10 within 1°/2 mm;{misses}");
 }
 
 /// The drill shape moved so that it rests on the table (z ≥ 0).

@@ -3,7 +3,12 @@ with the same parameters as matchpolicy's defaults (see README, "The
 registration engine"), timed per pair from loaded clouds to final pose.
 
 usage: python open3d_registration.py PAIRS_DIR [--voxel 0.004]
-Prints one JSON object: per-pair errors and times, and a summary.
+           [--lambda-geometric 0.968] [--results RESULTS.json]
+Reads either pairs.json format (the project's own list, or the foreign
+development set's {"pairs": [...]}). Prints one JSON object: per-pair
+errors and times, and a summary; --results also writes the transforms in
+score_pairs.py's format, which `registration-bench --score` judges with the
+same symmetry-aware scorer as our own results.
 """
 import argparse
 import json
@@ -28,7 +33,7 @@ def prepare(pcd, v):
     return down
 
 
-def register(src, tgt, v):
+def register(src, tgt, v, lam):
     reg = o3d.pipelines.registration
     s, t = prepare(src, v), prepare(tgt, v)
     fs = reg.compute_fpfh_feature(s, o3d.geometry.KDTreeSearchParamHybrid(radius=5 * v, max_nn=100))
@@ -45,7 +50,7 @@ def register(src, tgt, v):
         try:
             r = reg.registration_colored_icp(
                 ls, lt, dist, pose,
-                reg.TransformationEstimationForColoredICP(lambda_geometric=0.968),
+                reg.TransformationEstimationForColoredICP(lambda_geometric=lam),
                 reg.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=1e-6, max_iteration=iters))
             pose = r.transformation
         except RuntimeError:
@@ -59,24 +64,36 @@ def main():
     ap.add_argument("--voxel", type=float, default=0.004)
     ap.add_argument("--max-rotation-deg", type=float, default=1.0)
     ap.add_argument("--max-translation", type=float, default=0.002)
+    ap.add_argument("--lambda-geometric", type=float, default=0.968,
+                    help="colored ICP's geometric weight; 1 = geometry only")
+    ap.add_argument("--results", help="write transforms as score_pairs.py reads them")
     a = ap.parse_args()
     o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
     manifest = json.load(open(f"{a.pairs}/pairs.json"))
-    rows, ok, total_ms = [], 0, 0.0
+    if isinstance(manifest, dict):  # the foreign set: id, gt
+        manifest = [{"name": e["id"], "source": e["source"], "target": e["target"], "transform": e["gt"]}
+                    for e in manifest["pairs"]]
+    rows, ok, total_ms, results = [], 0, 0.0, []
     for e in manifest:
         src = o3d.io.read_point_cloud(f"{a.pairs}/{e['source']}")
         tgt = o3d.io.read_point_cloud(f"{a.pairs}/{e['target']}")
         t0 = time.perf_counter()
-        pose = register(src, tgt, a.voxel)
+        pose = register(src, tgt, a.voxel, a.lambda_geometric)
         ms = (time.perf_counter() - t0) * 1e3
         te, re = errors(np.array(e["transform"]), np.asarray(pose))
         success = re < a.max_rotation_deg and te < a.max_translation
         ok += success
         total_ms += ms
         rows.append({"pair": e["name"], "rotation_deg": re, "translation_m": te, "ms": ms, "success": success})
+        results.append({"id": e["name"], "T": np.asarray(pose).tolist(), "ms": ms})
+    if a.results:
+        json.dump({"results": results}, open(a.results, "w"))
     n = max(len(rows), 1)
     json.dump({"pairs": rows, "summary": {"pairs": len(rows), "success": ok, "success_rate": ok / n,
-                                          "mean_ms": total_ms / n, "open3d": o3d.__version__}}, sys.stdout)
+                                          "mean_ms": total_ms / n,
+                                          "median_ms": float(np.median([r["ms"] for r in rows])) if rows else 0.0,
+                                          "lambda_geometric": a.lambda_geometric,
+                                          "open3d": o3d.__version__}}, sys.stdout)
     print()
 
 

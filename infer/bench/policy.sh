@@ -4,6 +4,9 @@
 # episodes per second with 1 and 10 demos × 5 seeds on 1 and 2 threads.
 #
 # usage: infer/bench/policy.sh [OUT_DIR] [TEST_EPISODES]   (env TASKS="a b" to choose tasks)
+# MP_INFER=/path/to/mp-infer runs another build's mp-infer (an older
+# commit's, for a before/after) on the same generated sessions; SPEED=0
+# skips the speed table.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 out="${1:-bench-out/policy}"
@@ -11,6 +14,7 @@ tests="${2:-4}"
 tasks="${TASKS:-phone-on-base stack-wine plug-charger insert-knife put-plate slide-roll stack-blocks open-door}"
 cargo build --release -q -p mp-datasets -p mp-ingest -p mp-infer
 bin="$(cargo metadata --format-version 1 --no-deps | python3 -c 'import json,sys; print(json.load(sys.stdin)["target_directory"])')/release"
+infer="${MP_INFER:-$bin/mp-infer}"
 rm -rf "$out"
 mkdir -p "$out"
 
@@ -27,17 +31,18 @@ for task in $tasks; do
     "$bin/mp-datasets" generate --task "$task" --episodes 10 --seed 0 --out "$out/$task/demos" 2>/dev/null
     "$bin/mp-datasets" generate --task "$task" --episodes "$tests" --seed 1000 --out "$out/$task/test" 2>/dev/null
     "$bin/mp-ingest" --library "$out/$task/lib" "$out/$task"/demos/*.mcap 2>/dev/null
-    "$bin/mp-infer" --library "$out/$task/lib" --demos 1 --out "$out/$task/p1.parquet" "$out/$task"/test/*.mcap > "$out/$task/p1.txt"
-    "$bin/mp-infer" --library "$out/$task/lib" --demos 10 --out "$out/$task/p10.parquet" "$out/$task"/test/*.mcap > "$out/$task/p10.txt"
+    "$infer" --library "$out/$task/lib" --demos 1 --out "$out/$task/p1.parquet" "$out/$task"/test/*.mcap > "$out/$task/p1.txt"
+    "$infer" --library "$out/$task/lib" --demos 10 --out "$out/$task/p10.parquet" "$out/$task"/test/*.mcap > "$out/$task/p10.txt"
     per=$(tail -1 "$out/$task/p10.txt" | sed -E 's/.*\(([0-9.]+) s per log\).*/\1/')
     whole="-"
     if [ -n "${VARIANTS:-}" ]; then
-        "$bin/mp-infer" --library "$out/$task/lib" --demos 10 --variant whole --out "$out/$task/pw.parquet" "$out/$task"/test/*.mcap > "$out/$task/pw.txt"
+        "$infer" --library "$out/$task/lib" --demos 10 --variant whole --out "$out/$task/pw.parquet" "$out/$task"/test/*.mcap > "$out/$task/pw.txt"
         whole=$(rate "$out/$task/pw.parquet")
     fi
     printf "%-14s %10s %10s %12s %10s\n" "$task" "$(rate "$out/$task/p1.parquet")" "$(rate "$out/$task/p10.parquet")" "$per" "$whole"
 done
 
+[ "${SPEED:-1}" = 0 ] && exit 0
 echo
 echo "speed (phone-on-base, $tests single-step episodes, 5 seeds; wall time per episode):"
 task=phone-on-base
@@ -50,7 +55,7 @@ printf "%-8s %-8s %10s %10s\n" demos threads "s/episode" "episodes/s"
 for demos in 1 10; do
     for jobs in 1 2; do
         start=$(date +%s.%N)
-        "$bin/mp-infer" --library "$out/$task/lib" --demos "$demos" --jobs "$jobs" "$out/$task"/test/*.mcap > /dev/null
+        "$infer" --library "$out/$task/lib" --demos "$demos" --jobs "$jobs" "$out/$task"/test/*.mcap > /dev/null
         end=$(date +%s.%N)
         python3 -c "t=($end-$start)/$tests; print(f'{$demos:<8} {$jobs:<8} {t:10.2f} {1/t:10.2f}')"
     done
