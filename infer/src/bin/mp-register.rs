@@ -55,6 +55,7 @@ fn main() -> anyhow::Result<()> {
             "transform": rows,
             "fitness": r.fitness,
             "inlier_rmse": r.inlier_rmse,
+            "score_m": r.score,
             "strategy": r.strategy,
             "ransac_iterations": r.ransac_iterations,
             "icp_iterations": r.icp_iterations,
@@ -71,6 +72,10 @@ fn main() -> anyhow::Result<()> {
         }
         println!("fitness      {:.4}", r.fitness);
         println!("inlier rmse  {:.6} m", r.inlier_rmse);
+        println!(
+            "score        {:.6} m (two-way truncated Chamfer; lower is better)",
+            r.score
+        );
         println!(
             "strategy     {} ({} RANSAC hypotheses, {} ICP iterations)",
             r.strategy, r.ransac_iterations, r.icp_iterations

@@ -21,9 +21,6 @@ pub struct MultistartConfig {
     /// scores 0.99-1.0 and RANSAC's wrong ones 0.35-0.97 (measured on
     /// `mp-datasets registration-pairs`).
     pub below_fitness: f64,
-    /// Also run when the best candidate's score (two-way truncated Chamfer
-    /// distance) is above this, metres. Default 0.5·voxel.
-    pub above_cost: f64,
     /// Always run when the source has fewer points than this at the base
     /// voxel. Default 400.
     pub small_points: usize,
@@ -48,7 +45,6 @@ impl MultistartConfig {
     pub fn for_voxel(voxel: f64) -> Self {
         Self {
             below_fitness: 0.97,
-            above_cost: 0.5 * voxel,
             small_points: 400,
             rotations: 96,
             iterations: 15,

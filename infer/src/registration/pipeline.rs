@@ -279,7 +279,6 @@ pub fn register_seeds(
     // Weak: the shape does not fit well enough to trust features alone.
     let weak = lowest(&best).is_none_or(|b| {
         evaluate(sj.points(), &tgt.level(2).tree, &b.pose, max_d).fitness < cfg.multistart.below_fitness
-            || b.cost > cfg.multistart.above_cost
     });
     if weak || sb.points().len() < cfg.multistart.small_points {
         let starts: Vec<Candidate> = multistart(src, tgt, &cfg.icp, &cfg.multistart, max_d)
