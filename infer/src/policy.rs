@@ -356,6 +356,11 @@ fn fill(bank: &DemoBank, keys: &[&str], obs: &Observed, cfg: &PolicyConfig, cach
     cache.extend(jobs.into_iter().zip(done));
 }
 
+/// Metres of registration score that one unit of albedo disagreement
+/// (normalised gray level, see `registration::Registration`) weighs when
+/// demos are ranked.
+const COLOR_WEIGHT: f64 = 0.01;
+
 /// The best demo for a key by mean registration score: (demo index, T̂_a, T̂_b, fitness, candidates).
 fn best_match(
     bank: &DemoBank,
@@ -369,7 +374,10 @@ fn best_match(
             Side::Known(p) => Some((p, None)),
             Side::Register { source, target, then } => {
                 let r = cache.get(&(source, target))?;
-                Some((then * r.transform, Some((r.fitness, r.score))))
+                // A printed part's wrong turn fits the shape as well as the
+                // right one; its print does not.
+                let cost = r.score + COLOR_WEIGHT * r.color_disagreement.unwrap_or(0.0);
+                Some((then * r.transform, Some((r.fitness, cost))))
             }
         }
     };

@@ -130,6 +130,10 @@ pub struct Registration {
     /// (lower is better). Comparable across seeds and demos of one
     /// observation, which is how the policy uses it.
     pub score: f64,
+    /// Mean albedo difference over the inliers (see `Level::albedo`),
+    /// where both clouds carry a print; `None` otherwise. What tells the
+    /// two turns of a printed, geometrically symmetric part apart.
+    pub color_disagreement: Option<f64>,
     /// Target size over source size, as the last (scaled, symmetric)
     /// refinement estimated it; the transform itself is rigid.
     pub scale: f64,

@@ -342,6 +342,7 @@ pub fn register_seeds(
         fitness: fit.fitness,
         inlier_rmse: fit.inlier_rmse,
         score: cost,
+        color_disagreement: color_off(&transform),
         scale,
         ransac_iterations,
         icp_iterations,
