@@ -147,6 +147,8 @@ const SYMMETRIC_SLACK: f64 = 0.1;
 
 /// Distinct RANSAC guesses refined per pair in [`register_seeds`].
 const REFINED_PER_PAIR: usize = 2;
+/// Multi-start poses refined (they arrive refined at the base level).
+const MULTISTART_REFINED: usize = 1;
 
 /// [`register`] on clouds prepared beforehand (and possibly shared with
 /// other registrations). Both must have been prepared with `config.voxel`.
@@ -243,34 +245,35 @@ pub fn register_seeds(
     // pose only (at most `REFINED_PER_PAIR`), since refining a guess a
     // voxel away from one already refined lands in the same place.
     let t = Instant::now();
-    let mut refine_distinct = |cands: Vec<Candidate>, strategy: &'static str, best: &mut Vec<Candidate>| {
-        let mut cands = cands;
-        // Stable: equal costs keep their order.
-        cands.sort_by(|a, b| a.cost.total_cmp(&b.cost));
-        let mut refined: Vec<Pose> = Vec::new();
-        for c0 in cands {
-            let mut cand = c0;
-            let near = refined.iter().any(|r| {
-                let d = r.inverse() * c0.pose;
-                d.translation.vector.norm() < 2.0 * cfg.voxel && d.rotation.angle() < 3f64.to_radians()
-            });
-            if cfg.refine && !near && refined.len() < REFINED_PER_PAIR {
-                refined.push(c0.pose);
-                let (p1, it) = refine(src, tgt, &c0.pose, cfg, false);
-                icp_iterations += it;
-                let c1 = judge(&p1);
-                if c1 <= c0.cost {
-                    cand = Candidate {
-                        pose: p1,
-                        cost: c1,
-                        strategy,
-                    };
+    let mut refine_distinct =
+        |cands: Vec<Candidate>, strategy: &'static str, limit: usize, best: &mut Vec<Candidate>| {
+            let mut cands = cands;
+            // Stable: equal costs keep their order.
+            cands.sort_by(|a, b| a.cost.total_cmp(&b.cost));
+            let mut refined: Vec<Pose> = Vec::new();
+            for c0 in cands {
+                let mut cand = c0;
+                let near = refined.iter().any(|r| {
+                    let d = r.inverse() * c0.pose;
+                    d.translation.vector.norm() < 2.0 * cfg.voxel && d.rotation.angle() < 3f64.to_radians()
+                });
+                if cfg.refine && !near && refined.len() < limit {
+                    refined.push(c0.pose);
+                    let (p1, it) = refine(src, tgt, &c0.pose, cfg, false);
+                    icp_iterations += it;
+                    let c1 = judge(&p1);
+                    if c1 <= c0.cost {
+                        cand = Candidate {
+                            pose: p1,
+                            cost: c1,
+                            strategy,
+                        };
+                    }
                 }
+                keep_better(best, cand);
             }
-            keep_better(best, cand);
-        }
-    };
-    refine_distinct(globals, "ransac+icp", &mut best);
+        };
+    refine_distinct(globals, "ransac+icp", REFINED_PER_PAIR, &mut best);
     let icp_ms = ms(t);
     timings.insert("ransac", ransac_ms);
     timings.insert("icp", icp_ms);
@@ -289,7 +292,7 @@ pub fn register_seeds(
                 strategy: "multistart",
             })
             .collect();
-        refine_distinct(starts, "multistart+icp", &mut best);
+        refine_distinct(starts, "multistart+icp", MULTISTART_REFINED, &mut best);
     }
     timings.insert("multistart", ms(t));
 
