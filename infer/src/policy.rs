@@ -356,11 +356,6 @@ fn fill(bank: &DemoBank, keys: &[&str], obs: &Observed, cfg: &PolicyConfig, cach
     cache.extend(jobs.into_iter().zip(done));
 }
 
-/// Metres of registration score that one unit of albedo disagreement
-/// (normalised gray level, see `registration::Registration`) weighs when
-/// demos are ranked.
-const COLOR_WEIGHT: f64 = 0.01;
-
 /// The best demo for a key by mean registration score: (demo index, T̂_a, T̂_b, fitness, candidates).
 fn best_match(
     bank: &DemoBank,
@@ -376,7 +371,7 @@ fn best_match(
                 let r = cache.get(&(source, target))?;
                 // A printed part's wrong turn fits the shape as well as the
                 // right one; its print does not.
-                let cost = r.score + COLOR_WEIGHT * r.color_disagreement.unwrap_or(0.0);
+                let cost = r.score + cfg.registration.color_weight * r.color_disagreement.unwrap_or(0.0);
                 Some((then * r.transform, Some((r.fitness, cost))))
             }
         }

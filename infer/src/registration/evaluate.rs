@@ -30,38 +30,19 @@ impl Fit {
 pub const CHUNK: usize = 256;
 
 fn chunk_fit(points: &[[f32; 3]], tree: &KdTree, pose: &Isometry3<f64>, max2: f64) -> (usize, f64) {
-    let (g, _) = chunk_fit_colored(points, tree, pose, max2, None, 0);
-    g
-}
-
-/// Geometric (count, squared-distance sum) and, with `colors = Some((source
-/// intensity, target intensity, tolerance))`, the same for inliers that
-/// also agree in intensity; `offset` is the chunk's first source index.
-fn chunk_fit_colored(
-    points: &[[f32; 3]],
-    tree: &KdTree,
-    pose: &Isometry3<f64>,
-    max2: f64,
-    colors: Option<(&[f32], &[f32], f32)>,
-    offset: usize,
-) -> ((usize, f64), (usize, f64)) {
-    let (mut n, mut s, mut nc, mut sc) = (0, 0.0, 0, 0.0);
+    let (mut n, mut s) = (0, 0.0);
     let near = tree.within(max2.sqrt() as f32);
-    for (i, p) in points.iter().enumerate() {
+    for p in points {
         let q = pose * Point3::new(p[0] as f64, p[1] as f64, p[2] as f64);
-        if let Some((j, d2)) = near.nearest(&[q.x as f32, q.y as f32, q.z as f32]) {
+        if let Some((_, d2)) = near.nearest(&[q.x as f32, q.y as f32, q.z as f32]) {
             let d2 = d2 as f64;
             if d2 <= max2 {
                 n += 1;
                 s += d2;
-                if colors.is_none_or(|(si, ti, tol)| (si[offset + i] - ti[j]).abs() <= tol) {
-                    nc += 1;
-                    sc += d2;
-                }
             }
         }
     }
-    ((n, s), (nc, sc))
+    (n, s)
 }
 
 fn finish(parts: impl Iterator<Item = (usize, f64)>, total: usize) -> Fit {
@@ -85,38 +66,6 @@ pub fn evaluate(source: &[[f32; 3]], target: &KdTree, pose: &Isometry3<f64>, max
         .map(|c| chunk_fit(c, target, pose, max2))
         .collect();
     finish(parts.into_iter(), source.len())
-}
-
-/// (color-aware score, geometric fit) in one pass. For the score an inlier
-/// must also match the target's intensity within `tolerance` (0..1): this
-/// is what tells a textured object from its geometric mirror image, since
-/// both fit the shape and only one fits the print. Used to choose between
-/// candidates; the reported fitness stays geometric. Without colors on
-/// either side the score is the geometric fit.
-pub fn evaluate_colored(
-    source: &[[f32; 3]],
-    source_intensity: Option<&[f32]>,
-    target: &KdTree,
-    target_intensity: Option<&[f32]>,
-    pose: &Isometry3<f64>,
-    max_distance: f64,
-    tolerance: f32,
-) -> (Fit, Fit) {
-    let colors = match (source_intensity, target_intensity) {
-        (Some(si), Some(ti)) => Some((si, ti, tolerance)),
-        _ => None,
-    };
-    let max2 = max_distance * max_distance;
-    let parts: Vec<_> = source
-        .par_chunks(CHUNK)
-        .enumerate()
-        .map(|(k, c)| chunk_fit_colored(c, target, pose, max2, colors, k * CHUNK))
-        .collect();
-    let n = source.len();
-    (
-        finish(parts.iter().map(|p| p.1), n),
-        finish(parts.iter().map(|p| p.0), n),
-    )
 }
 
 /// The same as [`evaluate`], on the calling thread (for use inside
@@ -162,20 +111,26 @@ pub fn evaluate_serial(
 
 /// Mean distance (metres) from each point of `points`, moved by `pose`, to
 /// its nearest in `tree`, capped at `cap`; chunk sums added in order.
-fn mean_capped(points: &[[f32; 3]], tree: &KdTree, pose: &Isometry3<f64>, cap: f64) -> f64 {
+/// `grid`: answer through the tree's fixed-radius grid for `cap` (a cap of
+/// a few voxels), else through the k-d tree itself (a cap of many voxels,
+/// where a grid cell would list most of a small cloud).
+fn mean_capped(points: &[[f32; 3]], tree: &KdTree, pose: &Isometry3<f64>, cap: f64, grid: bool) -> f64 {
     if points.is_empty() {
         return cap;
     }
-    // The k-d tree, not a fixed-radius grid: the cap spans several voxels,
-    // and a grid cell of that size would list most of a small cloud.
+    let near = grid.then(|| tree.within(cap as f32));
     let parts: Vec<f64> = points
         .par_chunks(CHUNK)
         .map(|c| {
             c.iter()
                 .map(|p| {
                     let q = pose * Point3::new(p[0] as f64, p[1] as f64, p[2] as f64);
-                    tree.nearest(&[q.x as f32, q.y as f32, q.z as f32])
-                        .map_or(cap, |(_, d2)| (d2 as f64).sqrt().min(cap))
+                    let q = [q.x as f32, q.y as f32, q.z as f32];
+                    match &near {
+                        Some(n) => n.nearest(&q),
+                        None => tree.nearest(&q),
+                    }
+                    .map_or(cap, |(_, d2)| (d2 as f64).sqrt().min(cap))
                 })
                 .sum::<f64>()
         })
@@ -184,8 +139,11 @@ fn mean_capped(points: &[[f32; 3]], tree: &KdTree, pose: &Isometry3<f64>, cap: f
 }
 
 /// Two-way truncated Chamfer distance of a pose, metres: the mean of (each
-/// moved source point's distance to the target) and (each target point's
-/// distance to the moved source), every distance capped at `cap`.
+/// moved source point's distance to the target, capped at `cap`) and (each
+/// target point's distance to the moved source, capped at `target_cap`).
+/// The forward cap is wide, so that a part in the air costs what it is off;
+/// the backward one narrow, since a one-sided view leaves much of the
+/// target unexplained under any pose, and that must not dominate.
 ///
 /// This is the score that tells candidates apart. Fitness at 1.5 voxels
 /// asks only whether the source lands on *some* surface, and a one-sided
@@ -204,8 +162,8 @@ pub fn truncated_chamfer(
     cap: f64,
     target_cap: f64,
 ) -> f64 {
-    let forward = mean_capped(source, target_tree, pose, cap);
-    let backward = mean_capped(target, source_tree, &pose.inverse(), target_cap);
+    let forward = mean_capped(source, target_tree, pose, cap, false);
+    let backward = mean_capped(target, source_tree, &pose.inverse(), target_cap, true);
     0.5 * (forward + backward)
 }
 

@@ -70,6 +70,11 @@ pub struct RegistrationConfig {
     /// turned into the air costs more than a view's coverage lined up with
     /// the other view's (at 1 cm the wrong yaw won on 7 of 8 mug pairs).
     pub score_cap: f64,
+    /// Metres of score that one unit of albedo disagreement (normalised
+    /// gray level with the shading removed; see `Registration::
+    /// color_disagreement`) weighs, where both clouds carry a print, when
+    /// candidates, seeds and demos are ranked. Default 0.01.
+    pub color_weight: f64,
     /// The same cap for the other direction (target points to the moved
     /// source). Default 2.5·voxel.
     pub score_cap_target: f64,
@@ -90,6 +95,7 @@ impl RegistrationConfig {
             refine: true,
             score_cap: 10.0 * voxel,
             score_cap_target: 2.5 * voxel,
+            color_weight: 0.01,
         }
     }
 }

@@ -21,6 +21,10 @@ pub struct MultistartConfig {
     /// scores 0.99-1.0 and RANSAC's wrong ones 0.35-0.97 (measured on
     /// `mp-datasets registration-pairs`).
     pub below_fitness: f64,
+    /// Also run when both clouds carry a print and the best candidate's
+    /// albedo disagreement is above this (normalised gray level). Default
+    /// 0.08: right poses measure 0.03-0.06.
+    pub above_color_disagreement: f64,
     /// Always run when the source has fewer points than this at the base
     /// voxel. Default 400.
     pub small_points: usize,
@@ -45,6 +49,7 @@ impl MultistartConfig {
     pub fn for_voxel(voxel: f64) -> Self {
         Self {
             below_fitness: 0.97,
+            above_color_disagreement: 0.08,
             small_points: 400,
             rotations: 96,
             iterations: 15,

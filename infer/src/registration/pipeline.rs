@@ -97,48 +97,25 @@ fn finest(c: &PreparedCloud) -> &super::prepared::Level {
 
 /// The colored refinement may raise the score by this many voxels.
 const COLOR_SLACK: f64 = 0.05;
-/// Candidates within this many voxels of the best score fit the shape
-/// equally well; colors choose among them.
-const EQUAL_FIT: f64 = 0.3;
-/// ...when their color disagreement is lower by at least this much
-/// (normalised albedo; see `Level::albedo`).
-const COLOR_MARGIN: f64 = 0.02;
 
-/// The candidate with the lowest score (the first of equals).
-fn lowest(all: &[Candidate]) -> Option<&Candidate> {
-    all.iter().fold(None, |b: Option<&Candidate>, c| match b {
-        Some(b) if b.cost <= c.cost => Some(b),
-        _ => Some(c),
-    })
-}
-
-/// The lowest score, or among candidates that fit the shape as well but
-/// sit elsewhere (another turn of a symmetric shape), the one whose
-/// colors agree clearly best.
+/// The candidate with the lowest score plus `color_weight` times its
+/// albedo disagreement (where both clouds carry a print): the turns of a
+/// printed, geometrically symmetric part score alike on shape, and the
+/// print tells them apart. The first of equals wins.
 fn choose(
     all: &[Candidate],
     cfg: &RegistrationConfig,
     color_off: &dyn Fn(&Pose) -> Option<f64>,
 ) -> Option<Candidate> {
-    let best = *lowest(all)?;
-    let Some(base) = color_off(&best.pose) else {
-        return Some(best);
-    };
-    let mut chosen = (best, base);
+    let total = |c: &Candidate| c.cost + cfg.color_weight * color_off(&c.pose).unwrap_or(0.0);
+    let mut best: Option<(Candidate, f64)> = None;
     for c in all {
-        let d = best.pose.inverse() * c.pose;
-        let elsewhere =
-            d.rotation.angle() > 10f64.to_radians() || d.translation.vector.norm() > 2.0 * cfg.voxel;
-        if !elsewhere || c.cost > best.cost + EQUAL_FIT * cfg.voxel {
-            continue;
-        }
-        if let Some(off) = color_off(&c.pose)
-            && off < chosen.1 - COLOR_MARGIN
-        {
-            chosen = (*c, off);
+        let t = total(c);
+        if best.as_ref().is_none_or(|b| t < b.1) {
+            best = Some((*c, t));
         }
     }
-    Some(chosen.0)
+    best.map(|b| b.0)
 }
 
 /// The symmetric refinement is kept unless it raises the score by more
@@ -279,9 +256,12 @@ pub fn register_seeds(
     timings.insert("icp", icp_ms);
 
     let t = Instant::now();
-    // Weak: the shape does not fit well enough to trust features alone.
-    let weak = lowest(&best).is_none_or(|b| {
+    // Weak: the shape does not fit well enough to trust features alone,
+    // or it fits and the print does not (a printed, near-symmetric part on
+    // its other turn, which RANSAC's seeds may all agree on).
+    let weak = choose(&best, cfg, &color_off).is_none_or(|b| {
         evaluate(sj.points(), &tgt.level(2).tree, &b.pose, max_d).fitness < cfg.multistart.below_fitness
+            || color_off(&b.pose).is_some_and(|off| off > cfg.multistart.above_color_disagreement)
     });
     if weak || sb.points().len() < cfg.multistart.small_points {
         let starts: Vec<Candidate> = multistart(src, tgt, &cfg.icp, &cfg.multistart, max_d)
