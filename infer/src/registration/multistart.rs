@@ -66,7 +66,7 @@ fn v3(p: [f32; 3]) -> Vector3<f64> {
 
 /// The direction a one-sided view was seen from: the mean of its outward
 /// normals, if they agree enough (length of the mean ≥ 0.3) to mean one.
-fn mean_normal(normals: &[[f32; 3]]) -> Option<Vector3<f64>> {
+pub(crate) fn mean_normal(normals: &[[f32; 3]]) -> Option<Vector3<f64>> {
     if normals.is_empty() {
         return None;
     }

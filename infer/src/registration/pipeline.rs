@@ -12,7 +12,7 @@ use super::icp::{IcpConfig, icp_level_tracked};
 use super::multistart::multistart;
 use super::prepared::PreparedCloud;
 use super::ransac::{RansacConfig, ransac};
-use super::symmetric::refine_symmetric;
+use super::symmetric::{SymmetricConfig, refine_symmetric};
 use super::{Registration, RegistrationConfig, RegistrationError, check_voxel};
 
 /// Registers `source` onto `target`: the returned transform maps source
@@ -307,7 +307,19 @@ pub fn register_seeds(
     }
     // Otherwise geometry refines, both ways and with a free scale.
     if cfg.refine && !colored && strategy != "none" {
-        let r = refine_symmetric(finest(src), finest(tgt), tgt.level(1), &transform, &cfg.symmetric);
+        // A scale is observable only where the source surrounds its centre
+        // (views from several sides); a one-sided view trades it against
+        // the shift along the line of sight.
+        let surrounded = super::multistart::mean_normal(src.level(1).normals()).is_none();
+        let sym = SymmetricConfig {
+            max_scale_change: if surrounded {
+                cfg.symmetric.max_scale_change_surrounded
+            } else {
+                cfg.symmetric.max_scale_change
+            },
+            ..cfg.symmetric.clone()
+        };
+        let r = refine_symmetric(finest(src), finest(tgt), tgt.level(1), &transform, &sym);
         icp_iterations += r.iterations;
         let c1 = judge(&r.pose);
         if c1 <= cost + SYMMETRIC_SLACK * cfg.voxel {

@@ -12,7 +12,7 @@
 //! both sides and ends centred. Pairs whose surfaces face apart (across an
 //! edge, where a one-sided view meets faces it never saw) are dropped.
 //! A scale about the source's centroid can absorb the size difference too
-//! ([`SymmetricConfig::max_scale_change`]); the returned pose is rigid.
+//! ([`SymmetricConfig`]); the returned pose is rigid.
 //!
 //! Sums run over fixed chunks added in order: bit-identical on any thread
 //! count.
@@ -35,6 +35,9 @@ pub struct SymmetricConfig {
     /// trades against the translation along the line of sight (the
     /// project's own pairs lose 5 points at 2°/2 mm).
     pub max_scale_change: f64,
+    /// The same where the source is seen from several sides (its normals
+    /// agree on no one direction). Default 0.05.
+    pub max_scale_change_surrounded: f64,
 }
 
 impl SymmetricConfig {
@@ -43,6 +46,7 @@ impl SymmetricConfig {
             max_correspondence_distance: 1.5 * voxel,
             max_iterations: 30,
             max_scale_change: 0.0,
+            max_scale_change_surrounded: 0.05,
         }
     }
 }
