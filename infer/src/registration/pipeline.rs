@@ -178,8 +178,8 @@ pub fn register_seeds(
     timings.insert("correspondences", ms(t));
 
     // Candidates are judged on the two-way truncated Chamfer distance
-    // between the base levels (see `truncated_chamfer`): lower is better,
-    // ties keep the earlier candidate.
+    // between the base levels (see `truncated_chamfer`), plus their print's
+    // disagreement where both clouds carry one (see `choose`).
     let max_d = cfg.ransac.max_correspondence_distance;
     let (sj, tj) = (src.level(1), tgt.level(1));
     let color_off = |p: &Pose| color_disagreement(sj.points(), sj.albedo(), &tj.tree, tj.albedo(), p, max_d);
@@ -194,16 +194,14 @@ pub fn register_seeds(
             cfg.score_cap_target,
         )
     };
-    // Every candidate is kept: the best by geometry is chosen, unless
-    // others fit the shape as well and the colors tell them apart.
-    let keep_better = |all: &mut Vec<Candidate>, c: Candidate| all.push(c);
 
     let scale = sf.voxel / cfg.voxel;
     let rcfg = RansacConfig {
         max_correspondence_distance: cfg.ransac.max_correspondence_distance * scale,
         ..cfg.ransac.clone()
     };
-    let mut best: Vec<Candidate> = Vec::new();
+    // Every candidate is kept; `choose` takes the best of them.
+    let mut candidates: Vec<Candidate> = Vec::new();
     let (mut ransac_iterations, mut icp_iterations) = (0, 0);
     let t = Instant::now();
     let mut globals: Vec<Candidate> = Vec::new();
@@ -223,7 +221,7 @@ pub fn register_seeds(
     // voxel away from one already refined lands in the same place.
     let t = Instant::now();
     let mut refine_distinct =
-        |cands: Vec<Candidate>, strategy: &'static str, limit: usize, best: &mut Vec<Candidate>| {
+        |cands: Vec<Candidate>, strategy: &'static str, limit: usize, kept: &mut Vec<Candidate>| {
             let mut cands = cands;
             // Stable: equal costs keep their order.
             cands.sort_by(|a, b| a.cost.total_cmp(&b.cost));
@@ -247,10 +245,10 @@ pub fn register_seeds(
                         };
                     }
                 }
-                keep_better(best, cand);
+                kept.push(cand);
             }
         };
-    refine_distinct(globals, "ransac+icp", REFINED_PER_PAIR, &mut best);
+    refine_distinct(globals, "ransac+icp", REFINED_PER_PAIR, &mut candidates);
     let icp_ms = ms(t);
     timings.insert("ransac", ransac_ms);
     timings.insert("icp", icp_ms);
@@ -259,7 +257,7 @@ pub fn register_seeds(
     // Weak: the shape does not fit well enough to trust features alone,
     // or it fits and the print does not (a printed, near-symmetric part on
     // its other turn, which RANSAC's seeds may all agree on).
-    let weak = choose(&best, cfg, &color_off).is_none_or(|b| {
+    let weak = choose(&candidates, cfg, &color_off).is_none_or(|b| {
         evaluate(sj.points(), &tgt.level(2).tree, &b.pose, max_d).fitness < cfg.multistart.below_fitness
             || color_off(&b.pose).is_some_and(|off| off > cfg.multistart.above_color_disagreement)
     });
@@ -272,7 +270,7 @@ pub fn register_seeds(
                 strategy: "multistart",
             })
             .collect();
-        refine_distinct(starts, "multistart+icp", MULTISTART_REFINED, &mut best);
+        refine_distinct(starts, "multistart+icp", MULTISTART_REFINED, &mut candidates);
     }
     timings.insert("multistart", ms(t));
 
@@ -280,7 +278,7 @@ pub fn register_seeds(
         pose: mut transform,
         mut cost,
         strategy,
-    } = choose(&best, cfg, &color_off).unwrap_or(Candidate {
+    } = choose(&candidates, cfg, &color_off).unwrap_or(Candidate {
         pose: Pose::identity(),
         cost: judge(&Pose::identity()),
         strategy: "none",
@@ -305,7 +303,7 @@ pub fn register_seeds(
             (transform, cost, colored) = (p1, c1, true);
         }
     }
-    // Otherwise geometry refines, both ways and with a free scale.
+    // Otherwise geometry refines, both ways (see `symmetric`).
     if cfg.refine && !colored && strategy != "none" {
         // A scale is observable only where the source surrounds its centre
         // (views from several sides); a one-sided view trades it against
