@@ -96,7 +96,7 @@ fn finest(c: &PreparedCloud) -> &super::prepared::Level {
 }
 
 /// The colored refinement may raise the score by this many voxels.
-const COLOR_SLACK: f64 = 0.05;
+const COLOR_SLACK: f64 = 0.0;
 
 /// The candidate with the lowest score plus `color_weight` times its
 /// albedo disagreement (where both clouds carry a print): the turns of a
@@ -285,26 +285,8 @@ pub fn register_seeds(
     });
     let t = Instant::now();
     let mut scale = 1.0;
-    // Color refines only where it measurably helps: where both clouds
-    // carry a print (see `Level::albedo`), a colored ICP from the chosen
-    // pose is kept if the print now agrees better and the shape fits as
-    // well; a print pins what geometry leaves loose (a slide along a
-    // symmetric surface), and it sees finer than the voxel.
-    let mut colored = false;
-    if cfg.refine
-        && cfg.icp.use_color
-        && strategy != "none"
-        && let Some(before) = color_off(&transform)
-    {
-        let (p1, it) = refine(src, tgt, &transform, cfg, true);
-        icp_iterations += it;
-        let c1 = judge(&p1);
-        if c1 <= cost + COLOR_SLACK * cfg.voxel && color_off(&p1).is_some_and(|after| after < before) {
-            (transform, cost, colored) = (p1, c1, true);
-        }
-    }
-    // Otherwise geometry refines, both ways (see `symmetric`).
-    if cfg.refine && !colored && strategy != "none" {
+    // Geometry refines both ways (see `symmetric`).
+    if cfg.refine && strategy != "none" {
         // A scale is observable only where the source surrounds its centre
         // (views from several sides); a one-sided view trades it against
         // the shift along the line of sight.
@@ -322,6 +304,23 @@ pub fn register_seeds(
         let c1 = judge(&r.pose);
         if c1 <= cost + SYMMETRIC_SLACK * cfg.voxel {
             (transform, cost, scale) = (r.pose, c1, r.scale);
+        }
+    }
+    // Then color, only where it measurably helps: where both clouds carry
+    // a print (see `Level::albedo`), a colored ICP from there is kept if
+    // the print now agrees better and the shape fits as well; a print pins
+    // what geometry leaves loose (a slide along a symmetric surface), and
+    // it sees finer than the voxel.
+    if cfg.refine
+        && cfg.icp.use_color
+        && strategy != "none"
+        && let Some(before) = color_off(&transform)
+    {
+        let (p1, it) = refine(src, tgt, &transform, cfg, true);
+        icp_iterations += it;
+        let c1 = judge(&p1);
+        if c1 <= cost + COLOR_SLACK * cfg.voxel && color_off(&p1).is_some_and(|after| after < before) {
+            (transform, cost) = (p1, c1);
         }
     }
     timings.insert("symmetric", ms(t));
