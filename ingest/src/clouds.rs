@@ -60,7 +60,9 @@ pub fn observe(
         let Ok(f) = std::fs::File::open(file) else {
             continue;
         };
-        // SAFETY: read-only map, bounds-checked by the mcap reader.
+        // SAFETY: read-only map; the mcap reader bounds-checks every record.
+        // A file truncated while mapped raises SIGBUS (the process dies):
+        // recordings must not change while they are read.
         let Ok(map) = (unsafe { memmap2::Mmap::map(&f) }) else {
             continue;
         };

@@ -62,8 +62,10 @@ fn source_hash(path: &Path) -> anyhow::Result<String> {
     let mut maps = Vec::new();
     for f in files {
         let file = std::fs::File::open(&f).with_context(|| format!("reading {}", f.display()))?;
-        // SAFETY: read-only map of a file we only read; a file changed
-        // under us gives a different hash, not undefined behaviour we act on.
+        // SAFETY: read-only map of a file we only read. A file rewritten
+        // under us gives a different hash; one truncated while mapped
+        // raises SIGBUS (the process dies), so recordings must not change
+        // while they are read.
         let map = unsafe { memmap2::Mmap::map(&file) }.with_context(|| format!("reading {}", f.display()))?;
         maps.push(map);
     }

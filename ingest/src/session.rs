@@ -159,8 +159,9 @@ impl Session {
                 source,
             })?;
             // SAFETY: the map is read-only and lives only during this read;
-            // a file truncated under us surfaces as a read error, not UB we
-            // act on (the mcap reader bounds-checks every record).
+            // the mcap reader bounds-checks every record. A file truncated
+            // while mapped raises SIGBUS (the process dies), not a read
+            // error: recordings must not change while they are read.
             let map = unsafe { Mmap::map(&f) }.map_err(|source| SessionError::Io {
                 path: file.clone(),
                 source,
