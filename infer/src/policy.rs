@@ -237,9 +237,10 @@ pub struct Candidate {
     pub demo: String,
     /// Mean fitness of the two parts (best seed each).
     pub fitness: f64,
-    /// Mean registration score of the registered parts (two-way truncated
-    /// Chamfer distance, metres; lower is better): what the demo is
-    /// chosen on.
+    /// Mean ranking cost of the registered parts (registration score, the
+    /// two-way truncated Chamfer distance in metres, plus `color_weight`
+    /// times the albedo disagreement where parts carry a print; lower is
+    /// better): what the demo is chosen on.
     pub score: f64,
 }
 

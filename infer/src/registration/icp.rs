@@ -15,6 +15,7 @@ use rayon::prelude::*;
 
 use super::evaluate::CHUNK;
 use super::neighbors::KdTree;
+use super::v3;
 
 #[derive(Clone, Debug, PartialEq)]
 pub struct IcpConfig {
@@ -237,11 +238,6 @@ pub fn refine_point_to_plane(
         max_iterations,
         &cfg,
     ))
-}
-
-#[inline]
-fn v3(p: [f32; 3]) -> Vector3<f64> {
-    Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64)
 }
 
 #[derive(Clone, Copy)]

@@ -114,6 +114,13 @@ pub enum RegistrationError {
     Cloud(#[from] CloudError),
 }
 
+/// A stored point (f32, the clouds' storage) as an f64 vector (the
+/// arithmetic's).
+#[inline]
+pub(crate) fn v3(p: [f32; 3]) -> nalgebra::Vector3<f64> {
+    nalgebra::Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64)
+}
+
 pub(crate) fn check_voxel(voxel: f64) -> Result<(), RegistrationError> {
     if voxel.is_finite() && voxel > 0.0 {
         Ok(())

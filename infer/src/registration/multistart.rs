@@ -13,6 +13,7 @@ use rayon::prelude::*;
 use super::evaluate::{Fit, evaluate_serial};
 use super::icp::{IcpConfig, icp_level};
 use super::prepared::PreparedCloud;
+use super::v3;
 
 #[derive(Clone, Debug, PartialEq)]
 pub struct MultistartConfig {
@@ -58,10 +59,6 @@ impl MultistartConfig {
             coarse_distance: 6.0 * voxel,
         }
     }
-}
-
-fn v3(p: [f32; 3]) -> Vector3<f64> {
-    Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64)
 }
 
 /// The direction a one-sided view was seen from: the mean of its outward

@@ -11,13 +11,14 @@
 //!   distance tests), and only the best few of each batch pay for a full
 //!   k-d tree validation over every source point.
 
-use nalgebra::{Isometry3, Point3, Vector3};
+use nalgebra::{Isometry3, Point3};
 use rayon::prelude::*;
 
 use super::correspondence::Correspondences;
 use super::evaluate::{Fit, evaluate_bounded};
 use super::neighbors::KdTree;
 use super::rigid::{SplitMix64, kabsch};
+use super::v3;
 
 #[derive(Clone, Debug, PartialEq)]
 pub struct RansacConfig {
@@ -61,10 +62,6 @@ pub struct RansacResult {
     pub iterations: usize,
     /// Hypotheses that got a full validation.
     pub validations: usize,
-}
-
-fn v3(p: [f32; 3]) -> Vector3<f64> {
-    Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64)
 }
 
 struct Hypothesis {
@@ -223,6 +220,7 @@ fn needed_iterations(w: f64, confidence: f64, cap: usize) -> usize {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use nalgebra::Vector3;
 
     #[test]
     fn stop_rule_matches_the_formula() {

@@ -22,6 +22,7 @@ use rayon::prelude::*;
 
 use super::evaluate::CHUNK;
 use super::prepared::Level;
+use super::v3;
 
 #[derive(Clone, Debug, PartialEq)]
 pub struct SymmetricConfig {
@@ -64,11 +65,6 @@ pub struct SymmetricOutcome {
 
 type M7 = SMatrix<f64, 7, 7>;
 type V7 = SVector<f64, 7>;
-
-#[inline]
-fn v3(p: [f32; 3]) -> Vector3<f64> {
-    Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64)
-}
 
 /// The model: `y = s·R·(x − c) + t`.
 #[derive(Clone, Copy)]
