@@ -3,12 +3,15 @@
 //! - [`rng`]: a small seeded generator, so every file is reproducible.
 //! - [`mesh`]: colored triangle meshes built from boxes and cylinders, and
 //!   area-uniform surface sampling.
+//! - [`defects`]: what real rigs get wrong (calibration, mask bleed,
+//!   flying pixels), recorded on demand over an unchanged ground truth.
 //! - [`views`]: one-sided partial views, noise, random poses.
 //! - [`pairs`]: the fixed registration benchmark set (PLY pairs with truth).
 //! - [`ros`]: ROS 2 CDR payloads and `ros2msg` schemas.
 //! - [`recording`]: MCAP writing, bare or as a rosbag2 directory.
 //! - [`score`]: predictions judged against the sidecars, symmetry-aware.
 
+pub mod defects;
 pub mod mesh;
 pub mod pairs;
 pub mod recording;

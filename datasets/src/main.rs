@@ -70,6 +70,19 @@ enum Command {
         /// compression preset) instead of zstd.
         #[arg(long)]
         uncompressed: bool,
+        /// Record each camera's extrinsics (/tf_static) off by MM millimetres
+        /// and DEG degrees in random directions, as a real rig's calibration
+        /// is. The sidecar keeps the true poses. Example: --calib-error 2,0.3
+        #[arg(long, value_name = "MM,DEG", value_parser = mp_datasets::defects::Defects::parse_calib)]
+        calib_error: Option<(f64, f64)>,
+        /// Spill instance labels up to PX pixels onto the background and onto
+        /// neighbouring objects, as learned segmenters do at edges.
+        #[arg(long, value_name = "PX", default_value_t = 0.0)]
+        mask_bleed: f64,
+        /// Depth at silhouettes mixes the two surfaces (points floating in
+        /// the gap) instead of mostly dropping out.
+        #[arg(long)]
+        flying_pixels: bool,
     },
     /// Measure rendering speed: camera frames (color, depth, mask) per
     /// second for a task's first scene, without writing anything.
@@ -155,7 +168,13 @@ fn main() -> anyhow::Result<()> {
             no_noise,
             hold,
             uncompressed,
+            calib_error,
+            mask_bleed,
+            flying_pixels,
         } => {
+            if !(0.0..=10.0).contains(&mask_bleed) {
+                anyhow::bail!("--mask-bleed must be 0 to 10 pixels, got {mask_bleed}");
+            }
             let t = mp_datasets::tasks::task(&task).ok_or_else(|| {
                 anyhow::anyhow!("unknown task '{task}'; `mp-datasets list` shows the tasks")
             })?;
@@ -172,6 +191,11 @@ fn main() -> anyhow::Result<()> {
                 noise: !no_noise,
                 hold,
                 uncompressed,
+                defects: mp_datasets::defects::Defects {
+                    calib_error,
+                    mask_bleed,
+                    flying_pixels,
+                },
                 ..Default::default()
             };
             let started = std::time::Instant::now();

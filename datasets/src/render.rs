@@ -156,6 +156,12 @@ impl<'a> SceneMesh<'a> {
 
     /// Renders `camera`: noise-free when `rng` is `None`.
     pub fn render(&self, camera: &Camera, rng: Option<&mut Rng>) -> Frame {
+        self.render_with(camera, rng, false)
+    }
+
+    /// Renders `camera`, with depth noise when `rng` is given; `flying`
+    /// mixes depths across silhouettes instead of mostly dropping them.
+    pub fn render_with(&self, camera: &Camera, rng: Option<&mut Rng>, flying: bool) -> Frame {
         let (w, h) = (camera.width as usize, camera.height as usize);
         let rot = camera.pose.rotation.to_rotation_matrix();
         let origin = camera.pose.translation.vector;
@@ -237,7 +243,7 @@ impl<'a> SceneMesh<'a> {
             }
         }
         if let Some(rng) = rng {
-            add_depth_noise(&mut frame.depth, w, h, rng);
+            add_depth_noise(&mut frame.depth, w, h, rng, flying);
         }
         frame
     }
@@ -245,9 +251,12 @@ impl<'a> SceneMesh<'a> {
 
 /// Depth-dependent Gaussian noise (σ = 1.2 mm + 1.9 mm·(z − 0.4 m)²/m²),
 /// readings lost at discontinuities over 2 cm (70 %) and at random (0.5 %).
+/// With `flying`, a pixel at a discontinuity more often returns a depth
+/// between the two surfaces (60 %: a point floating in the gap, as
+/// time-of-flight and stereo cameras give) than none (20 %).
 /// Each row draws from its own stream of `rng`'s seed, so rows run in
 /// parallel and the result does not depend on the thread count.
-pub fn add_depth_noise(depth: &mut [f32], w: usize, h: usize, rng: &mut Rng) {
+pub fn add_depth_noise(depth: &mut [f32], w: usize, h: usize, rng: &mut Rng, flying: bool) {
     let clean = depth.to_vec();
     let frame_seed = rng.next_u64();
     depth.par_chunks_mut(w).enumerate().take(h).for_each(|(v, row)| {
@@ -258,18 +267,39 @@ pub fn add_depth_noise(depth: &mut [f32], w: usize, h: usize, rng: &mut Rng) {
             if z <= 0.0 {
                 continue;
             }
-            let edge = [(0i64, 1i64), (0, -1), (1, 0), (-1, 0)].iter().any(|(du, dv)| {
+            // The neighbour across the largest jump, if it is a jump.
+            let mut across: Option<f32> = None;
+            let mut edge = false;
+            for (du, dv) in [(0i64, 1i64), (0, -1), (1, 0), (-1, 0)] {
                 let (uu, vv) = (u as i64 + du, v as i64 + dv);
                 if uu < 0 || vv < 0 || uu >= w as i64 || vv >= h as i64 {
-                    return false;
+                    continue;
                 }
                 let n = clean[vv as usize * w + uu as usize];
-                n <= 0.0 || (n - z).abs() > 0.02
-            });
-            let drop_p = if edge { 0.7 } else { 0.005 };
-            if rng.uniform() < drop_p {
-                *out = 0.0;
-                continue;
+                if n <= 0.0 || (n - z).abs() > 0.02 {
+                    edge = true;
+                    if n > 0.0 && across.is_none_or(|a| (n - z).abs() > (a - z).abs()) {
+                        across = Some(n);
+                    }
+                }
+            }
+            let mut z = z;
+            if flying && edge {
+                let r = rng.uniform();
+                match across {
+                    Some(n) if r < 0.6 => z += (n - z) * rng.range(0.1, 0.9) as f32,
+                    _ if r < 0.8 => {
+                        *out = 0.0;
+                        continue;
+                    }
+                    _ => {}
+                }
+            } else {
+                let drop_p = if edge { 0.7 } else { 0.005 };
+                if rng.uniform() < drop_p {
+                    *out = 0.0;
+                    continue;
+                }
             }
             let zf = z as f64;
             let sigma = 0.0012 + 0.0019 * (zf - 0.4).powi(2);

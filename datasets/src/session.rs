@@ -10,6 +10,7 @@ use mp_library::pose::to_row_major;
 use nalgebra::{Translation3, UnitQuaternion, Vector3};
 use serde::Serialize;
 
+use crate::defects::{self, Defects};
 use crate::recording::{Recording, RecordingError};
 use crate::render::{Camera, Floor, Frame, Instance, SceneMesh};
 use crate::ros::{self, Stamp, Transform};
@@ -46,6 +47,8 @@ pub struct Options {
     /// Uncompressed chunks (`ros2 bag record` without a compression
     /// preset) instead of zstd.
     pub uncompressed: bool,
+    /// Calibration error, mask bleed and flying pixels (default: none).
+    pub defects: Defects,
 }
 
 impl Default for Options {
@@ -65,6 +68,7 @@ impl Default for Options {
             state_hz: 30.0,
             hold: 0.0,
             uncompressed: false,
+            defects: Defects::default(),
         }
     }
 }
@@ -596,7 +600,19 @@ pub fn generate(task: &Task, seed: u64, opts: &Options, out: &Path) -> Result<Pa
     let label_list: Vec<(u16, &str)> = labels.iter().map(|(k, v)| (*k, v.as_str())).collect();
 
     // Static transforms: cameras (and, under the profile, a chain to the TCP).
-    let statics: Vec<(String, Pose)> = cameras.iter().map(|c| (c.optical_frame(), c.pose)).collect();
+    // A miscalibrated rig records its cameras where it believes they are;
+    // they render from where they are.
+    let mut calib_rng = Rng::new(seed ^ 0xCA11_B8A7_E000_0001);
+    let statics: Vec<(String, Pose)> = cameras
+        .iter()
+        .map(|c| {
+            let recorded = match opts.defects.calib_error {
+                Some((m, deg)) => defects::miscalibrate(&c.pose, m, deg, &mut calib_rng),
+                None => c.pose,
+            };
+            (c.optical_frame(), recorded)
+        })
+        .collect();
     let tf_of = |parent: &str, child: &str, p: &Pose| -> (String, String, [f64; 3], [f64; 4]) {
         let q = p.rotation;
         (
@@ -738,7 +754,21 @@ pub fn generate(task: &Task, seed: u64, opts: &Options, out: &Path) -> Result<Pa
                 let cam = &cameras[c];
                 let mut frng = Rng::new(seed ^ (frame_index.wrapping_mul(0x9E37_79B9) + 17));
                 frame_index += 1;
-                let frame = scene.render(cam, if opts.noise { Some(&mut frng) } else { None });
+                let mut frame = scene.render_with(
+                    cam,
+                    if opts.noise { Some(&mut frng) } else { None },
+                    opts.defects.flying_pixels,
+                );
+                if opts.defects.mask_bleed > 0.0 {
+                    let mut brng = Rng::new(frng.next_u64() ^ 0xB1EE_D000);
+                    frame.mask = defects::bleed_mask(
+                        &frame.mask,
+                        cam.width as usize,
+                        cam.height as usize,
+                        opts.defects.mask_bleed,
+                        &mut brng,
+                    );
+                }
                 write_frame(&mut rec, &naming, cam, stamp, &frame, opts)?;
             }
         }

@@ -4,9 +4,10 @@
 # episodes per second with 1 and 10 demos × 5 seeds on 1 and 2 threads.
 #
 # usage: infer/bench/policy.sh [OUT_DIR] [TEST_EPISODES]   (env TASKS="a b" to choose tasks)
-# MP_INFER=/path/to/mp-infer runs another build's mp-infer (an older
-# commit's, for a before/after) on the same generated sessions; SPEED=0
-# skips the speed table.
+# MP_INFER=/path/to/mp-infer and MP_INGEST=/path/to/mp-ingest run another
+# build's (an older commit's, for a before/after) on the same sessions; SPEED=0
+# skips the speed table. DEFECTS="--calib-error 2,0.3 --mask-bleed 1.5
+# --flying-pixels" records demos and tests alike as a real rig would.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 out="${1:-bench-out/policy}"
@@ -15,7 +16,10 @@ tasks="${TASKS:-phone-on-base stack-wine plug-charger insert-knife put-plate sli
 cargo build --release -q -p mp-datasets -p mp-ingest -p mp-infer
 bin="$(cargo metadata --format-version 1 --no-deps | python3 -c 'import json,sys; print(json.load(sys.stdin)["target_directory"])')/release"
 infer="${MP_INFER:-$bin/mp-infer}"
-rm -rf "$out"
+ingest="${MP_INGEST:-$bin/mp-ingest}"
+# REUSE=1 keeps the sessions already generated in OUT_DIR (same tasks,
+# same DEFECTS) and redoes only ingest and inference.
+[ "${REUSE:-0}" = 1 ] || rm -rf "$out"
 mkdir -p "$out"
 
 rate() {  # per task: successes/keyframes from `mp-datasets score --json`
@@ -28,9 +32,12 @@ print(f"{ok}/{len(rows)}")'
 
 printf "%-14s %10s %10s %12s %10s\n" task "1 demo" "10 demos" "s/ep (10)" "whole (10)"
 for task in $tasks; do
-    "$bin/mp-datasets" generate --task "$task" --episodes 10 --seed 0 --out "$out/$task/demos" 2>/dev/null
-    "$bin/mp-datasets" generate --task "$task" --episodes "$tests" --seed 1000 --out "$out/$task/test" 2>/dev/null
-    "$bin/mp-ingest" --library "$out/$task/lib" "$out/$task"/demos/*.mcap 2>/dev/null
+    if [ ! -d "$out/$task/test" ]; then
+        "$bin/mp-datasets" generate --task "$task" --episodes 10 --seed 0 ${DEFECTS:-} --out "$out/$task/demos" 2>/dev/null
+        "$bin/mp-datasets" generate --task "$task" --episodes "$tests" --seed 1000 ${DEFECTS:-} --out "$out/$task/test" 2>/dev/null
+    fi
+    rm -rf "$out/$task/lib"
+    "$ingest" --library "$out/$task/lib" "$out/$task"/demos/*.mcap 2>/dev/null
     "$infer" --library "$out/$task/lib" --demos 1 --out "$out/$task/p1.parquet" "$out/$task"/test/*.mcap > "$out/$task/p1.txt"
     "$infer" --library "$out/$task/lib" --demos 10 --out "$out/$task/p10.parquet" "$out/$task"/test/*.mcap > "$out/$task/p10.txt"
     per=$(tail -1 "$out/$task/p10.txt" | sed -E 's/.*\(([0-9.]+) s per log\).*/\1/')

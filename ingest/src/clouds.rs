@@ -10,9 +10,10 @@
 use std::collections::BTreeMap;
 
 use mp_library::{PointCloud, voxel_downsample};
-use nalgebra::{Point3, Vector3};
+use nalgebra::Vector3;
 
-use crate::messages::{self, Nanos};
+use crate::messages::Nanos;
+use crate::perception::{View, cross_check};
 use crate::profile::Profile;
 use crate::session::Session;
 
@@ -29,6 +30,11 @@ const WINDOW: Nanos = 150_000_000;
 
 /// Per requested time: instance id → fused, voxelised cloud. Warnings
 /// (missing images, size mismatches, unknown encodings) go to `warnings`.
+///
+/// The front end's stages, in order: the cameras' images decoded
+/// ([`views`]), their relative alignment refined (opt-in), spilled and flying
+/// points removed within and across cameras, the rest fused, cropped,
+/// voxelised and pruned to each object's main cluster.
 pub fn observe(
     session: &Session,
     profile: &Profile,
@@ -36,6 +42,91 @@ pub fn observe(
     voxel: f64,
     warnings: &mut Vec<String>,
 ) -> Vec<BTreeMap<u32, PointCloud>> {
+    observe_with(session, profile, times, voxel, &FrontEnd::from_env(), warnings)
+}
+
+/// The front end's stages that run. Camera alignment is opt-in (it biases
+/// a well-calibrated rig, see [`crate::alignment`]); the rest are on.
+#[derive(Clone, Debug, PartialEq)]
+pub struct FrontEnd {
+    pub align: bool,
+    pub depth: bool,
+    pub cross: bool,
+    pub prune: bool,
+}
+
+impl Default for FrontEnd {
+    fn default() -> Self {
+        Self {
+            align: false,
+            depth: true,
+            cross: true,
+            prune: true,
+        }
+    }
+}
+
+impl FrontEnd {
+    pub const NONE: FrontEnd = FrontEnd {
+        align: false,
+        depth: false,
+        cross: false,
+        prune: false,
+    };
+
+    /// The default stages, unless the environment variable `MP_FRONT`
+    /// names the ones to run ("align,depth,cross,prune", or "none"): a
+    /// diagnostic switch for measuring what each is worth on a rig.
+    pub fn from_env() -> Self {
+        let Ok(v) = std::env::var("MP_FRONT") else {
+            return Self::default();
+        };
+        let on = |s: &str| v.split(',').any(|c| c.trim() == s);
+        Self {
+            align: on("align"),
+            depth: on("depth"),
+            cross: on("cross"),
+            prune: on("prune"),
+        }
+    }
+}
+
+/// [`observe`] with a chosen set of front-end stages.
+pub fn observe_with(
+    session: &Session,
+    profile: &Profile,
+    times: &[Nanos],
+    voxel: f64,
+    front: &FrontEnd,
+    warnings: &mut Vec<String>,
+) -> Vec<BTreeMap<u32, PointCloud>> {
+    views(session, profile, times, warnings)
+        .into_iter()
+        .map(|mut views| {
+            if front.align {
+                crate::alignment::align(&mut views);
+            }
+            fuse(&views, front)
+                .into_iter()
+                .map(|(id, c)| {
+                    let c = voxel_downsample(&crop(c, profile), voxel);
+                    (id, if front.prune { prune(c, voxel) } else { c })
+                })
+                .filter(|(_, c)| !c.is_empty())
+                .collect()
+        })
+        .collect()
+}
+
+/// Per requested time: every camera's images nearest to it, decoded, with
+/// their poses as recorded. A camera missing an image or with a broken one
+/// is left out, with a warning.
+pub fn views(
+    session: &Session,
+    profile: &Profile,
+    times: &[Nanos],
+    warnings: &mut Vec<String>,
+) -> Vec<Vec<View>> {
     let mut wanted: BTreeMap<&str, (usize, usize)> = BTreeMap::new();
     for (c, cam) in session.cameras.iter().enumerate() {
         wanted.insert(cam.topics.color.as_str(), (c, 0));
@@ -120,7 +211,7 @@ pub fn observe(
         .iter()
         .enumerate()
         .map(|(k, &t)| {
-            let mut parts: BTreeMap<u32, PointCloud> = BTreeMap::new();
+            let mut views = Vec::new();
             for (c, cam) in session.cameras.iter().enumerate() {
                 let shot = &shots[k][c];
                 let (Some(depth), Some(mask)) = (&shot.depth, &shot.mask) else {
@@ -131,29 +222,120 @@ pub fn observe(
                     ));
                     continue;
                 };
-                if let Err(w) = deproject(
+                match View::decode(
                     session,
                     profile,
                     cam,
                     &depth.1,
                     &mask.1,
                     shot.color.as_ref().map(|c| c.1.as_slice()),
-                    &mut parts,
                 ) {
-                    warnings.push(format!(
+                    Ok(view) => views.push(view),
+                    Err(w) => warnings.push(format!(
                         "camera '{}' at t = {:.3} s: {w}",
                         cam.name,
                         session.rel(t)
-                    ));
+                    )),
                 }
             }
-            parts
-                .into_iter()
-                .map(|(id, c)| (id, voxel_downsample(&crop(c, profile), voxel)))
-                .filter(|(_, c)| !c.is_empty())
-                .collect()
+            views
         })
         .collect()
+}
+
+/// Every camera's trusted labelled points, by instance id, with colors and
+/// a unit vector toward the camera that saw each.
+fn fuse(views: &[View], front: &FrontEnd) -> BTreeMap<u32, PointCloud> {
+    let mut parts: BTreeMap<u32, PointCloud> = BTreeMap::new();
+    for (a, view) in views.iter().enumerate() {
+        let n = view.width * view.height;
+        let depth_bad = if front.depth {
+            view.depth_outliers()
+        } else {
+            vec![false; n]
+        };
+        let cross_bad = if front.cross {
+            cross_check(views, a)
+        } else {
+            vec![false; n]
+        };
+        let origin = view.pose.translation.vector;
+        for i in 0..n {
+            let id = view.ids[i];
+            if id == 0 || depth_bad[i] || cross_bad[i] {
+                continue;
+            }
+            let Some(pw) = view.point(i) else { continue };
+            let toward: Vector3<f64> = (origin - pw.coords).normalize();
+            let part = parts.entry(id).or_insert_with(|| PointCloud {
+                points: Vec::new(),
+                colors: Some(Vec::new()),
+                normals: Some(Vec::new()),
+            });
+            part.points.push([pw.x as f32, pw.y as f32, pw.z as f32]);
+            if let Some(nm) = part.normals.as_mut() {
+                nm.push([toward.x as f32, toward.y as f32, toward.z as f32]);
+            }
+            match (view.rgb.as_ref().and_then(|c| c.get(i)), part.colors.as_mut()) {
+                (Some(c), Some(cs)) => cs.push(*c),
+                _ => part.colors = None,
+            }
+        }
+    }
+    parts
+}
+
+/// Keeps an object's main cluster: the largest set of voxels linked within
+/// 2.5 voxels, and any other set at least a fifth its size (a part seen
+/// apart, such as a handle across a gap); drops stray specks.
+fn prune(c: PointCloud, voxel: f64) -> PointCloud {
+    if c.len() < 10 {
+        return c;
+    }
+    let cell = 2.5 * voxel;
+    let key = |p: &[f32; 3]| -> [i64; 3] { [0, 1, 2].map(|k| (p[k] as f64 / cell).floor() as i64) };
+    let mut grid: std::collections::HashMap<[i64; 3], Vec<usize>> = std::collections::HashMap::new();
+    for (i, p) in c.points.iter().enumerate() {
+        grid.entry(key(p)).or_default().push(i);
+    }
+    let r2 = (cell * cell) as f32;
+    let mut label = vec![usize::MAX; c.len()];
+    let mut sizes = Vec::new();
+    for seed in 0..c.len() {
+        if label[seed] != usize::MAX {
+            continue;
+        }
+        let comp = sizes.len();
+        let mut stack = vec![seed];
+        label[seed] = comp;
+        let mut size = 0;
+        while let Some(i) = stack.pop() {
+            size += 1;
+            let p = c.points[i];
+            let k = key(&p);
+            for dx in -1..=1 {
+                for dy in -1..=1 {
+                    for dz in -1..=1 {
+                        let Some(cands) = grid.get(&[k[0] + dx, k[1] + dy, k[2] + dz]) else {
+                            continue;
+                        };
+                        for &j in cands {
+                            let q = c.points[j];
+                            let d2 = (p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2);
+                            if label[j] == usize::MAX && d2 <= r2 {
+                                label[j] = comp;
+                                stack.push(j);
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        sizes.push(size);
+    }
+    let largest = sizes.iter().copied().max().unwrap_or(0);
+    let keep: Vec<usize> = (0..c.len()).filter(|&i| 5 * sizes[label[i]] >= largest).collect();
+    c.select(&keep)
 }
 
 fn crop(c: PointCloud, profile: &Profile) -> PointCloud {
@@ -165,145 +347,6 @@ fn crop(c: PointCloud, profile: &Profile) -> PointCloud {
         })
         .collect();
     c.select(&keep)
-}
-
-fn u16_at(b: &[u8], i: usize, big: bool) -> u16 {
-    let a = [b[2 * i], b[2 * i + 1]];
-    if big {
-        u16::from_be_bytes(a)
-    } else {
-        u16::from_le_bytes(a)
-    }
-}
-
-fn u32_at(b: &[u8], i: usize, big: bool) -> u32 {
-    let a = [b[4 * i], b[4 * i + 1], b[4 * i + 2], b[4 * i + 3]];
-    if big {
-        u32::from_be_bytes(a)
-    } else {
-        u32::from_le_bytes(a)
-    }
-}
-
-#[allow(clippy::too_many_arguments)]
-fn deproject(
-    session: &Session,
-    profile: &Profile,
-    cam: &crate::session::CameraStreams,
-    depth_msg: &[u8],
-    mask_msg: &[u8],
-    color_msg: Option<&[u8]>,
-    parts: &mut BTreeMap<u32, PointCloud>,
-) -> Result<(), String> {
-    let info = cam.info.as_ref().ok_or("no CameraInfo")?;
-    let depth = messages::image(depth_msg).map_err(|e| format!("{}: {e}", cam.topics.depth))?;
-    let mask = messages::image(mask_msg).map_err(|e| format!("{}: {e}", cam.topics.mask))?;
-    let (w, h) = (depth.width as usize, depth.height as usize);
-    if mask.width != depth.width || mask.height != depth.height {
-        return Err(format!(
-            "mask {}x{} does not match depth {}x{}; camera skipped",
-            mask.width, mask.height, depth.width, depth.height
-        ));
-    }
-    let frame = if depth.frame_id.is_empty() {
-        info.frame_id.clone()
-    } else {
-        depth.frame_id.clone()
-    };
-    let pose = session
-        .tf
-        .lookup(profile.world(), &frame, depth.stamp)
-        .map_err(|e| e.to_string())?;
-    let cam_origin = pose.translation.vector;
-    let scale = profile.depth_scale();
-    let z_at = |i: usize| -> Option<f64> {
-        let (v, u) = (i / w, i % w);
-        let row = &depth.data.get(v * depth.step as usize..)?;
-        let z = match depth.encoding.as_str() {
-            "16UC1" | "mono16" => u16_at(row, u, depth.big_endian) as f64 * scale,
-            "32FC1" => f32::from_bits(u32_at(row, u, depth.big_endian)) as f64,
-            _ => return None,
-        };
-        (z.is_finite() && z > 0.0).then_some(z)
-    };
-    if !matches!(depth.encoding.as_str(), "16UC1" | "mono16" | "32FC1") {
-        return Err(format!(
-            "{}: depth encoding '{}' is not 16UC1 or 32FC1",
-            cam.topics.depth, depth.encoding
-        ));
-    }
-    let id_at = |i: usize| -> Option<u32> {
-        let (v, u) = (i / w, i % w);
-        let row = mask.data.get(v * mask.step as usize..)?;
-        Some(match mask.encoding.as_str() {
-            "mono8" | "8UC1" => *row.get(u)? as u32,
-            "mono16" | "16UC1" => {
-                if row.len() < 2 * u + 2 {
-                    return None;
-                }
-                u16_at(row, u, mask.big_endian) as u32
-            }
-            "32SC1" => {
-                if row.len() < 4 * u + 4 {
-                    return None;
-                }
-                u32_at(row, u, mask.big_endian)
-            }
-            _ => return None,
-        })
-    };
-    if !matches!(
-        mask.encoding.as_str(),
-        "mono8" | "8UC1" | "mono16" | "16UC1" | "32SC1"
-    ) {
-        return Err(format!(
-            "{}: mask encoding '{}' is not mono8, mono16 or 32SC1",
-            cam.topics.mask, mask.encoding
-        ));
-    }
-    let color = color_msg
-        .and_then(|b| messages::image(b).ok())
-        .filter(|c| c.width == depth.width && c.height == depth.height);
-    let rgb_at = |i: usize| -> Option<[u8; 3]> {
-        let c = color.as_ref()?;
-        let (v, u) = (i / w, i % w);
-        let row = c.data.get(v * c.step as usize..)?;
-        let px = |n: usize| row.get(u * n..u * n + n);
-        Some(match c.encoding.as_str() {
-            "rgb8" => px(3).map(|p| [p[0], p[1], p[2]])?,
-            "bgr8" => px(3).map(|p| [p[2], p[1], p[0]])?,
-            "rgba8" => px(4).map(|p| [p[0], p[1], p[2]])?,
-            "bgra8" => px(4).map(|p| [p[2], p[1], p[0]])?,
-            "mono8" => px(1).map(|p| [p[0], p[0], p[0]])?,
-            _ => return None,
-        })
-    };
-    let (fx, fy, cx, cy) = (info.k[0], info.k[4], info.k[2], info.k[5]);
-    for i in 0..w * h {
-        let Some(id) = id_at(i) else { continue };
-        if id == 0 {
-            continue;
-        }
-        let Some(z) = z_at(i) else { continue };
-        let (v, u) = ((i / w) as f64, (i % w) as f64);
-        let pc = Point3::new((u - cx) / fx * z, (v - cy) / fy * z, z);
-        let pw = pose * pc;
-        let toward: Vector3<f64> = (cam_origin - pw.coords).normalize();
-        let part = parts.entry(id).or_insert_with(|| PointCloud {
-            points: Vec::new(),
-            colors: Some(Vec::new()),
-            normals: Some(Vec::new()),
-        });
-        part.points.push([pw.x as f32, pw.y as f32, pw.z as f32]);
-        if let Some(n) = part.normals.as_mut() {
-            n.push([toward.x as f32, toward.y as f32, toward.z as f32]);
-        }
-        match (rgb_at(i), part.colors.as_mut()) {
-            (Some(c), Some(cs)) => cs.push(c),
-            _ => part.colors = None,
-        }
-    }
-    Ok(())
 }
 
 /// The built-in gripper as a cloud in its TCP frame (z: approach, y: the

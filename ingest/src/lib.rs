@@ -6,16 +6,22 @@
 //! - [`tf`]: the TF buffer (static + dynamic, chained, interpolated).
 //! - [`profile`]: the session profile overriding topics and frames.
 //! - [`keyframes`]: pick / preplace / place, annotated or discovered.
+//! - [`alignment`]: the cameras' relative extrinsics refined on the scene
+//!   they share.
+//! - [`perception`]: one frame set's images decoded and checked; spilled
+//!   labels and flying points removed, within and across cameras.
 //! - [`clouds`]: segmented world-frame clouds fused over cameras.
 //! - [`gripper_mesh`]: the profile's gripper mesh (OBJ, STL, PLY) as a cloud.
 //! - [`demos`]: object and placement, and the demo samples of each step.
 
+pub mod alignment;
 pub mod cdr;
 pub mod clouds;
 pub mod demos;
 pub mod gripper_mesh;
 pub mod keyframes;
 pub mod messages;
+pub mod perception;
 pub mod profile;
 pub mod session;
 pub mod tf;

@@ -1,0 +1,490 @@
+//! The perception front end: one frame set's depth, mask and colour images
+//! turned into segmented world points that can be trusted.
+//!
+//! Real rigs record three defects that a registration cannot undo: learned
+//! segmenters spill labels a pixel or two past an object's edge (onto the
+//! table far behind it, or onto a neighbour), depth cameras return "flying"
+//! points in the gap at silhouettes, and every camera's extrinsics are a
+//! little off. Spilled and flying points are removed here, by two checks:
+//!
+//! 1. [`View::depth_outliers`]: within one image, a labelled pixel lying
+//!    well behind another pixel of the same label nearby, or well in front
+//!    of its neighbours of that label, is not on that object's surface.
+//! 2. [`cross_check`]: a point one camera labels X is looked up in the other
+//!    cameras. If another camera sees through it (free space where the point
+//!    would be), or sees the same surface there but not as X, it is voted
+//!    out; a point no other camera can check is kept.
+//!
+//! Both tolerate a few pixels of extrinsic error, so that a miscalibrated
+//! rig loses its bad points rather than its objects' edges.
+
+use mp_library::Pose;
+use nalgebra::Point3;
+
+use crate::messages;
+use crate::profile::Profile;
+use crate::session::{CameraStreams, Session};
+
+/// One camera's images at one time, decoded and checked.
+pub struct View {
+    /// The camera's name (its topic namespace).
+    pub camera: String,
+    pub width: usize,
+    pub height: usize,
+    /// fx, fy, cx, cy.
+    k: [f64; 4],
+    /// World from the camera's optical frame, as recorded.
+    pub pose: Pose,
+    /// Metres along the optical axis; 0 = no reading.
+    pub depth: Vec<f32>,
+    /// Instance id per pixel; 0 = background.
+    pub ids: Vec<u32>,
+    pub rgb: Option<Vec<[u8; 3]>>,
+}
+
+/// Same-surface tolerance along a ray, metres: depth noise (a few mm at a
+/// metre) plus the misprojection of a few tenths of a degree of extrinsic
+/// error, well below the jumps at silhouettes (centimetres).
+const SURFACE: f32 = 0.012;
+/// Half-width of the windows searched, pixels: a bleed of up to two pixels,
+/// and the same slack for another camera's misprojection.
+const REACH: i64 = 2;
+
+fn u16_at(b: &[u8], i: usize, big: bool) -> Option<u16> {
+    let a = [*b.get(2 * i)?, *b.get(2 * i + 1)?];
+    Some(if big {
+        u16::from_be_bytes(a)
+    } else {
+        u16::from_le_bytes(a)
+    })
+}
+
+fn u32_at(b: &[u8], i: usize, big: bool) -> Option<u32> {
+    let a = [
+        *b.get(4 * i)?,
+        *b.get(4 * i + 1)?,
+        *b.get(4 * i + 2)?,
+        *b.get(4 * i + 3)?,
+    ];
+    Some(if big {
+        u32::from_be_bytes(a)
+    } else {
+        u32::from_le_bytes(a)
+    })
+}
+
+/// Checks that an image's rows fit its data before anything is sized by
+/// its header: `height` rows of `step` bytes, each holding `width` pixels.
+fn rows_fit(img: &messages::Image<'_>, bytes_per_pixel: usize, topic: &str) -> Result<(), String> {
+    let (w, h, step) = (img.width as usize, img.height as usize, img.step as usize);
+    let row = w.checked_mul(bytes_per_pixel).ok_or("image width overflows")?;
+    let need = if h == 0 {
+        0
+    } else {
+        step.checked_mul(h - 1)
+            .and_then(|x| x.checked_add(row))
+            .ok_or("image size overflows")?
+    };
+    if step < row || img.data.len() < need {
+        return Err(format!(
+            "{topic}: {}x{} {} image with step {} needs {need} bytes, has {}",
+            img.width,
+            img.height,
+            img.encoding,
+            img.step,
+            img.data.len()
+        ));
+    }
+    Ok(())
+}
+
+impl View {
+    /// Decodes one camera's depth, mask and (optional) colour messages;
+    /// colour of another size is ignored, a mask of another size is an error.
+    pub fn decode(
+        session: &Session,
+        profile: &Profile,
+        cam: &CameraStreams,
+        depth_msg: &[u8],
+        mask_msg: &[u8],
+        color_msg: Option<&[u8]>,
+    ) -> Result<View, String> {
+        let info = cam.info.as_ref().ok_or("no CameraInfo")?;
+        let depth = messages::image(depth_msg).map_err(|e| format!("{}: {e}", cam.topics.depth))?;
+        let mask = messages::image(mask_msg).map_err(|e| format!("{}: {e}", cam.topics.mask))?;
+        let (w, h) = (depth.width as usize, depth.height as usize);
+        if mask.width != depth.width || mask.height != depth.height {
+            return Err(format!(
+                "mask {}x{} does not match depth {}x{}; camera skipped",
+                mask.width, mask.height, depth.width, depth.height
+            ));
+        }
+        let dbytes = match depth.encoding.as_str() {
+            "16UC1" | "mono16" => 2,
+            "32FC1" => 4,
+            e => {
+                return Err(format!(
+                    "{}: depth encoding '{e}' is not 16UC1 or 32FC1",
+                    cam.topics.depth
+                ));
+            }
+        };
+        let mbytes = match mask.encoding.as_str() {
+            "mono8" | "8UC1" => 1,
+            "mono16" | "16UC1" => 2,
+            "32SC1" => 4,
+            e => {
+                return Err(format!(
+                    "{}: mask encoding '{e}' is not mono8, mono16 or 32SC1",
+                    cam.topics.mask
+                ));
+            }
+        };
+        rows_fit(&depth, dbytes, &cam.topics.depth)?;
+        rows_fit(&mask, mbytes, &cam.topics.mask)?;
+        let frame = if depth.frame_id.is_empty() {
+            info.frame_id.clone()
+        } else {
+            depth.frame_id.clone()
+        };
+        let pose = session
+            .tf
+            .lookup(profile.world(), &frame, depth.stamp)
+            .map_err(|e| e.to_string())?;
+        let scale = profile.depth_scale();
+        let mut z = Vec::with_capacity(w * h);
+        let mut ids = Vec::with_capacity(w * h);
+        for v in 0..h {
+            let drow = &depth.data[v * depth.step as usize..];
+            let mrow = &mask.data[v * mask.step as usize..];
+            for u in 0..w {
+                let d = match dbytes {
+                    2 => u16_at(drow, u, depth.big_endian).map(|x| x as f64 * scale),
+                    _ => u32_at(drow, u, depth.big_endian).map(|x| f32::from_bits(x) as f64),
+                }
+                .filter(|d| d.is_finite() && *d > 0.0)
+                .unwrap_or(0.0);
+                z.push(d as f32);
+                ids.push(
+                    match mbytes {
+                        1 => mrow.get(u).map(|&x| x as u32),
+                        2 => u16_at(mrow, u, mask.big_endian).map(u32::from),
+                        _ => u32_at(mrow, u, mask.big_endian),
+                    }
+                    .unwrap_or(0),
+                );
+            }
+        }
+        let rgb = color_msg
+            .and_then(|b| messages::image(b).ok())
+            .filter(|c| c.width == depth.width && c.height == depth.height)
+            .and_then(|c| {
+                let (n, order): (usize, [usize; 3]) = match c.encoding.as_str() {
+                    "rgb8" => (3, [0, 1, 2]),
+                    "bgr8" => (3, [2, 1, 0]),
+                    "rgba8" => (4, [0, 1, 2]),
+                    "bgra8" => (4, [2, 1, 0]),
+                    "mono8" => (1, [0, 0, 0]),
+                    _ => return None,
+                };
+                rows_fit(&c, n, "color").ok()?;
+                let mut out = Vec::with_capacity(w * h);
+                for v in 0..h {
+                    let row = &c.data[v * c.step as usize..];
+                    for u in 0..w {
+                        let p = &row[u * n..u * n + n];
+                        out.push([p[order[0]], p[order[1]], p[order[2]]]);
+                    }
+                }
+                Some(out)
+            });
+        Ok(View {
+            camera: cam.name.clone(),
+            width: w,
+            height: h,
+            k: [info.k[0], info.k[4], info.k[2], info.k[5]],
+            pose,
+            depth: z,
+            ids,
+            rgb,
+        })
+    }
+
+    /// The world point seen at pixel `i`, if it has a reading.
+    pub fn point(&self, i: usize) -> Option<Point3<f64>> {
+        let z = *self.depth.get(i)? as f64;
+        if z <= 0.0 {
+            return None;
+        }
+        let (u, v) = ((i % self.width) as f64, (i / self.width) as f64);
+        let [fx, fy, cx, cy] = self.k;
+        Some(self.pose * Point3::new((u - cx) / fx * z, (v - cy) / fy * z, z))
+    }
+
+    /// Pixel column, row and depth of a world point, if it is in view.
+    fn project(&self, p: &Point3<f64>) -> Option<(i64, i64, f32)> {
+        let c = self.pose.inverse_transform_point(p);
+        if c.z <= 1e-3 {
+            return None;
+        }
+        let [fx, fy, cx, cy] = self.k;
+        let (u, v) = ((fx * c.x / c.z + cx).round(), (fy * c.y / c.z + cy).round());
+        let inside = u >= 0.0 && v >= 0.0 && u < self.width as f64 && v < self.height as f64;
+        inside.then_some((u as i64, v as i64, c.z as f32))
+    }
+
+    /// Pixels of the window of half-width `REACH` around (u, v).
+    fn window(&self, u: i64, v: i64) -> impl Iterator<Item = usize> + '_ {
+        let (w, h) = (self.width as i64, self.height as i64);
+        (-REACH..=REACH).flat_map(move |dv| {
+            (-REACH..=REACH).filter_map(move |du| {
+                let (uu, vv) = (u + du, v + dv);
+                (uu >= 0 && vv >= 0 && uu < w && vv < h).then_some((vv * w + uu) as usize)
+            })
+        })
+    }
+
+    /// Labelled pixels whose depth does not belong to their label's surface
+    /// nearby: behind another pixel of that label by more than a silhouette
+    /// jump (a label spilled onto what lies behind the object), or in front
+    /// of most of them (a flying point in the gap before the object).
+    pub fn depth_outliers(&self) -> Vec<bool> {
+        let n = self.width * self.height;
+        let mut out = vec![false; n];
+        let mut same: Vec<f32> = Vec::with_capacity(25);
+        for (i, flag) in out.iter_mut().enumerate() {
+            let (id, z) = (self.ids[i], self.depth[i]);
+            if id == 0 || z <= 0.0 {
+                continue;
+            }
+            same.clear();
+            let (u, v) = ((i % self.width) as i64, (i / self.width) as i64);
+            same.extend(
+                self.window(u, v)
+                    .filter(|&j| j != i && self.ids[j] == id && self.depth[j] > 0.0)
+                    .map(|j| self.depth[j]),
+            );
+            if same.is_empty() {
+                continue;
+            }
+            let jump = 2.0 * SURFACE;
+            let nearest = same.iter().copied().fold(f32::INFINITY, f32::min);
+            let in_front = same.iter().filter(|&&d| d > z + jump).count();
+            *flag = z > nearest + jump || 2 * in_front > same.len();
+        }
+        out
+    }
+}
+
+/// For each labelled pixel of `views[a]`: is it contradicted by the other
+/// cameras? Votes against: another camera sees farther than the point all
+/// around where it projects (free space), or sees the same surface there
+/// with no pixel of the point's label nearby. Votes for: it sees the same
+/// surface with that label. A point is contradicted when the votes against
+/// outnumber those for.
+pub fn cross_check(views: &[View], a: usize) -> Vec<bool> {
+    let view = &views[a];
+    let mut out = vec![false; view.width * view.height];
+    for (i, flag) in out.iter_mut().enumerate() {
+        let id = view.ids[i];
+        if id == 0 {
+            continue;
+        }
+        let Some(p) = view.point(i) else { continue };
+        let (mut against, mut support) = (0, 0);
+        for (b, other) in views.iter().enumerate() {
+            if b == a {
+                continue;
+            }
+            let Some((u, v, zp)) = other.project(&p) else {
+                continue;
+            };
+            let mut seen = false;
+            let mut nearest = f32::INFINITY;
+            let mut labelled = false;
+            for j in other.window(u, v) {
+                let z = other.depth[j];
+                if z <= 0.0 {
+                    continue;
+                }
+                seen = true;
+                nearest = nearest.min(z);
+                labelled |= other.ids[j] == id && (z - zp).abs() <= SURFACE;
+            }
+            if !seen {
+                continue;
+            }
+            if labelled {
+                support += 1;
+            } else if nearest > zp + SURFACE {
+                against += 1; // the other camera sees through the point
+            } else if (nearest - zp).abs() <= SURFACE {
+                against += 1; // the same surface, labelled otherwise
+            }
+            // else: occluded in the other camera, no vote.
+        }
+        *flag = against > support;
+    }
+    out
+}
+
+/// A ray-cast scene for the front end's tests: a table and a cube seen by
+/// three cameras.
+#[cfg(test)]
+pub(crate) mod fixtures {
+    use super::*;
+    use nalgebra::{Translation3, UnitQuaternion, Vector3};
+
+    /// A camera at `origin` looking at the world origin, z up.
+    pub(crate) fn view(origin: [f64; 3], render: impl Fn(&Point3<f64>, &Vector3<f64>) -> (f32, u32)) -> View {
+        let (w, h) = (128, 96);
+        let eye = Point3::from(origin);
+        let fwd = (Point3::origin() - eye).normalize();
+        let right = fwd.cross(&Vector3::z()).normalize();
+        let down = fwd.cross(&right);
+        let rot = nalgebra::Rotation3::from_basis_unchecked(&[right, down, fwd]);
+        let pose = Pose::from_parts(
+            Translation3::from(eye.coords),
+            UnitQuaternion::from_rotation_matrix(&rot),
+        );
+        let k = [200.0, 200.0, 64.0, 48.0];
+        let mut depth = Vec::new();
+        let mut ids = Vec::new();
+        for v in 0..h {
+            for u in 0..w {
+                let d = rot * Vector3::new((u as f64 - k[2]) / k[0], (v as f64 - k[3]) / k[1], 1.0);
+                let (z, id) = render(&eye, &d);
+                depth.push(z);
+                ids.push(id);
+            }
+        }
+        View {
+            camera: String::new(),
+            width: w,
+            height: h,
+            k,
+            pose,
+            depth,
+            ids,
+            rgb: None,
+        }
+    }
+
+    /// A table at z = 0, a 6 cm cube (id 5) and a 5 cm wide, 8 cm tall
+    /// cylinder (id 6) on it, ray-cast.
+    pub(crate) fn scene(eye: &Point3<f64>, d: &Vector3<f64>) -> (f32, u32) {
+        let mut best = ((-eye.z / d.z), 0u32);
+        let (lo, hi) = (Vector3::new(-0.03, -0.03, 0.0), Vector3::new(0.03, 0.03, 0.06));
+        let (mut t0, mut t1) = (0.0f64, f64::INFINITY);
+        for k in 0..3 {
+            let (a, b) = ((lo[k] - eye[k]) / d[k], (hi[k] - eye[k]) / d[k]);
+            t0 = t0.max(a.min(b));
+            t1 = t1.min(a.max(b));
+        }
+        if t0 <= t1 && t0 < best.0 {
+            best = (t0, 5);
+        }
+        let (c, r, top) = ([0.02, -0.13], 0.025, 0.08);
+        let (ox, oy) = (eye.x - c[0], eye.y - c[1]);
+        let a = d.x * d.x + d.y * d.y;
+        let b = 2.0 * (ox * d.x + oy * d.y);
+        let disc = b * b - 4.0 * a * (ox * ox + oy * oy - r * r);
+        if disc >= 0.0 {
+            let t = (-b - disc.sqrt()) / (2.0 * a);
+            let z = eye.z + t * d.z;
+            if t > 0.0 && (0.0..=top).contains(&z) && t < best.0 {
+                best = (t, 6);
+            }
+        }
+        let t = (top - eye.z) / d.z;
+        let (x, y) = (eye.x + t * d.x - c[0], eye.y + t * d.y - c[1]);
+        if t > 0.0 && x * x + y * y <= r * r && t < best.0 {
+            best = (t, 6);
+        }
+        (best.0 as f32, best.1)
+    }
+
+    pub(crate) fn cameras() -> Vec<View> {
+        vec![
+            view([0.5, 0.0, 0.4], scene),
+            view([-0.3, 0.4, 0.4], scene),
+            view([-0.3, -0.4, 0.4], scene),
+        ]
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::fixtures::cameras;
+    use super::*;
+    use nalgebra::Vector3;
+
+    #[test]
+    fn clean_views_keep_their_objects() {
+        let views = cameras();
+        for a in 0..views.len() {
+            let labelled = views[a].ids.iter().filter(|&&id| id == 5).count();
+            let out = cross_check(&views, a);
+            let lost = (0..out.len()).filter(|&i| out[i] && views[a].ids[i] == 5).count();
+            assert!(labelled > 100);
+            assert!(
+                lost * 20 < labelled,
+                "camera {a}: {lost} of {labelled} true points voted out"
+            );
+            let edges = views[a].depth_outliers();
+            let lost = edges.iter().filter(|&&x| x).count();
+            assert!(
+                lost * 10 < labelled,
+                "camera {a}: {lost} true points flagged by depth"
+            );
+        }
+    }
+
+    #[test]
+    fn spilled_and_flying_points_are_found() {
+        let mut views = cameras();
+        // Spill the cube's label two pixels to the right onto the table.
+        let v0 = &mut views[0];
+        let (w, h) = (v0.width, v0.height);
+        let mut spilled = Vec::new();
+        for v in 0..h {
+            for u in 2..w {
+                let i = v * w + u;
+                if v0.ids[i] == 0 && (v0.ids[i - 1] == 5 || v0.ids[i - 2] == 5) {
+                    spilled.push(i);
+                }
+            }
+        }
+        for &i in &spilled {
+            views[0].ids[i] = 5;
+        }
+        let out = cross_check(&views, 0);
+        let edges = views[0].depth_outliers();
+        let caught = spilled.iter().filter(|&&i| out[i] || edges[i]).count();
+        assert!(spilled.len() > 20);
+        assert!(
+            caught * 5 >= spilled.len() * 4,
+            "{caught} of {} spilled pixels caught",
+            spilled.len()
+        );
+        // What escapes is table touching the cube's foot, not table behind it.
+        for &i in spilled.iter().filter(|&&i| !out[i] && !edges[i]) {
+            let p = views[0].point(i).expect("a reading");
+            let outside = Vector3::new(p.x.abs() - 0.03, p.y.abs() - 0.03, p.z - 0.06).map(|x| x.max(0.0));
+            assert!(
+                outside.norm() < 0.01,
+                "a spilled point {:.3} m from the cube survives",
+                outside.norm()
+            );
+        }
+        // A point floating halfway between the cube and the table behind it.
+        let mut views = cameras();
+        let v0 = &mut views[0];
+        let i = (0..w * h)
+            .find(|&i| v0.ids[i] == 5 && i % w + 1 < w && v0.ids[i + 1] == 0)
+            .expect("a silhouette pixel");
+        let behind = v0.depth[i + 1];
+        v0.depth[i] = 0.5 * (v0.depth[i] + behind);
+        assert!(cross_check(&views, 0)[i] || views[0].depth_outliers()[i]);
+    }
+}
