@@ -87,6 +87,11 @@ fn miscalibrated_cameras_agree_after_alignment() {
         after.push(disagreement(&v, &truth));
     }
     let mean = |x: &[f64]| x.iter().sum::<f64>() / x.len() as f64 * 1e3;
+    eprintln!(
+        "disagreement: {:.2} mm before, {:.2} mm after",
+        mean(&before),
+        mean(&after)
+    );
     assert!(
         mean(&after) < 0.5 * mean(&before),
         "cameras disagree by {:.2} mm before alignment and {:.2} mm after",
@@ -159,7 +164,6 @@ fn spilled_and_flying_points_are_removed() {
 }
 
 #[test]
-#[ignore = "known: alignment pulls calibrated cameras 1.5-2.4 mm apart, so it is off by default"]
 fn calibrated_cameras_stay_calibrated() {
     let dir = scratch("calibrated");
     let profile = Profile::default();

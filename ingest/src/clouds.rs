@@ -32,7 +32,7 @@ const WINDOW: Nanos = 150_000_000;
 /// (missing images, size mismatches, unknown encodings) go to `warnings`.
 ///
 /// The front end's stages, in order: the cameras' images decoded
-/// ([`views`]), their relative alignment refined (opt-in), spilled and flying
+/// ([`views`]), their relative alignment refined, spilled and flying
 /// points removed within and across cameras, the rest fused, cropped,
 /// voxelised and pruned to each object's main cluster.
 pub fn observe(
@@ -45,8 +45,7 @@ pub fn observe(
     observe_with(session, profile, times, voxel, &FrontEnd::from_env(), warnings)
 }
 
-/// The front end's stages that run. Camera alignment is opt-in (it biases
-/// a well-calibrated rig, see [`crate::alignment`]); the rest are on.
+/// The front end's stages that run; all by default.
 #[derive(Clone, Debug, PartialEq)]
 pub struct FrontEnd {
     pub align: bool,
@@ -58,7 +57,7 @@ pub struct FrontEnd {
 impl Default for FrontEnd {
     fn default() -> Self {
         Self {
-            align: false,
+            align: true,
             depth: true,
             cross: true,
             prune: true,
@@ -74,9 +73,9 @@ impl FrontEnd {
         prune: false,
     };
 
-    /// The default stages, unless the environment variable `MP_FRONT`
-    /// names the ones to run ("align,depth,cross,prune", or "none"): a
-    /// diagnostic switch for measuring what each is worth on a rig.
+    /// All stages, unless the environment variable `MP_FRONT` names the
+    /// ones to run ("align,depth,cross,prune", or "none"): a diagnostic
+    /// switch for measuring what each is worth on a rig.
     pub fn from_env() -> Self {
         let Ok(v) = std::env::var("MP_FRONT") else {
             return Self::default();

@@ -77,14 +77,14 @@ fn u32_at(b: &[u8], i: usize, big: bool) -> Option<u32> {
 /// its header: `height` rows of `step` bytes, each holding `width` pixels.
 fn rows_fit(img: &messages::Image<'_>, bytes_per_pixel: usize, topic: &str) -> Result<(), String> {
     let (w, h, step) = (img.width as usize, img.height as usize, img.step as usize);
+    if w == 0 || h == 0 {
+        return Err(format!("{topic}: empty {}x{} image", img.width, img.height));
+    }
     let row = w.checked_mul(bytes_per_pixel).ok_or("image width overflows")?;
-    let need = if h == 0 {
-        0
-    } else {
-        step.checked_mul(h - 1)
-            .and_then(|x| x.checked_add(row))
-            .ok_or("image size overflows")?
-    };
+    let need = step
+        .checked_mul(h - 1)
+        .and_then(|x| x.checked_add(row))
+        .ok_or("image size overflows")?;
     if step < row || img.data.len() < need {
         return Err(format!(
             "{topic}: {}x{} {} image with step {} needs {need} bytes, has {}",
@@ -418,6 +418,36 @@ mod tests {
     use super::fixtures::cameras;
     use super::*;
     use nalgebra::Vector3;
+
+    fn image(width: u32, height: u32, step: u32, data: &[u8]) -> messages::Image<'_> {
+        messages::Image {
+            stamp: 0,
+            frame_id: String::new(),
+            height,
+            width,
+            encoding: "16UC1".into(),
+            big_endian: false,
+            step,
+            data,
+        }
+    }
+
+    #[test]
+    fn headers_are_checked_against_the_data_before_use() {
+        let data = vec![0u8; 4 * 3 * 2];
+        assert!(rows_fit(&image(4, 3, 8, &data), 2, "/d").is_ok());
+        // Short data, a step shorter than a row, and claims far beyond the
+        // data (the loops over them would hang) are refused by name.
+        let e = rows_fit(&image(4, 4, 8, &data), 2, "/cam/depth").unwrap_err();
+        assert!(
+            e.contains("/cam/depth") && e.contains("needs 32 bytes, has 24"),
+            "{e}"
+        );
+        assert!(rows_fit(&image(4, 3, 6, &data), 2, "/d").is_err());
+        assert!(rows_fit(&image(100_000, 100_000, 200_000, &data), 2, "/d").is_err());
+        assert!(rows_fit(&image(u32::MAX, u32::MAX, u32::MAX, &data), 4, "/d").is_err());
+        assert!(rows_fit(&image(0, u32::MAX, 0, &data), 2, "/d").is_err());
+    }
 
     #[test]
     fn clean_views_keep_their_objects() {
