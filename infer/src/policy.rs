@@ -556,11 +556,13 @@ pub fn predict_step(
             a_pick.map(|p| ta.inverse() * tb * p)
         };
         let confident = fit >= cfg.min_fitness;
+        // A pose that is not finite is never an action, whatever its score.
+        let finite = tcp.is_none_or(|p| finite_pose(&p)) && finite_pose(&ta) && finite_pose(&tb);
         out.push(Prediction {
             step,
             phase: (*phase).into(),
             key: key.clone(),
-            tcp: tcp.filter(|_| confident),
+            tcp: tcp.filter(|_| confident && finite),
             fitness: fit,
             demo: bank.by_key[key][index].sample.episode.clone(),
             demo_index: Some(index),
@@ -568,7 +570,9 @@ pub fn predict_step(
             t_b: Some(tb),
             candidates,
             expert: None,
-            error: if !confident {
+            error: if !finite {
+                Some("the registration gave a pose that is not finite".into())
+            } else if !confident {
                 Some(format!(
                     "no confident action (fitness {fit:.2} < {})",
                     cfg.min_fitness
@@ -582,4 +586,14 @@ pub fn predict_step(
         });
     }
     out
+}
+
+/// Every entry of the pose finite (a NaN from a degenerate input would
+/// otherwise reach a robot).
+fn finite_pose(p: &Pose) -> bool {
+    p.translation
+        .vector
+        .iter()
+        .chain(p.rotation.coords.iter())
+        .all(|x| x.is_finite())
 }

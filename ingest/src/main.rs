@@ -316,8 +316,9 @@ fn main() -> ExitCode {
         };
         if !args.inspect {
             let t = ingest(&args, &profile)?;
-            // Success when something was ingested, or everything already was.
-            return Ok(t.failed == 0 || t.episodes > 0);
+            // Any input that failed makes the run fail, after the rest
+            // were ingested.
+            return Ok(t.failed == 0);
         }
         let mut all = true;
         for input in &args.inputs {

@@ -344,7 +344,14 @@ impl Session {
         if same_type(&schema, "tf2_msgs/msg/TFMessage") {
             let is_static = topic.ends_with("tf_static");
             match messages::tf_message(data) {
-                Ok(ts) => ts.iter().for_each(|t| self.tf.insert(t, is_static)),
+                Ok(ts) => {
+                    for t in &ts {
+                        if let Err(why) = self.tf.insert(t, is_static) {
+                            let what = format!("transform {} -> {}", t.parent, t.child);
+                            warn(&mut self.warnings, &what, &why);
+                        }
+                    }
+                }
                 Err(e) => warn(&mut self.warnings, "TFMessage", &e),
             }
         } else if topic == profile.joint_states() && same_type(&schema, "sensor_msgs/msg/JointState") {

@@ -31,17 +31,30 @@ pub struct TfBuffer {
 /// How far past its first or last sample a dynamic transform is held.
 const HOLD: Nanos = 500_000_000;
 
-fn pose_of(t: &TransformStamped) -> Pose {
+/// The transform as a pose, or why it is not one: a rotation that is not
+/// finite or has no length (an all-zero quaternion, which some writers use
+/// for "unset"), or a translation that is not finite. A slightly
+/// unnormalised quaternion is normalised, as tf2 does.
+fn pose_of(t: &TransformStamped) -> Result<Pose, &'static str> {
     let [x, y, z, w] = t.rotation;
-    let q = UnitQuaternion::from_quaternion(Quaternion::new(w, x, y, z));
-    Pose::from_parts(
+    let q = Quaternion::new(w, x, y, z);
+    if !q.coords.iter().all(|c| c.is_finite()) || q.norm() < 1e-6 {
+        return Err("rotation is not a finite, non-zero quaternion");
+    }
+    if !t.translation.iter().all(|c| c.is_finite()) {
+        return Err("translation is not finite");
+    }
+    Ok(Pose::from_parts(
         Translation3::new(t.translation[0], t.translation[1], t.translation[2]),
-        q,
-    )
+        UnitQuaternion::from_quaternion(q),
+    ))
 }
 
 impl TfBuffer {
-    pub fn insert(&mut self, t: &TransformStamped, is_static: bool) {
+    /// Adds one transform; one that is not a pose (see `pose_of`) is
+    /// refused with the reason, and the buffer is unchanged.
+    pub fn insert(&mut self, t: &TransformStamped, is_static: bool) -> Result<(), &'static str> {
+        let pose = pose_of(t)?;
         let e = self.edges.entry(t.child.clone()).or_insert_with(|| Edge {
             parent: t.parent.clone(),
             is_static,
@@ -54,7 +67,8 @@ impl TfBuffer {
         }
         // Static only if every sample came from /tf_static.
         e.is_static &= is_static;
-        e.samples.push((t.stamp, pose_of(t)));
+        e.samples.push((t.stamp, pose));
+        Ok(())
     }
 
     /// Sorts samples; call once after all inserts.
@@ -178,10 +192,14 @@ mod tests {
     #[test]
     fn chains_and_interpolates() {
         let mut b = TfBuffer::default();
-        b.insert(&tf("map", "base", 0, 1.0, 0.0), true);
-        b.insert(&tf("base", "tcp", 0, 0.0, 0.0), false);
-        b.insert(&tf("base", "tcp", 1_000_000_000, 0.2, 1.0), false);
-        b.insert(&tf("map", "cam", 0, -1.0, 0.0), true);
+        for (t, is_static) in [
+            (tf("map", "base", 0, 1.0, 0.0), true),
+            (tf("base", "tcp", 0, 0.0, 0.0), false),
+            (tf("base", "tcp", 1_000_000_000, 0.2, 1.0), false),
+            (tf("map", "cam", 0, -1.0, 0.0), true),
+        ] {
+            b.insert(&t, is_static).unwrap();
+        }
         b.finish();
         let p = b.lookup("map", "tcp", 500_000_000).unwrap();
         assert!((p.translation.x - 1.1).abs() < 1e-12);
@@ -197,5 +215,31 @@ mod tests {
             b.lookup("map", "tcp", 5_000_000_000),
             Err(TfError::NoData { .. })
         ));
+    }
+
+    #[test]
+    fn transforms_that_are_not_poses_are_refused() {
+        let mut b = TfBuffer::default();
+        b.insert(&tf("map", "tcp", 0, 0.3, 0.0), false).unwrap();
+        let mut zero = tf("map", "tcp", 1_000_000_000, 0.3, 0.0);
+        zero.rotation = [0.0; 4];
+        let mut nan_q = tf("map", "tcp", 2_000_000_000, 0.3, 0.0);
+        nan_q.rotation[3] = f64::NAN;
+        let mut nan_t = tf("map", "tcp", 3_000_000_000, f64::NAN, 0.0);
+        nan_t.translation[1] = f64::INFINITY;
+        for bad in [zero, nan_q, nan_t] {
+            assert!(b.insert(&bad, false).is_err());
+        }
+        // A slightly unnormalised quaternion is normalised, as tf2 does.
+        let mut loose = tf("map", "tcp", 4_000_000_000, 0.3, 0.0);
+        loose.rotation[3] = 1.01;
+        b.insert(&loose, false).unwrap();
+        b.finish();
+        // Only finite poses are left to interpolate between.
+        for t in [0, 1_500_000_000, 2_500_000_000, 4_000_000_000] {
+            let p = b.lookup("map", "tcp", t).unwrap();
+            assert!(p.translation.vector.iter().all(|x| x.is_finite()));
+            assert!(p.rotation.coords.iter().all(|x| x.is_finite()));
+        }
     }
 }

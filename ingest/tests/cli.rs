@@ -84,3 +84,33 @@ fn the_profiles_gripper_mesh_is_used_and_a_bad_one_is_reported() {
     );
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn a_damaged_input_fails_the_run_but_not_the_batch() {
+    let dir = std::env::temp_dir().join(format!("mp-ingest-batch-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).expect("dir");
+    let task = mp_datasets::tasks::task("phone-on-base").expect("task");
+    let good = generate(&task, 4, &Options::default(), &dir).expect("session");
+    let bad = dir.join("broken.mcap");
+    std::fs::write(&bad, b"\x89MCAP0\r\nnot a recording").expect("bad file");
+    let out = Command::new(env!("CARGO_BIN_EXE_mp-ingest"))
+        .arg("--library")
+        .arg(dir.join("lib"))
+        .arg(&bad)
+        .arg(&good)
+        .output()
+        .expect("run mp-ingest");
+    let log = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{log}");
+    assert!(log.contains("broken.mcap"), "the error names the file: {log}");
+    // The good session after it was still ingested.
+    let lib = mp_library::store::Library::new(&dir.join("lib"));
+    let samples: usize = lib
+        .files()
+        .expect("library files")
+        .iter()
+        .map(|f| mp_library::store::read_file(f).expect("samples").len())
+        .sum();
+    assert_eq!(samples, 3, "{log}");
+}

@@ -264,7 +264,8 @@ fn run(args: &Args) -> anyhow::Result<bool> {
         jobs.len(),
         wall / jobs.len().max(1) as f64
     );
-    Ok(ok_logs > 0)
+    // Any log that failed makes the run fail, after the rest were done.
+    Ok(ok_logs == jobs.len())
 }
 
 fn write_csv(path: &std::path::Path, rows: &[PredictionRecord]) -> anyhow::Result<()> {
