@@ -26,6 +26,8 @@ use std::collections::HashMap;
 use mp_library::Pose;
 use nalgebra::{Matrix6, Point3, Translation3, UnitQuaternion, Vector3, Vector6};
 
+use rayon::prelude::*;
+
 use crate::perception::View;
 
 /// Pixel stride of the points sampled for alignment.
@@ -37,7 +39,7 @@ const REACH: f64 = 0.012;
 /// disagree for another reason) and are refused.
 const MAX_SHIFT: f64 = 0.02;
 const MAX_TURN_DEG: f64 = 2.0;
-const ROUNDS: usize = 15;
+const ROUNDS: usize = 6;
 /// Largest share of a patch's spread across its plane for it to count as
 /// one: depth noise on a 7x7 patch gives about 0.035.
 const PLANAR: f64 = 0.06;
@@ -63,10 +65,8 @@ fn surface(view: &View) -> Surface {
         points: Vec::new(),
         normals: Vec::new(),
     };
-    let local = |u: usize, v: usize| -> Option<Point3<f64>> {
-        let i = v * w + u;
-        view.point(i).map(|p| view.pose.inverse_transform_point(&p))
-    };
+    let cloud: Vec<Option<Point3<f64>>> = (0..w * h).map(|i| view.local_point(i)).collect();
+    let local = |u: usize, v: usize| cloud[v * w + u];
     for v in STRIDE..h.saturating_sub(STRIDE) {
         for u in STRIDE..w.saturating_sub(STRIDE) {
             // Objects densely, the table sparsely: the table's plane alone
@@ -114,17 +114,51 @@ fn surface(view: &View) -> Surface {
 /// A camera's surface points and normals placed in the world.
 type Placed = (Vec<Point3<f64>>, Vec<Vector3<f64>>);
 
-/// A hash grid over world points for fixed-radius nearest neighbours.
+/// A multiply-xor hash for grid cells: SipHash's resistance to chosen keys
+/// buys nothing here and costs most of a lookup.
+#[derive(Default)]
+struct CellHasher(u64);
+
+impl std::hash::Hasher for CellHasher {
+    fn finish(&self) -> u64 {
+        // SplitMix64's finaliser: every output bit depends on every input.
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^ (z >> 31)
+    }
+    fn write(&mut self, bytes: &[u8]) {
+        for chunk in bytes.chunks(8) {
+            let mut word = [0u8; 8];
+            word[..chunk.len()].copy_from_slice(chunk);
+            self.write_u64(u64::from_le_bytes(word));
+        }
+    }
+    fn write_u64(&mut self, x: u64) {
+        self.0 = (self.0 ^ x).wrapping_mul(0x9E37_79B9_7F4A_7C15).rotate_left(23);
+    }
+}
+
+type Cells = HashMap<u64, Vec<usize>, std::hash::BuildHasherDefault<CellHasher>>;
+
+/// A cell's three indices packed in one word, 21 bits each (a million
+/// cells either way, kilometres at these sizes).
+fn pack(k: [i64; 3]) -> u64 {
+    k.iter()
+        .fold(0u64, |acc, &x| (acc << 21) | (x as u64 & 0x1F_FFFF))
+}
+
+/// A hash grid over points for fixed-radius nearest neighbours.
 struct Grid {
     cell: f64,
-    cells: HashMap<[i64; 3], Vec<usize>>,
+    cells: Cells,
 }
 
 impl Grid {
     fn new(points: &[Point3<f64>], cell: f64) -> Self {
-        let mut cells: HashMap<[i64; 3], Vec<usize>> = HashMap::new();
+        let mut cells = Cells::default();
         for (i, p) in points.iter().enumerate() {
-            cells.entry(Self::key(p, cell)).or_default().push(i);
+            cells.entry(pack(Self::key(p, cell))).or_default().push(i);
         }
         Self { cell, cells }
     }
@@ -139,7 +173,7 @@ impl Grid {
         for dx in -1..=1 {
             for dy in -1..=1 {
                 for dz in -1..=1 {
-                    let Some(c) = self.cells.get(&[k[0] + dx, k[1] + dy, k[2] + dz]) else {
+                    let Some(c) = self.cells.get(&pack([k[0] + dx, k[1] + dy, k[2] + dz])) else {
                         continue;
                     };
                     for &j in c {
@@ -163,6 +197,105 @@ fn exp(x: &Vector6<f64>) -> Pose {
     )
 }
 
+/// One Jacobi round's state: every camera's points where it now stands.
+struct Round<'a> {
+    surfaces: &'a [Surface],
+    grids: &'a [[Grid; 2]],
+    poses: &'a [Pose],
+    world: &'a [Placed],
+    /// 0: the first rounds' wide reach, 1: the finer one after.
+    fine: usize,
+}
+
+impl Round<'_> {
+    /// Camera `b`'s half step toward the others (a world-side twist).
+    fn step(&self, b: usize) -> Vector6<f64> {
+        let (pts, nrm) = &self.world[b];
+        if pts.is_empty() {
+            return Vector6::zeros();
+        }
+        let centre = Point3::from(pts.iter().fold(Vector3::zeros(), |s, p| s + p.coords) / pts.len() as f64);
+        // Normal-space balance: surfaces facing up (the table, tops) and
+        // the rest (sides, which pin the slide along the table) weigh the
+        // same in total.
+        let up = (nrm.iter().filter(|n| n.z.abs() > 0.9).count() as f64 / nrm.len() as f64).clamp(0.05, 0.95);
+        let mut h = Matrix6::<f64>::zeros();
+        let mut g = Vector6::<f64>::zeros();
+        let mut pairs = 0usize;
+        for c in 0..self.world.len() {
+            if c == b || self.world[c].0.is_empty() {
+                continue;
+            }
+            let grid = &self.grids[c][self.fine];
+            let local = &self.surfaces[c].points;
+            for (p, n_src) in pts.iter().zip(nrm) {
+                let Some(j) = grid.nearest(local, &self.poses[c].inverse_transform_point(p)) else {
+                    continue;
+                };
+                let (q, n) = (self.world[c].0[j], self.world[c].1[j]);
+                if n.dot(n_src) < 0.9 {
+                    continue;
+                }
+                let r = (p - q).dot(&n);
+                // On a side seen by one camera only, the nearest point of
+                // the other lies off to the side, at the rim of what it
+                // sees: a pair that would pull the cameras along the
+                // table. Pairs on sides must face each other.
+                let lateral = ((p - q) - n * r).norm();
+                if n.z.abs() <= 0.9 && lateral > SIDE_LATERAL {
+                    continue;
+                }
+                // Huber weight: a few bad pairs must not steer a camera.
+                let huber = if r.abs() < 0.002 { 1.0 } else { 0.002 / r.abs() };
+                let wgt = huber
+                    * if n.z.abs() > 0.9 {
+                        0.5 / up
+                    } else {
+                        0.5 / (1.0 - up)
+                    };
+                // Turns about the camera's centroid, in units of a turn's
+                // motion at LEVER from it, so that turns and shifts compare
+                // in the test for weak directions.
+                let a = (p - centre) / LEVER;
+                let jr = Vector6::new(
+                    a.y * n.z - a.z * n.y,
+                    a.z * n.x - a.x * n.z,
+                    a.x * n.y - a.y * n.x,
+                    n.x,
+                    n.y,
+                    n.z,
+                );
+                h += wgt * jr * jr.transpose();
+                g += wgt * r * jr;
+                pairs += 1;
+            }
+        }
+        if pairs < 50 {
+            return Vector6::zeros();
+        }
+        // Only along directions the shared surfaces pin down: where the
+        // scene says little (a slide along the table when no side is seen
+        // by both cameras), the recorded calibration stands.
+        let eig = h.symmetric_eigen();
+        let top = eig.eigenvalues.max();
+        let mut x = Vector6::zeros();
+        for k in 0..6 {
+            let lambda = eig.eigenvalues[k];
+            if lambda > WEAK * top {
+                let v = eig.eigenvectors.column(k);
+                x -= v * (v.dot(&g) / lambda);
+            }
+        }
+        // Back to a turn about the world origin: a turn w about the centre
+        // c is the turn w with the shift c - R c, to first order w × (-c)
+        // added to the shift.
+        let w = Vector3::new(x[0], x[1], x[2]) / LEVER;
+        let shift = Vector3::new(x[3], x[4], x[5]) - w.cross(&centre.coords);
+        // Half steps: both cameras of a pair move toward each other.
+        0.5 * Vector6::new(w.x, w.y, w.z, shift.x, shift.y, shift.z)
+    }
+}
+
 /// Refines every view's pose so that the cameras agree on the surfaces they
 /// share. Returns the correction applied to each view (world-side), or
 /// `None` when there is nothing to align or the corrections look wrong.
@@ -170,116 +303,46 @@ pub fn align(views: &mut [View]) -> Option<Vec<Pose>> {
     if views.len() < 2 {
         return None;
     }
-    let surfaces: Vec<Surface> = views.iter().map(surface).collect();
+    let surfaces: Vec<Surface> = views.par_iter().map(surface).collect();
+    // Grids in each camera's own frame, built once: a camera's points do
+    // not move in its frame, only its pose does.
+    let grids: Vec<[Grid; 2]> = surfaces
+        .par_iter()
+        .map(|s| [Grid::new(&s.points, REACH), Grid::new(&s.points, REACH / 2.0)])
+        .collect();
     let mut corr = vec![Pose::identity(); views.len()];
     for round in 0..ROUNDS {
         // Jacobi rounds: each camera against the others as they stood.
+        let poses: Vec<Pose> = (0..views.len()).map(|b| corr[b] * views[b].pose).collect();
         let world: Vec<Placed> = surfaces
             .iter()
-            .enumerate()
-            .map(|(b, s)| {
-                let pose = corr[b] * views[b].pose;
+            .zip(&poses)
+            .map(|(s, pose)| {
                 (
                     s.points.iter().map(|p| pose * p).collect(),
                     s.normals.iter().map(|n| pose * n).collect(),
                 )
             })
             .collect();
-        let reach = if round < 3 { REACH } else { REACH / 2.0 };
-        // Normal-space balance: surfaces facing up (the table, tops) and
-        // the rest (sides, which pin the slide along the table) weigh the
-        // same in total.
-        let up_share = |n: &[Vector3<f64>]| {
-            (n.iter().filter(|n| n.z.abs() > 0.9).count() as f64 / n.len().max(1) as f64).clamp(0.05, 0.95)
+        let fine = usize::from(round >= 3);
+        let ctx = Round {
+            surfaces: &surfaces,
+            grids: &grids,
+            poses: &poses,
+            world: &world,
+            fine,
         };
-        let centre: Vec<Point3<f64>> = world
-            .iter()
-            .map(|(pts, _)| {
-                let sum = pts.iter().fold(Vector3::zeros(), |s, p| s + p.coords);
-                Point3::from(sum / pts.len().max(1) as f64)
-            })
-            .collect();
-        let mut steps = Vec::with_capacity(views.len());
-        for b in 0..views.len() {
-            let mut h = Matrix6::<f64>::zeros();
-            let mut g = Vector6::<f64>::zeros();
-            let mut pairs = 0usize;
-            for c in 0..views.len() {
-                if c == b || world[c].0.is_empty() {
-                    continue;
-                }
-                let grid = Grid::new(&world[c].0, reach);
-                let up = up_share(&world[b].1);
-                for (p, n_src) in world[b].0.iter().zip(&world[b].1) {
-                    let Some(j) = grid.nearest(&world[c].0, p) else {
-                        continue;
-                    };
-                    let (q, n) = (world[c].0[j], world[c].1[j]);
-                    if n.dot(n_src) < 0.9 {
-                        continue;
-                    }
-                    let r = (p - q).dot(&n);
-                    // On a side seen by one camera only, the nearest point
-                    // of the other lies off to the side, at the rim of what
-                    // it sees: a pair that would pull the cameras along
-                    // the table. Pairs on sides must face each other.
-                    let lateral = ((p - q) - n * r).norm();
-                    if n.z.abs() <= 0.9 && lateral > SIDE_LATERAL {
-                        continue;
-                    }
-                    // Huber weight: a few bad pairs must not steer a camera.
-                    let huber = if r.abs() < 0.002 { 1.0 } else { 0.002 / r.abs() };
-                    let wgt = huber
-                        * if n.z.abs() > 0.9 {
-                            0.5 / up
-                        } else {
-                            0.5 / (1.0 - up)
-                        };
-                    // Turns about the camera's centroid, in units of a
-                    // turn's motion at LEVER from it, so that turns and
-                    // shifts compare in the test for weak directions.
-                    let a = (p - centre[b]) / LEVER;
-                    let jr = Vector6::new(
-                        a.y * n.z - a.z * n.y,
-                        a.z * n.x - a.x * n.z,
-                        a.x * n.y - a.y * n.x,
-                        n.x,
-                        n.y,
-                        n.z,
-                    );
-                    h += wgt * jr * jr.transpose();
-                    g += wgt * r * jr;
-                    pairs += 1;
-                }
-            }
-            if pairs < 50 {
-                steps.push(Vector6::zeros());
-                continue;
-            }
-            // Only along directions the shared surfaces pin down: where the
-            // scene says little (a slide along the table when no side is
-            // seen by both cameras), the recorded calibration stands.
-            let eig = h.symmetric_eigen();
-            let top = eig.eigenvalues.max();
-            let mut x = Vector6::zeros();
-            for k in 0..6 {
-                let lambda = eig.eigenvalues[k];
-                if lambda > WEAK * top {
-                    let v = eig.eigenvectors.column(k);
-                    x -= v * (v.dot(&g) / lambda);
-                }
-            }
-            // Back to a turn about the world origin: a turn w about the
-            // centre c is the turn w with the shift c - R c, to first order
-            // w × (-c) added to the shift.
-            let w = Vector3::new(x[0], x[1], x[2]) / LEVER;
-            let shift = Vector3::new(x[3], x[4], x[5]) - w.cross(&centre[b].coords);
-            let x = Vector6::new(w.x, w.y, w.z, shift.x, shift.y, shift.z);
-            // Half steps: both cameras of a pair move toward each other.
-            steps.push(0.5 * x);
-        }
+        let steps: Vec<Vector6<f64>> = (0..views.len()).into_par_iter().map(|b| ctx.step(b)).collect();
         for (b, x) in steps.iter().enumerate() {
             corr[b] = exp(x) * corr[b];
+        }
+        // Converged: every camera moved less than a hundredth of a millimetre.
+        let still = steps.iter().all(|x| {
+            Vector3::new(x[0], x[1], x[2]).norm() * LEVER < 1e-5
+                && Vector3::new(x[3], x[4], x[5]).norm() < 1e-5
+        });
+        if still {
+            break;
         }
     }
     // Remove the mean correction (small motions: average their twists).

@@ -210,6 +210,18 @@ impl View {
         })
     }
 
+    /// The point seen at pixel `i` in the camera's optical frame, if it
+    /// has a reading.
+    pub fn local_point(&self, i: usize) -> Option<Point3<f64>> {
+        let z = *self.depth.get(i)? as f64;
+        if z <= 0.0 {
+            return None;
+        }
+        let (u, v) = ((i % self.width) as f64, (i / self.width) as f64);
+        let [fx, fy, cx, cy] = self.k;
+        Some(Point3::new((u - cx) / fx * z, (v - cy) / fy * z, z))
+    }
+
     /// The world point seen at pixel `i`, if it has a reading.
     pub fn point(&self, i: usize) -> Option<Point3<f64>> {
         let z = *self.depth.get(i)? as f64;

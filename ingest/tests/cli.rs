@@ -105,7 +105,7 @@ fn a_damaged_input_fails_the_run_but_not_the_batch() {
     assert_eq!(out.status.code(), Some(1), "{log}");
     assert!(log.contains("broken.mcap"), "the error names the file: {log}");
     // The good session after it was still ingested.
-    let lib = mp_library::store::Library::new(&dir.join("lib"));
+    let lib = mp_library::store::Library::new(dir.join("lib"));
     let samples: usize = lib
         .files()
         .expect("library files")
