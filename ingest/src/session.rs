@@ -366,7 +366,26 @@ impl Session {
             }
         } else if topic == profile.labels() && same_type(&schema, "vision_msgs/msg/LabelInfo") {
             match messages::label_info(data) {
-                Ok(l) => self.labels.extend(l),
+                Ok(l) => {
+                    // One id, two names: keep the first, say so once.
+                    for (id, name) in l {
+                        match self.labels.get(&id) {
+                            None => {
+                                self.labels.insert(id, name);
+                            }
+                            Some(first) if *first != name => {
+                                let why = format!(
+                                    "{}: {topic}: instance id {id} is named '{first}' and '{name}'; keeping '{first}'",
+                                    file.display()
+                                );
+                                if !self.warnings.contains(&why) {
+                                    self.warnings.push(why);
+                                }
+                            }
+                            Some(_) => {}
+                        }
+                    }
+                }
                 Err(e) => warn(&mut self.warnings, "LabelInfo", &e),
             }
         } else if topic == profile.keyframes() && same_type(&schema, "std_msgs/msg/String") {

@@ -35,9 +35,7 @@ pub enum StoreError {
     },
     #[error("{path}: {message}")]
     Parquet { path: PathBuf, message: String },
-    #[error(
-        "{path}: the library is locked by another ingest (remove the file if no ingest is running: it is left behind only by a crash)"
-    )]
+    #[error("{path}: the library is locked by another running ingest")]
     Locked { path: PathBuf },
     #[error("{path}: column '{column}' is missing or has the wrong type")]
     Schema { path: PathBuf, column: String },
@@ -45,15 +43,12 @@ pub enum StoreError {
     BadTask(String),
 }
 
-/// Holds the library's lock file while alive.
+/// Holds the library's lock while alive: an OS lock on `.lock`, which the
+/// kernel releases when the process ends however it ends (SIGKILL, a
+/// crash), so a dead ingest never leaves the library locked. The file
+/// itself stays; it is the lock's name, not the lock.
 pub struct Lock {
-    path: PathBuf,
-}
-
-impl Drop for Lock {
-    fn drop(&mut self) {
-        let _ = std::fs::remove_file(&self.path);
-    }
+    _file: std::fs::File,
 }
 
 pub struct Library {
@@ -80,21 +75,23 @@ impl Library {
     pub fn lock(&self, wait: Duration) -> Result<Lock, StoreError> {
         std::fs::create_dir_all(&self.root).map_err(io(&self.root))?;
         let path = self.root.join(".lock");
+        let file = std::fs::OpenOptions::new()
+            .write(true)
+            .create(true)
+            .truncate(false)
+            .open(&path)
+            .map_err(io(&path))?;
         let started = Instant::now();
         loop {
-            match std::fs::OpenOptions::new()
-                .write(true)
-                .create_new(true)
-                .open(&path)
-            {
-                Ok(_) => return Ok(Lock { path }),
-                Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {
+            match file.try_lock() {
+                Ok(()) => return Ok(Lock { _file: file }),
+                Err(std::fs::TryLockError::WouldBlock) => {
                     if started.elapsed() >= wait {
                         return Err(StoreError::Locked { path });
                     }
                     std::thread::sleep(Duration::from_millis(100));
                 }
-                Err(e) => return Err(StoreError::Io { path, source: e }),
+                Err(std::fs::TryLockError::Error(e)) => return Err(StoreError::Io { path, source: e }),
             }
         }
     }
@@ -410,9 +407,49 @@ mod tests {
         );
         assert_eq!(lib.source_hashes().unwrap().len(), 1);
         assert!(lib.lock(Duration::from_millis(10)).is_ok());
+        // A lock file left behind (by a process that died holding it, or a
+        // library from an older version) does not lock the library.
+        std::fs::write(root.join(".lock"), b"").unwrap();
+        assert!(lib.lock(Duration::from_millis(10)).is_ok());
         assert!(matches!(
             lib.append("../evil", "x", &[], &lib.lock(Duration::from_millis(10)).unwrap()),
             Err(StoreError::BadTask(_))
         ));
+    }
+
+    #[test]
+    fn files_written_by_other_tools_with_snappy_are_read() {
+        // pyarrow and polars write snappy unless told otherwise.
+        let root = std::env::temp_dir().join(format!("mp-store-snappy-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&root);
+        let lib = Library::new(&root);
+        let lock = lib.lock(Duration::from_secs(1)).unwrap();
+        lib.append("mug-on-plate", "one", &[sample("pick up the mug", true)], &lock)
+            .unwrap();
+        let ours = lib.files().unwrap().remove(0);
+        let reader = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(
+            std::fs::File::open(&ours).unwrap(),
+        )
+        .unwrap()
+        .build()
+        .unwrap();
+        let batches: Vec<_> = reader.map(|b| b.unwrap()).collect();
+        let theirs = ours.with_file_name("from-pyarrow.parquet");
+        let props = WriterProperties::builder()
+            .set_compression(Compression::SNAPPY)
+            .build();
+        let mut w = parquet::arrow::ArrowWriter::try_new(
+            std::fs::File::create(&theirs).unwrap(),
+            batches[0].schema(),
+            Some(props),
+        )
+        .unwrap();
+        for b in &batches {
+            w.write(b).unwrap();
+        }
+        w.close().unwrap();
+        let back = read_file(&theirs).unwrap();
+        assert_eq!(back.len(), 1);
+        assert_eq!(back[0].part_a, sample("pick up the mug", true).part_a);
     }
 }
