@@ -236,7 +236,8 @@ fn run(args: &Args) -> anyhow::Result<bool> {
 
     if !table.is_empty() {
         println!(
-            "\nsuccess at {} cm / {}° against the expert's keyframes:",
+            "\nsuccess at {} cm / {}° against the expert's exact keyframe poses (not symmetry-aware: an object \
+             turned about its own symmetry axis counts as a miss here; `mp-datasets score` judges symmetry-aware):",
             args.tol_translation * 100.0,
             args.tol_rotation
         );
