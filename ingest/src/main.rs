@@ -89,7 +89,9 @@ fn ingest(args: &Args, profile: &Profile) -> anyhow::Result<Totals> {
     } else {
         Some(lib.lock(std::time::Duration::from_secs(60))?)
     };
-    let known = lib.source_hashes()?;
+    // Grows as the batch goes: the same recording twice in one batch (a
+    // file and its copy, a bag directory and its .mcap) is ingested once.
+    let mut known = lib.source_hashes()?;
     let now_ms = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
         .map(|d| d.as_millis() as i64)
@@ -139,7 +141,7 @@ fn ingest(args: &Args, profile: &Profile) -> anyhow::Result<Totals> {
     for (k, input) in args.inputs.iter().enumerate() {
         say!("[{}/{}] {}", k + 1, args.inputs.len(), input.display());
         bar.set_message(input.display().to_string());
-        let result = (|| -> anyhow::Result<Option<(String, Vec<mp_library::DemoSample>, usize)>> {
+        let result = (|| -> anyhow::Result<Option<(String, String, Vec<mp_library::DemoSample>, usize)>> {
             let hash = source_hash(input)?;
             if known.contains(&hash) && !args.force {
                 say!("  already in the library (content hash {hash}); --force ingests it again");
@@ -167,20 +169,30 @@ fn ingest(args: &Args, profile: &Profile) -> anyhow::Result<Totals> {
                 );
             }
             let name = if known.contains(&hash) {
-                format!("{hash}-{now_ms}")
+                format!("{hash}-{now_ms}-{k}")
             } else {
-                hash
+                hash.clone()
             };
-            Ok(Some((name, demo.samples, demo.steps.len())))
+            Ok(Some((hash, name, demo.samples, demo.steps.len())))
         })();
         match result {
             Ok(None) => t.skipped += 1,
-            Ok(Some((name, samples, steps))) => {
+            Ok(Some((hash, name, samples, steps))) => {
                 if let Some(lock) = &lock {
                     let task = samples.first().map(|s| s.task.clone()).unwrap_or_default();
-                    let path = lib.append(&task, &name, &samples, lock)?;
-                    say!("  wrote {} samples to {}", samples.len(), path.display());
+                    // A write that fails (a full disk) fails this input;
+                    // the rest of the batch goes on.
+                    match lib.append(&task, &name, &samples, lock) {
+                        Ok(path) => say!("  wrote {} samples to {}", samples.len(), path.display()),
+                        Err(e) => {
+                            t.failed += 1;
+                            say!("  skipped: {e}");
+                            bar.inc(size(input));
+                            continue;
+                        }
+                    }
                 }
+                known.insert(hash);
                 t.episodes += 1;
                 t.steps += steps;
                 t.points += samples

@@ -114,3 +114,26 @@ fn a_damaged_input_fails_the_run_but_not_the_batch() {
         .sum();
     assert_eq!(samples, 3, "{log}");
 }
+
+#[test]
+fn the_same_recording_twice_in_a_batch_is_ingested_once() {
+    let dir = std::env::temp_dir().join(format!("mp-ingest-twice-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).expect("dir");
+    let task = mp_datasets::tasks::task("phone-on-base").expect("task");
+    let session = generate(&task, 6, &Options::default(), &dir).expect("session");
+    let copy = dir.join("copy.mcap");
+    std::fs::copy(&session, &copy).expect("copy");
+    let out = Command::new(env!("CARGO_BIN_EXE_mp-ingest"))
+        .arg("--library")
+        .arg(dir.join("lib"))
+        .arg(&session)
+        .arg(&copy)
+        .output()
+        .expect("run mp-ingest");
+    let log = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{log}");
+    assert!(log.contains("already in the library"), "{log}");
+    let lib = mp_library::store::Library::new(dir.join("lib"));
+    assert_eq!(lib.files().expect("files").len(), 1, "{log}");
+}
