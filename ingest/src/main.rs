@@ -47,6 +47,15 @@ struct Args {
     force: bool,
 }
 
+/// One input read into demo samples, not yet written.
+struct Ingested {
+    hash: String,
+    /// The file name in the library (the hash, made unique under --force).
+    name: String,
+    samples: Vec<mp_library::DemoSample>,
+    steps: usize,
+}
+
 fn source_hash(path: &Path) -> anyhow::Result<String> {
     let files: Vec<PathBuf> = if path.is_dir() {
         let mut v: Vec<PathBuf> = std::fs::read_dir(path)
@@ -141,7 +150,7 @@ fn ingest(args: &Args, profile: &Profile) -> anyhow::Result<Totals> {
     for (k, input) in args.inputs.iter().enumerate() {
         say!("[{}/{}] {}", k + 1, args.inputs.len(), input.display());
         bar.set_message(input.display().to_string());
-        let result = (|| -> anyhow::Result<Option<(String, String, Vec<mp_library::DemoSample>, usize)>> {
+        let result = (|| -> anyhow::Result<Option<Ingested>> {
             let hash = source_hash(input)?;
             if known.contains(&hash) && !args.force {
                 say!("  already in the library (content hash {hash}); --force ingests it again");
@@ -173,11 +182,21 @@ fn ingest(args: &Args, profile: &Profile) -> anyhow::Result<Totals> {
             } else {
                 hash.clone()
             };
-            Ok(Some((hash, name, demo.samples, demo.steps.len())))
+            Ok(Some(Ingested {
+                hash,
+                name,
+                samples: demo.samples,
+                steps: demo.steps.len(),
+            }))
         })();
         match result {
             Ok(None) => t.skipped += 1,
-            Ok(Some((hash, name, samples, steps))) => {
+            Ok(Some(Ingested {
+                hash,
+                name,
+                samples,
+                steps,
+            })) => {
                 if let Some(lock) = &lock {
                     let task = samples.first().map(|s| s.task.clone()).unwrap_or_default();
                     // A write that fails (a full disk) fails this input;
