@@ -118,15 +118,12 @@ impl Library {
         Ok(out)
     }
 
-    /// Content hashes of every source already in the library.
+    /// Content hashes of every source in the library's readable files. A
+    /// file that cannot be read does not count: its recording may be
+    /// ingested again, into a file that can.
     pub fn source_hashes(&self) -> Result<BTreeSet<String>, StoreError> {
-        let mut out = BTreeSet::new();
-        for f in self.files()? {
-            for s in read_file(&f)? {
-                out.insert(s.source_hash);
-            }
-        }
-        Ok(out)
+        let (samples, _) = self.readable()?;
+        Ok(samples.into_iter().map(|s| s.source_hash).collect())
     }
 
     /// Adds `samples` (all of one task) as a new file; the caller holds the
@@ -161,7 +158,23 @@ impl Library {
         Ok(self.all()?.into_iter().filter(|s| s.key == key).collect())
     }
 
-    /// Every sample, in file order.
+    /// Every sample of the files that can be read, in file order, and why
+    /// each other file could not be: one damaged file (a copy cut short, a
+    /// file another tool wrote wrong) costs its own samples, not the
+    /// library's.
+    pub fn readable(&self) -> Result<(Vec<DemoSample>, Vec<StoreError>), StoreError> {
+        let mut out = Vec::new();
+        let mut bad = Vec::new();
+        for f in self.files()? {
+            match read_file(&f) {
+                Ok(s) => out.extend(s),
+                Err(e) => bad.push(e),
+            }
+        }
+        Ok((out, bad))
+    }
+
+    /// Every sample, in file order; any unreadable file is an error.
     pub fn all(&self) -> Result<Vec<DemoSample>, StoreError> {
         let mut out = Vec::new();
         for f in self.files()? {
@@ -451,5 +464,23 @@ mod tests {
         let back = read_file(&theirs).unwrap();
         assert_eq!(back.len(), 1);
         assert_eq!(back[0].part_a, sample("pick up the mug", true).part_a);
+    }
+
+    #[test]
+    fn one_damaged_file_costs_its_samples_not_the_library() {
+        let root = std::env::temp_dir().join(format!("mp-store-damaged-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&root);
+        let lib = Library::new(&root);
+        let lock = lib.lock(Duration::from_secs(1)).unwrap();
+        lib.append("mug-on-plate", "good", &[sample("pick up the mug", true)], &lock)
+            .unwrap();
+        let cut = root.join("task=mug-on-plate").join("cut.parquet");
+        std::fs::write(&cut, b"PAR1 cut short").unwrap();
+        assert!(lib.all().is_err());
+        let (samples, bad) = lib.readable().unwrap();
+        assert_eq!(samples.len(), 1);
+        assert_eq!(bad.len(), 1);
+        assert!(bad[0].to_string().contains("cut.parquet"), "{}", bad[0]);
+        assert_eq!(lib.source_hashes().unwrap().len(), 1);
     }
 }

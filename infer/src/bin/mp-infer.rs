@@ -105,9 +105,12 @@ fn run(args: &Args) -> anyhow::Result<bool> {
         None => Profile::default(),
     };
     let lib = mp_library::store::Library::new(&args.library);
-    let samples = lib
-        .all()
+    let (samples, unreadable) = lib
+        .readable()
         .with_context(|| format!("reading the library {}", args.library.display()))?;
+    for e in &unreadable {
+        eprintln!("warning: {e}; that file's demos are left out");
+    }
     if samples.is_empty() {
         anyhow::bail!(
             "{}: the library is empty (mp-ingest adds demos)",

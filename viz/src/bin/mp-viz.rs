@@ -66,9 +66,12 @@ fn run(args: Args) -> anyhow::Result<()> {
         } => {
             let sink = sink(out, spawn, connect)?;
             let lib = mp_library::store::Library::new(&dir);
-            let mut samples = lib
-                .all()
+            let (mut samples, unreadable) = lib
+                .readable()
                 .with_context(|| format!("reading the library {}", dir.display()))?;
+            for e in &unreadable {
+                eprintln!("warning: {e}; that file's demos are left out");
+            }
             if let Some(t) = &task {
                 samples.retain(|s| &s.task == t);
             }
