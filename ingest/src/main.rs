@@ -222,7 +222,7 @@ fn ingest(args: &Args, profile: &Profile) -> anyhow::Result<Totals> {
             }
             Err(e) => {
                 t.failed += 1;
-                say!("  skipped: {e:#}");
+                say!("  skipped: {}", mp_library::report::one_line(e.chain()));
             }
         }
         bar.inc(size(input));
@@ -362,7 +362,7 @@ fn main() -> ExitCode {
         Ok(true) => ExitCode::SUCCESS,
         Ok(false) => ExitCode::from(1),
         Err(e) => {
-            eprintln!("mp-ingest: {e:#}");
+            eprintln!("mp-ingest: {}", mp_library::report::one_line(e.chain()));
             ExitCode::from(1)
         }
     }

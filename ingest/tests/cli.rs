@@ -137,3 +137,23 @@ fn the_same_recording_twice_in_a_batch_is_ingested_once() {
     let lib = mp_library::store::Library::new(dir.join("lib"));
     assert_eq!(lib.files().expect("files").len(), 1, "{log}");
 }
+
+#[test]
+fn an_error_says_its_cause_once() {
+    let out = Command::new(env!("CARGO_BIN_EXE_mp-ingest"))
+        .args(["--library", "/etc/passwd/lib", "x.mcap"])
+        .output()
+        .expect("run mp-ingest");
+    let log = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{log}");
+    let line = log
+        .lines()
+        .find(|l| l.starts_with("mp-ingest:"))
+        .expect("an error line");
+    assert!(line.contains("/etc/passwd/lib"), "{line}");
+    assert_eq!(
+        line.matches("os error").count(),
+        1,
+        "the cause said twice: {line}"
+    );
+}

@@ -11,6 +11,7 @@
 //! - [`demo`]: a demonstration sample `(P_a, P_b, T_a, T_b, key)`.
 //! - [`store`]: the Parquet demo library (append-only, locked, atomic).
 //! - [`predictions`]: the policy's output as Parquet (`mp-infer --out`).
+//! - [`report`]: errors as one line, each cause said once.
 
 pub mod cloud;
 mod columns;
@@ -18,6 +19,7 @@ pub mod demo;
 pub mod ply;
 pub mod pose;
 pub mod predictions;
+pub mod report;
 pub mod store;
 pub mod voxel;
 

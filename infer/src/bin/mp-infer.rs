@@ -411,7 +411,7 @@ fn main() -> ExitCode {
         Ok(true) => ExitCode::SUCCESS,
         Ok(false) => ExitCode::from(1),
         Err(e) => {
-            eprintln!("mp-infer: {e:#}");
+            eprintln!("mp-infer: {}", mp_library::report::one_line(e.chain()));
             ExitCode::from(1)
         }
     }

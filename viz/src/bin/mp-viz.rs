@@ -97,7 +97,7 @@ fn main() -> ExitCode {
     match run(Args::parse()) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("mp-viz: {e:#}");
+            eprintln!("mp-viz: {}", mp_library::report::one_line(e.chain()));
             ExitCode::from(1)
         }
     }

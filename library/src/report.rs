@@ -1,0 +1,56 @@
+//! Errors as one line for a person: each cause said once.
+//!
+//! Our error types name their cause in their own message ("{path}: {source}")
+//! and also expose it as `source()`, so printing the whole chain (anyhow's
+//! `{:#}`) would say "Not a directory (os error 20): Not a directory (os
+//! error 20)". A cause already ending the message before it is skipped.
+
+use std::error::Error;
+
+/// The messages of an error's chain (the error first), joined by ": ",
+/// without a cause the message before it already ends with.
+pub fn one_line<'a>(chain: impl IntoIterator<Item = &'a (dyn Error + 'static)>) -> String {
+    let mut out = String::new();
+    for e in chain {
+        let m = e.to_string();
+        if out.is_empty() {
+            out = m;
+        } else if !out.ends_with(&m) {
+            out.push_str(": ");
+            out.push_str(&m);
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[derive(Debug, thiserror::Error)]
+    #[error("{path}: {source}")]
+    struct Io {
+        path: String,
+        #[source]
+        source: std::io::Error,
+    }
+
+    #[derive(Debug, thiserror::Error)]
+    #[error("reading the library")]
+    struct Context(#[source] Io);
+
+    #[test]
+    fn each_cause_is_said_once() {
+        let io = std::io::Error::new(std::io::ErrorKind::NotADirectory, "Not a directory");
+        let e = Context(Io {
+            path: "/etc/passwd/lib".into(),
+            source: io,
+        });
+        assert_eq!(
+            one_line(std::iter::successors(Some(&e as &(dyn Error + 'static)), |e| {
+                (*e).source()
+            })),
+            "reading the library: /etc/passwd/lib: Not a directory"
+        );
+    }
+}
