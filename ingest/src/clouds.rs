@@ -10,8 +10,9 @@
 use std::collections::BTreeMap;
 
 use mp_library::{PointCloud, voxel_downsample};
-use nalgebra::Vector3;
+use nalgebra::{Point3, Vector3};
 
+use crate::grid::Grid;
 use crate::messages::Nanos;
 use crate::perception::{View, cross_check};
 use crate::profile::Profile;
@@ -291,13 +292,12 @@ fn prune(c: PointCloud, voxel: f64) -> PointCloud {
     if c.len() < 10 {
         return c;
     }
-    let cell = 2.5 * voxel;
-    let key = |p: &[f32; 3]| -> [i64; 3] { [0, 1, 2].map(|k| (p[k] as f64 / cell).floor() as i64) };
-    let mut grid: std::collections::HashMap<[i64; 3], Vec<usize>> = std::collections::HashMap::new();
-    for (i, p) in c.points.iter().enumerate() {
-        grid.entry(key(p)).or_default().push(i);
-    }
-    let r2 = (cell * cell) as f32;
+    let points: Vec<Point3<f64>> = c
+        .points
+        .iter()
+        .map(|p| Point3::new(p[0] as f64, p[1] as f64, p[2] as f64))
+        .collect();
+    let grid = Grid::new(&points, 2.5 * voxel);
     let mut label = vec![usize::MAX; c.len()];
     let mut sizes = Vec::new();
     for seed in 0..c.len() {
@@ -310,23 +310,10 @@ fn prune(c: PointCloud, voxel: f64) -> PointCloud {
         let mut size = 0;
         while let Some(i) = stack.pop() {
             size += 1;
-            let p = c.points[i];
-            let k = key(&p);
-            for dx in -1..=1 {
-                for dy in -1..=1 {
-                    for dz in -1..=1 {
-                        let Some(cands) = grid.get(&[k[0] + dx, k[1] + dy, k[2] + dz]) else {
-                            continue;
-                        };
-                        for &j in cands {
-                            let q = c.points[j];
-                            let d2 = (p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2);
-                            if label[j] == usize::MAX && d2 <= r2 {
-                                label[j] = comp;
-                                stack.push(j);
-                            }
-                        }
-                    }
+            for j in grid.within(&points, &points[i]) {
+                if label[j] == usize::MAX {
+                    label[j] = comp;
+                    stack.push(j);
                 }
             }
         }

@@ -8,6 +8,7 @@
 //! - [`keyframes`]: pick / preplace / place, annotated or discovered.
 //! - [`alignment`]: the cameras' relative extrinsics refined on the scene
 //!   they share.
+//! - [`grid`]: a hash grid for fixed-radius neighbours.
 //! - [`perception`]: one frame set's images decoded and checked; spilled
 //!   labels and flying points removed, within and across cameras.
 //! - [`clouds`]: segmented world-frame clouds fused over cameras.
@@ -18,6 +19,7 @@ pub mod alignment;
 pub mod cdr;
 pub mod clouds;
 pub mod demos;
+pub mod grid;
 pub mod gripper_mesh;
 pub mod keyframes;
 pub mod messages;

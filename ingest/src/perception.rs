@@ -224,13 +224,7 @@ impl View {
 
     /// The world point seen at pixel `i`, if it has a reading.
     pub fn point(&self, i: usize) -> Option<Point3<f64>> {
-        let z = *self.depth.get(i)? as f64;
-        if z <= 0.0 {
-            return None;
-        }
-        let (u, v) = ((i % self.width) as f64, (i / self.width) as f64);
-        let [fx, fy, cx, cy] = self.k;
-        Some(self.pose * Point3::new((u - cx) / fx * z, (v - cy) / fy * z, z))
+        self.local_point(i).map(|p| self.pose * p)
     }
 
     /// Pixel column, row and depth of a world point, if it is in view.

@@ -85,24 +85,37 @@ fn the_profiles_gripper_mesh_is_used_and_a_bad_one_is_reported() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
-#[test]
-fn a_damaged_input_fails_the_run_but_not_the_batch() {
-    let dir = std::env::temp_dir().join(format!("mp-ingest-batch-{}", std::process::id()));
+/// A fresh directory holding one generated phone-on-base session.
+fn dir_with_session(name: &str, seed: u64) -> (std::path::PathBuf, std::path::PathBuf) {
+    let dir = std::env::temp_dir().join(format!("mp-ingest-{name}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).expect("dir");
     let task = mp_datasets::tasks::task("phone-on-base").expect("task");
-    let good = generate(&task, 4, &Options::default(), &dir).expect("session");
-    let bad = dir.join("broken.mcap");
-    std::fs::write(&bad, b"\x89MCAP0\r\nnot a recording").expect("bad file");
+    let session = generate(&task, seed, &Options::default(), &dir).expect("session");
+    (dir, session)
+}
+
+/// `mp-ingest --library LIB INPUTS...`: exit code and stderr.
+fn ingest_batch(library: &Path, inputs: &[&Path]) -> (Option<i32>, String) {
     let out = Command::new(env!("CARGO_BIN_EXE_mp-ingest"))
         .arg("--library")
-        .arg(dir.join("lib"))
-        .arg(&bad)
-        .arg(&good)
+        .arg(library)
+        .args(inputs)
         .output()
         .expect("run mp-ingest");
-    let log = String::from_utf8_lossy(&out.stderr);
-    assert_eq!(out.status.code(), Some(1), "{log}");
+    (
+        out.status.code(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+#[test]
+fn a_damaged_input_fails_the_run_but_not_the_batch() {
+    let (dir, good) = dir_with_session("batch", 4);
+    let bad = dir.join("broken.mcap");
+    std::fs::write(&bad, b"\x89MCAP0\r\nnot a recording").expect("bad file");
+    let (code, log) = ingest_batch(&dir.join("lib"), &[&bad, &good]);
+    assert_eq!(code, Some(1), "{log}");
     assert!(log.contains("broken.mcap"), "the error names the file: {log}");
     // The good session after it was still ingested.
     let lib = mp_library::store::Library::new(dir.join("lib"));
@@ -117,22 +130,11 @@ fn a_damaged_input_fails_the_run_but_not_the_batch() {
 
 #[test]
 fn the_same_recording_twice_in_a_batch_is_ingested_once() {
-    let dir = std::env::temp_dir().join(format!("mp-ingest-twice-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).expect("dir");
-    let task = mp_datasets::tasks::task("phone-on-base").expect("task");
-    let session = generate(&task, 6, &Options::default(), &dir).expect("session");
+    let (dir, session) = dir_with_session("twice", 6);
     let copy = dir.join("copy.mcap");
     std::fs::copy(&session, &copy).expect("copy");
-    let out = Command::new(env!("CARGO_BIN_EXE_mp-ingest"))
-        .arg("--library")
-        .arg(dir.join("lib"))
-        .arg(&session)
-        .arg(&copy)
-        .output()
-        .expect("run mp-ingest");
-    let log = String::from_utf8_lossy(&out.stderr);
-    assert!(out.status.success(), "{log}");
+    let (code, log) = ingest_batch(&dir.join("lib"), &[&session, &copy]);
+    assert_eq!(code, Some(0), "{log}");
     assert!(log.contains("already in the library"), "{log}");
     let lib = mp_library::store::Library::new(dir.join("lib"));
     assert_eq!(lib.files().expect("files").len(), 1, "{log}");
@@ -140,12 +142,8 @@ fn the_same_recording_twice_in_a_batch_is_ingested_once() {
 
 #[test]
 fn an_error_says_its_cause_once() {
-    let out = Command::new(env!("CARGO_BIN_EXE_mp-ingest"))
-        .args(["--library", "/etc/passwd/lib", "x.mcap"])
-        .output()
-        .expect("run mp-ingest");
-    let log = String::from_utf8_lossy(&out.stderr);
-    assert_eq!(out.status.code(), Some(1), "{log}");
+    let (code, log) = ingest_batch(Path::new("/etc/passwd/lib"), &[Path::new("x.mcap")]);
+    assert_eq!(code, Some(1), "{log}");
     let line = log
         .lines()
         .find(|l| l.starts_with("mp-ingest:"))

@@ -430,15 +430,21 @@ mod tests {
         ));
     }
 
-    #[test]
-    fn files_written_by_other_tools_with_snappy_are_read() {
-        // pyarrow and polars write snappy unless told otherwise.
-        let root = std::env::temp_dir().join(format!("mp-store-snappy-{}", std::process::id()));
+    /// A fresh library holding one pick sample of mug-on-plate.
+    fn library_with_one_sample(name: &str) -> (PathBuf, Library) {
+        let root = std::env::temp_dir().join(format!("mp-store-{name}-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&root);
         let lib = Library::new(&root);
         let lock = lib.lock(Duration::from_secs(1)).unwrap();
         lib.append("mug-on-plate", "one", &[sample("pick up the mug", true)], &lock)
             .unwrap();
+        (root, lib)
+    }
+
+    #[test]
+    fn files_written_by_other_tools_with_snappy_are_read() {
+        // pyarrow and polars write snappy unless told otherwise.
+        let (_, lib) = library_with_one_sample("snappy");
         let ours = lib.files().unwrap().remove(0);
         let reader = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(
             std::fs::File::open(&ours).unwrap(),
@@ -468,12 +474,7 @@ mod tests {
 
     #[test]
     fn one_damaged_file_costs_its_samples_not_the_library() {
-        let root = std::env::temp_dir().join(format!("mp-store-damaged-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&root);
-        let lib = Library::new(&root);
-        let lock = lib.lock(Duration::from_secs(1)).unwrap();
-        lib.append("mug-on-plate", "good", &[sample("pick up the mug", true)], &lock)
-            .unwrap();
+        let (root, lib) = library_with_one_sample("damaged");
         let cut = root.join("task=mug-on-plate").join("cut.parquet");
         std::fs::write(&cut, b"PAR1 cut short").unwrap();
         assert!(lib.all().is_err());
