@@ -8,10 +8,14 @@
 //! - [`views`]: one-sided partial views, noise, random poses.
 //! - [`pairs`]: the fixed registration benchmark set (PLY pairs with truth).
 //! - [`ros`]: ROS 2 CDR payloads and `ros2msg` schemas.
+//! - [`compressed`]: image_transport's jpeg, png and compressedDepth.
+//! - [`foxglove`]: Foxglove's protobuf schemas, for sessions outside ROS.
 //! - [`recording`]: MCAP writing, bare or as a rosbag2 directory.
 //! - [`score`]: predictions judged against the sidecars, symmetry-aware.
 
+pub mod compressed;
 pub mod defects;
+pub mod foxglove;
 pub mod mesh;
 pub mod pairs;
 pub mod recording;

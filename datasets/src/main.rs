@@ -83,6 +83,18 @@ enum Command {
         /// the gap) instead of mostly dropping out.
         #[arg(long)]
         flying_pixels: bool,
+        /// Record image_transport's compressed topics instead of raw images:
+        /// jpeg colour at quality 90 on <cam>/color/image_raw/compressed,
+        /// png masks on <cam>/mask/compressed, and compressed_depth's png
+        /// on <cam>/aligned_depth_to_color/image_raw/compressedDepth.
+        #[arg(long)]
+        compressed: bool,
+        /// Record images, calibrations and transforms with Foxglove's
+        /// protobuf schemas, and the gripper opening as JSON on /gripper
+        /// (the profile written beside the recording names it; pass it to
+        /// mp-ingest with --profile). Combines with --compressed.
+        #[arg(long)]
+        foxglove: bool,
     },
     /// Measure rendering speed: camera frames (color, depth, mask) per
     /// second for a task's first scene, without writing anything.
@@ -171,6 +183,8 @@ fn main() -> anyhow::Result<()> {
             calib_error,
             mask_bleed,
             flying_pixels,
+            compressed,
+            foxglove,
         } => {
             if !(0.0..=10.0).contains(&mask_bleed) {
                 anyhow::bail!("--mask-bleed must be 0 to 10 pixels, got {mask_bleed}");
@@ -196,6 +210,8 @@ fn main() -> anyhow::Result<()> {
                     mask_bleed,
                     flying_pixels,
                 },
+                compressed,
+                foxglove,
                 ..Default::default()
             };
             let started = std::time::Instant::now();

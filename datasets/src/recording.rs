@@ -90,32 +90,64 @@ impl Recording {
         payload: &[u8],
     ) -> Result<(), RecordingError> {
         if !self.topics.contains_key(topic) {
-            let schema_id = match self.schemas.get(type_name) {
-                Some(id) => *id,
-                None => {
-                    let text =
-                        schema(type_name).ok_or_else(|| RecordingError::UnknownType(type_name.into()))?;
-                    let id = self
-                        .writer
-                        .add_schema(type_name, "ros2msg", text.as_bytes())
-                        .map_err(|e| self.mcap_err(e))?;
-                    self.schemas.insert(type_name.to_owned(), id);
-                    id
-                }
-            };
-            let channel = self
-                .writer
-                .add_channel(schema_id, topic, "cdr", &BTreeMap::new())
-                .map_err(|e| self.mcap_err(e))?;
-            self.topics.insert(
-                topic.to_owned(),
-                Topic {
-                    channel,
-                    type_name: type_name.to_owned(),
-                    count: 0,
-                },
-            );
+            let text = schema(type_name).ok_or_else(|| RecordingError::UnknownType(type_name.into()))?;
+            self.add_topic(topic, type_name, "ros2msg", text.as_bytes(), "cdr")?;
         }
+        self.write_message(topic, stamp, payload)
+    }
+
+    /// Writes one payload on `topic` in another encoding than CDR (Foxglove
+    /// protobuf, JSON); the channel is created on first use with this
+    /// schema.
+    pub fn write_encoded(
+        &mut self,
+        topic: &str,
+        (schema_name, schema_encoding, schema_data): (&str, &str, &[u8]),
+        message_encoding: &str,
+        stamp: Stamp,
+        payload: &[u8],
+    ) -> Result<(), RecordingError> {
+        if !self.topics.contains_key(topic) {
+            self.add_topic(topic, schema_name, schema_encoding, schema_data, message_encoding)?;
+        }
+        self.write_message(topic, stamp, payload)
+    }
+
+    fn add_topic(
+        &mut self,
+        topic: &str,
+        type_name: &str,
+        schema_encoding: &str,
+        schema_data: &[u8],
+        message_encoding: &str,
+    ) -> Result<(), RecordingError> {
+        let schema_id = match self.schemas.get(type_name) {
+            Some(id) => *id,
+            None => {
+                let id = self
+                    .writer
+                    .add_schema(type_name, schema_encoding, schema_data)
+                    .map_err(|e| self.mcap_err(e))?;
+                self.schemas.insert(type_name.to_owned(), id);
+                id
+            }
+        };
+        let channel = self
+            .writer
+            .add_channel(schema_id, topic, message_encoding, &BTreeMap::new())
+            .map_err(|e| self.mcap_err(e))?;
+        self.topics.insert(
+            topic.to_owned(),
+            Topic {
+                channel,
+                type_name: type_name.to_owned(),
+                count: 0,
+            },
+        );
+        Ok(())
+    }
+
+    fn write_message(&mut self, topic: &str, stamp: Stamp, payload: &[u8]) -> Result<(), RecordingError> {
         let t = self.topics.get_mut(topic).expect("inserted above");
         t.count += 1;
         let header = mcap::records::MessageHeader {

@@ -136,6 +136,14 @@ pub fn image(
     c.finish()
 }
 
+/// `sensor_msgs/msg/CompressedImage`.
+pub fn compressed_image(stamp: Stamp, frame_id: &str, format: &str, data: &[u8]) -> Vec<u8> {
+    let mut c = Cdr::new();
+    header(&mut c, stamp, frame_id);
+    c.string(format).bytes(data);
+    c.finish()
+}
+
 /// `sensor_msgs/msg/CameraInfo` of an undistorted pinhole camera.
 pub fn camera_info(stamp: Stamp, frame_id: &str, width: u32, height: u32, k: &[f64; 9]) -> Vec<u8> {
     let mut c = Cdr::new();
@@ -231,6 +239,10 @@ pub fn schema(type_name: &str) -> Option<String> {
             "std_msgs/Header header\nuint32 height\nuint32 width\nstring encoding\nuint8 is_bigendian\nuint32 step\nuint8[] data\n",
             &[HEADER, TIME],
         ),
+        "sensor_msgs/msg/CompressedImage" => deps(
+            "std_msgs/Header header\nstring format\nuint8[] data\n",
+            &[HEADER, TIME],
+        ),
         "sensor_msgs/msg/CameraInfo" => deps(
             "std_msgs/Header header\nuint32 height\nuint32 width\nstring distortion_model\nfloat64[] d\nfloat64[9] k\nfloat64[9] r\nfloat64[12] p\nuint32 binning_x\nuint32 binning_y\nsensor_msgs/RegionOfInterest roi\n",
             &[
@@ -294,6 +306,7 @@ mod tests {
     fn every_contract_type_has_a_schema() {
         for t in [
             "sensor_msgs/msg/Image",
+            "sensor_msgs/msg/CompressedImage",
             "sensor_msgs/msg/CameraInfo",
             "sensor_msgs/msg/JointState",
             "tf2_msgs/msg/TFMessage",

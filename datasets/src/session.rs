@@ -16,6 +16,7 @@ use crate::render::{Camera, Floor, Frame, Instance, SceneMesh};
 use crate::ros::{self, Stamp, Transform};
 use crate::tasks::{Symmetry, Task};
 use crate::{Mesh, Rng};
+use crate::{compressed, foxglove};
 
 /// How a session is recorded; every option exercises a part of the
 /// recording contract.
@@ -49,6 +50,13 @@ pub struct Options {
     pub uncompressed: bool,
     /// Calibration error, mask bleed and flying pixels (default: none).
     pub defects: Defects,
+    /// image_transport's compressed topics instead of raw images: jpeg
+    /// colour (quality 90), png masks, `compressedDepth png` depth.
+    pub compressed: bool,
+    /// Foxglove's protobuf schemas for images, calibrations and transforms,
+    /// and the gripper opening as JSON on `/gripper` (named in a profile
+    /// written beside the recording); labels, task and keyframes stay ROS 2.
+    pub foxglove: bool,
 }
 
 impl Default for Options {
@@ -69,6 +77,8 @@ impl Default for Options {
             hold: 0.0,
             uncompressed: false,
             defects: Defects::default(),
+            compressed: false,
+            foxglove: false,
         }
     }
 }
@@ -633,6 +643,15 @@ pub fn generate(task: &Task, seed: u64, opts: &Options, out: &Path) -> Result<Pa
                     rotation: *r,
                 })
                 .collect();
+            if opts.foxglove {
+                return rec.write_encoded(
+                    topic,
+                    ("foxglove.FrameTransforms", "protobuf", foxglove::schema_data()),
+                    "protobuf",
+                    stamp,
+                    &foxglove::frame_transforms(stamp, items),
+                );
+            }
             rec.write(
                 topic,
                 "tf2_msgs/msg/TFMessage",
@@ -703,13 +722,27 @@ pub fn generate(task: &Task, seed: u64, opts: &Options, out: &Path) -> Result<Pa
                     vec![tf_of(&naming.world, &naming.tcp, &tcp)]
                 };
                 write_tf(&mut rec, "/tf", stamp, &items)?;
-                let js = ros::joint_state(stamp, &joint_names, &[opening / 2.0, opening / 2.0]);
-                rec.write(
-                    &naming.topic("/joint_states"),
-                    "sensor_msgs/msg/JointState",
-                    stamp,
-                    &js,
-                )?;
+                if opts.foxglove {
+                    rec.write_encoded(
+                        &naming.topic("/gripper"),
+                        (
+                            "matchpolicy.GripperOpening",
+                            "jsonschema",
+                            foxglove::GRIPPER_JSON_SCHEMA.as_bytes(),
+                        ),
+                        "json",
+                        stamp,
+                        &foxglove::gripper_json(stamp, opening),
+                    )?;
+                } else {
+                    let js = ros::joint_state(stamp, &joint_names, &[opening / 2.0, opening / 2.0]);
+                    rec.write(
+                        &naming.topic("/joint_states"),
+                        "sensor_msgs/msg/JointState",
+                        stamp,
+                        &js,
+                    )?;
+                }
             }
             Ev::Labels => {
                 rec.write(
@@ -813,9 +846,24 @@ pub fn generate(task: &Task, seed: u64, opts: &Options, out: &Path) -> Result<Pa
         path: sidecar.clone(),
         source,
     })?;
-    if opts.profile {
+    if opts.profile || opts.foxglove {
         let p = out.join(format!("{stem}.profile.toml"));
-        std::fs::write(&p, profile_toml(&naming, &cameras)).map_err(|source| SessionError::Io {
+        let mut text = if opts.profile {
+            profile_toml(&naming, &cameras)
+        } else {
+            String::from("# Session profile for this recording (see recording-conventions.md)\n")
+        };
+        if opts.foxglove {
+            // Foxglove has no joint-state schema: the profile names the
+            // opening's topic and field (top-level keys, before any table).
+            let keys = format!(
+                "gripper_topic = \"{}\"\ngripper_field = \"opening\"\n",
+                naming.topic("/gripper")
+            );
+            let at = text.find("\n[").map_or(text.len(), |i| i + 1);
+            text.insert_str(at, &keys);
+        }
+        std::fs::write(&p, text).map_err(|source| SessionError::Io {
             path: p.clone(),
             source,
         })?;
@@ -866,6 +914,61 @@ fn hinge_tcp(task: &Task, si: usize, parts: &[Pose], s: f64) -> Pose {
     parts[pi] * start * o * turn * o.inverse() * step.grasp
 }
 
+/// One image on `topic` in the session's envelope: ROS 2 or Foxglove,
+/// raw (`encoding`, `step`) or compressed (`format`).
+enum Pixels<'a> {
+    Raw {
+        encoding: &'a str,
+        step: u32,
+        data: &'a [u8],
+    },
+    Compressed {
+        format: &'a str,
+        data: Vec<u8>,
+    },
+}
+
+fn write_image(
+    rec: &mut Recording,
+    topic: &str,
+    stamp: Stamp,
+    frame_id: &str,
+    (w, h): (u32, u32),
+    px: Pixels<'_>,
+    opts: &Options,
+) -> Result<(), SessionError> {
+    let schema = foxglove::schema_data();
+    match (px, opts.foxglove) {
+        (Pixels::Raw { encoding, step, data }, false) => rec.write(
+            topic,
+            "sensor_msgs/msg/Image",
+            stamp,
+            &ros::image(stamp, frame_id, w, h, encoding, step, data),
+        )?,
+        (Pixels::Compressed { format, data }, false) => rec.write(
+            topic,
+            "sensor_msgs/msg/CompressedImage",
+            stamp,
+            &ros::compressed_image(stamp, frame_id, format, &data),
+        )?,
+        (Pixels::Raw { encoding, step, data }, true) => rec.write_encoded(
+            topic,
+            ("foxglove.RawImage", "protobuf", schema),
+            "protobuf",
+            stamp,
+            &foxglove::raw_image(stamp, frame_id, w, h, encoding, step, data),
+        )?,
+        (Pixels::Compressed { format, data }, true) => rec.write_encoded(
+            topic,
+            ("foxglove.CompressedImage", "protobuf", schema),
+            "protobuf",
+            stamp,
+            &foxglove::compressed_image(stamp, frame_id, format, &data),
+        )?,
+    }
+    Ok(())
+}
+
 fn write_frame(
     rec: &mut Recording,
     naming: &Naming,
@@ -877,61 +980,112 @@ fn write_frame(
     let (w, h) = (cam.width, cam.height);
     let frame_id = cam.optical_frame();
     let bgr = opts.color_encoding == "bgr8";
+    let topic = |what: &str| {
+        let base = naming.camera(&cam.name, what);
+        match (opts.compressed, what) {
+            (false, _) => base,
+            (true, "depth") => format!("{base}/compressedDepth"),
+            (true, _) => format!("{base}/compressed"),
+        }
+    };
     let mut color = Vec::with_capacity(f.color.len() * 3);
     for c in &f.color {
-        if bgr {
+        if bgr && !opts.compressed {
             color.extend_from_slice(&[c[2], c[1], c[0]]);
         } else {
             color.extend_from_slice(c);
         }
     }
     let enc = if bgr { "bgr8" } else { "rgb8" };
-    rec.write(
-        &naming.camera(&cam.name, "color"),
-        "sensor_msgs/msg/Image",
-        stamp,
-        &ros::image(stamp, &frame_id, w, h, enc, w * 3, &color),
-    )?;
-    let (depth, denc, dstep) = if opts.depth_encoding == "32FC1" {
-        let mut d = Vec::with_capacity(f.depth.len() * 4);
-        for z in &f.depth {
-            d.extend_from_slice(&(if *z > 0.0 { *z } else { f32::NAN }).to_le_bytes());
+    let px = if opts.compressed {
+        // image_transport's format string: source encoding, codec, and
+        // the encoding the codec was fed (OpenCV's bgr8).
+        Pixels::Compressed {
+            format: if bgr {
+                "bgr8; jpeg compressed bgr8"
+            } else {
+                "rgb8; jpeg compressed bgr8"
+            },
+            data: compressed::jpeg(&color, w, h, 90),
         }
-        (d, "32FC1", w * 4)
     } else {
-        let mut d = Vec::with_capacity(f.depth.len() * 2);
-        for z in &f.depth {
-            d.extend_from_slice(&((z * 1000.0).round().clamp(0.0, 65535.0) as u16).to_le_bytes());
+        Pixels::Raw {
+            encoding: enc,
+            step: w * 3,
+            data: &color,
         }
-        (d, "16UC1", w * 2)
     };
-    rec.write(
-        &naming.camera(&cam.name, "depth"),
-        "sensor_msgs/msg/Image",
-        stamp,
-        &ros::image(stamp, &frame_id, w, h, denc, dstep, &depth),
-    )?;
-    rec.write(
-        &naming.camera(&cam.name, "info"),
-        "sensor_msgs/msg/CameraInfo",
-        stamp,
-        &ros::camera_info(stamp, &frame_id, w, h, &cam.k()),
-    )?;
-    let (mask, menc, mstep) = if opts.mask16 {
-        let mut m = Vec::with_capacity(f.mask.len() * 2);
-        for v in &f.mask {
-            m.extend_from_slice(&v.to_le_bytes());
-        }
-        (m, "mono16", w * 2)
+    write_image(rec, &topic("color"), stamp, &frame_id, (w, h), px, opts)?;
+    let float = opts.depth_encoding == "32FC1";
+    let mm: Vec<u16> = f
+        .depth
+        .iter()
+        .map(|z| (z * 1000.0).round().clamp(0.0, 65535.0) as u16)
+        .collect();
+    let raw_depth: Vec<u8> = if float {
+        f.depth
+            .iter()
+            .flat_map(|z| (if *z > 0.0 { *z } else { f32::NAN }).to_le_bytes())
+            .collect()
     } else {
-        (f.mask.iter().map(|v| (*v).min(255) as u8).collect(), "mono8", w)
+        mm.iter().flat_map(|d| d.to_le_bytes()).collect()
     };
-    rec.write(
-        &naming.camera(&cam.name, "mask"),
-        "sensor_msgs/msg/Image",
-        stamp,
-        &ros::image(stamp, &frame_id, w, h, menc, mstep, &mask),
-    )?;
+    let px = match (opts.compressed, float) {
+        (false, _) => Pixels::Raw {
+            encoding: if float { "32FC1" } else { "16UC1" },
+            step: if float { w * 4 } else { w * 2 },
+            data: &raw_depth,
+        },
+        (true, false) => Pixels::Compressed {
+            format: "16UC1; compressedDepth png",
+            data: compressed::compressed_depth_16(&mm, w, h),
+        },
+        (true, true) => Pixels::Compressed {
+            format: "32FC1; compressedDepth png",
+            data: compressed::compressed_depth_32(&f.depth, w, h),
+        },
+    };
+    write_image(rec, &topic("depth"), stamp, &frame_id, (w, h), px, opts)?;
+    let info = naming.camera(&cam.name, "info");
+    if opts.foxglove {
+        rec.write_encoded(
+            &info,
+            ("foxglove.CameraCalibration", "protobuf", foxglove::schema_data()),
+            "protobuf",
+            stamp,
+            &foxglove::calibration(stamp, &frame_id, w, h, &cam.k()),
+        )?;
+    } else {
+        rec.write(
+            &info,
+            "sensor_msgs/msg/CameraInfo",
+            stamp,
+            &ros::camera_info(stamp, &frame_id, w, h, &cam.k()),
+        )?;
+    }
+    let m16: &[u16] = &f.mask;
+    let m8: Vec<u8> = f.mask.iter().map(|v| (*v).min(255) as u8).collect();
+    let raw_mask: Vec<u8> = if opts.mask16 {
+        m16.iter().flat_map(|v| v.to_le_bytes()).collect()
+    } else {
+        m8.clone()
+    };
+    let px = match (opts.compressed, opts.mask16) {
+        (false, sixteen) => Pixels::Raw {
+            encoding: if sixteen { "mono16" } else { "mono8" },
+            step: if sixteen { w * 2 } else { w },
+            data: &raw_mask,
+        },
+        (true, true) => Pixels::Compressed {
+            format: "mono16; png compressed mono16",
+            data: compressed::png16(m16, w, h),
+        },
+        (true, false) => Pixels::Compressed {
+            format: "mono8; png compressed mono8",
+            data: compressed::png8(&m8, w, h),
+        },
+    };
+    write_image(rec, &topic("mask"), stamp, &frame_id, (w, h), px, opts)?;
     Ok(())
 }
 

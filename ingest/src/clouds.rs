@@ -14,15 +14,15 @@ use nalgebra::{Point3, Vector3};
 
 use crate::grid::Grid;
 use crate::messages::Nanos;
-use crate::perception::{View, cross_check};
+use crate::perception::{Payload, View, cross_check};
 use crate::profile::Profile;
 use crate::session::Session;
 
 /// The images of one camera nearest to a time.
 struct Shot {
-    color: Option<(u64, Vec<u8>)>,
-    depth: Option<(u64, Vec<u8>)>,
-    mask: Option<(u64, Vec<u8>)>,
+    color: Option<(u64, Payload)>,
+    depth: Option<(u64, Payload)>,
+    mask: Option<(u64, Payload)>,
 }
 
 /// Half-width of the window searched for each camera's images around a
@@ -172,7 +172,7 @@ pub fn views(
                     _ => &mut shots[k][c].mask,
                 };
                 if slot.as_ref().is_none_or(|s| d < s.0) {
-                    *slot = Some((d, msg.data.to_vec()));
+                    *slot = Some((d, Payload::of(msg)));
                 }
             }
         };
@@ -228,7 +228,7 @@ pub fn views(
                     cam,
                     &depth.1,
                     &mask.1,
-                    shot.color.as_ref().map(|c| c.1.as_slice()),
+                    shot.color.as_ref().map(|c| &c.1),
                 ) {
                     Ok(view) => views.push(view),
                     Err(w) => warnings.push(format!(

@@ -127,9 +127,14 @@ fn annotated(session: &Session, profile: &Profile) -> Result<Vec<Step>, Keyframe
 
 /// The finger opening over time: the sum of the gripper joints' positions.
 pub fn opening(session: &Session, profile: &Profile) -> Result<Vec<(Nanos, f64)>, KeyframeError> {
-    let wanted = |name: &str| match &profile.gripper_joints {
-        Some(list) => list.iter().any(|j| j == name),
-        None => name.to_lowercase().contains("finger"),
+    let field = profile
+        .gripper_topic
+        .as_ref()
+        .map(|_| profile.gripper_field.as_deref().unwrap_or("position"));
+    let wanted = |name: &str| match (&profile.gripper_joints, field) {
+        (_, Some(f)) => name == f,
+        (Some(list), None) => list.iter().any(|j| j == name),
+        (None, None) => name.to_lowercase().contains("finger"),
     };
     let series: Vec<(Nanos, f64)> = session
         .joints
@@ -155,7 +160,10 @@ pub fn opening(session: &Session, profile: &Profile) -> Result<Vec<(Nanos, f64)>
         seen.sort();
         seen.dedup();
         return Err(KeyframeError::NoGripperJoints {
-            topic: profile.joint_states().to_owned(),
+            topic: profile
+                .gripper_topic
+                .clone()
+                .unwrap_or_else(|| profile.joint_states().to_owned()),
             seen: if seen.is_empty() {
                 "none".into()
             } else {
@@ -178,7 +186,10 @@ fn discovered(session: &Session, profile: &Profile) -> Result<Vec<Step>, Keyfram
     });
     if hi - lo < 1e-4 && profile.closed_below.is_none() {
         return Err(KeyframeError::GripperStill {
-            topic: profile.joint_states().to_owned(),
+            topic: profile
+                .gripper_topic
+                .clone()
+                .unwrap_or_else(|| profile.joint_states().to_owned()),
             value: lo,
         });
     }

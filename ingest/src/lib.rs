@@ -2,6 +2,9 @@
 //! `recording-conventions.md`).
 //!
 //! - [`cdr`], [`messages`]: CDR decoding of the contract's message types.
+//! - [`images`]: raw and compressed images (ROS 2 and Foxglove) decoded to
+//!   depth, instance ids and colour.
+//! - [`foxglove`]: Foxglove's schemas, in protobuf or JSON.
 //! - [`session`]: an MCAP file or rosbag2 directory, read once.
 //! - [`tf`]: the TF buffer (static + dynamic, chained, interpolated).
 //! - [`profile`]: the session profile overriding topics and frames.
@@ -19,8 +22,10 @@ pub mod alignment;
 pub mod cdr;
 pub mod clouds;
 pub mod demos;
+pub mod foxglove;
 pub mod grid;
 pub mod gripper_mesh;
+pub mod images;
 pub mod keyframes;
 pub mod messages;
 pub mod perception;

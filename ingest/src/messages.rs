@@ -39,6 +39,24 @@ pub fn image(payload: &[u8]) -> Result<Image<'_>, CdrError> {
     })
 }
 
+pub struct CompressedImage<'a> {
+    pub stamp: Nanos,
+    pub frame_id: String,
+    pub format: String,
+    pub data: &'a [u8],
+}
+
+pub fn compressed_image(payload: &[u8]) -> Result<CompressedImage<'_>, CdrError> {
+    let mut r = CdrReader::new(payload)?;
+    let (stamp, frame_id) = header(&mut r)?;
+    Ok(CompressedImage {
+        stamp,
+        frame_id,
+        format: r.string()?,
+        data: r.bytes()?,
+    })
+}
+
 #[derive(Clone, Debug)]
 pub struct CameraInfo {
     pub stamp: Nanos,

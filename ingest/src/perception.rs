@@ -21,9 +21,49 @@
 use mp_library::Pose;
 use nalgebra::Point3;
 
-use crate::messages;
+use crate::images::{self, ImageMsg};
+use crate::messages::Nanos;
 use crate::profile::Profile;
 use crate::session::{CameraStreams, Session};
+
+/// One image message as it was recorded, with what its channel says of it.
+#[derive(Clone, Debug, Default)]
+pub struct Payload {
+    pub schema: String,
+    pub encoding: String,
+    /// The channel's schema, kept for Foxglove protobuf (its descriptors).
+    pub schema_data: Vec<u8>,
+    pub log_time: Nanos,
+    pub data: Vec<u8>,
+}
+
+impl Payload {
+    pub fn of(m: &mcap::Message<'_>) -> Self {
+        let (schema, schema_data) = m
+            .channel
+            .schema
+            .as_ref()
+            .map_or((String::new(), Vec::new()), |s| {
+                let data = if crate::foxglove::is_foxglove(&s.name) {
+                    s.data.to_vec()
+                } else {
+                    Vec::new()
+                };
+                (s.name.clone(), data)
+            });
+        Self {
+            schema,
+            encoding: m.channel.message_encoding.clone(),
+            schema_data,
+            log_time: m.log_time,
+            data: m.data.to_vec(),
+        }
+    }
+
+    pub fn parse(&self) -> Result<ImageMsg<'_>, String> {
+        images::parse(&self.schema, &self.encoding, &self.schema_data, &self.data)
+    }
+}
 
 /// One camera's images at one time, decoded and checked.
 pub struct View {
@@ -50,154 +90,53 @@ const SURFACE: f32 = 0.012;
 /// and the same slack for another camera's misprojection.
 const REACH: i64 = 2;
 
-fn u16_at(b: &[u8], i: usize, big: bool) -> Option<u16> {
-    let a = [*b.get(2 * i)?, *b.get(2 * i + 1)?];
-    Some(if big {
-        u16::from_be_bytes(a)
-    } else {
-        u16::from_le_bytes(a)
-    })
-}
-
-fn u32_at(b: &[u8], i: usize, big: bool) -> Option<u32> {
-    let a = [
-        *b.get(4 * i)?,
-        *b.get(4 * i + 1)?,
-        *b.get(4 * i + 2)?,
-        *b.get(4 * i + 3)?,
-    ];
-    Some(if big {
-        u32::from_be_bytes(a)
-    } else {
-        u32::from_le_bytes(a)
-    })
-}
-
-/// Checks that an image's rows fit its data before anything is sized by
-/// its header: `height` rows of `step` bytes, each holding `width` pixels.
-fn rows_fit(img: &messages::Image<'_>, bytes_per_pixel: usize, topic: &str) -> Result<(), String> {
-    let (w, h, step) = (img.width as usize, img.height as usize, img.step as usize);
-    if w == 0 || h == 0 {
-        return Err(format!("{topic}: empty {}x{} image", img.width, img.height));
-    }
-    let row = w.checked_mul(bytes_per_pixel).ok_or("image width overflows")?;
-    let need = step
-        .checked_mul(h - 1)
-        .and_then(|x| x.checked_add(row))
-        .ok_or("image size overflows")?;
-    if step < row || img.data.len() < need {
-        return Err(format!(
-            "{topic}: {}x{} {} image with step {} needs {need} bytes, has {}",
-            img.width,
-            img.height,
-            img.encoding,
-            img.step,
-            img.data.len()
-        ));
-    }
-    Ok(())
-}
-
 impl View {
-    /// Decodes one camera's depth, mask and (optional) colour messages;
-    /// colour of another size is ignored, a mask of another size is an error.
+    /// Decodes one camera's depth, mask and (optional) colour messages,
+    /// raw or compressed, ROS 2 or Foxglove; colour that does not decode
+    /// or has another size is left out, a mask of another size is an error.
     pub fn decode(
         session: &Session,
         profile: &Profile,
         cam: &CameraStreams,
-        depth_msg: &[u8],
-        mask_msg: &[u8],
-        color_msg: Option<&[u8]>,
+        depth_msg: &Payload,
+        mask_msg: &Payload,
+        color_msg: Option<&Payload>,
     ) -> Result<View, String> {
         let info = cam.info.as_ref().ok_or("no CameraInfo")?;
-        let depth = messages::image(depth_msg).map_err(|e| format!("{}: {e}", cam.topics.depth))?;
-        let mask = messages::image(mask_msg).map_err(|e| format!("{}: {e}", cam.topics.mask))?;
-        let (w, h) = (depth.width as usize, depth.height as usize);
-        if mask.width != depth.width || mask.height != depth.height {
+        fn named(topic: &str) -> impl Fn(String) -> String + '_ {
+            move |e| format!("{topic}: {e}")
+        }
+        let depth_img = depth_msg.parse().map_err(named(&cam.topics.depth))?;
+        let mask_img = mask_msg.parse().map_err(named(&cam.topics.mask))?;
+        let depth = images::depth(&depth_img, profile.depth_scale()).map_err(named(&cam.topics.depth))?;
+        let mask = images::ids(&mask_img).map_err(named(&cam.topics.mask))?;
+        let (w, h) = (depth.width, depth.height);
+        if mask.width != w || mask.height != h {
             return Err(format!(
-                "mask {}x{} does not match depth {}x{}; camera skipped",
-                mask.width, mask.height, depth.width, depth.height
+                "mask {}x{} does not match depth {w}x{h}; camera skipped",
+                mask.width, mask.height
             ));
         }
-        let dbytes = match depth.encoding.as_str() {
-            "16UC1" | "mono16" => 2,
-            "32FC1" => 4,
-            e => {
-                return Err(format!(
-                    "{}: depth encoding '{e}' is not 16UC1 or 32FC1",
-                    cam.topics.depth
-                ));
-            }
-        };
-        let mbytes = match mask.encoding.as_str() {
-            "mono8" | "8UC1" => 1,
-            "mono16" | "16UC1" => 2,
-            "32SC1" => 4,
-            e => {
-                return Err(format!(
-                    "{}: mask encoding '{e}' is not mono8, mono16 or 32SC1",
-                    cam.topics.mask
-                ));
-            }
-        };
-        rows_fit(&depth, dbytes, &cam.topics.depth)?;
-        rows_fit(&mask, mbytes, &cam.topics.mask)?;
-        let frame = if depth.frame_id.is_empty() {
+        let frame = if depth_img.frame_id.is_empty() {
             info.frame_id.clone()
         } else {
-            depth.frame_id.clone()
+            depth_img.frame_id.clone()
+        };
+        let stamp = if depth_img.stamp == 0 {
+            depth_msg.log_time
+        } else {
+            depth_img.stamp
         };
         let pose = session
             .tf
-            .lookup(profile.world(), &frame, depth.stamp)
+            .lookup(profile.world(), &frame, stamp)
             .map_err(|e| e.to_string())?;
-        let scale = profile.depth_scale();
-        let mut z = Vec::with_capacity(w * h);
-        let mut ids = Vec::with_capacity(w * h);
-        for v in 0..h {
-            let drow = &depth.data[v * depth.step as usize..];
-            let mrow = &mask.data[v * mask.step as usize..];
-            for u in 0..w {
-                let d = match dbytes {
-                    2 => u16_at(drow, u, depth.big_endian).map(|x| x as f64 * scale),
-                    _ => u32_at(drow, u, depth.big_endian).map(|x| f32::from_bits(x) as f64),
-                }
-                .filter(|d| d.is_finite() && *d > 0.0)
-                .unwrap_or(0.0);
-                z.push(d as f32);
-                ids.push(
-                    match mbytes {
-                        1 => mrow.get(u).map(|&x| x as u32),
-                        2 => u16_at(mrow, u, mask.big_endian).map(u32::from),
-                        _ => u32_at(mrow, u, mask.big_endian),
-                    }
-                    .unwrap_or(0),
-                );
-            }
-        }
         let rgb = color_msg
-            .and_then(|b| messages::image(b).ok())
-            .filter(|c| c.width == depth.width && c.height == depth.height)
-            .and_then(|c| {
-                let (n, order): (usize, [usize; 3]) = match c.encoding.as_str() {
-                    "rgb8" => (3, [0, 1, 2]),
-                    "bgr8" => (3, [2, 1, 0]),
-                    "rgba8" => (4, [0, 1, 2]),
-                    "bgra8" => (4, [2, 1, 0]),
-                    "mono8" => (1, [0, 0, 0]),
-                    _ => return None,
-                };
-                rows_fit(&c, n, "color").ok()?;
-                let mut out = Vec::with_capacity(w * h);
-                for v in 0..h {
-                    let row = &c.data[v * c.step as usize..];
-                    for u in 0..w {
-                        let p = &row[u * n..u * n + n];
-                        out.push([p[order[0]], p[order[1]], p[order[2]]]);
-                    }
-                }
-                Some(out)
-            });
+            .and_then(|c| c.parse().ok())
+            .and_then(|c| images::rgb(&c).ok())
+            .filter(|c| c.width == w && c.height == h)
+            .map(|c| c.pixels);
+        let (z, ids) = (depth.pixels, mask.pixels);
         Ok(View {
             camera: cam.name.clone(),
             width: w,
@@ -424,36 +363,6 @@ mod tests {
     use super::fixtures::cameras;
     use super::*;
     use nalgebra::Vector3;
-
-    fn image(width: u32, height: u32, step: u32, data: &[u8]) -> messages::Image<'_> {
-        messages::Image {
-            stamp: 0,
-            frame_id: String::new(),
-            height,
-            width,
-            encoding: "16UC1".into(),
-            big_endian: false,
-            step,
-            data,
-        }
-    }
-
-    #[test]
-    fn headers_are_checked_against_the_data_before_use() {
-        let data = vec![0u8; 4 * 3 * 2];
-        assert!(rows_fit(&image(4, 3, 8, &data), 2, "/d").is_ok());
-        // Short data, a step shorter than a row, and claims far beyond the
-        // data (the loops over them would hang) are refused by name.
-        let e = rows_fit(&image(4, 4, 8, &data), 2, "/cam/depth").unwrap_err();
-        assert!(
-            e.contains("/cam/depth") && e.contains("needs 32 bytes, has 24"),
-            "{e}"
-        );
-        assert!(rows_fit(&image(4, 3, 6, &data), 2, "/d").is_err());
-        assert!(rows_fit(&image(100_000, 100_000, 200_000, &data), 2, "/d").is_err());
-        assert!(rows_fit(&image(u32::MAX, u32::MAX, u32::MAX, &data), 4, "/d").is_err());
-        assert!(rows_fit(&image(0, u32::MAX, 0, &data), 2, "/d").is_err());
-    }
 
     #[test]
     fn clean_views_keep_their_objects() {

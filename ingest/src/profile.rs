@@ -33,6 +33,13 @@ pub struct Profile {
     pub depth_scale: Option<f64>,
     pub voxel: Option<f64>,
     pub joint_states_topic: Option<String>,
+    /// A topic in protobuf or JSON (Foxglove has no joint-state schema)
+    /// whose `gripper_field` holds the finger opening; when set, it
+    /// replaces the joint states.
+    pub gripper_topic: Option<String>,
+    /// Dotted path of the opening in `gripper_topic`'s messages (a number,
+    /// or a list whose sum is taken). Default "position".
+    pub gripper_field: Option<String>,
     pub labels_topic: Option<String>,
     pub keyframes_topic: Option<String>,
     pub task_topic: Option<String>,

@@ -60,6 +60,8 @@ pub struct Session {
     /// Problems that did not stop reading: bad messages skipped, a cut-off
     /// file read up to the cut, type mismatches.
     pub warnings: Vec<String>,
+    /// Protobuf descriptors of the Foxglove channels, decoded once.
+    decoder: crate::foxglove::Decoder,
 }
 
 fn mcap_files(path: &Path) -> Result<Vec<PathBuf>, SessionError> {
@@ -95,27 +97,41 @@ fn same_type(schema: &str, want: &str) -> bool {
 fn discover_cameras(channels: &BTreeMap<String, Channel>) -> Vec<CameraStreams> {
     let mut out = Vec::new();
     for ch in channels.values() {
-        if !same_type(&ch.schema, "sensor_msgs/msg/CameraInfo") {
+        if !same_type(&ch.schema, "sensor_msgs/msg/CameraInfo") && ch.schema != "foxglove.CameraCalibration" {
             continue;
         }
-        let ns = ch
-            .topic
-            .strip_suffix("/color/camera_info")
-            .or_else(|| ch.topic.strip_suffix("/camera_info"))
-            .unwrap_or(&ch.topic)
-            .to_owned();
+        let ns = [
+            "/color/camera_info",
+            "/camera_info",
+            "/color/calibration",
+            "/calibration",
+        ]
+        .iter()
+        .find_map(|s| ch.topic.strip_suffix(s))
+        .unwrap_or(&ch.topic)
+        .to_owned();
         let pick = |cands: &[String]| cands.iter().find(|c| channels.contains_key(*c)).cloned();
+        // Raw topics first: where both exist, nothing is lost to a codec.
         let color = pick(&[
             format!("{ns}/color/image_raw"),
             format!("{ns}/image_raw"),
             format!("{ns}/rgb"),
+            format!("{ns}/color/image_raw/compressed"),
+            format!("{ns}/image_raw/compressed"),
         ]);
         let depth = pick(&[
             format!("{ns}/aligned_depth_to_color/image_raw"),
             format!("{ns}/depth/image_raw"),
             format!("{ns}/depth"),
+            format!("{ns}/aligned_depth_to_color/image_raw/compressedDepth"),
+            format!("{ns}/depth/image_raw/compressedDepth"),
         ]);
-        let mask = pick(&[format!("{ns}/mask"), format!("{ns}/segmentation")]);
+        let mask = pick(&[
+            format!("{ns}/mask"),
+            format!("{ns}/segmentation"),
+            format!("{ns}/mask/compressed"),
+            format!("{ns}/segmentation/compressed"),
+        ]);
         let (Some(color), Some(depth), Some(mask)) = (color, depth, mask) else {
             continue;
         };
@@ -151,6 +167,7 @@ impl Session {
             task: None,
             cameras: Vec::new(),
             warnings: Vec::new(),
+            decoder: Default::default(),
         };
         let mut infos: BTreeMap<String, CameraInfo> = BTreeMap::new();
         for file in &files {
@@ -284,6 +301,8 @@ struct Record {
     topic: String,
     schema: String,
     encoding: String,
+    /// The channel's schema, for protobuf messages (their descriptors).
+    schema_data: Vec<u8>,
     log_time: Nanos,
     data: Vec<u8>,
 }
@@ -296,11 +315,15 @@ impl Record {
             .as_ref()
             .map(|x| x.name.clone())
             .unwrap_or_default();
-        let big = same_type(&schema, "sensor_msgs/msg/Image")
-            || same_type(&schema, "sensor_msgs/msg/CompressedImage");
+        let big = crate::images::is_image_schema(&schema);
+        let schema_data = match &m.channel.schema {
+            Some(x) if m.channel.message_encoding == "protobuf" && !big => x.data.to_vec(),
+            _ => Vec::new(),
+        };
         Self {
             topic: m.channel.topic.clone(),
             encoding: m.channel.message_encoding.clone(),
+            schema_data,
             log_time: m.log_time,
             data: if big { Vec::new() } else { m.data.to_vec() },
             schema,
@@ -329,6 +352,7 @@ impl Session {
         ch.first = ch.first.min(stamp);
         ch.last = ch.last.max(stamp);
         if r.encoding != "cdr" {
+            self.take_foreign(file, profile, infos, r);
             return;
         }
         let data = &r.data[..];
@@ -405,6 +429,80 @@ impl Session {
                 }
                 Err(e) => warn(&mut self.warnings, "CameraInfo", &e),
             }
+        }
+    }
+}
+
+impl Session {
+    /// A message in another encoding than CDR: Foxglove's transforms and
+    /// calibrations (protobuf or JSON), and the profile's gripper topic.
+    fn take_foreign(
+        &mut self,
+        file: &Path,
+        profile: &Profile,
+        infos: &mut BTreeMap<String, CameraInfo>,
+        r: &Record,
+    ) {
+        let gripper = profile.gripper_topic.as_deref() == Some(r.topic.as_str());
+        let known = crate::foxglove::is_foxglove(&r.schema) && !crate::images::is_image_schema(&r.schema);
+        if !gripper && !known {
+            return;
+        }
+        let warn = |w: &mut Vec<String>, e: &str| {
+            if w.len() < 50 {
+                w.push(format!(
+                    "{}: {} at t = {:.3} s: skipped a {} message ({e})",
+                    file.display(),
+                    r.topic,
+                    r.log_time as f64 * 1e-9,
+                    if r.schema.is_empty() {
+                        &r.encoding
+                    } else {
+                        &r.schema
+                    }
+                ));
+            }
+        };
+        let node = match self
+            .decoder
+            .decode(&r.schema, &r.encoding, &r.schema_data, &r.data)
+        {
+            Ok(n) => n,
+            Err(e) => return warn(&mut self.warnings, &e),
+        };
+        if gripper {
+            let field = profile.gripper_field.as_deref().unwrap_or("position");
+            match crate::foxglove::number_at(&node, field) {
+                Ok(v) => self.joints.push(JointState {
+                    stamp: node.stamp().unwrap_or(r.log_time),
+                    names: vec![field.to_owned()],
+                    positions: vec![v],
+                }),
+                Err(e) => warn(&mut self.warnings, &e),
+            }
+            return;
+        }
+        match r.schema.as_str() {
+            "foxglove.CameraCalibration" => match crate::foxglove::calibration(&node, r.log_time) {
+                Ok(i) => {
+                    infos.entry(r.topic.clone()).or_insert(i);
+                }
+                Err(e) => warn(&mut self.warnings, &e),
+            },
+            _ => match crate::foxglove::transforms(&r.schema, &node, r.log_time) {
+                Ok(ts) => {
+                    let is_static = r.topic.ends_with("tf_static");
+                    for t in &ts {
+                        if let Err(why) = self.tf.insert(t, is_static) {
+                            warn(
+                                &mut self.warnings,
+                                &format!("transform {} -> {}: {why}", t.parent, t.child),
+                            );
+                        }
+                    }
+                }
+                Err(e) => warn(&mut self.warnings, &e),
+            },
         }
     }
 }
@@ -489,4 +587,64 @@ pub(crate) fn chunk_messages<'a>(
         });
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn channels(list: &[(&str, &str)]) -> BTreeMap<String, Channel> {
+        list.iter()
+            .map(|(t, s)| {
+                let ch = Channel {
+                    topic: t.to_string(),
+                    schema: s.to_string(),
+                    encoding: "cdr".into(),
+                    count: 1,
+                    first: 0,
+                    last: 0,
+                };
+                (t.to_string(), ch)
+            })
+            .collect()
+    }
+
+    #[test]
+    fn compressed_topics_are_found_and_raw_ones_win() {
+        const INFO: &str = "sensor_msgs/msg/CameraInfo";
+        const RAW: &str = "sensor_msgs/msg/Image";
+        const COMP: &str = "sensor_msgs/msg/CompressedImage";
+        let only_compressed = channels(&[
+            ("/cam/color/camera_info", INFO),
+            ("/cam/color/image_raw/compressed", COMP),
+            ("/cam/aligned_depth_to_color/image_raw/compressedDepth", COMP),
+            ("/cam/mask/compressed", COMP),
+        ]);
+        let c = discover_cameras(&only_compressed);
+        assert_eq!(c.len(), 1);
+        assert_eq!(
+            c[0].topics.depth,
+            "/cam/aligned_depth_to_color/image_raw/compressedDepth"
+        );
+        assert_eq!(c[0].topics.mask, "/cam/mask/compressed");
+        let mut both = only_compressed.clone();
+        both.extend(channels(&[
+            ("/cam/color/image_raw", RAW),
+            ("/cam/aligned_depth_to_color/image_raw", RAW),
+            ("/cam/mask", RAW),
+        ]));
+        let c = discover_cameras(&both);
+        assert_eq!(
+            (
+                c[0].topics.color.as_str(),
+                c[0].topics.depth.as_str(),
+                c[0].topics.mask.as_str()
+            ),
+            (
+                "/cam/color/image_raw",
+                "/cam/aligned_depth_to_color/image_raw",
+                "/cam/mask"
+            )
+        );
+    }
 }

@@ -29,16 +29,29 @@ echo "== geometry from the recorded messages"
 "$py" tests/interop/check_geometry.py "$out/clean/phone-on-base-0000.mcap"
 echo "== ingest the foreign samples, read the library with pyarrow and DuckDB"
 samples=../shared/samples
-"$ingest" --library "$out/lib" "$samples/mug-on-plate.mcap" "$samples/stack-two-rosbag2"
-"$ingest" --library "$out/lib" --profile "$samples/duck-in-tray-profile.profile.toml" "$samples/duck-in-tray-profile.mcap"
-"$ingest" --library "$out/lib" "$samples/mug-on-plate.mcap"   # again: adds nothing
-"$py" tests/interop/read_library.py "$out/lib" 12
+passed=5
+if [ -d "$samples" ]; then
+    "$ingest" --library "$out/lib" "$samples/mug-on-plate.mcap" "$samples/stack-two-rosbag2"
+    "$ingest" --library "$out/lib" --profile "$samples/duck-in-tray-profile.profile.toml" "$samples/duck-in-tray-profile.mcap"
+    "$ingest" --library "$out/lib" "$samples/mug-on-plate.mcap"   # again: adds nothing
+    "$py" tests/interop/read_library.py "$out/lib" 12
+else
+    echo "skipped: $samples is absent (the other simulator's recordings sit beside the clone in CI)"
+    passed=$((passed - 1))
+fi
 echo "== a session written by the official Python writer ingests like ours"
 "$py" tests/interop/rewrite_with_python.py "$out/default/plug-charger-0000.mcap" "$out/python-writer.mcap"
 "$ingest" --library "$out/lib-ours" "$out/default/plug-charger-0000.mcap"
 "$ingest" --library "$out/lib-python" "$out/python-writer.mcap"
 "$py" tests/interop/compare_libraries.py "$out/lib-ours" "$out/lib-python"
 "$py" tests/interop/read_library.py "$out/lib-python" 3
+echo "== compressed and Foxglove sessions re-encoded by the official Python packages ingest to the same samples"
+"$py" tests/interop/reencode_with_python.py ros2-compressed "$out/default/plug-charger-0000.mcap" "$out/ros2-compressed.mcap"
+"$py" tests/interop/reencode_with_python.py foxglove "$out/default/plug-charger-0000.mcap" "$out/foxglove.mcap"
+"$ingest" --library "$out/lib-ros2-compressed" "$out/ros2-compressed.mcap"
+"$ingest" --library "$out/lib-foxglove" --profile "$out/foxglove.profile.toml" "$out/foxglove.mcap"
+"$py" tests/interop/compare_libraries.py "$out/lib-ours" "$out/lib-ros2-compressed" --colour-tolerance 6
+"$py" tests/interop/compare_libraries.py "$out/lib-ours" "$out/lib-foxglove"
 echo "== Rerun recordings, checked with the Rerun SDK (rerun-sdk, RrdReader)"
 rerun analytics disable >/dev/null 2>&1 || true
 "$gen" generate --task phone-on-base --episodes 2 --seed 0 --out "$out/viz/demos"
@@ -47,4 +60,4 @@ rerun analytics disable >/dev/null 2>&1 || true
 "$infer" --library "$out/viz/lib" --seeds 1 --rerun "$out/viz/run.rrd" "$out"/viz/test/*.mcap
 "$viz" library "$out/viz/lib" --out "$out/viz/lib.rrd"
 "$py" tests/interop/check_rrd.py "$out/viz/lib" "$out/viz/run.rrd" "$out/viz/lib.rrd"
-echo "interop: 5 passed, 0 failed"
+echo "interop: $((passed + 1)) passed, 0 failed"
