@@ -230,6 +230,16 @@ impl Naming {
             }
         }
     }
+    /// A camera's image topic as recorded: image_transport appends
+    /// `/compressed` (`/compressedDepth` for depth) to the raw topic.
+    fn image_topic(&self, cam: &str, what: &str, compressed: bool) -> String {
+        let base = self.camera(cam, what);
+        match (compressed, what) {
+            (false, _) | (_, "info") => base,
+            (true, "depth") => format!("{base}/compressedDepth"),
+            (true, _) => format!("{base}/compressed"),
+        }
+    }
     fn topic(&self, name: &str) -> String {
         if self.profile {
             format!("/sim{name}")
@@ -849,7 +859,7 @@ pub fn generate(task: &Task, seed: u64, opts: &Options, out: &Path) -> Result<Pa
     if opts.profile || opts.foxglove {
         let p = out.join(format!("{stem}.profile.toml"));
         let mut text = if opts.profile {
-            profile_toml(&naming, &cameras)
+            profile_toml(&naming, &cameras, opts.compressed)
         } else {
             String::from("# Session profile for this recording (see recording-conventions.md)\n")
         };
@@ -980,14 +990,7 @@ fn write_frame(
     let (w, h) = (cam.width, cam.height);
     let frame_id = cam.optical_frame();
     let bgr = opts.color_encoding == "bgr8";
-    let topic = |what: &str| {
-        let base = naming.camera(&cam.name, what);
-        match (opts.compressed, what) {
-            (false, _) => base,
-            (true, "depth") => format!("{base}/compressedDepth"),
-            (true, _) => format!("{base}/compressed"),
-        }
-    };
+    let topic = |what: &str| naming.image_topic(&cam.name, what, opts.compressed);
     let mut color = Vec::with_capacity(f.color.len() * 3);
     for c in &f.color {
         if bgr && !opts.compressed {
@@ -1089,7 +1092,7 @@ fn write_frame(
     Ok(())
 }
 
-fn profile_toml(naming: &Naming, cameras: &[Camera]) -> String {
+fn profile_toml(naming: &Naming, cameras: &[Camera], compressed: bool) -> String {
     let mut s = String::from("# Session profile for this recording (see recording-conventions.md)\n");
     s += &format!(
         "world_frame = \"{}\"\ngripper_frame = \"{}\"\n",
@@ -1106,10 +1109,10 @@ fn profile_toml(naming: &Naming, cameras: &[Camera]) -> String {
     for c in cameras {
         s += &format!(
             "\n[cameras.{n}]\ncolor = \"{}\"\ndepth = \"{}\"\ninfo = \"{}\"\nmask = \"{}\"\n",
-            naming.camera(&c.name, "color"),
-            naming.camera(&c.name, "depth"),
-            naming.camera(&c.name, "info"),
-            naming.camera(&c.name, "mask"),
+            naming.image_topic(&c.name, "color", compressed),
+            naming.image_topic(&c.name, "depth", compressed),
+            naming.image_topic(&c.name, "info", compressed),
+            naming.image_topic(&c.name, "mask", compressed),
             n = c.name
         );
     }

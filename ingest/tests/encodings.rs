@@ -146,3 +146,36 @@ fn float_depth_through_compressed_depth_keeps_the_surface() {
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// A profile names compressed and Foxglove topics like raw ones.
+#[test]
+fn profiles_name_compressed_and_foxglove_topics() {
+    let dir = std::env::temp_dir().join(format!("mp-ingest-enc-profile-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let named = Options {
+        profile: true,
+        ..small()
+    };
+    let raw = samples(&record(&dir, "raw", named.clone()));
+    let fox = record(
+        &dir,
+        "fox",
+        Options {
+            foxglove: true,
+            compressed: true,
+            ..named
+        },
+    );
+    let text = std::fs::read_to_string(fox.with_extension("profile.toml")).expect("profile");
+    assert!(
+        text.contains("/compressedDepth\"") && text.contains("gripper_topic"),
+        "{text}"
+    );
+    let got = samples(&fox);
+    assert_eq!(raw.len(), got.len());
+    for (x, y) in raw.iter().zip(&got) {
+        assert_eq!(x.part_b.points, y.part_b.points, "{}", x.key);
+        assert_eq!(x.t_b, y.t_b, "{}", x.key);
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
