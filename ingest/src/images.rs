@@ -147,6 +147,22 @@ impl<'a> Rows<'a> {
                 data.len()
             ));
         }
+        // Rows are padded for alignment by a few bytes, never by a whole
+        // row, and a message holds exactly its rows: anything else is an
+        // encoding that does not describe the data (16-bit depth declared
+        // 32FC1, colour declared mono8), which would decode to garbage.
+        if step - row >= row.max(64) {
+            return Err(format!(
+                "{width}x{height} {what} image has step {step}, at least twice its {row}-byte rows: the encoding does not match the data"
+            ));
+        }
+        if data.len() > step.saturating_mul(h) {
+            return Err(format!(
+                "{width}x{height} {what} image with step {step} holds {} bytes, more than its {} rows need: the encoding does not match the data",
+                data.len(),
+                h
+            ));
+        }
         Ok(Self {
             width: w,
             height: h,
@@ -490,6 +506,35 @@ mod tests {
         assert!(ids(&raw(0, u32::MAX, 0, "mono8", &data)).is_err());
         let e = depth(&raw(4, 3, 8, "8UC3", &data), 0.001).unwrap_err();
         assert!(e.contains("'8UC3'"), "{e}");
+    }
+
+    /// An encoding that does not describe the data is refused, not decoded
+    /// to a garbage demo: 16-bit depth declared 32FC1 (rows too short),
+    /// 32-bit data declared 16UC1 (rows twice as long as the pixels), an
+    /// rgb8 image declared mono8 (three times too much data).
+    #[test]
+    fn encodings_that_do_not_match_the_data_are_refused() {
+        let d16 = vec![0u8; 4 * 3 * 2];
+        assert!(
+            depth(&raw(4, 3, 8, "32FC1", &d16), 0.001)
+                .unwrap_err()
+                .contains("needs")
+        );
+        let d32 = vec![0u8; 64 * 3 * 4];
+        let e = depth(&raw(64, 3, 256, "16UC1", &d32), 0.001).unwrap_err();
+        assert!(e.contains("does not match"), "{e}");
+        let rgb = vec![0u8; 64 * 3 * 3];
+        let e = ids(&raw(64, 3, 64, "mono8", &rgb)).unwrap_err();
+        assert!(e.contains("does not match"), "{e}");
+        // Alignment padding is fine.
+        let padded = vec![0u8; 3 * 16];
+        assert_eq!(
+            depth(&raw(5, 3, 16, "16UC1", &padded), 0.001)
+                .expect("padded")
+                .pixels
+                .len(),
+            15
+        );
     }
 
     /// compressed_depth_image_transport's layout, written here from its
