@@ -1,10 +1,20 @@
 #!/usr/bin/env bash
 # Interop: recordings written by mp-datasets, read by the official Python
 # readers (mcap + mcap-ros2-support; rosbags for the rosbag2 layout).
-# Needs the packages of requirements.txt (.ci/run installs them).
+# Needs the packages of requirements.txt: when python3 (or $PYTHON) lacks
+# them, a venv is made under $HOME/.cache (MP_INTEROP_VENV) and they are
+# installed there from PyPI.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 py="${PYTHON:-python3}"
+if ! "$py" -c "import mcap, mcap_ros2, rosbags, numpy, pyarrow, duckdb, rerun, PIL, mcap_protobuf, foxglove_schemas_protobuf" 2>/dev/null; then
+    venv="${MP_INTEROP_VENV:-$HOME/.cache/matchpolicy-interop-venv}"
+    echo "== the interop packages are missing: installing tests/interop/requirements.txt into $venv"
+    [ -x "$venv/bin/python" ] || python3 -m venv "$venv"
+    "$venv/bin/pip" install -q --disable-pip-version-check -r tests/interop/requirements.txt
+    py="$venv/bin/python"
+    export PATH="$venv/bin:$PATH"
+fi
 target_dir="$(cargo metadata --format-version 1 --no-deps | "$py" -c 'import json,sys; print(json.load(sys.stdin)["target_directory"])')"
 # The binaries the test build already made (a `cargo build -p ...` here would
 # re-resolve features without dev-dependencies and rebuild half the graph).
