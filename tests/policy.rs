@@ -230,4 +230,19 @@ fn bad_logs_get_their_own_errors() {
         "{:?}",
         ep.predictions
     );
+    assert!(ep.warnings.is_empty(), "{:?}", ep.warnings);
+
+    // A log cut short (still being copied) says so in the episode's
+    // warnings, whatever it could still predict.
+    let bytes = std::fs::read(&good[0]).unwrap();
+    let cut = dir.join("cut.mcap");
+    std::fs::write(&cut, &bytes[..bytes.len() * 6 / 10]).unwrap();
+    let ep = infer_log(&cut, &profile, &bank, &cfg, None).unwrap();
+    assert!(
+        ep.warnings
+            .iter()
+            .any(|w| w.contains("cut.mcap") && w.contains("cut-off")),
+        "{:?}",
+        ep.warnings
+    );
 }

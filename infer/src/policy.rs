@@ -450,7 +450,9 @@ pub fn infer_log(
         None => observation_times(&session, &[]),
     };
     let voxel = cfg.registration.voxel;
-    let mut warnings = Vec::new();
+    // The session's own warnings first (a cut-off file read up to the
+    // cut, damaged chunks): they say why a prediction may be missing.
+    let mut warnings = session.warnings.clone();
     let views = observe(&session, profile, &times, voxel, &mut warnings);
     let mut out = Vec::new();
     let mut scenes = Vec::new();

@@ -157,6 +157,9 @@ fn ingest(args: &Args, profile: &Profile) -> anyhow::Result<Totals> {
                 return Ok(None);
             }
             let session = Session::open(input, profile)?;
+            for w in &session.warnings {
+                say!("  warning: {w}");
+            }
             let demo = mp_ingest::demos::demonstration(
                 &session,
                 profile,
@@ -164,8 +167,14 @@ fn ingest(args: &Args, profile: &Profile) -> anyhow::Result<Totals> {
                 &input.display().to_string(),
                 &hash,
                 now_ms,
-            )?;
-            for w in session.warnings.iter().chain(&demo.warnings) {
+            )
+            .map_err(|e| match session.warnings.first() {
+                // A damaged recording fails for what the damage took away
+                // (the task, the gripper): the damage is the cause.
+                Some(w) => anyhow::anyhow!("{e}; the recording is damaged: {w}"),
+                None => e.into(),
+            })?;
+            for w in &demo.warnings {
                 say!("  warning: {w}");
             }
             for s in demo.samples.iter().filter(|s| s.phase == "pick") {

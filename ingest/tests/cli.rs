@@ -155,3 +155,31 @@ fn an_error_says_its_cause_once() {
         "the cause said twice: {line}"
     );
 }
+
+/// A flipped byte in the chunk that holds the task: the error says the
+/// recording is damaged, not only that the task is missing.
+#[test]
+fn a_damaged_chunk_is_named_as_the_cause() {
+    let (dir, session) = dir_with_session("flipped", 8);
+    let mut bytes = std::fs::read(&session).expect("read");
+    let summary = mcap::Summary::read(&bytes).expect("summary").expect("indexed");
+    let first = summary
+        .chunk_indexes
+        .iter()
+        .min_by_key(|c| c.message_start_time)
+        .expect("a chunk");
+    let at = (first.chunk_start_offset + first.chunk_length / 2) as usize;
+    bytes[at] ^= 0x5a;
+    let bad = dir.join("flipped.mcap");
+    std::fs::write(&bad, &bytes).expect("write");
+    let (code, log) = ingest_batch(&dir.join("lib"), &[&bad]);
+    assert_eq!(code, Some(1), "{log}");
+    let line = log
+        .lines()
+        .find(|l| l.trim_start().starts_with("skipped:"))
+        .expect("the input's error line");
+    assert!(
+        line.contains("no task") && line.contains("damaged chunk"),
+        "{line}"
+    );
+}
