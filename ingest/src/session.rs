@@ -560,6 +560,17 @@ pub(crate) fn chunk_messages<'a>(
         }
         return Ok(());
     }
+    // The writer's CRC of the records (0 = none written): a flipped bit in
+    // an uncompressed image would otherwise be ingested as it is.
+    if header.uncompressed_crc != 0 {
+        let crc = crc32fast::hash(data);
+        if crc != header.uncompressed_crc {
+            return Err(format!(
+                "chunk CRC mismatch (recorded {:08x}, computed {crc:08x}): its bytes were damaged",
+                header.uncompressed_crc
+            ));
+        }
+    }
     let mut pos = 0;
     let le = |b: &[u8]| b.iter().rev().fold(0u64, |acc, x| (acc << 8) | *x as u64);
     while pos < data.len() {

@@ -183,3 +183,29 @@ fn a_damaged_chunk_is_named_as_the_cause() {
         "{line}"
     );
 }
+
+/// Uncompressed chunks carry a CRC too: a flipped byte in one (an image's
+/// pixels) costs that chunk with a warning, instead of being ingested.
+#[test]
+fn a_flipped_byte_in_an_uncompressed_chunk_is_caught_by_its_crc() {
+    let dir = std::env::temp_dir().join(format!("mp-ingest-crc-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let task = mp_datasets::tasks::task("phone-on-base").expect("task");
+    let opts = Options {
+        uncompressed: true,
+        ..Options::default()
+    };
+    let session = generate(&task, 9, &opts, &dir).expect("session");
+    let mut bytes = std::fs::read(&session).expect("read");
+    let summary = mcap::Summary::read(&bytes).expect("summary").expect("indexed");
+    let c = &summary.chunk_indexes[summary.chunk_indexes.len() / 2];
+    bytes[(c.chunk_start_offset + c.chunk_length / 2) as usize] ^= 0x01;
+    std::fs::write(&session, &bytes).expect("write");
+    let s = mp_ingest::Session::open(&session, &mp_ingest::Profile::default()).expect("open");
+    assert!(
+        s.warnings.iter().any(|w| w.contains("CRC mismatch")),
+        "{:?}",
+        s.warnings
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
