@@ -88,8 +88,7 @@ struct Candidate {
 }
 
 /// The finest level that is finer than the base level: a cloud that
-/// arrives voxelised at the base voxel has the same points at voxel/2,
-/// with normals from half the neighbourhood.
+/// arrives voxelised at the base voxel has the same points at voxel/2.
 fn finest(c: &PreparedCloud) -> &super::prepared::Level {
     let finer = c.level(2).points().len() * 2 > c.level(1).points().len() * 3;
     c.level(if finer { 2 } else { 1 })
@@ -299,7 +298,23 @@ pub fn register_seeds(
             },
             ..cfg.symmetric.clone()
         };
-        let r = refine_symmetric(finest(src), finest(tgt), tgt.level(1), &transform, &sym);
+        // A small part (see `fine_features_below`) is refined on both
+        // sides' voxel/2 levels: a cloud that arrives voxelised at the base
+        // voxel keeps its own points there, where the base level would
+        // grid it again and merge neighbours into centroids that leave the
+        // surface at its edges, a large share of a small part's points
+        // (from the truth, the 2.4 cm cubes of `../shared/pairs-dev` settle
+        // 1.6° off on average at the base level, 1.4° at voxel/2). A
+        // larger part keeps the base level's merging, which also smooths
+        // the doubled surface of slightly miscalibrated cameras (on the
+        // real-rig benchmark, voxel/2 everywhere lost 3 of 270 keyframes).
+        let r = if small {
+            let dense = tgt.level(2).points().len() * 2 > tgt.level(1).points().len() * 3;
+            let back = tgt.level(if dense { 1 } else { 2 });
+            refine_symmetric(src.level(2), tgt.level(2), back, &transform, &sym)
+        } else {
+            refine_symmetric(finest(src), finest(tgt), tgt.level(1), &transform, &sym)
+        };
         icp_iterations += r.iterations;
         let c1 = judge(&r.pose);
         if c1 <= cost + SYMMETRIC_SLACK * cfg.voxel {

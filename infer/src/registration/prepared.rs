@@ -41,6 +41,9 @@ pub struct Level {
     /// all of them ([`Level::normals`]), through the same cells.
     normal_cells: Vec<OnceLock<[f32; 3]>>,
     normals: OnceLock<Vec<[f32; 3]>>,
+    /// The base level's normal radius, for [`Level::wide_normals`].
+    base_radius: f64,
+    wide_normals: OnceLock<Vec<[f32; 3]>>,
     gradients: OnceLock<Gradients>,
     features: OnceLock<Vec<Feature>>,
     albedo: OnceLock<Option<Vec<f32>>>,
@@ -94,6 +97,24 @@ impl Level {
                 .into_par_iter()
                 .map_init(Vec::new, |nb, i| self.normal_with(i, nb))
                 .collect()
+        })
+    }
+
+    /// Every point's normal from a neighbourhood of at least the base
+    /// level's radius. At voxel/2 a cloud that arrives voxelised keeps the
+    /// base spacing, and the level's own (half) radius holds too few
+    /// neighbours for a normal that a point-to-plane residual can lean on;
+    /// the features and the coarse ICP keep the level's own normals.
+    pub fn wide_normals(&self) -> &[[f32; 3]] {
+        if self.normal_config.radius >= self.base_radius {
+            return self.normals();
+        }
+        self.wide_normals.get_or_init(|| {
+            let cfg = NormalConfig {
+                radius: self.base_radius,
+                ..self.normal_config.clone()
+            };
+            super::normals::estimate_normals(self.points(), &self.tree, &cfg, self.orientation())
         })
     }
 
@@ -287,8 +308,10 @@ impl PreparedCloud {
                 tree,
                 intensity,
                 normal_config: cfg,
+                base_radius: self.normals.radius,
                 orient_from,
                 normals: OnceLock::new(),
+                wide_normals: OnceLock::new(),
                 gradients: OnceLock::new(),
                 features: OnceLock::new(),
                 albedo: OnceLock::new(),

@@ -120,6 +120,11 @@ pub fn refine_symmetric(
 ) -> SymmetricOutcome {
     let (sp, tp) = (source.points(), target.points());
     let bp = target_back.points();
+    let (sn, tn, bn) = (
+        source.wide_normals(),
+        target.wide_normals(),
+        target_back.wide_normals(),
+    );
     let n = sp.len();
     if n < 6 || tp.len() < 6 {
         return SymmetricOutcome {
@@ -151,8 +156,8 @@ pub fn refine_symmetric(
                     if let Some((j, d2)) = to_target.nearest(&[y.x as f32, y.y as f32, y.z as f32])
                         && (d2 as f64) <= d * d
                     {
-                        let nt = v3(target.normal(j));
-                        let ns = m.r * v3(source.normal(ci * CHUNK + off));
+                        let nt = v3(tn[j]);
+                        let ns = m.r * v3(sn[ci * CHUNK + off]);
                         if compatible(&ns, &nt) {
                             add_row(&mut h, &mut g, &y, &v3(tp[j]), &nt, &m.t);
                             k += 1;
@@ -174,8 +179,8 @@ pub fn refine_symmetric(
                         && (d2 as f64) * m.s * m.s <= d * d
                     {
                         let y = m.apply(&v3(sp[i]));
-                        let nrm = m.r * v3(source.normal(i));
-                        if compatible(&nrm, &v3(target_back.normal(ci * CHUNK + off))) {
+                        let nrm = m.r * v3(sn[i]);
+                        if compatible(&nrm, &v3(bn[ci * CHUNK + off])) {
                             add_row(&mut h, &mut g, &y, &q, &nrm, &m.t);
                             k += 1;
                         }
