@@ -64,26 +64,80 @@ pub struct Session {
     decoder: crate::foxglove::Decoder,
 }
 
-fn mcap_files(path: &Path) -> Result<Vec<PathBuf>, SessionError> {
-    if path.is_dir() {
-        let rd = std::fs::read_dir(path).map_err(|source| SessionError::Io {
-            path: path.to_owned(),
-            source,
-        })?;
-        let mut files: Vec<PathBuf> = rd
-            .filter_map(|e| e.ok().map(|e| e.path()))
-            .filter(|p| p.extension().is_some_and(|x| x == "mcap"))
-            .collect();
-        files.sort();
-        if files.is_empty() {
-            return Err(SessionError::EmptyBag {
-                path: path.to_owned(),
-            });
+/// The `relative_file_paths` list of a rosbag2 `metadata.yaml`: the bag's
+/// own files, in order. Only this one block sequence of plain scalars is
+/// read (what rosbag2 and `rosbags` write); `None` when the key is absent.
+fn bag_file_list(yaml: &str) -> Option<Vec<String>> {
+    let mut lines = yaml.lines();
+    let indent = |l: &str| l.len() - l.trim_start().len();
+    let key = lines.by_ref().find(|l| l.trim() == "relative_file_paths:")?;
+    let base = indent(key);
+    let mut out = Vec::new();
+    for l in lines {
+        let t = l.trim();
+        if t.is_empty() {
+            continue;
         }
-        Ok(files)
-    } else {
-        Ok(vec![path.to_owned()])
+        match t.strip_prefix("- ") {
+            Some(item) if indent(l) >= base => {
+                out.push(item.trim().trim_matches(|c| c == '\'' || c == '"').to_owned());
+            }
+            _ => break,
+        }
     }
+    Some(out)
+}
+
+/// The MCAP files of `path`: itself, or a rosbag2 directory's files as its
+/// `metadata.yaml` lists them (stray .mcap files beside them are left out,
+/// with a warning; without a metadata.yaml, every .mcap file, sorted).
+fn mcap_files(path: &Path) -> Result<(Vec<PathBuf>, Vec<String>), SessionError> {
+    if !path.is_dir() {
+        return Ok((vec![path.to_owned()], Vec::new()));
+    }
+    let rd = std::fs::read_dir(path).map_err(|source| SessionError::Io {
+        path: path.to_owned(),
+        source,
+    })?;
+    let mut found: Vec<PathBuf> = rd
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.extension().is_some_and(|x| x == "mcap"))
+        .collect();
+    found.sort();
+    let mut warnings = Vec::new();
+    let meta = path.join("metadata.yaml");
+    let listed = std::fs::read_to_string(&meta)
+        .ok()
+        .and_then(|y| bag_file_list(&y));
+    let files = match listed {
+        Some(names) if !names.is_empty() => {
+            let files: Vec<PathBuf> = names.iter().map(|n| path.join(n)).collect();
+            for f in &files {
+                if !f.is_file() {
+                    warnings.push(format!(
+                        "{}: lists {}, which is missing; the bag is read without it",
+                        meta.display(),
+                        f.display()
+                    ));
+                }
+            }
+            for f in found.iter().filter(|f| !files.contains(f)) {
+                warnings.push(format!(
+                    "{}: not listed in {}; left out of the session",
+                    f.display(),
+                    meta.display()
+                ));
+            }
+            files.into_iter().filter(|f| f.is_file()).collect()
+        }
+        _ => found,
+    };
+    if files.is_empty() {
+        return Err(SessionError::EmptyBag {
+            path: path.to_owned(),
+        });
+    }
+    Ok((files, warnings))
 }
 
 /// Schema names are compared without the `/msg/` infix, which ROS 1-style
@@ -153,7 +207,7 @@ fn discover_cameras(channels: &BTreeMap<String, Channel>) -> Vec<CameraStreams> 
 impl Session {
     /// Reads `path` (an .mcap file or a rosbag2 directory) under `profile`.
     pub fn open(path: &Path, profile: &Profile) -> Result<Self, SessionError> {
-        let files = mcap_files(path)?;
+        let (files, bag_warnings) = mcap_files(path)?;
         let mut s = Session {
             path: path.to_owned(),
             files: files.clone(),
@@ -169,6 +223,7 @@ impl Session {
             warnings: Vec::new(),
             decoder: Default::default(),
         };
+        s.warnings.extend(bag_warnings);
         let mut infos: BTreeMap<String, CameraInfo> = BTreeMap::new();
         for file in &files {
             let f = std::fs::File::open(file).map_err(|source| SessionError::Io {
@@ -618,6 +673,33 @@ mod tests {
                 (t.to_string(), ch)
             })
             .collect()
+    }
+
+    #[test]
+    fn a_bags_metadata_lists_its_files() {
+        let yaml = "rosbag2_bagfile_information:\n  files:\n  - path: a_0.mcap\n  relative_file_paths:\n  - a_0.mcap\n  - 'a_1.mcap'\n  ros_distro: humble\n";
+        assert_eq!(
+            bag_file_list(yaml),
+            Some(vec!["a_0.mcap".to_owned(), "a_1.mcap".to_owned()])
+        );
+        assert_eq!(bag_file_list("rosbag2_bagfile_information:\n  files: []\n"), None);
+
+        let dir = std::env::temp_dir().join(format!("mp-bag-list-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).expect("dir");
+        for f in ["a_0.mcap", "a_1.mcap", "stray.mcap"] {
+            std::fs::write(dir.join(f), b"").expect("file");
+        }
+        std::fs::write(dir.join("metadata.yaml"), yaml).expect("yaml");
+        let (files, warnings) = mcap_files(&dir).expect("files");
+        assert_eq!(files, vec![dir.join("a_0.mcap"), dir.join("a_1.mcap")]);
+        assert!(
+            warnings.len() == 1 && warnings[0].contains("stray.mcap"),
+            "{warnings:?}"
+        );
+        std::fs::remove_file(dir.join("metadata.yaml")).expect("rm");
+        assert_eq!(mcap_files(&dir).expect("files").0.len(), 3);
+        let _ = std::fs::remove_dir_all(&dir);
     }
 
     #[test]

@@ -40,12 +40,20 @@ pub(crate) fn write_atomic(
     batch: &RecordBatch,
     props: Option<WriterProperties>,
 ) -> Result<(), StoreError> {
-    let file = File::create(tmp).map_err(io(tmp))?;
-    let mut w = ArrowWriter::try_new(file, batch.schema(), props).map_err(|e| parquet_error(tmp, e))?;
-    w.write(batch).map_err(|e| parquet_error(tmp, e))?;
-    let f = w.into_inner().map_err(|e| parquet_error(tmp, e))?;
-    f.sync_all().map_err(io(tmp))?;
-    std::fs::rename(tmp, path).map_err(io(path))
+    let written = (|| {
+        let file = File::create(tmp).map_err(io(tmp))?;
+        let mut w = ArrowWriter::try_new(file, batch.schema(), props).map_err(|e| parquet_error(tmp, e))?;
+        w.write(batch).map_err(|e| parquet_error(tmp, e))?;
+        let f = w.into_inner().map_err(|e| parquet_error(tmp, e))?;
+        f.sync_all().map_err(io(tmp))?;
+        std::fs::rename(tmp, path).map_err(io(path))
+    })();
+    // A failed write (a full disk) leaves nothing behind: the half-written
+    // `.tmp` is removed, and the library is as it was.
+    if written.is_err() {
+        let _ = std::fs::remove_file(tmp);
+    }
+    written
 }
 
 /// Every record batch of a Parquet file.
@@ -137,5 +145,31 @@ impl<'a> Columns<'a> {
                 Ok(Some(from_row_major(&m)))
             })
             .collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use arrow::record_batch::RecordBatch;
+
+    #[test]
+    fn a_failed_write_leaves_no_tmp_file() {
+        let dir = std::env::temp_dir().join(format!("mp-columns-tmp-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        // The destination is a directory with something in it: the final
+        // rename fails after the whole file was written.
+        let path = dir.join("x.parquet");
+        std::fs::create_dir_all(path.join("occupied")).expect("dirs");
+        let tmp = dir.join(".x.parquet.tmp");
+        let batch =
+            RecordBatch::try_from_iter([("v", strings(["a", "b"].iter().map(|s| Some(s.to_string()))))])
+                .expect("batch");
+        assert!(write_atomic(&path, &tmp, &batch, None).is_err());
+        assert!(!tmp.exists(), "the half-done .tmp is left behind");
+        let ok = dir.join("y.parquet");
+        write_atomic(&ok, &dir.join(".y.parquet.tmp"), &batch, None).expect("write");
+        assert_eq!(read_batches(&ok).expect("read")[0].num_rows(), 2);
+        let _ = std::fs::remove_dir_all(&dir);
     }
 }
