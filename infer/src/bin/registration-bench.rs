@@ -54,6 +54,9 @@ struct Args {
     /// Override how far the last refinement's scale may move from 1.
     #[arg(long)]
     max_scale_change: Option<f64>,
+    /// The same where the source is seen from several sides (default 0.05)
+    #[arg(long)]
+    max_scale_change_surrounded: Option<f64>,
     /// Only pairs whose id or object contains this.
     #[arg(long)]
     only: Option<String>,
@@ -155,6 +158,9 @@ fn main() -> anyhow::Result<()> {
     }
     if let Some(c) = args.max_scale_change {
         cfg.symmetric.max_scale_change = c;
+    }
+    if let Some(c) = args.max_scale_change_surrounded {
+        cfg.symmetric.max_scale_change_surrounded = c;
     }
     if let Some(c) = args.score_cap_target {
         cfg.score_cap_target = c;
