@@ -588,14 +588,17 @@ pub fn expand_inputs(inputs: &[PathBuf]) -> Vec<PathBuf> {
 /// Calls `f` on every message of one indexed chunk, in order. A chunk
 /// stored uncompressed (what `ros2 bag record` writes without a
 /// compression preset) is walked in place: a message's payload is only
-/// borrowed from the map, so an image the caller skips is never touched
-/// (the mcap crate's own chunk reader copies every record twice).
-/// Compressed chunks go through the mcap crate.
+/// borrowed from the map, so an image the caller skips is never touched.
+/// A compressed chunk is decompressed as a stream, bounded by its stated
+/// size, and walked the same way: every record length is checked against
+/// the bytes that exist (the mcap crate's chunk reader sizes a buffer from
+/// a record's length before checking it, and a flipped byte there aborts
+/// the process on a petabyte allocation).
 pub(crate) fn chunk_messages<'a>(
     map: &'a [u8],
     summary: &'a mcap::Summary,
     ci: &mcap::records::ChunkIndex,
-    mut f: impl FnMut(&mcap::Message<'a>),
+    f: impl FnMut(&mcap::Message<'_>),
 ) -> Result<(), String> {
     let start = ci.chunk_start_offset as usize;
     let end = start.saturating_add(ci.chunk_length as usize);
@@ -609,16 +612,17 @@ pub(crate) fn chunk_messages<'a>(
     let std::borrow::Cow::Borrowed(data) = data else {
         return Err("chunk data was not borrowed".into());
     };
-    if !header.compression.is_empty() {
-        for m in summary.stream_chunk(map, ci).map_err(|e| e.to_string())? {
-            f(&m.map_err(|e| e.to_string())?);
-        }
-        return Ok(());
-    }
+    let inflated;
+    let records: &[u8] = if header.compression.is_empty() {
+        data
+    } else {
+        inflated = decompress(&header.compression, data, header.uncompressed_size)?;
+        &inflated
+    };
     // The writer's CRC of the records (0 = none written): a flipped bit in
     // an uncompressed image would otherwise be ingested as it is.
     if header.uncompressed_crc != 0 {
-        let crc = crc32fast::hash(data);
+        let crc = crc32fast::hash(records);
         if crc != header.uncompressed_crc {
             return Err(format!(
                 "chunk CRC mismatch (recorded {:08x}, computed {crc:08x}): its bytes were damaged",
@@ -626,6 +630,36 @@ pub(crate) fn chunk_messages<'a>(
             ));
         }
     }
+    walk_records(records, summary, f)
+}
+
+/// A chunk's records, decompressed: at most `size` bytes are produced,
+/// however the stream claims otherwise, and fewer is an error.
+fn decompress(compression: &str, data: &[u8], size: u64) -> Result<Vec<u8>, String> {
+    use std::io::Read;
+    let mut out = Vec::new();
+    let limit = size.saturating_add(1);
+    let read = match compression {
+        "zstd" => zstd::stream::read::Decoder::new(data).and_then(|d| d.take(limit).read_to_end(&mut out)),
+        "lz4" => lz4::Decoder::new(data).and_then(|d| d.take(limit).read_to_end(&mut out)),
+        c => return Err(format!("chunk compression '{c}' is not zstd or lz4")),
+    };
+    read.map_err(|e| format!("{compression} chunk does not decompress ({e})"))?;
+    if out.len() as u64 != size {
+        return Err(format!(
+            "{compression} chunk decompresses to {} bytes, its header says {size}",
+            out.len()
+        ));
+    }
+    Ok(out)
+}
+
+/// Calls `f` on every message record of a chunk's records.
+fn walk_records(
+    data: &[u8],
+    summary: &mcap::Summary,
+    mut f: impl FnMut(&mcap::Message<'_>),
+) -> Result<(), String> {
     let mut pos = 0;
     let le = |b: &[u8]| b.iter().rev().fold(0u64, |acc, x| (acc << 8) | *x as u64);
     while pos < data.len() {
@@ -673,6 +707,37 @@ mod tests {
                 (t.to_string(), ch)
             })
             .collect()
+    }
+
+    /// A record length flipped to petabytes is an error, not an
+    /// allocation (the corpus's flip-01 aborted the process through the
+    /// mcap crate's chunk reader).
+    #[test]
+    fn chunk_records_are_bounded_by_the_bytes_that_exist() {
+        let summary = mcap::Summary::default();
+        let mut rec = vec![0x05u8];
+        rec.extend((1u64 << 50).to_le_bytes());
+        rec.extend([0u8; 30]);
+        let e = walk_records(&rec, &summary, |_| {}).unwrap_err();
+        assert!(e.contains("cut off"), "{e}");
+        let packed = zstd::bulk::compress(&rec, 3).expect("zstd");
+        assert_eq!(
+            decompress("zstd", &packed, rec.len() as u64).expect("inflate"),
+            rec
+        );
+        // A stated size that lies either way is refused, without sizing a
+        // buffer from it.
+        assert!(
+            decompress("zstd", &packed, 1 << 50)
+                .unwrap_err()
+                .contains("header says")
+        );
+        assert!(
+            decompress("zstd", &packed, 3)
+                .unwrap_err()
+                .contains("header says")
+        );
+        assert!(decompress("brotli", &packed, 3).unwrap_err().contains("'brotli'"));
     }
 
     #[test]

@@ -62,6 +62,8 @@ echo "== compressed and Foxglove sessions re-encoded by the official Python pack
 "$ingest" --library "$out/lib-foxglove" --profile "$out/foxglove.profile.toml" "$out/foxglove.mcap"
 "$py" tests/interop/compare_libraries.py "$out/lib-ours" "$out/lib-ros2-compressed" --colour-tolerance 6
 "$py" tests/interop/compare_libraries.py "$out/lib-ours" "$out/lib-foxglove"
+echo "== the damaged-input corpus (tests/fuzz/make_corpus.py) through mp-ingest and mp-infer"
+tests/fuzz/replay.sh "$target_dir/release" "$py"
 echo "== Rerun recordings, checked with the Rerun SDK (rerun-sdk, RrdReader)"
 rerun analytics disable >/dev/null 2>&1 || true
 "$gen" generate --task phone-on-base --episodes 2 --seed 0 --out "$out/viz/demos"
@@ -70,4 +72,4 @@ rerun analytics disable >/dev/null 2>&1 || true
 "$infer" --library "$out/viz/lib" --seeds 1 --rerun "$out/viz/run.rrd" "$out"/viz/test/*.mcap
 "$viz" library "$out/viz/lib" --out "$out/viz/lib.rrd"
 "$py" tests/interop/check_rrd.py "$out/viz/lib" "$out/viz/run.rrd" "$out/viz/lib.rrd"
-echo "interop: $((passed + 1)) passed, 0 failed"
+echo "interop: $((passed + 2)) passed, 0 failed"
