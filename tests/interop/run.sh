@@ -64,6 +64,8 @@ echo "== compressed and Foxglove sessions re-encoded by the official Python pack
 "$py" tests/interop/compare_libraries.py "$out/lib-ours" "$out/lib-foxglove"
 echo "== the damaged-input corpus (tests/fuzz/make_corpus.py) through mp-ingest and mp-infer"
 tests/fuzz/replay.sh "$target_dir/release" "$py"
+echo "== kill -9 during ingest, 50 times: the library stays readable and complete"
+tests/fuzz/kill_ingest.sh "$target_dir/release" "$py"
 echo "== Rerun recordings, checked with the Rerun SDK (rerun-sdk, RrdReader)"
 rerun analytics disable >/dev/null 2>&1 || true
 "$gen" generate --task phone-on-base --episodes 2 --seed 0 --out "$out/viz/demos"
@@ -72,4 +74,4 @@ rerun analytics disable >/dev/null 2>&1 || true
 "$infer" --library "$out/viz/lib" --seeds 1 --rerun "$out/viz/run.rrd" "$out"/viz/test/*.mcap
 "$viz" library "$out/viz/lib" --out "$out/viz/lib.rrd"
 "$py" tests/interop/check_rrd.py "$out/viz/lib" "$out/viz/run.rrd" "$out/viz/lib.rrd"
-echo "interop: $((passed + 2)) passed, 0 failed"
+echo "interop: $((passed + 3)) passed, 0 failed"
