@@ -148,13 +148,7 @@ pub fn views(
         })
         .collect();
     for file in &session.files {
-        let Ok(f) = std::fs::File::open(file) else {
-            continue;
-        };
-        // SAFETY: read-only map; the mcap reader bounds-checks every record.
-        // A file truncated while mapped raises SIGBUS (the process dies):
-        // recordings must not change while they are read.
-        let Ok(map) = (unsafe { memmap2::Mmap::map(&f) }) else {
+        let Ok(map) = crate::session::file_bytes(file) else {
             continue;
         };
         let mut take = |msg: &mcap::Message| {

@@ -56,29 +56,15 @@ struct Ingested {
     steps: usize,
 }
 
+/// The content hash of a recording: its files as the session reads them
+/// (a bag's metadata.yaml list), so stray files beside it change nothing.
 fn source_hash(path: &Path) -> anyhow::Result<String> {
-    let files: Vec<PathBuf> = if path.is_dir() {
-        let mut v: Vec<PathBuf> = std::fs::read_dir(path)
-            .with_context(|| format!("reading {}", path.display()))?
-            .filter_map(|e| e.ok().map(|e| e.path()))
-            .filter(|p| p.extension().is_some_and(|x| x == "mcap"))
-            .collect();
-        v.sort();
-        v
-    } else {
-        vec![path.to_owned()]
-    };
-    let mut maps = Vec::new();
+    let (files, _) = mp_ingest::session::mcap_files(path)?;
+    let mut bytes = Vec::new();
     for f in files {
-        let file = std::fs::File::open(&f).with_context(|| format!("reading {}", f.display()))?;
-        // SAFETY: read-only map of a file we only read. A file rewritten
-        // under us gives a different hash; one truncated while mapped
-        // raises SIGBUS (the process dies), so recordings must not change
-        // while they are read.
-        let map = unsafe { memmap2::Mmap::map(&file) }.with_context(|| format!("reading {}", f.display()))?;
-        maps.push(map);
+        bytes.push(mp_ingest::session::file_bytes(&f).with_context(|| format!("reading {}", f.display()))?);
     }
-    Ok(mp_ingest::demos::content_hash(maps.iter().map(|m| &m[..])))
+    Ok(mp_ingest::demos::content_hash(bytes.iter().map(|b| &b[..])))
 }
 
 struct Totals {

@@ -1,5 +1,5 @@
-//! Opening a recording: an MCAP file or a rosbag2 directory, memory-mapped,
-//! read once for the small topics (TF, joint states, labels, annotations,
+//! Opening a recording: an MCAP file or a rosbag2 directory (see
+//! [`FileBytes`] for how its bytes are held), read once for the small topics (TF, joint states, labels, annotations,
 //! camera intrinsics), with image streams discovered and counted.
 
 use std::collections::BTreeMap;
@@ -64,6 +64,45 @@ pub struct Session {
     decoder: crate::foxglove::Decoder,
 }
 
+/// A recording file's bytes: read into memory up to [`READ_LIMIT`], mapped
+/// above it. A file that shrinks while it is read (still being copied,
+/// rotated) then only comes out short, and is read as a cut-off file; a
+/// mapped file that shrinks raises SIGBUS and the process dies, which only
+/// files over the limit still risk.
+pub enum FileBytes {
+    Read(Vec<u8>),
+    Mapped(Mmap),
+}
+
+/// Files up to this size (1 GiB) are read rather than mapped.
+pub const READ_LIMIT: u64 = 1 << 30;
+
+impl std::ops::Deref for FileBytes {
+    type Target = [u8];
+    fn deref(&self) -> &[u8] {
+        match self {
+            FileBytes::Read(v) => v,
+            FileBytes::Mapped(m) => m,
+        }
+    }
+}
+
+/// Opens `path` as [`FileBytes`].
+pub fn file_bytes(path: &Path) -> std::io::Result<FileBytes> {
+    use std::io::Read;
+    let f = std::fs::File::open(path)?;
+    let len = f.metadata()?.len();
+    if len <= READ_LIMIT {
+        let mut v = Vec::with_capacity(len as usize);
+        (&f).take(READ_LIMIT).read_to_end(&mut v)?;
+        return Ok(FileBytes::Read(v));
+    }
+    // SAFETY: a read-only map that lives only while the file is read; the
+    // readers bounds-check every record. Truncation while mapped raises
+    // SIGBUS (see `FileBytes`).
+    Ok(FileBytes::Mapped(unsafe { Mmap::map(&f) }?))
+}
+
 /// The `relative_file_paths` list of a rosbag2 `metadata.yaml`: the bag's
 /// own files, in order. Only this one block sequence of plain scalars is
 /// read (what rosbag2 and `rosbags` write); `None` when the key is absent.
@@ -91,7 +130,7 @@ fn bag_file_list(yaml: &str) -> Option<Vec<String>> {
 /// The MCAP files of `path`: itself, or a rosbag2 directory's files as its
 /// `metadata.yaml` lists them (stray .mcap files beside them are left out,
 /// with a warning; without a metadata.yaml, every .mcap file, sorted).
-fn mcap_files(path: &Path) -> Result<(Vec<PathBuf>, Vec<String>), SessionError> {
+pub fn mcap_files(path: &Path) -> Result<(Vec<PathBuf>, Vec<String>), SessionError> {
     if !path.is_dir() {
         return Ok((vec![path.to_owned()], Vec::new()));
     }
@@ -226,15 +265,7 @@ impl Session {
         s.warnings.extend(bag_warnings);
         let mut infos: BTreeMap<String, CameraInfo> = BTreeMap::new();
         for file in &files {
-            let f = std::fs::File::open(file).map_err(|source| SessionError::Io {
-                path: file.clone(),
-                source,
-            })?;
-            // SAFETY: the map is read-only and lives only during this read;
-            // the mcap reader bounds-checks every record. A file truncated
-            // while mapped raises SIGBUS (the process dies), not a read
-            // error: recordings must not change while they are read.
-            let map = unsafe { Mmap::map(&f) }.map_err(|source| SessionError::Io {
+            let map = file_bytes(file).map_err(|source| SessionError::Io {
                 path: file.clone(),
                 source,
             })?;
@@ -738,6 +769,25 @@ mod tests {
                 .contains("header says")
         );
         assert!(decompress("brotli", &packed, 3).unwrap_err().contains("'brotli'"));
+    }
+
+    /// A file that shrinks while it is read (a copy still in progress, a
+    /// rotated log) must not kill the process: with the file mapped, this
+    /// test dies of SIGBUS.
+    #[test]
+    fn a_file_that_shrinks_while_read_does_not_kill_the_reader() {
+        let path = std::env::temp_dir().join(format!("mp-shrink-{}.mcap", std::process::id()));
+        let data: Vec<u8> = (0..1 << 20).map(|i| (i % 251) as u8).collect();
+        std::fs::write(&path, &data).expect("write");
+        let bytes = file_bytes(&path).expect("open");
+        std::fs::OpenOptions::new()
+            .write(true)
+            .open(&path)
+            .and_then(|f| f.set_len(0))
+            .expect("truncate");
+        let sum: u64 = bytes.iter().map(|&b| b as u64).sum();
+        assert_eq!(sum, data.iter().map(|&b| b as u64).sum::<u64>());
+        let _ = std::fs::remove_file(&path);
     }
 
     #[test]
