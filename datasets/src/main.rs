@@ -91,8 +91,8 @@ enum Command {
         compressed: bool,
         /// Record images, calibrations and transforms with Foxglove's
         /// protobuf schemas, and the gripper opening as JSON on /gripper
-        /// (the profile written beside the recording names it; pass it to
-        /// mp-ingest with --profile). Combines with --compressed.
+        /// (the profile written beside the recording names it; mp-ingest and
+        /// mp-infer find it there). Combines with --compressed.
         #[arg(long)]
         foxglove: bool,
     },

@@ -28,6 +28,8 @@ struct Args {
     #[arg(required = true)]
     inputs: Vec<PathBuf>,
     /// Session profile (TOML) overriding topics, frames and thresholds.
+    /// Without it, each recording's own `X.profile.toml` beside `X.mcap`
+    /// (or beside a bag directory `X/`) is used when there is one.
     #[arg(long)]
     profile: Option<PathBuf>,
     /// Print what was found: channels, cameras, frames, labels, keyframes.
@@ -141,6 +143,12 @@ fn ingest(args: &Args, profile: &Profile) -> anyhow::Result<Totals> {
             if known.contains(&hash) && !args.force {
                 say!("  already in the library (content hash {hash}); --force ingests it again");
                 return Ok(None);
+            }
+            let given = args.profile.as_ref().map(|_| profile);
+            let (profile, beside) = Profile::for_recording(given, input)?;
+            let profile = &profile;
+            if let Some(p) = beside {
+                say!("  profile: {} (beside the recording)", p.display());
             }
             let session = Session::open(input, profile)?;
             for w in &session.warnings {
@@ -348,6 +356,8 @@ fn main() -> ExitCode {
         }
         let mut all = true;
         for input in &args.inputs {
+            let given = args.profile.as_ref().map(|_| &profile);
+            let (profile, _) = Profile::for_recording(given, input)?;
             all &= inspect(input, &profile, args.task.as_deref())
                 .with_context(|| format!("inspecting {}", input.display()))?;
         }

@@ -63,6 +63,28 @@ pub enum ProfileError {
 }
 
 impl Profile {
+    /// The profile a recorder wrote beside a recording, if any:
+    /// `X.profile.toml` beside `X.mcap`, or beside a bag directory `X/`.
+    pub fn beside(recording: &Path) -> Option<PathBuf> {
+        let p = recording.with_extension("profile.toml");
+        (p != recording && p.is_file()).then_some(p)
+    }
+
+    /// The profile to read `recording` with: `given` (`--profile`) if
+    /// there is one, else the one beside the recording, else the defaults.
+    pub fn for_recording(
+        given: Option<&Profile>,
+        recording: &Path,
+    ) -> Result<(Profile, Option<PathBuf>), ProfileError> {
+        if let Some(p) = given {
+            return Ok((p.clone(), None));
+        }
+        match Self::beside(recording) {
+            Some(path) => Ok((Self::load(&path)?, Some(path))),
+            None => Ok((Profile::default(), None)),
+        }
+    }
+
     pub fn load(path: &Path) -> Result<Self, ProfileError> {
         let text = std::fs::read_to_string(path).map_err(|source| ProfileError::Io {
             path: path.to_owned(),
@@ -125,6 +147,22 @@ mod tests {
             Profile::load(&abs).expect("load").gripper_mesh,
             Some(PathBuf::from("/opt/robot/hand.obj"))
         );
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    #[test]
+    fn a_profile_beside_the_recording_is_found_unless_one_is_given() {
+        let dir = std::env::temp_dir().join(format!("mp-profile-beside-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).expect("dir");
+        let rec = dir.join("run.mcap");
+        std::fs::write(&rec, b"").expect("rec");
+        assert_eq!(Profile::beside(&rec), None);
+        std::fs::write(dir.join("run.profile.toml"), "world_frame = \"map\"\n").expect("profile");
+        let (p, from) = Profile::for_recording(None, &rec).expect("beside");
+        assert_eq!((p.world(), from), ("map", Some(dir.join("run.profile.toml"))));
+        let given = Profile::default();
+        let (p, from) = Profile::for_recording(Some(&given), &rec).expect("given");
+        assert_eq!((p.world(), from), ("world", None));
         std::fs::remove_dir_all(&dir).ok();
     }
 

@@ -55,6 +55,8 @@ struct Args {
     holdout: bool,
     #[arg(long)]
     task: Option<String>,
+    /// Session profile (TOML) for every log. Without it, each log's own
+    /// `X.profile.toml` beside `X.mcap` is used when there is one.
     #[arg(long)]
     profile: Option<PathBuf>,
     /// Predictions as Parquet (one row per episode, step and phase).
@@ -161,7 +163,12 @@ fn run(args: &Args) -> anyhow::Result<bool> {
                 exclude_source: exclude.clone(),
                 ..cfg.clone()
             };
-            let r = infer_log(log.as_ref(), &profile, &bank, &cfg, args.task.as_deref());
+            let given = args.profile.as_ref().map(|_| &profile);
+            let r = Profile::for_recording(given, log.as_ref())
+                .map_err(|e| e.to_string())
+                .and_then(|(profile, _)| {
+                    infer_log(log.as_ref(), &profile, &bank, &cfg, args.task.as_deref())
+                });
             bar.inc(1);
             (r, t.elapsed().as_secs_f64())
         })
