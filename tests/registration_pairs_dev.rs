@@ -52,8 +52,9 @@ fn foreign_pairs_register_symmetry_aware_and_the_mug_keeps_its_handle() {
         "pairs-dev: {ok5}/80 at 5°/5 mm, {ok2}/80 at 2°/2 mm; mug {mug5}/{}",
         mugs.len()
     );
-    // main before this engine: 61/80, 26/80, mug 1/8.
-    assert!(ok5 >= 74, "{ok5}/80 at 5°/5 mm");
-    assert!(ok2 >= 52, "{ok2}/80 at 2°/2 mm");
+    // main before this engine: 61/80, 26/80, mug 1/8; with the robust
+    // symmetric refinement: 78/80, 66/80, mug 6/8.
+    assert!(ok5 >= 76, "{ok5}/80 at 5°/5 mm");
+    assert!(ok2 >= 62, "{ok2}/80 at 2°/2 mm");
     assert!(mug5 >= 5, "mug {mug5}/{} at 5°/5 mm", mugs.len());
 }

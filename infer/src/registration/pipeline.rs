@@ -308,12 +308,24 @@ pub fn register_seeds(
         // larger part keeps the base level's merging, which also smooths
         // the doubled surface of slightly miscalibrated cameras (on the
         // real-rig benchmark, voxel/2 everywhere lost 3 of 270 keyframes).
+        //
+        // The robust weights (`kernel`, `min_normal_cos`) are for small
+        // parts too, where a few pairs across an edge turn the part by
+        // degrees (pairs-dev at 2°/2 mm: 77.5 → 82.5 %). A large part has
+        // pairs enough, and on a miscalibrated rig its doubled surfaces
+        // are a millimetre or two apart, a spread the kernel would cut in
+        // half (open-door lost 3 of 30 keyframes with it).
         let r = if small {
             let dense = tgt.level(2).points().len() * 2 > tgt.level(1).points().len() * 3;
             let back = tgt.level(if dense { 1 } else { 2 });
             refine_symmetric(src.level(2), tgt.level(2), back, &transform, &sym)
         } else {
-            refine_symmetric(finest(src), finest(tgt), tgt.level(1), &transform, &sym)
+            let plain = SymmetricConfig {
+                kernel: f64::INFINITY,
+                min_normal_cos: std::f64::consts::FRAC_1_SQRT_2,
+                ..sym
+            };
+            refine_symmetric(finest(src), finest(tgt), tgt.level(1), &transform, &plain)
         };
         icp_iterations += r.iterations;
         let c1 = judge(&r.pose);

@@ -39,6 +39,15 @@ pub struct SymmetricConfig {
     /// The same where the source is seen from several sides (its normals
     /// agree on no one direction). Default 0.05.
     pub max_scale_change_surrounded: f64,
+    /// Scale of the Cauchy weight on each residual, metres. Default
+    /// 0.375·voxel (1.5 mm, some three times the face noise of a fused
+    /// 4 mm cloud): a pair off by more (an edge centroid pulled inside
+    /// the part, a corner seen by one cloud only) counts less, and no one
+    /// pair can turn a small part.
+    pub kernel: f64,
+    /// Matched points count only where their normals agree to this cosine
+    /// (either sign). Default 0.85 (about 32°): see `compatible`.
+    pub min_normal_cos: f64,
 }
 
 impl SymmetricConfig {
@@ -48,6 +57,8 @@ impl SymmetricConfig {
             max_iterations: 30,
             max_scale_change: 0.0,
             max_scale_change_surrounded: 0.05,
+            kernel: 0.375 * voxel,
+            min_normal_cos: 0.85,
         }
     }
 }
@@ -86,25 +97,37 @@ impl Similarity {
     }
 }
 
-/// Whether two matched points lie on surfaces facing alike (within 45°,
-/// either sign): where a one-sided view meets the other cloud's unseen
-/// faces at an edge, nearest points pair across the edge, and those pairs
-/// would drag the view round the corner.
+/// Whether two matched points lie on surfaces facing alike (their normals'
+/// cosine at least `min_cos`, either sign): where a one-sided view meets
+/// the other cloud's unseen faces at an edge, nearest points pair across
+/// the edge, and those pairs would drag the view round the corner. At the
+/// default 0.85, normals estimated across an edge (leaning some 45°) are
+/// left out too.
 #[inline]
-fn compatible(a: &Vector3<f64>, b: &Vector3<f64>) -> bool {
-    a.dot(b).abs() >= std::f64::consts::FRAC_1_SQRT_2
+fn compatible(a: &Vector3<f64>, b: &Vector3<f64>, min_cos: f64) -> bool {
+    a.dot(b).abs() >= min_cos
 }
 
 /// One correspondence's row: the residual `n·(y − q)` and its Jacobian in
-/// (rotation about `t`, translation, log-scale).
+/// (rotation about `t`, translation, log-scale), with the Cauchy weight
+/// of scale `kernel` (iteratively reweighted least squares).
 #[inline]
-fn add_row(h: &mut M7, g: &mut V7, y: &Vector3<f64>, q: &Vector3<f64>, n: &Vector3<f64>, t: &Vector3<f64>) {
+fn add_row(
+    (h, g): (&mut M7, &mut V7),
+    y: &Vector3<f64>,
+    q: &Vector3<f64>,
+    n: &Vector3<f64>,
+    t: &Vector3<f64>,
+    kernel: f64,
+) {
     let d = y - t;
     let dn = d.cross(n);
     let j = V7::from_column_slice(&[dn.x, dn.y, dn.z, n.x, n.y, n.z, n.dot(&d)]);
     let r = n.dot(&(y - q));
-    *h += j * j.transpose();
-    *g += j * r;
+    let u = r / kernel;
+    let w = 1.0 / (1.0 + u * u);
+    *h += j * j.transpose() * w;
+    *g += j * (r * w);
 }
 
 /// Refines `init` (source → target). Source points are matched to the
@@ -142,6 +165,12 @@ pub fn refine_symmetric(
     };
     let radius = sp.iter().map(|p| (v3(*p) - c).norm()).fold(0.0, f64::max);
     let d = cfg.max_correspondence_distance;
+    // A zero or negative scale would weigh nothing; treat it as no kernel.
+    let kernel = if cfg.kernel > 0.0 {
+        cfg.kernel
+    } else {
+        f64::INFINITY
+    };
     let (to_target, to_source) = (target.tree.within(d as f32), source.tree.within(d as f32));
     let mut iterations = 0;
     while iterations < cfg.max_iterations {
@@ -158,8 +187,8 @@ pub fn refine_symmetric(
                     {
                         let nt = v3(tn[j]);
                         let ns = m.r * v3(sn[ci * CHUNK + off]);
-                        if compatible(&ns, &nt) {
-                            add_row(&mut h, &mut g, &y, &v3(tp[j]), &nt, &m.t);
+                        if compatible(&ns, &nt, cfg.min_normal_cos) {
+                            add_row((&mut h, &mut g), &y, &v3(tp[j]), &nt, &m.t, kernel);
                             k += 1;
                         }
                     }
@@ -180,8 +209,8 @@ pub fn refine_symmetric(
                     {
                         let y = m.apply(&v3(sp[i]));
                         let nrm = m.r * v3(sn[i]);
-                        if compatible(&nrm, &v3(bn[ci * CHUNK + off])) {
-                            add_row(&mut h, &mut g, &y, &q, &nrm, &m.t);
+                        if compatible(&nrm, &v3(bn[ci * CHUNK + off]), cfg.min_normal_cos) {
+                            add_row((&mut h, &mut g), &y, &q, &nrm, &m.t, kernel);
                             k += 1;
                         }
                     }
