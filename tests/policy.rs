@@ -150,7 +150,7 @@ fn predictions_follow_the_scene_and_ignore_the_demos_pose() {
         .iter()
         .map(|s| {
             let mut s = s.clone();
-            if s.phase == "pick" {
+            if s.phase == mp_library::Phase::Pick {
                 s.part_b = moved(&h, &s.part_b);
                 s.t_a = h * s.t_a;
             } else {

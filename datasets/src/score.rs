@@ -171,7 +171,7 @@ pub fn score(predictions: &[PredictionRecord], tolerance: (f64, f64)) -> Result<
             for (phase, (tcp, object)) in phases {
                 let predicted = predictions
                     .iter()
-                    .find(|p| p.episode == ep && p.step == step && &p.phase == phase)
+                    .find(|p| p.episode == ep && p.step == step && p.phase.name() == phase)
                     .and_then(|p| p.tcp);
                 let error = predicted.map(|p| symmetric_error(tcp, object, &p, truth.symmetry, tolerance));
                 out.push(Scored {
@@ -213,7 +213,7 @@ pub fn read_predictions(path: &Path) -> anyhow::Result<Vec<PredictionRecord>> {
                 episode: f[0].to_owned(),
                 task: String::new(),
                 step: f[1].parse().map_err(|_| bad())?,
-                phase: f[2].to_owned(),
+                phase: mp_library::Phase::parse(f[2]).ok_or_else(bad)?,
                 key: String::new(),
                 tcp: Some(from_row_major(&m)),
                 fitness: f64::NAN,

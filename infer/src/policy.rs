@@ -17,7 +17,7 @@ use std::time::Instant;
 use mp_ingest::clouds::observe;
 use mp_ingest::demos::observation_times;
 use mp_ingest::{Profile, Session, keyframes};
-use mp_library::{DemoSample, PointCloud, Pose};
+use mp_library::{DemoSample, Phase, PointCloud, Pose};
 use rayon::prelude::*;
 
 use crate::registration::{PreparedCloud, Registration, RegistrationConfig, register_seeds};
@@ -145,7 +145,7 @@ impl DemoBank {
             if cfg.demos.is_some_and(|n| list.len() >= n) {
                 continue;
             }
-            let pick = s.phase == "pick";
+            let pick = s.phase == Phase::Pick;
             let sides = match cfg.variant {
                 Variant::PartAware => {
                     let Some(b) = intern(&s.part_b, &mut clouds) else {
@@ -207,7 +207,7 @@ impl DemoBank {
         for demos in self.by_key.values() {
             for d in demos
                 .iter()
-                .filter(|d| d.sample.task == task && d.sample.phase == "pick")
+                .filter(|d| d.sample.task == task && d.sample.phase == Phase::Pick)
             {
                 out.entry(d.sample.step)
                     .or_insert((d.sample.object.clone(), d.sample.placement.clone()));
@@ -248,7 +248,7 @@ pub struct Candidate {
 #[derive(Clone, Debug)]
 pub struct Prediction {
     pub step: u32,
-    pub phase: String,
+    pub phase: Phase,
     pub key: String,
     /// Predicted TCP pose in the world frame; `None` when no confident action.
     pub tcp: Option<Pose>,
@@ -276,7 +276,7 @@ impl Prediction {
             episode: episode.to_owned(),
             task: task.to_owned(),
             step: self.step,
-            phase: self.phase.clone(),
+            phase: self.phase,
             key: self.key.clone(),
             tcp: self.tcp,
             fitness: self.fitness,
@@ -287,10 +287,10 @@ impl Prediction {
     }
 }
 
-fn refusal(step: u32, phase: &str, key: &str, why: String) -> Prediction {
+fn refusal(step: u32, phase: Phase, key: &str, why: String) -> Prediction {
     Prediction {
         step,
-        phase: phase.into(),
+        phase,
         key: key.into(),
         tcp: None,
         fitness: 0.0,
@@ -457,11 +457,11 @@ pub fn infer_log(
     let mut out = Vec::new();
     let mut scenes = Vec::new();
     for (k, (step, object, placement)) in steps.iter().enumerate() {
-        let phases = ["pick", "preplace", "place"];
+        let phases = Phase::ALL;
         let keys = phases.map(|ph| mp_library::key_for(ph, object, placement));
         let refuse_all = |out: &mut Vec<Prediction>, why: &str| {
             for (phase, key) in phases.iter().zip(&keys) {
-                out.push(refusal(*step, phase, key, why.to_owned()));
+                out.push(refusal(*step, *phase, key, why.to_owned()));
             }
         };
         let Some(view) = views.get(k) else {
@@ -520,7 +520,7 @@ pub fn predict_step(
     observed_object: &PointCloud,
     observed_placement: &PointCloud,
 ) -> Vec<Prediction> {
-    let phases = ["pick", "preplace", "place"];
+    let phases = Phase::ALL;
     let keys = phases.map(|ph| mp_library::key_for(ph, object, placement));
     let r = &cfg.registration;
     let prep = |c: &PointCloud, name: &str| {
@@ -533,7 +533,7 @@ pub fn predict_step(
             return phases
                 .iter()
                 .zip(&keys)
-                .map(|(ph, k)| refusal(step, ph, k, e.clone()))
+                .map(|(ph, k)| refusal(step, *ph, k, e.clone()))
                 .collect();
         }
     };
@@ -547,7 +547,7 @@ pub fn predict_step(
     let mut a_pick = None;
     for (i, (phase, key)) in phases.iter().zip(&keys).enumerate() {
         let Some((index, ta, tb, fit, candidates)) = best_match(bank, key, &cache, cfg) else {
-            out.push(refusal(step, phase, key, format!("no demo for '{key}'")));
+            out.push(refusal(step, *phase, key, format!("no demo for '{key}'")));
             continue;
         };
         let tcp = if i == 0 {
@@ -562,7 +562,7 @@ pub fn predict_step(
         let finite = tcp.is_none_or(|p| finite_pose(&p)) && finite_pose(&ta) && finite_pose(&tb);
         out.push(Prediction {
             step,
-            phase: (*phase).into(),
+            phase: *phase,
             key: key.clone(),
             tcp: tcp.filter(|_| confident && finite),
             fitness: fit,

@@ -3,7 +3,7 @@
 //! pick) and which the placement (nearest the moved object at place), and
 //! the three samples of each step.
 
-use mp_library::{DemoSample, PointCloud, Pose, key_for};
+use mp_library::{DemoSample, Phase, PointCloud, Pose, key_for};
 
 use crate::clouds::{cloud_distance, gripper_model, observe};
 use crate::keyframes::{KeyframeError, Step, keyframes};
@@ -157,13 +157,13 @@ pub fn demonstration(
             c.normals = None;
             c
         };
-        let make = |phase: &str, a: &PointCloud, b: &PointCloud, t_a: Pose, t_b: Pose| DemoSample {
+        let make = |phase: Phase, a: &PointCloud, b: &PointCloud, t_a: Pose, t_b: Pose| DemoSample {
             episode: format!("{source_hash}-{n}"),
             task: task.clone(),
             source: source.to_owned(),
             source_hash: source_hash.to_owned(),
             step: n as u32,
-            phase: phase.to_owned(),
+            phase,
             key: key_for(phase, &object_name, &placement_name),
             object: object_name.clone(),
             placement: placement_name.clone(),
@@ -175,15 +175,21 @@ pub fn demonstration(
             created_at_ms,
             tool_version: env!("CARGO_PKG_VERSION").to_owned(),
         };
-        samples.push(make("pick", &gripper, &object, step.pick.tcp, Pose::identity()));
         samples.push(make(
-            "preplace",
+            Phase::Pick,
+            &gripper,
+            &object,
+            step.pick.tcp,
+            Pose::identity(),
+        ));
+        samples.push(make(
+            Phase::Preplace,
             &placement,
             &object,
             Pose::identity(),
             step.preplace.tcp * step.pick.tcp.inverse(),
         ));
-        samples.push(make("place", &placement, &object, Pose::identity(), carry));
+        samples.push(make(Phase::Place, &placement, &object, Pose::identity(), carry));
     }
     Ok(Demonstration {
         task,

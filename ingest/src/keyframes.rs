@@ -14,23 +14,7 @@ use crate::profile::Profile;
 use crate::session::Session;
 use crate::tf::TfError;
 
-#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
-#[serde(rename_all = "lowercase")]
-pub enum Phase {
-    Pick,
-    Preplace,
-    Place,
-}
-
-impl Phase {
-    pub fn name(self) -> &'static str {
-        match self {
-            Phase::Pick => "pick",
-            Phase::Preplace => "preplace",
-            Phase::Place => "place",
-        }
-    }
-}
+pub use mp_library::Phase;
 
 #[derive(Clone, Debug)]
 pub struct Keyframe {
@@ -95,10 +79,10 @@ fn annotated(session: &Session, profile: &Profile) -> Result<Vec<Step>, Keyframe
         got: session.annotations.iter().map(|a| a.1.clone()).collect(),
     };
     for (t, name) in &session.annotations {
-        match name.as_str() {
-            "pick" => cur = [Some(*t), None, None],
-            "preplace" => cur[1] = Some(*t),
-            "place" => {
+        match Phase::parse(name) {
+            Some(Phase::Pick) => cur = [Some(*t), None, None],
+            Some(Phase::Preplace) => cur[1] = Some(*t),
+            Some(Phase::Place) => {
                 let (Some(a), Some(b)) = (cur[0], cur[1]) else {
                     return Err(bad());
                 };

@@ -171,7 +171,7 @@ fn ingest(args: &Args, profile: &Profile) -> anyhow::Result<Totals> {
             for w in &demo.warnings {
                 say!("  warning: {w}");
             }
-            for s in demo.samples.iter().filter(|s| s.phase == "pick") {
+            for s in demo.samples.iter().filter(|s| s.phase == mp_library::Phase::Pick) {
                 say!(
                     "  step {}: {} ({} points) onto {}",
                     s.step,

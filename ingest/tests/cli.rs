@@ -28,7 +28,10 @@ fn pick_gripper_points(library: &Path) -> usize {
         .iter()
         .flat_map(|f| mp_library::store::read_file(f).expect("samples"))
         .collect();
-    let pick = samples.iter().find(|s| s.phase == "pick").expect("a pick sample");
+    let pick = samples
+        .iter()
+        .find(|s| s.phase == mp_library::Phase::Pick)
+        .expect("a pick sample");
     pick.part_a.len()
 }
 

@@ -280,7 +280,7 @@ fn demo_samples_name_the_right_parts_and_lie_on_the_true_surfaces() {
             let pick = demo
                 .samples
                 .iter()
-                .find(|d| d.step == k as u32 + 1 && d.phase == "pick")
+                .find(|d| d.step == k as u32 + 1 && d.phase == mp_library::Phase::Pick)
                 .unwrap();
             assert_eq!(
                 pick.object,

@@ -2,7 +2,7 @@
 //! segmented parts, the poses that put them in their goal configuration,
 //! and the language key under which the sample is looked up.
 
-use crate::{PointCloud, Pose};
+use crate::{Phase, PointCloud, Pose};
 
 #[derive(Clone, Debug, PartialEq)]
 pub struct DemoSample {
@@ -13,8 +13,7 @@ pub struct DemoSample {
     pub source_hash: String,
     /// 1-based step of the episode.
     pub step: u32,
-    /// "pick", "preplace" or "place".
-    pub phase: String,
+    pub phase: Phase,
     /// The language key, e.g. "place the mug on the plate".
     pub key: String,
     pub object: String,
@@ -41,10 +40,10 @@ impl DemoSample {
 }
 
 /// The language keys of the contract.
-pub fn key_for(phase: &str, object: &str, placement: &str) -> String {
+pub fn key_for(phase: Phase, object: &str, placement: &str) -> String {
     match phase {
-        "pick" => format!("pick up the {object}"),
-        "preplace" => format!("preplace the {object} on the {placement}"),
-        _ => format!("place the {object} on the {placement}"),
+        Phase::Pick => format!("pick up the {object}"),
+        Phase::Preplace => format!("preplace the {object} on the {placement}"),
+        Phase::Place => format!("place the {object} on the {placement}"),
     }
 }

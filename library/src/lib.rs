@@ -8,6 +8,7 @@
 //! - [`voxel`]: voxel-grid downsampling (centroid and mean color per voxel).
 //! - [`pose`]: rigid poses as [`Pose`] (`Isometry3<f64>`) and their 4×4 form.
 //! - [`ply`]: PLY read/write, to exchange clouds with Open3D and other tools.
+//! - [`phase`]: [`Phase`], pick / preplace / place.
 //! - [`demo`]: a demonstration sample `(P_a, P_b, T_a, T_b, key)`.
 //! - [`store`]: the Parquet demo library (append-only, locked, atomic).
 //! - [`predictions`]: the policy's output as Parquet (`mp-infer --out`).
@@ -16,6 +17,7 @@
 pub mod cloud;
 mod columns;
 pub mod demo;
+pub mod phase;
 pub mod ply;
 pub mod pose;
 pub mod predictions;
@@ -25,6 +27,7 @@ pub mod voxel;
 
 pub use cloud::{CloudError, PointCloud};
 pub use demo::{DemoSample, key_for};
+pub use phase::Phase;
 pub use ply::PlyError;
 pub use pose::Pose;
 pub use voxel::voxel_downsample;

@@ -14,16 +14,16 @@ use std::sync::Arc;
 use arrow::array::{ArrayRef, AsArray, Float64Builder, RecordBatch, UInt32Builder};
 use arrow::datatypes::{Field, Float64Type, Schema, UInt32Type};
 
-use crate::Pose;
 use crate::columns::{Columns, poses, read_batches, strings, write_atomic};
 use crate::store::StoreError;
+use crate::{Phase, Pose};
 
 #[derive(Clone, Debug, PartialEq)]
 pub struct PredictionRecord {
     pub episode: String,
     pub task: String,
     pub step: u32,
-    pub phase: String,
+    pub phase: Phase,
     pub key: String,
     pub tcp: Option<Pose>,
     pub fitness: f64,
@@ -45,7 +45,7 @@ pub fn write(path: &Path, rows: &[PredictionRecord]) -> Result<(), StoreError> {
         ("episode", some(|r| r.episode.clone()), false),
         ("task", some(|r| r.task.clone()), false),
         ("step", Arc::new(step.finish()), false),
-        ("phase", some(|r| r.phase.clone()), false),
+        ("phase", some(|r| r.phase.name().to_owned()), false),
         ("key", some(|r| r.key.clone()), false),
         ("tcp", poses(rows.iter().map(|r| r.tcp)), true),
         ("fitness", Arc::new(fitness.finish()), false),
@@ -100,7 +100,13 @@ pub fn read(path: &Path) -> Result<Vec<PredictionRecord>, StoreError> {
                 episode: episode[i].clone().unwrap_or_default(),
                 task: task[i].clone().unwrap_or_default(),
                 step: step.value(i),
-                phase: phase[i].clone().unwrap_or_default(),
+                phase: phase[i]
+                    .as_deref()
+                    .and_then(Phase::parse)
+                    .ok_or_else(|| StoreError::Parquet {
+                        path: path.to_owned(),
+                        message: format!("row {i}: phase {:?} is not pick, preplace or place", phase[i]),
+                    })?,
                 key: key[i].clone().unwrap_or_default(),
                 tcp: tcp[i],
                 fitness: fitness.value(i),
@@ -129,7 +135,7 @@ mod tests {
                 episode: "a.mcap".into(),
                 task: "t".into(),
                 step: 1,
-                phase: "pick".into(),
+                phase: Phase::Pick,
                 key: "pick up the x".into(),
                 tcp: Some(p),
                 fitness: 0.8,
@@ -141,7 +147,7 @@ mod tests {
                 episode: "b.mcap".into(),
                 task: "t".into(),
                 step: 2,
-                phase: "place".into(),
+                phase: Phase::Place,
                 key: "place the x on the y".into(),
                 tcp: None,
                 fitness: 0.1,

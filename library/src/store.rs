@@ -23,7 +23,7 @@ use parquet::basic::{Compression, ZstdLevel};
 use parquet::file::properties::WriterProperties;
 
 use crate::columns::{Columns, poses, read_batches, strings, write_atomic};
-use crate::{DemoSample, PointCloud};
+use crate::{DemoSample, Phase, PointCloud};
 
 #[derive(Debug, thiserror::Error)]
 pub enum StoreError {
@@ -231,7 +231,7 @@ pub fn to_batch(samples: &[DemoSample]) -> Result<RecordBatch, arrow::error::Arr
         ("source", col(|s| s.source.clone())),
         ("source_hash", col(|s| s.source_hash.clone())),
         ("step", Arc::new(step.finish())),
-        ("phase", col(|s| s.phase.clone())),
+        ("phase", col(|s| s.phase.name().to_owned())),
         ("key", col(|s| s.key.clone())),
         ("object", col(|s| s.object.clone())),
         ("placement", col(|s| s.placement.clone())),
@@ -337,7 +337,10 @@ pub fn read_file(path: &Path) -> Result<Vec<DemoSample>, StoreError> {
                 source: source[i].clone(),
                 source_hash: hash[i].clone(),
                 step: step.value(i),
-                phase: phase[i].clone(),
+                phase: Phase::parse(&phase[i]).ok_or_else(|| StoreError::Parquet {
+                    path: path.to_owned(),
+                    message: format!("row {i}: phase '{}' is not pick, preplace or place", phase[i]),
+                })?,
                 key: key[i].clone(),
                 object: object[i].clone(),
                 placement: placement[i].clone(),
@@ -370,7 +373,7 @@ mod tests {
             source: "x.mcap".into(),
             source_hash: "abc".into(),
             step: 1,
-            phase: "pick".into(),
+            phase: Phase::Pick,
             key: key.into(),
             object: "mug".into(),
             placement: "plate".into(),

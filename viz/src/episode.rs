@@ -29,7 +29,7 @@ pub struct StepView<'a> {
 }
 
 pub struct PhaseView<'a> {
-    pub phase: &'a str,
+    pub phase: mp_library::Phase,
     pub key: &'a str,
     /// The chosen demo sample (its parts are drawn in goal configuration).
     pub demo: Option<&'a DemoSample>,
@@ -152,7 +152,7 @@ pub fn log_episode(
             log_cloud(rec, "world/match/demo_a", da.as_ref(), Some(PART_A))?;
             log_cloud(rec, "world/match/demo_b", db.as_ref(), Some(PART_B))?;
             let oa = match (phase, ph.t_a, s.placement) {
-                ("pick", _, _) => None,
+                (mp_library::Phase::Pick, _, _) => None,
                 (_, Some(t), Some((_, c))) => Some(c.transformed(&t)),
                 _ => None,
             };

@@ -36,7 +36,7 @@ pub fn log_library(rec: &RecordingStream, samples: &[DemoSample]) -> Result<(), 
             .map_err(err(a.clone()))?;
         rec.log(b.as_str(), &points(&s.part_b.transformed(&s.t_b), Some(PART_B)))
             .map_err(err(b.clone()))?;
-        if s.phase == "pick" {
+        if s.phase == mp_library::Phase::Pick {
             let g = format!("{base}/tcp");
             rec.log(g.as_str(), &transform(&s.t_a)).map_err(err(g.clone()))?;
             rec.log(g.as_str(), &rerun::TransformAxes3D::new(0.05))

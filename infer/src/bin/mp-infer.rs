@@ -144,7 +144,7 @@ fn run(args: &Args) -> anyhow::Result<bool> {
     };
     let gripper = samples
         .iter()
-        .find(|s| s.phase == "pick")
+        .find(|s| s.phase == mp_library::Phase::Pick)
         .map(|s| s.part_a.clone());
     let bank = DemoBank::new(samples, &cfg);
 
@@ -177,7 +177,7 @@ fn run(args: &Args) -> anyhow::Result<bool> {
     let wall = started.elapsed().as_secs_f64();
 
     let mut rows: Vec<PredictionRecord> = Vec::new();
-    let mut table: BTreeMap<String, BTreeMap<String, Tally>> = BTreeMap::new();
+    let mut table: BTreeMap<String, BTreeMap<mp_library::Phase, Tally>> = BTreeMap::new();
     let mut times: BTreeMap<String, Vec<f64>> = BTreeMap::new();
     let mut ok_logs = 0;
     for ((log, _), (result, secs)) in jobs.iter().zip(&results) {
@@ -220,7 +220,7 @@ fn run(args: &Args) -> anyhow::Result<bool> {
                 let e = table
                     .entry(ep.task.clone())
                     .or_default()
-                    .entry(p.phase.clone())
+                    .entry(p.phase)
                     .or_default();
                 e.0 += (te <= args.tol_translation && re <= args.tol_rotation) as usize;
                 e.1 += 1;
@@ -373,7 +373,7 @@ fn record(
                         .map(|d| &d.sample);
                     if let Some(s) = steps.last_mut() {
                         s.phases.push(PhaseView {
-                            phase: &p.phase,
+                            phase: p.phase,
                             key: &p.key,
                             demo,
                             t_a: p.t_a,
@@ -433,7 +433,7 @@ mod tests {
             episode: "e.mcap".into(),
             task: "t".into(),
             step: 1,
-            phase: "pick".into(),
+            phase: mp_library::Phase::Pick,
             key: "k".into(),
             tcp: Some(mp_library::Pose::identity()),
             fitness: 1.0,
