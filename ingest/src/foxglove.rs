@@ -13,7 +13,7 @@ use std::collections::BTreeMap;
 use base64::Engine;
 use prost_reflect::{DescriptorPool, DynamicMessage, MessageDescriptor, ReflectMessage, Value};
 
-use crate::images::{Encoded, ImageMsg};
+use crate::images::{Encoded, ImageMsg, Raw};
 use crate::messages::{CameraInfo, Nanos, TransformStamped};
 
 /// A decoded message: numbers, strings, bytes, lists and named fields.
@@ -237,14 +237,14 @@ pub fn image(
         }
     };
     let body = match schema {
-        "foxglove.RawImage" => Encoded::Raw {
+        "foxglove.RawImage" => Encoded::Raw(Raw {
             width: dim("width")?,
             height: dim("height")?,
             encoding: n.string("encoding"),
             big_endian: false,
             step: dim("step")?,
             data,
-        },
+        }),
         "foxglove.CompressedImage" => Encoded::Compressed {
             format: n.string("format"),
             data,
@@ -360,9 +360,9 @@ mod tests {
             "data": base64::engine::general_purpose::STANDARD.encode(pixels)
         });
         let m = image("foxglove.RawImage", "json", &[], img.to_string().as_bytes()).expect("image");
-        let Encoded::Raw {
+        let Encoded::Raw(Raw {
             width, step, data, ..
-        } = &m.body
+        }) = &m.body
         else {
             panic!("raw")
         };

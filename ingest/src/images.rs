@@ -17,7 +17,7 @@ use std::io::Cursor;
 
 use image::{DynamicImage, ImageFormat, ImageReader, Limits};
 
-use crate::messages::{self, Nanos};
+use crate::messages::{self, Nanos, same_type};
 
 /// One image message, whatever its envelope.
 #[derive(Clone, Debug)]
@@ -29,18 +29,24 @@ pub struct ImageMsg<'a> {
 
 #[derive(Clone, Debug)]
 pub enum Encoded<'a> {
-    /// Raw pixels: `height` rows of `step` bytes.
-    Raw {
-        width: u32,
-        height: u32,
-        encoding: String,
-        big_endian: bool,
-        step: u32,
-        data: Cow<'a, [u8]>,
-    },
+    Raw(Raw<'a>),
     /// A compressed payload and its `format` string ("jpeg",
     /// "bgr8; jpeg compressed bgr8", "16UC1; compressedDepth png", ...).
-    Compressed { format: String, data: Cow<'a, [u8]> },
+    Compressed {
+        format: String,
+        data: Cow<'a, [u8]>,
+    },
+}
+
+/// Raw pixels: `height` rows of `step` bytes.
+#[derive(Clone, Debug)]
+pub struct Raw<'a> {
+    pub width: u32,
+    pub height: u32,
+    pub encoding: String,
+    pub big_endian: bool,
+    pub step: u32,
+    pub data: Cow<'a, [u8]>,
 }
 
 /// Decoded pixels, row-major.
@@ -54,10 +60,6 @@ pub struct Raster<T> {
 /// The largest image a codec may produce: 16k × 16k pixels and 1 GiB,
 /// far above any depth camera, far below what a flipped header can claim.
 pub const LIMITS: (u32, u64) = (16_384, 1 << 30);
-
-fn same_type(schema: &str, want: &str) -> bool {
-    schema == want || schema.replace("/msg/", "/") == want.replace("/msg/", "/")
-}
 
 /// Whether a channel of this schema carries images (its payloads are left
 /// out of the first pass over a recording).
@@ -82,14 +84,14 @@ pub fn parse<'a>(
             return Ok(ImageMsg {
                 stamp: m.stamp,
                 frame_id: m.frame_id,
-                body: Encoded::Raw {
+                body: Encoded::Raw(Raw {
                     width: m.width,
                     height: m.height,
                     encoding: m.encoding,
                     big_endian: m.big_endian,
                     step: m.step,
                     data: Cow::Borrowed(m.data),
-                },
+                }),
             });
         }
         if same_type(schema, "sensor_msgs/msg/CompressedImage") {
@@ -123,16 +125,9 @@ struct Rows<'a> {
 }
 
 impl<'a> Rows<'a> {
-    fn new(
-        width: u32,
-        height: u32,
-        step: u32,
-        big_endian: bool,
-        data: &'a [u8],
-        bytes_per_pixel: usize,
-        what: &str,
-    ) -> Result<Self, String> {
-        let (w, h, step) = (width as usize, height as usize, step as usize);
+    fn new(raw: &'a Raw<'_>, bytes_per_pixel: usize) -> Result<Self, String> {
+        let (width, height, what, data) = (raw.width, raw.height, &raw.encoding, &raw.data[..]);
+        let (w, h, step) = (width as usize, height as usize, raw.step as usize);
         if w == 0 || h == 0 {
             return Err(format!("empty {width}x{height} image"));
         }
@@ -167,7 +162,7 @@ impl<'a> Rows<'a> {
             width: w,
             height: h,
             step,
-            big_endian,
+            big_endian: raw.big_endian,
             data,
         })
     }
@@ -238,6 +233,28 @@ fn decode_codec(data: &[u8], format: ImageFormat) -> Result<DynamicImage, String
         .map_err(|e| format!("{format:?} payload does not decode ({e})"))
 }
 
+/// A 16-bit gray PNG (`what` names it in errors).
+fn png_gray16(data: &[u8], what: &str) -> Result<Raster<u16>, String> {
+    match decode_codec(data, ImageFormat::Png)? {
+        DynamicImage::ImageLuma16(g) => Ok(Raster {
+            width: g.width() as usize,
+            height: g.height() as usize,
+            pixels: g.into_raw(),
+        }),
+        img => Err(format!("{what} png is {:?}, not 16-bit gray", img.color())),
+    }
+}
+
+impl<T> Raster<T> {
+    fn map<U>(self, f: impl Fn(T) -> U) -> Raster<U> {
+        Raster {
+            width: self.width,
+            height: self.height,
+            pixels: self.pixels.into_iter().map(f).collect(),
+        }
+    }
+}
+
 /// compressed_depth_image_transport's header before the PNG: the
 /// compression format (0 = inverse depth) and the two quantisation
 /// parameters, little-endian as the publishing machine wrote them.
@@ -248,20 +265,13 @@ const DEPTH_HEADER: usize = 12;
 pub fn depth(msg: &ImageMsg<'_>, depth_scale: f64) -> Result<Raster<f32>, String> {
     let clean = |d: f64| if d.is_finite() && d > 0.0 { d as f32 } else { 0.0 };
     match &msg.body {
-        Encoded::Raw {
-            width,
-            height,
-            encoding,
-            big_endian,
-            step,
-            data,
-        } => {
-            let n = match encoding.as_str() {
+        Encoded::Raw(raw) => {
+            let n = match raw.encoding.as_str() {
                 "16UC1" | "mono16" => 2,
                 "32FC1" => 4,
                 e => return Err(format!("depth encoding '{e}' is not 16UC1, mono16 or 32FC1")),
             };
-            let rows = Rows::new(*width, *height, *step, *big_endian, data, n, encoding)?;
+            let rows = Rows::new(raw, n)?;
             Ok(if n == 2 {
                 rows.map(2, |b, big| clean(u16_of(b, big) as f64 * depth_scale))
             } else {
@@ -278,21 +288,7 @@ pub fn depth(msg: &ImageMsg<'_>, depth_scale: f64) -> Result<Raster<f32>, String
                         "compressed depth format '{format}' is not 'compressedDepth png' or a 16-bit png (jpeg would corrupt depth)"
                     ));
                 }
-                let img = decode_codec(data, ImageFormat::Png)?;
-                let DynamicImage::ImageLuma16(g) = img else {
-                    return Err(format!("depth png is {:?}, not 16-bit gray", img.color()));
-                };
-                let (w, h) = (g.width() as usize, g.height() as usize);
-                let pixels = g
-                    .into_raw()
-                    .into_iter()
-                    .map(|d| clean(d as f64 * depth_scale))
-                    .collect();
-                return Ok(Raster {
-                    width: w,
-                    height: h,
-                    pixels,
-                });
+                return Ok(png_gray16(data, "depth")?.map(|d| clean(d as f64 * depth_scale)));
             };
             // ROS 1 and early ROS 2 write "16UC1; compressedDepth" for png.
             if spec.contains("rvl") {
@@ -308,17 +304,9 @@ pub fn depth(msg: &ImageMsg<'_>, depth_scale: f64) -> Result<Raster<f32>, String
             let kind = i32::from_le_bytes([head[0], head[1], head[2], head[3]]);
             let qa = f32::from_le_bytes([head[4], head[5], head[6], head[7]]) as f64;
             let qb = f32::from_le_bytes([head[8], head[9], head[10], head[11]]) as f64;
-            let img = decode_codec(png, ImageFormat::Png)?;
-            let DynamicImage::ImageLuma16(g) = img else {
-                return Err(format!(
-                    "compressedDepth png is {:?}, not 16-bit gray",
-                    img.color()
-                ));
-            };
-            let (w, h) = (g.width() as usize, g.height() as usize);
-            let raw = g.into_raw();
-            let pixels = match source_encoding.as_str() {
-                "16uc1" | "mono16" => raw.into_iter().map(|d| clean(d as f64 * depth_scale)).collect(),
+            let q = png_gray16(png, "compressedDepth")?;
+            match source_encoding.as_str() {
+                "16uc1" | "mono16" => Ok(q.map(|d| clean(d as f64 * depth_scale))),
                 "32fc1" => {
                     if kind != 0 {
                         return Err(format!(
@@ -329,21 +317,12 @@ pub fn depth(msg: &ImageMsg<'_>, depth_scale: f64) -> Result<Raster<f32>, String
                         return Err(format!("compressedDepth quantisation ({qa}, {qb}) is not usable"));
                     }
                     // The publisher stored q = A / d + B; 0 = no reading.
-                    raw.into_iter()
-                        .map(|q| if q == 0 { 0.0 } else { clean(qa / (q as f64 - qb)) })
-                        .collect()
+                    Ok(q.map(|q| if q == 0 { 0.0 } else { clean(qa / (q as f64 - qb)) }))
                 }
-                e => {
-                    return Err(format!(
-                        "compressedDepth source encoding '{e}' is not 16UC1 or 32FC1"
-                    ));
-                }
-            };
-            Ok(Raster {
-                width: w,
-                height: h,
-                pixels,
-            })
+                e => Err(format!(
+                    "compressedDepth source encoding '{e}' is not 16UC1 or 32FC1"
+                )),
+            }
         }
     }
 }
@@ -352,21 +331,14 @@ pub fn depth(msg: &ImageMsg<'_>, depth_scale: f64) -> Result<Raster<f32>, String
 /// blend ids at every edge into ids of other objects.
 pub fn ids(msg: &ImageMsg<'_>) -> Result<Raster<u32>, String> {
     match &msg.body {
-        Encoded::Raw {
-            width,
-            height,
-            encoding,
-            big_endian,
-            step,
-            data,
-        } => {
-            let n = match encoding.as_str() {
+        Encoded::Raw(raw) => {
+            let n = match raw.encoding.as_str() {
                 "mono8" | "8UC1" => 1,
                 "mono16" | "16UC1" => 2,
                 "32SC1" => 4,
                 e => return Err(format!("mask encoding '{e}' is not mono8, mono16 or 32SC1")),
             };
-            let rows = Rows::new(*width, *height, *step, *big_endian, data, n, encoding)?;
+            let rows = Rows::new(raw, n)?;
             Ok(match n {
                 1 => rows.map(1, |b, _| b[0] as u32),
                 2 => rows.map(2, |b, big| u16_of(b, big) as u32),
@@ -404,15 +376,8 @@ pub fn ids(msg: &ImageMsg<'_>) -> Result<Raster<u32>, String> {
 /// RGB colour.
 pub fn rgb(msg: &ImageMsg<'_>) -> Result<Raster<[u8; 3]>, String> {
     match &msg.body {
-        Encoded::Raw {
-            width,
-            height,
-            encoding,
-            big_endian,
-            step,
-            data,
-        } => {
-            let (n, o): (usize, [usize; 3]) = match encoding.as_str() {
+        Encoded::Raw(raw) => {
+            let (n, o): (usize, [usize; 3]) = match raw.encoding.as_str() {
                 "rgb8" => (3, [0, 1, 2]),
                 "bgr8" => (3, [2, 1, 0]),
                 "rgba8" => (4, [0, 1, 2]),
@@ -424,7 +389,7 @@ pub fn rgb(msg: &ImageMsg<'_>) -> Result<Raster<[u8; 3]>, String> {
                     ));
                 }
             };
-            let rows = Rows::new(*width, *height, *step, *big_endian, data, n, encoding)?;
+            let rows = Rows::new(raw, n)?;
             Ok(rows.map(n, |p, _| [p[o[0]], p[o[1]], p[o[2]]]))
         }
         Encoded::Compressed { format, data } => {
@@ -455,14 +420,14 @@ mod tests {
         ImageMsg {
             stamp: 0,
             frame_id: String::new(),
-            body: Encoded::Raw {
+            body: Encoded::Raw(Raw {
                 width,
                 height,
                 encoding: encoding.into(),
                 big_endian: false,
                 step,
                 data: Cow::Borrowed(data),
-            },
+            }),
         }
     }
 

@@ -6,6 +6,12 @@ use crate::cdr::{CdrError, CdrReader};
 /// Nanoseconds since the epoch.
 pub type Nanos = u64;
 
+/// Schema names are compared without the `/msg/` infix, which ROS 1-style
+/// writers leave out.
+pub fn same_type(schema: &str, want: &str) -> bool {
+    schema == want || schema.replace("/msg/", "/") == want.replace("/msg/", "/")
+}
+
 fn header(r: &mut CdrReader<'_>) -> Result<(Nanos, String), CdrError> {
     let sec = r.i32()?;
     let nsec = r.u32()?;

@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 use memmap2::Mmap;
 use rayon::prelude::*;
 
-use crate::messages::{self, CameraInfo, JointState, Nanos};
+use crate::messages::{self, CameraInfo, JointState, Nanos, same_type};
 use crate::profile::{CameraTopics, Profile};
 use crate::tf::TfBuffer;
 
@@ -177,12 +177,6 @@ pub fn mcap_files(path: &Path) -> Result<(Vec<PathBuf>, Vec<String>), SessionErr
         });
     }
     Ok((files, warnings))
-}
-
-/// Schema names are compared without the `/msg/` infix, which ROS 1-style
-/// writers leave out.
-fn same_type(schema: &str, want: &str) -> bool {
-    schema == want || schema.replace("/msg/", "/") == want.replace("/msg/", "/")
 }
 
 /// Camera namespaces from the CameraInfo topics, and their streams by the
