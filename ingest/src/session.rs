@@ -436,26 +436,10 @@ impl Session {
             return;
         }
         let data = &r.data[..];
-        let warn = |w: &mut Vec<String>, what: &str, e: &dyn std::fmt::Display| {
-            if w.len() < 50 {
-                w.push(format!(
-                    "{}: {topic} at t = {:.3} s: skipped a {what} message ({e})",
-                    file.display(),
-                    stamp as f64 * 1e-9
-                ));
-            }
-        };
+        let warn = |w: &mut Vec<String>, what: &str, e: &dyn std::fmt::Display| skipped(w, file, r, what, e);
         if same_type(&schema, "tf2_msgs/msg/TFMessage") {
-            let is_static = topic.ends_with("tf_static");
             match messages::tf_message(data) {
-                Ok(ts) => {
-                    for t in &ts {
-                        if let Err(why) = self.tf.insert(t, is_static) {
-                            let what = format!("transform {} -> {}", t.parent, t.child);
-                            warn(&mut self.warnings, &what, &why);
-                        }
-                    }
-                }
+                Ok(ts) => self.insert_transforms(file, r, &ts),
                 Err(e) => warn(&mut self.warnings, "TFMessage", &e),
             }
         } else if topic == profile.joint_states() && same_type(&schema, "sensor_msgs/msg/JointState") {
@@ -528,21 +512,12 @@ impl Session {
         if !gripper && !known {
             return;
         }
-        let warn = |w: &mut Vec<String>, e: &str| {
-            if w.len() < 50 {
-                w.push(format!(
-                    "{}: {} at t = {:.3} s: skipped a {} message ({e})",
-                    file.display(),
-                    r.topic,
-                    r.log_time as f64 * 1e-9,
-                    if r.schema.is_empty() {
-                        &r.encoding
-                    } else {
-                        &r.schema
-                    }
-                ));
-            }
+        let what = if r.schema.is_empty() {
+            &r.encoding
+        } else {
+            &r.schema
         };
+        let warn = |w: &mut Vec<String>, e: &str| skipped(w, file, r, what, &e);
         let node = match self
             .decoder
             .decode(&r.schema, &r.encoding, &r.schema_data, &r.data)
@@ -570,20 +545,34 @@ impl Session {
                 Err(e) => warn(&mut self.warnings, &e),
             },
             _ => match crate::foxglove::transforms(&r.schema, &node, r.log_time) {
-                Ok(ts) => {
-                    let is_static = r.topic.ends_with("tf_static");
-                    for t in &ts {
-                        if let Err(why) = self.tf.insert(t, is_static) {
-                            warn(
-                                &mut self.warnings,
-                                &format!("transform {} -> {}: {why}", t.parent, t.child),
-                            );
-                        }
-                    }
-                }
+                Ok(ts) => self.insert_transforms(file, r, &ts),
                 Err(e) => warn(&mut self.warnings, &e),
             },
         }
+    }
+
+    /// A message's transforms into the buffer (static when the topic ends
+    /// in `tf_static`), each one that is not a pose skipped with a warning.
+    fn insert_transforms(&mut self, file: &Path, r: &Record, ts: &[messages::TransformStamped]) {
+        let is_static = r.topic.ends_with("tf_static");
+        for t in ts {
+            if let Err(why) = self.tf.insert(t, is_static) {
+                let what = format!("transform {} -> {}", t.parent, t.child);
+                skipped(&mut self.warnings, file, r, &what, &why);
+            }
+        }
+    }
+}
+
+/// Records a skipped message (the first 50 of a session).
+fn skipped(warnings: &mut Vec<String>, file: &Path, r: &Record, what: &str, why: &dyn std::fmt::Display) {
+    if warnings.len() < 50 {
+        warnings.push(format!(
+            "{}: {} at t = {:.3} s: skipped a {what} message ({why})",
+            file.display(),
+            r.topic,
+            r.log_time as f64 * 1e-9
+        ));
     }
 }
 
