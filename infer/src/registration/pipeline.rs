@@ -87,11 +87,16 @@ struct Candidate {
     strategy: &'static str,
 }
 
-/// The finest level that is finer than the base level: a cloud that
-/// arrives voxelised at the base voxel has the same points at voxel/2.
+/// Whether the cloud is denser than the base voxel: its voxel/2 level
+/// holds half as many points again (a cloud that arrives voxelised at the
+/// base voxel has the same points at voxel/2).
+fn dense(c: &PreparedCloud) -> bool {
+    c.level(2).points().len() * 2 > c.level(1).points().len() * 3
+}
+
+/// The finest level that is finer than the base level.
 fn finest(c: &PreparedCloud) -> &super::prepared::Level {
-    let finer = c.level(2).points().len() * 2 > c.level(1).points().len() * 3;
-    c.level(if finer { 2 } else { 1 })
+    c.level(if dense(c) { 2 } else { 1 })
 }
 
 /// The colored refinement may raise the score by this many voxels.
@@ -158,9 +163,7 @@ pub fn register_seeds(
     // fill the cores on small clouds).
     let (sb, tb) = rayon::join(|| src.level(1), || tgt.level(1));
     let small = sb.points().len().min(tb.points().len()) < cfg.fine_features_below;
-    let fine = small
-        && src.level(2).points().len() * 2 > sb.points().len() * 3
-        && tgt.level(2).points().len() * 2 > tb.points().len() * 3;
+    let fine = small && dense(src) && dense(tgt);
     let k = if fine { 2 } else { 1 };
     let (sf, tf) = (src.level(k), tgt.level(k));
     timings.insert("downsample_normals", ms(t));
@@ -316,8 +319,7 @@ pub fn register_seeds(
         // are a millimetre or two apart, a spread the kernel would cut in
         // half (open-door lost 3 of 30 keyframes with it).
         let r = if small {
-            let dense = tgt.level(2).points().len() * 2 > tgt.level(1).points().len() * 3;
-            let back = tgt.level(if dense { 1 } else { 2 });
+            let back = tgt.level(if dense(tgt) { 1 } else { 2 });
             refine_symmetric(src.level(2), tgt.level(2), back, &transform, &sym)
         } else {
             let plain = SymmetricConfig {
