@@ -9,6 +9,7 @@
 //! - [`tf`]: the TF buffer (static + dynamic, chained, interpolated).
 //! - [`profile`]: the session profile overriding topics and frames.
 //! - [`keyframes`]: pick / preplace / place, annotated or discovered.
+//! - [`batch`]: a batch of recordings into the library, one input at a time.
 //! - [`alignment`]: the cameras' relative extrinsics refined on the scene
 //!   they share.
 //! - [`grid`]: a hash grid for fixed-radius neighbours.
@@ -19,6 +20,7 @@
 //! - [`demos`]: object and placement, and the demo samples of each step.
 
 pub mod alignment;
+pub mod batch;
 pub mod cdr;
 pub mod clouds;
 pub mod demos;

@@ -5,6 +5,7 @@ use std::process::ExitCode;
 
 use anyhow::Context;
 use clap::Parser;
+use mp_ingest::batch::{Batch, Outcome};
 use mp_ingest::{Profile, Session, keyframes};
 
 /// Reads robot sessions recorded as plain ROS 2 MCAP (a `ros2 bag record`
@@ -22,7 +23,7 @@ use mp_ingest::{Profile, Session, keyframes};
 ///   mp-ingest --library demos/ --profile robot.toml bags/run_*/
 ///   mp-ingest --inspect session.mcap
 #[derive(Parser)]
-#[command(version)]
+#[command(version, after_help = EXIT_STATUS)]
 struct Args {
     /// MCAP files, rosbag2 directories, or glob patterns ("bags/*.mcap").
     #[arg(required = true)]
@@ -49,25 +50,9 @@ struct Args {
     force: bool,
 }
 
-/// One input read into demo samples, not yet written.
-struct Ingested {
-    hash: String,
-    /// The file name in the library (the hash, made unique under --force).
-    name: String,
-    samples: Vec<mp_library::DemoSample>,
-    steps: usize,
-}
-
-/// The content hash of a recording: its files as the session reads them
-/// (a bag's metadata.yaml list), so stray files beside it change nothing.
-fn source_hash(path: &Path) -> anyhow::Result<String> {
-    let (files, _) = mp_ingest::session::mcap_files(path)?;
-    let mut bytes = Vec::new();
-    for f in files {
-        bytes.push(mp_ingest::session::file_bytes(&f).with_context(|| format!("reading {}", f.display()))?);
-    }
-    Ok(mp_ingest::demos::content_hash(bytes.iter().map(|b| &b[..])))
-}
+const EXIT_STATUS: &str = "Exit status: 0 when every input was ingested (or was in the library \
+already); 2 when some inputs failed (each named where it failed and again in a summary at the end; \
+the rest were ingested); 1 when the run could not start (the library locked or unwritable, a bad profile).";
 
 struct Totals {
     episodes: usize,
@@ -80,19 +65,13 @@ struct Totals {
 
 fn ingest(args: &Args, profile: &Profile) -> anyhow::Result<Totals> {
     let started = std::time::Instant::now();
-    let lib = mp_library::store::Library::new(&args.library);
-    let lock = if args.dry_run {
-        None
-    } else {
-        Some(lib.lock(std::time::Duration::from_secs(60))?)
+    let options = mp_ingest::batch::Options {
+        profile: args.profile.as_ref().map(|_| profile.clone()),
+        task: args.task.clone(),
+        force: args.force,
+        dry_run: args.dry_run,
     };
-    // Grows as the batch goes: the same recording twice in one batch (a
-    // file and its copy, a bag directory and its .mcap) is ingested once.
-    let mut known = lib.source_hashes()?;
-    let now_ms = std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map(|d| d.as_millis() as i64)
-        .unwrap_or(0);
+    let mut batch = Batch::open(&args.library, options, std::time::Duration::from_secs(60))?;
     let mut t = Totals {
         episodes: 0,
         steps: 0,
@@ -126,106 +105,46 @@ fn ingest(args: &Args, profile: &Profile) -> anyhow::Result<Totals> {
     );
     // A hidden bar drops what `println` gives it: print those lines
     // ourselves, or warnings and per-file errors vanish from logs.
-    macro_rules! say {
-        ($($t:tt)*) => {
-            if bar.is_hidden() {
-                eprintln!($($t)*);
-            } else {
-                bar.println(format!($($t)*));
-            }
-        };
-    }
+    let say = |line: String| {
+        if bar.is_hidden() {
+            eprintln!("{line}");
+        } else {
+            bar.println(line);
+        }
+    };
+    let mut failures = Vec::new();
     for (k, input) in args.inputs.iter().enumerate() {
-        say!("[{}/{}] {}", k + 1, args.inputs.len(), input.display());
+        say(format!("[{}/{}] {}", k + 1, args.inputs.len(), input.display()));
         bar.set_message(input.display().to_string());
-        let result = (|| -> anyhow::Result<Option<Ingested>> {
-            let hash = source_hash(input)?;
-            if known.contains(&hash) && !args.force {
-                say!("  already in the library (content hash {hash}); --force ingests it again");
-                return Ok(None);
+        match batch.ingest(input, &mut |line| say(format!("  {line}"))) {
+            Ok(Outcome::Known { hash }) => {
+                t.skipped += 1;
+                say(format!(
+                    "  already in the library (content hash {hash}); --force ingests it again"
+                ));
             }
-            let given = args.profile.as_ref().map(|_| profile);
-            let (profile, beside) = Profile::for_recording(given, input)?;
-            let profile = &profile;
-            if let Some(p) = beside {
-                say!("  profile: {} (beside the recording)", p.display());
-            }
-            let session = Session::open(input, profile)?;
-            for w in &session.warnings {
-                say!("  warning: {w}");
-            }
-            let demo = mp_ingest::demos::demonstration(
-                &session,
-                profile,
-                args.task.as_deref(),
-                &input.display().to_string(),
-                &hash,
-                now_ms,
-            )
-            .map_err(|e| match session.warnings.first() {
-                // A damaged recording fails for what the damage took away
-                // (the task, the gripper): the damage is the cause.
-                Some(w) => anyhow::anyhow!("{e}; the recording is damaged: {w}"),
-                None => e.into(),
-            })?;
-            for w in &demo.warnings {
-                say!("  warning: {w}");
-            }
-            for s in demo.samples.iter().filter(|s| s.phase == mp_library::Phase::Pick) {
-                say!(
-                    "  step {}: {} ({} points) onto {}",
-                    s.step,
-                    s.object,
-                    s.part_b.len(),
-                    s.placement
-                );
-            }
-            let name = if known.contains(&hash) {
-                format!("{hash}-{now_ms}-{k}")
-            } else {
-                hash.clone()
-            };
-            Ok(Some(Ingested {
-                hash,
-                name,
-                samples: demo.samples,
-                steps: demo.steps.len(),
-            }))
-        })();
-        match result {
-            Ok(None) => t.skipped += 1,
-            Ok(Some(Ingested {
-                hash,
-                name,
+            Ok(Outcome::Ingested {
+                path,
                 samples,
                 steps,
-            })) => {
-                if let Some(lock) = &lock {
-                    let task = samples.first().map(|s| s.task.clone()).unwrap_or_default();
-                    // A write that fails (a full disk) fails this input;
-                    // the rest of the batch goes on.
-                    match lib.append(&task, &name, &samples, lock) {
-                        Ok(path) => say!("  wrote {} samples to {}", samples.len(), path.display()),
-                        Err(e) => {
-                            t.failed += 1;
-                            say!("  skipped: {e}");
-                            bar.inc(size(input));
-                            continue;
-                        }
-                    }
+                points,
+                ..
+            }) => {
+                if let Some(path) = path {
+                    say(format!("  wrote {samples} samples to {}", path.display()));
                 }
-                known.insert(hash);
                 t.episodes += 1;
                 t.steps += steps;
-                t.points += samples
-                    .iter()
-                    .map(|s| s.part_a.len() + s.part_b.len())
-                    .sum::<usize>();
-                t.samples += samples.len();
+                t.points += points;
+                t.samples += samples;
             }
             Err(e) => {
+                // A failed input (a damaged file, a full disk) fails only
+                // itself; the rest of the batch goes on.
                 t.failed += 1;
-                say!("  skipped: {}", mp_library::report::one_line(e.chain()));
+                let why = mp_library::report::error_line(&e);
+                say(format!("  skipped: {why}"));
+                failures.push(format!("{}: {why}", input.display()));
             }
         }
         bar.inc(size(input));
@@ -254,6 +173,12 @@ fn ingest(args: &Args, profile: &Profile) -> anyhow::Result<Totals> {
             ""
         },
     );
+    if !failures.is_empty() {
+        eprintln!("failed inputs ({} of {}):", failures.len(), args.inputs.len());
+        for f in &failures {
+            eprintln!("  {f}");
+        }
+    }
     Ok(t)
 }
 
@@ -365,7 +290,8 @@ fn main() -> ExitCode {
     };
     match run() {
         Ok(true) => ExitCode::SUCCESS,
-        Ok(false) => ExitCode::from(1),
+        // Some inputs failed, after the rest were done.
+        Ok(false) => ExitCode::from(2),
         Err(e) => {
             eprintln!("mp-ingest: {}", mp_library::report::one_line(e.chain()));
             ExitCode::from(1)

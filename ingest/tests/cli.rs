@@ -118,7 +118,12 @@ fn a_damaged_input_fails_the_run_but_not_the_batch() {
     let bad = dir.join("broken.mcap");
     std::fs::write(&bad, b"\x89MCAP0\r\nnot a recording").expect("bad file");
     let (code, log) = ingest_batch(&dir.join("lib"), &[&bad, &good]);
-    assert_eq!(code, Some(1), "{log}");
+    // 2: some inputs failed (1 is for a run that could not start).
+    assert_eq!(code, Some(2), "{log}");
+    assert!(
+        log.contains("failed inputs (1 of 2)"),
+        "a per-input summary: {log}"
+    );
     assert!(log.contains("broken.mcap"), "the error names the file: {log}");
     // The good session after it was still ingested.
     let lib = mp_library::store::Library::new(dir.join("lib"));
@@ -176,7 +181,7 @@ fn a_damaged_chunk_is_named_as_the_cause() {
     let bad = dir.join("flipped.mcap");
     std::fs::write(&bad, &bytes).expect("write");
     let (code, log) = ingest_batch(&dir.join("lib"), &[&bad]);
-    assert_eq!(code, Some(1), "{log}");
+    assert_eq!(code, Some(2), "{log}");
     let line = log
         .lines()
         .find(|l| l.trim_start().starts_with("skipped:"))

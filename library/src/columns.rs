@@ -10,6 +10,7 @@ use arrow::array::{
     Array, ArrayRef, AsArray, FixedSizeListBuilder, Float64Builder, RecordBatch, StringBuilder,
 };
 use arrow::datatypes::Float64Type;
+use arrow::error::ArrowError;
 use parquet::arrow::ArrowWriter;
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use parquet::file::properties::WriterProperties;
@@ -76,12 +77,20 @@ pub(crate) fn strings(v: impl Iterator<Item = Option<String>>) -> ArrayRef {
 }
 
 /// A column of row-major 4×4 poses (16 float64; nulls allowed).
-pub(crate) fn poses(v: impl Iterator<Item = Option<Pose>>) -> ArrayRef {
+/// A pose column. Every pose written is finite: a NaN that reached a file
+/// would reach a robot; the row's index names the culprit.
+pub(crate) fn poses(v: impl Iterator<Item = Option<Pose>>) -> Result<ArrayRef, ArrowError> {
     let mut b = FixedSizeListBuilder::new(Float64Builder::new(), 16);
-    for p in v {
+    for (row, p) in v.enumerate() {
         match p {
             Some(p) => {
-                b.values().append_slice(&to_row_major(&p));
+                let m = to_row_major(&p);
+                if !m.iter().all(|x| x.is_finite()) {
+                    return Err(ArrowError::InvalidArgumentError(format!(
+                        "row {row}: a pose that is not finite is never written"
+                    )));
+                }
+                b.values().append_slice(&m);
                 b.append(true);
             }
             None => {
@@ -90,7 +99,7 @@ pub(crate) fn poses(v: impl Iterator<Item = Option<Pose>>) -> ArrayRef {
             }
         }
     }
-    Arc::new(b.finish())
+    Ok(Arc::new(b.finish()))
 }
 
 /// Typed reads of one batch's columns.

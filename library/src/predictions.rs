@@ -32,8 +32,8 @@ pub struct PredictionRecord {
     pub message: Option<String>,
 }
 
-/// Writes `rows` to `path` atomically (a temporary file, then a rename).
-pub fn write(path: &Path, rows: &[PredictionRecord]) -> Result<(), StoreError> {
+/// The predictions as one Arrow batch, in the file's schema.
+pub fn to_batch(rows: &[PredictionRecord]) -> Result<RecordBatch, arrow::error::ArrowError> {
     let some = |f: fn(&PredictionRecord) -> String| strings(rows.iter().map(|r| Some(f(r))));
     let mut step = UInt32Builder::new();
     let mut fitness = Float64Builder::new();
@@ -47,10 +47,10 @@ pub fn write(path: &Path, rows: &[PredictionRecord]) -> Result<(), StoreError> {
         ("step", Arc::new(step.finish()), false),
         ("phase", some(|r| r.phase.name().to_owned()), false),
         ("key", some(|r| r.key.clone()), false),
-        ("tcp", poses(rows.iter().map(|r| r.tcp)), true),
+        ("tcp", poses(rows.iter().map(|r| r.tcp))?, true),
         ("fitness", Arc::new(fitness.finish()), false),
         ("demo", some(|r| r.demo.clone()), false),
-        ("expert", poses(rows.iter().map(|r| r.expert)), true),
+        ("expert", poses(rows.iter().map(|r| r.expert))?, true),
         ("message", strings(rows.iter().map(|r| r.message.clone())), true),
     ];
     let schema = Schema::new(
@@ -59,13 +59,15 @@ pub fn write(path: &Path, rows: &[PredictionRecord]) -> Result<(), StoreError> {
             .map(|(n, a, null)| Field::new(*n, a.data_type().clone(), *null))
             .collect::<Vec<_>>(),
     );
-    let batch =
-        RecordBatch::try_new(Arc::new(schema), columns.into_iter().map(|c| c.1).collect()).map_err(|e| {
-            StoreError::Parquet {
-                path: path.to_owned(),
-                message: e.to_string(),
-            }
-        })?;
+    RecordBatch::try_new(Arc::new(schema), columns.into_iter().map(|c| c.1).collect())
+}
+
+/// Writes `rows` to `path` atomically (a temporary file, then a rename).
+pub fn write(path: &Path, rows: &[PredictionRecord]) -> Result<(), StoreError> {
+    let batch = to_batch(rows).map_err(|e| StoreError::Parquet {
+        path: path.to_owned(),
+        message: e.to_string(),
+    })?;
     let name = path
         .file_name()
         .map(|n| n.to_string_lossy().into_owned())
@@ -167,6 +169,31 @@ mod tests {
         let e = back[0].tcp.unwrap().inverse() * p;
         assert!(e.translation.vector.norm() < 1e-12 && e.rotation.angle() < 1e-9);
         assert!(back[1].expert.is_some() && back[0].expert.is_none());
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn a_pose_that_is_not_finite_is_never_written() {
+        let mut bad = Pose::identity();
+        bad.translation.vector.x = f64::NAN;
+        let row = PredictionRecord {
+            episode: "a.mcap".into(),
+            task: "t".into(),
+            step: 1,
+            phase: Phase::Pick,
+            key: "k".into(),
+            tcp: Some(bad),
+            fitness: 0.9,
+            demo: "d".into(),
+            expert: None,
+            message: None,
+        };
+        let dir = std::env::temp_dir().join(format!("mp-pred-nan-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let f = dir.join("p.parquet");
+        let err = write(&f, &[row]).unwrap_err().to_string();
+        assert!(err.contains("not finite") && err.contains("p.parquet"), "{err}");
+        assert!(!f.exists(), "nothing written");
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }

@@ -23,6 +23,18 @@ pub fn one_line<'a>(chain: impl IntoIterator<Item = &'a (dyn Error + 'static)>) 
     out
 }
 
+/// [`one_line`] of a typed error and its sources, for callers without
+/// anyhow (the Python package, library code).
+pub fn error_line(e: &(dyn Error + 'static)) -> String {
+    let mut chain = Vec::new();
+    let mut next = Some(e);
+    while let Some(e) = next {
+        chain.push(e);
+        next = e.source();
+    }
+    one_line(chain)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -29,12 +29,12 @@ for f in "$out"/corpus/*.mcap; do
         fi
         code=$?
         set -e
-        if [ "$code" -ne 0 ] && [ "$code" -ne 1 ]; then
+        if [ "$code" -ne 0 ] && [ "$code" -ne 1 ] && [ "$code" -ne 2 ]; then
             echo "FAIL: mp-$tool on $name exited $code (a panic, a signal or a hang):"
             tail -5 "$out/log"
             exit 1
         fi
-        if [ "$code" -eq 1 ] && ! grep -q "$name" "$out/log"; then
+        if [ "$code" -ne 0 ] && ! grep -q "$name" "$out/log"; then
             echo "FAIL: mp-$tool on $name failed without naming the file:"
             tail -5 "$out/log"
             exit 1

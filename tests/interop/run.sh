@@ -7,7 +7,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 py="${PYTHON:-python3}"
-if ! "$py" -c "import mcap, mcap_ros2, rosbags, numpy, pyarrow, duckdb, rerun, PIL, mcap_protobuf, foxglove_schemas_protobuf" 2>/dev/null; then
+if ! "$py" -c "import mcap, mcap_ros2, rosbags, numpy, pyarrow, duckdb, rerun, PIL, mcap_protobuf, foxglove_schemas_protobuf, maturin, pytest, ray" 2>/dev/null; then
     venv="${MP_INTEROP_VENV:-$HOME/.cache/matchpolicy-interop-venv}"
     echo "== the interop packages are missing: installing tests/interop/requirements.txt into $venv"
     [ -x "$venv/bin/python" ] || python3 -m venv "$venv"
@@ -74,4 +74,9 @@ rerun analytics disable >/dev/null 2>&1 || true
 "$infer" --library "$out/viz/lib" --seeds 1 --rerun "$out/viz/run.rrd" "$out"/viz/test/*.mcap
 "$viz" library "$out/viz/lib" --out "$out/viz/lib.rrd"
 "$py" tests/interop/check_rrd.py "$out/viz/lib" "$out/viz/run.rrd" "$out/viz/lib.rrd"
-echo "interop: $((passed + 3)) passed, 0 failed"
+echo "== the Python package: its wheel built with maturin (the same target directory), then pytest"
+# One build: maturin reuses what the workspace build compiled.
+"$py" -m maturin build --release --quiet -m python/Cargo.toml --out "$out/wheel"
+"$py" -m pip install -q --disable-pip-version-check --force-reinstall --no-deps "$out"/wheel/matchpolicy-*.whl
+(cd "$out" && MP_BIN_DIR="$target_dir/release" "$py" -m pytest -q -p no:cacheprovider "$OLDPWD/python/tests")
+echo "interop: $((passed + 4)) passed, 0 failed"

@@ -28,8 +28,9 @@ use rayon::prelude::*;
 ///   mp-infer --library mp-library --out predictions.parquet test/*.mcap
 ///   mp-infer --holdout --demos 10            (leave-one-out over the library)
 ///   mp-infer --rerun run.rrd test/ep0.mcap   (then: rerun run.rrd)
+///   mp-infer --shard 0/4 --out preds/ 'logs/**/*.mcap'   (one of 4 machines)
 #[derive(Parser)]
-#[command(version, verbatim_doc_comment)]
+#[command(version, verbatim_doc_comment, after_help = EXIT_STATUS)]
 struct Args {
     /// Logs to run on (files, rosbag2 directories, or glob patterns).
     #[arg(required_unless_present = "holdout")]
@@ -83,9 +84,66 @@ struct Args {
     /// Success tolerance: degrees.
     #[arg(long, default_value_t = 10.0)]
     tol_rotation: f64,
+    /// Run only shard I of N (0 <= I < N): the logs whose content hash
+    /// falls in it, whatever order they are given in, so N machines given
+    /// the same list split it without talking. With --out DIR, the shard's
+    /// predictions go to DIR/shard_count=N/shard=I/predictions.parquet
+    /// (hive partitions: read DIR as one dataset).
+    #[arg(long, value_parser = parse_shard)]
+    shard: Option<Shard>,
     /// Worker threads (default: all cores).
     #[arg(long)]
     jobs: Option<usize>,
+}
+
+const EXIT_STATUS: &str = "Exit status: 0 when every log was inferred; 2 when some logs failed \
+(each named on its own line and again in a summary at the end; the rest were inferred and written); \
+1 when the run could not start or write (no library, a bad profile, an unwritable output).";
+
+/// One of N shards of the inputs.
+#[derive(Clone, Copy, Debug)]
+struct Shard {
+    index: u64,
+    count: u64,
+}
+
+fn parse_shard(s: &str) -> Result<Shard, String> {
+    let (i, n) = s.split_once('/').ok_or("expected I/N, e.g. 0/4")?;
+    let index: u64 = i
+        .trim()
+        .parse()
+        .map_err(|_| format!("'{i}' is not a shard index"))?;
+    let count: u64 = n
+        .trim()
+        .parse()
+        .map_err(|_| format!("'{n}' is not a shard count"))?;
+    if count == 0 || index >= count {
+        return Err(format!("shard {index}/{count}: need 0 <= I < N"));
+    }
+    Ok(Shard { index, count })
+}
+
+impl Shard {
+    /// Whether a log belongs to this shard: by its content hash (the
+    /// library's), so renaming or reordering the inputs moves nothing; an
+    /// unreadable log goes by its name, so its error row is in one shard.
+    fn holds(&self, log: &str) -> bool {
+        let key = mp_ingest::batch::source_hash(std::path::Path::new(log))
+            .ok()
+            .and_then(|h| u64::from_str_radix(&h, 16).ok())
+            .unwrap_or_else(|| {
+                let h = mp_ingest::demos::content_hash([log.as_bytes()]);
+                u64::from_str_radix(&h, 16).unwrap_or(0)
+            });
+        key % self.count == self.index
+    }
+
+    /// Where this shard's predictions go under the output directory.
+    fn file(&self, dir: &std::path::Path) -> PathBuf {
+        dir.join(format!("shard_count={}", self.count))
+            .join(format!("shard={}", self.index))
+            .join("predictions.parquet")
+    }
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -142,6 +200,17 @@ fn run(args: &Args) -> anyhow::Result<bool> {
             .map(|l| (l.display().to_string(), None))
             .collect()
     };
+    let jobs: Vec<(String, Option<String>)> = match args.shard {
+        None => jobs,
+        Some(shard) => {
+            let keep: Vec<bool> = jobs.par_iter().map(|(log, _)| shard.holds(log)).collect();
+            jobs.into_iter()
+                .zip(keep)
+                .filter(|(_, k)| *k)
+                .map(|(j, _)| j)
+                .collect()
+        }
+    };
     let gripper = samples
         .iter()
         .find(|s| s.phase == mp_library::Phase::Pick)
@@ -180,10 +249,12 @@ fn run(args: &Args) -> anyhow::Result<bool> {
     let mut table: BTreeMap<String, BTreeMap<mp_library::Phase, Tally>> = BTreeMap::new();
     let mut times: BTreeMap<String, Vec<f64>> = BTreeMap::new();
     let mut ok_logs = 0;
+    let mut failures = Vec::new();
     for ((log, _), (result, secs)) in jobs.iter().zip(&results) {
         let ep = match result {
             Err(e) => {
                 println!("{log}: error: {e}");
+                failures.push(format!("{log}: {e}"));
                 continue;
             }
             Ok(ep) => ep,
@@ -236,8 +307,18 @@ fn run(args: &Args) -> anyhow::Result<bool> {
     if let Some(path) = &args.csv {
         write_csv(path, &rows).with_context(|| format!("writing {}", path.display()))?;
     }
-    if let Some(path) = &args.out {
-        mp_library::predictions::write(path, &rows)?;
+    if let Some(out) = &args.out {
+        let path = match args.shard {
+            Some(shard) => {
+                let path = shard.file(out);
+                if let Some(dir) = path.parent() {
+                    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+                }
+                path
+            }
+            None => out.clone(),
+        };
+        mp_library::predictions::write(&path, &rows)?;
     }
     #[cfg(feature = "rerun")]
     record(args, &jobs, &results, &bank, gripper.as_ref())?;
@@ -275,6 +356,12 @@ fn run(args: &Args) -> anyhow::Result<bool> {
         jobs.len(),
         wall / jobs.len().max(1) as f64
     );
+    if !failures.is_empty() {
+        println!("failed logs ({} of {}):", failures.len(), jobs.len());
+        for f in &failures {
+            println!("  {f}");
+        }
+    }
     // Any log that failed makes the run fail, after the rest were done.
     Ok(ok_logs == jobs.len())
 }
@@ -416,7 +503,8 @@ fn main() -> ExitCode {
     let args = Args::parse();
     match run(&args) {
         Ok(true) => ExitCode::SUCCESS,
-        Ok(false) => ExitCode::from(1),
+        // Some inputs failed, after the rest were done.
+        Ok(false) => ExitCode::from(2),
         Err(e) => {
             eprintln!("mp-infer: {}", mp_library::report::one_line(e.chain()));
             ExitCode::from(1)

@@ -1,0 +1,59 @@
+//! What each fuzz target runs on one input, shared by the cargo-fuzz
+//! targets (`fuzz_targets/`) and the corpus replay in the test suite
+//! (`tests/fuzz_corpus.rs`), so that CI replays exactly what was fuzzed.
+//!
+//! Each body must return, whatever the bytes: an error is fine, a panic,
+//! an abort, a hang or a huge allocation is a finding.
+
+use std::path::{Path, PathBuf};
+
+/// A scratch file for readers that take a path, unique per process and
+/// thread (libFuzzer's forks and the test harness's threads).
+fn scratch(ext: &str, data: &[u8]) -> PathBuf {
+    let dir = if Path::new("/dev/shm").is_dir() {
+        PathBuf::from("/dev/shm")
+    } else {
+        std::env::temp_dir()
+    };
+    let id = format!("{:?}", std::thread::current().id()).replace(|c: char| !c.is_ascii_alphanumeric(), "");
+    let path = dir.join(format!("mp-fuzz-{}-{id}.{ext}", std::process::id()));
+    if std::fs::write(&path, data).is_err() {
+        return PathBuf::from("/nonexistent");
+    }
+    path
+}
+
+/// The MCAP / CDR / session reader, and on a session that opens, the
+/// keyframes and the demonstration (the second pass decodes images).
+pub fn session(data: &[u8]) {
+    let path = scratch("mcap", data);
+    let profile = mp_ingest::Profile::default();
+    if let Ok(s) = mp_ingest::Session::open(&path, &profile) {
+        let _ = mp_ingest::keyframes(&s, &profile);
+        let _ = mp_ingest::demos::demonstration(&s, &profile, Some("fuzz"), "fuzz", "0", 0);
+    }
+    let _ = std::fs::remove_file(&path);
+}
+
+/// The PLY reader, as a cloud and as a mesh.
+pub fn ply(data: &[u8]) {
+    let path = Path::new("fuzz.ply");
+    let _ = mp_library::ply::parse_ply(data, path);
+    let _ = mp_library::ply::parse_ply_mesh(data, path);
+}
+
+/// The Parquet library reader and the predictions reader.
+pub fn library(data: &[u8]) {
+    let dir = scratch("d", b"");
+    let _ = std::fs::remove_file(&dir);
+    let task = dir.join("task=fuzz");
+    if std::fs::create_dir_all(&task).is_ok() {
+        let file = task.join("0.parquet");
+        if std::fs::write(&file, data).is_ok() {
+            let _ = mp_library::store::read_file(&file);
+            let _ = mp_library::predictions::read(&file);
+            let _ = mp_library::store::Library::new(&dir).readable();
+        }
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
