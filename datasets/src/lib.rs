@@ -11,6 +11,7 @@
 //! - [`compressed`]: image_transport's jpeg, png and compressedDepth.
 //! - [`foxglove`]: Foxglove's protobuf schemas, for sessions outside ROS.
 //! - [`recording`]: MCAP writing, bare or as a rosbag2 directory.
+//! - [`truth`]: the ground-truth sidecar, one serde type for its writer and readers.
 //! - [`score`]: predictions judged against the sidecars, symmetry-aware.
 
 pub mod compressed;
@@ -25,6 +26,7 @@ pub mod ros;
 pub mod score;
 pub mod session;
 pub mod tasks;
+pub mod truth;
 pub mod views;
 
 pub use mesh::{Mesh, shape, shape_names};

@@ -12,12 +12,8 @@ use crate::ros::{Stamp, schema};
 
 #[derive(Debug, thiserror::Error)]
 pub enum RecordingError {
-    #[error("{path}: {source}")]
-    Io {
-        path: PathBuf,
-        #[source]
-        source: std::io::Error,
-    },
+    #[error(transparent)]
+    Io(#[from] mp_library::IoError),
     #[error("{path}: {source}")]
     Mcap {
         path: PathBuf,
@@ -49,9 +45,11 @@ impl Recording {
     /// `compressed`: zstd chunks (the mcap crate's default), or none, as
     /// `ros2 bag record` writes without a compression preset.
     pub fn create(path: &Path, compressed: bool) -> Result<Self, RecordingError> {
-        let io = |source| RecordingError::Io {
-            path: path.to_owned(),
-            source,
+        let io = |source| {
+            RecordingError::Io(mp_library::IoError {
+                path: path.to_owned(),
+                source,
+            })
         };
         let file = File::create(path).map_err(io)?;
         let writer = mcap::WriteOptions::new()
@@ -194,7 +192,8 @@ impl Recording {
                 self.last.0 - first.0
             );
             let meta = dir.join("metadata.yaml");
-            std::fs::write(&meta, y).map_err(|source| RecordingError::Io { path: meta, source })?;
+            std::fs::write(&meta, y)
+                .map_err(|source| RecordingError::Io(mp_library::IoError { path: meta, source }))?;
         }
         Ok(())
     }

@@ -9,12 +9,14 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
+use mp_library::Phase;
 use mp_library::Pose;
 use mp_library::pose::{from_row_major, pose_error};
 use mp_library::predictions::PredictionRecord;
 use nalgebra::{Unit, UnitQuaternion, Vector3};
 
 use crate::tasks::Symmetry;
+use crate::truth::{Truth, pose};
 
 #[derive(Debug, thiserror::Error)]
 pub enum ScoreError {
@@ -34,17 +36,6 @@ pub struct EpisodeTruth {
     pub steps: Vec<(String, StepTruth)>,
 }
 
-fn matrix(v: &serde_json::Value) -> Option<Pose> {
-    let rows = v.as_array()?;
-    let mut m = [0.0; 16];
-    for (r, row) in rows.iter().enumerate().take(4) {
-        for (c, x) in row.as_array()?.iter().enumerate().take(4) {
-            m[r * 4 + c] = x.as_f64()?;
-        }
-    }
-    Some(from_row_major(&m))
-}
-
 /// The sidecar beside a recording: `name.json` for `name.mcap` or for a
 /// rosbag2 directory `name/`.
 pub fn sidecar_path(recording: &Path) -> PathBuf {
@@ -58,44 +49,35 @@ pub fn read_truth(path: &Path) -> Result<EpisodeTruth, ScoreError> {
         path: path.to_owned(),
         message,
     };
-    let text = std::fs::read_to_string(path).map_err(|e| bad(e.to_string()))?;
-    let v: serde_json::Value = serde_json::from_str(&text).map_err(|e| bad(e.to_string()))?;
-    let symmetry: Symmetry =
-        serde_json::from_value(v["symmetry"].clone()).map_err(|e| bad(format!("symmetry: {e}")))?;
+    let truth = Truth::read(path).map_err(bad)?;
     let mut poses: BTreeMap<String, Pose> = BTreeMap::new();
-    for (name, m) in v["initial_poses_world"]
-        .as_object()
-        .ok_or_else(|| bad("no initial_poses_world".into()))?
-    {
+    for (name, m) in &truth.initial_poses_world {
         poses.insert(
             name.clone(),
-            matrix(m).ok_or_else(|| bad(format!("pose of {name}")))?,
+            pose(m).ok_or_else(|| bad(format!("pose of {name}")))?,
         );
     }
     let mut steps = Vec::new();
-    for s in v["steps"].as_array().ok_or_else(|| bad("no steps".into()))? {
-        let object = s["object"]
-            .as_str()
-            .ok_or_else(|| bad("step without object".into()))?
-            .to_owned();
+    for s in &truth.steps {
+        let object = s.object.clone();
         let start = *poses
             .get(&object)
             .ok_or_else(|| bad(format!("no initial pose of {object}")))?;
-        let tcp = |phase: &str| matrix(&s["keyframes"][phase]["tcp_world"]);
-        let pick = tcp("pick").ok_or_else(|| bad(format!("step of {object}: no pick keyframe")))?;
+        let tcp = |phase: Phase| s.keyframes.get(phase.name()).and_then(|k| pose(&k.tcp_world));
+        let pick = tcp(Phase::Pick).ok_or_else(|| bad(format!("step of {object}: no pick keyframe")))?;
         let mut phases = BTreeMap::new();
-        for phase in ["pick", "preplace", "place"] {
+        for phase in Phase::ALL {
             let Some(t) = tcp(phase) else { continue };
-            phases.insert(phase.to_owned(), (t, t * pick.inverse() * start));
+            phases.insert(phase.name().to_owned(), (t, t * pick.inverse() * start));
         }
-        if let Some((_, after)) = phases.get("place") {
+        if let Some((_, after)) = phases.get(Phase::Place.name()) {
             poses.insert(object.clone(), *after);
         }
         steps.push((object, phases));
     }
     Ok(EpisodeTruth {
-        task: v["task"].as_str().unwrap_or_default().to_owned(),
-        symmetry,
+        task: truth.task,
+        symmetry: truth.symmetry,
         steps,
     })
 }

@@ -5,16 +5,15 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use mp_library::Pose;
-use mp_library::pose::to_row_major;
+use mp_library::{Phase, Pose};
 use nalgebra::{Translation3, UnitQuaternion, Vector3};
-use serde::Serialize;
 
 use crate::defects::{self, Defects};
 use crate::recording::{Recording, RecordingError};
 use crate::render::{Camera, Floor, Frame, Instance, SceneMesh};
 use crate::ros::{self, Stamp, Transform};
-use crate::tasks::{Symmetry, Task};
+use crate::tasks::Task;
+use crate::truth::{CameraTruth, KeyframeTruth, StepTruth, Truth, rows};
 use crate::{Mesh, Rng};
 use crate::{compressed, foxglove};
 
@@ -87,12 +86,8 @@ impl Default for Options {
 pub enum SessionError {
     #[error(transparent)]
     Recording(#[from] RecordingError),
-    #[error("{path}: {source}")]
-    Io {
-        path: PathBuf,
-        #[source]
-        source: std::io::Error,
-    },
+    #[error(transparent)]
+    Io(#[from] mp_library::IoError),
     #[error("unknown task '{0}' (mp-datasets list shows the tasks)")]
     UnknownTask(String),
     #[error("invalid option: {0}")]
@@ -158,50 +153,6 @@ struct Segment {
     motion: Motion,
     opening: (f64, f64),
     carrying: Option<(usize, usize)>,
-}
-
-#[derive(Serialize)]
-struct KeyframeTruth {
-    time: f64,
-    tcp_world: Vec<Vec<f64>>,
-}
-
-#[derive(Serialize)]
-struct StepTruth {
-    step: usize,
-    object: String,
-    placement: String,
-    keyframes: BTreeMap<&'static str, KeyframeTruth>,
-}
-
-#[derive(Serialize)]
-struct CameraTruth {
-    name: String,
-    width: u32,
-    height: u32,
-    k: [f64; 9],
-    pose_world: Vec<Vec<f64>>,
-}
-
-#[derive(Serialize)]
-struct Truth {
-    task: String,
-    description: String,
-    seed: u64,
-    recording: String,
-    world_frame: String,
-    gripper_frame: String,
-    symmetry: Symmetry,
-    tolerance_translation_m: f64,
-    tolerance_rotation_deg: f64,
-    labels: BTreeMap<u16, String>,
-    initial_poses_world: BTreeMap<String, Vec<Vec<f64>>>,
-    steps: Vec<StepTruth>,
-    cameras: Vec<CameraTruth>,
-}
-
-fn rows(p: &Pose) -> Vec<Vec<f64>> {
-    to_row_major(p).chunks(4).map(|r| r.to_vec()).collect()
 }
 
 /// Topic and frame names for a session (defaults, or the profile's).
@@ -429,7 +380,7 @@ pub fn generate(task: &Task, seed: u64, opts: &Options, out: &Path) -> Result<Pa
         );
         push(&mut segs, &mut clock, 0.3, Motion::Hold(pick), (OPEN, OPEN), None);
         kf.insert(
-            "pick",
+            Phase::Pick.name().to_owned(),
             KeyframeTruth {
                 time: clock + 0.3,
                 tcp_world: rows(&pick),
@@ -481,7 +432,7 @@ pub fn generate(task: &Task, seed: u64, opts: &Options, out: &Path) -> Result<Pa
             carry,
         );
         kf.insert(
-            "preplace",
+            Phase::Preplace.name().to_owned(),
             KeyframeTruth {
                 time: clock - 0.3,
                 tcp_world: rows(&preplace),
@@ -496,7 +447,7 @@ pub fn generate(task: &Task, seed: u64, opts: &Options, out: &Path) -> Result<Pa
             carry,
         );
         kf.insert(
-            "place",
+            Phase::Place.name().to_owned(),
             KeyframeTruth {
                 time: clock + 0.3,
                 tcp_world: rows(&place),
@@ -576,7 +527,7 @@ pub fn generate(task: &Task, seed: u64, opts: &Options, out: &Path) -> Result<Pa
                 .unwrap_or(0);
             // Released when the gripper starts opening, 0.3 s before the
             // place keyframe (the midpoint of the opening).
-            let release = step_truth[si].keyframes["place"].time - 0.3;
+            let release = step_truth[si].keyframes[Phase::Place.name()].time - 0.3;
             if s >= release - 1e-9 {
                 settled[oi] = settled[pi] * step.goal;
             }
@@ -593,16 +544,20 @@ pub fn generate(task: &Task, seed: u64, opts: &Options, out: &Path) -> Result<Pa
     };
 
     // Write.
-    std::fs::create_dir_all(out).map_err(|source| SessionError::Io {
-        path: out.to_owned(),
-        source,
+    std::fs::create_dir_all(out).map_err(|source| {
+        SessionError::Io(mp_library::IoError {
+            path: out.to_owned(),
+            source,
+        })
     })?;
     let stem = format!("{}-{seed:04}", task.name);
     let (mcap_path, result_path) = if opts.rosbag2 {
         let dir = out.join(&stem);
-        std::fs::create_dir_all(&dir).map_err(|source| SessionError::Io {
-            path: dir.clone(),
-            source,
+        std::fs::create_dir_all(&dir).map_err(|source| {
+            SessionError::Io(mp_library::IoError {
+                path: dir.clone(),
+                source,
+            })
         })?;
         (dir.join(format!("{stem}_0.mcap")), dir)
     } else {
@@ -682,11 +637,11 @@ pub fn generate(task: &Task, seed: u64, opts: &Options, out: &Path) -> Result<Pa
 
     // Events in time order: states at state_hz, labels at 1 Hz, keyframes,
     // camera frames at camera_hz (each camera a few ms after the last).
-    #[derive(Clone, Copy)]
+    #[derive(Clone)]
     enum Ev {
         State,
         Labels,
-        Keyframe(&'static str),
+        Keyframe(String),
         Camera(usize),
     }
     let mut events: Vec<(u64, Ev)> = Vec::new();
@@ -700,7 +655,7 @@ pub fn generate(task: &Task, seed: u64, opts: &Options, out: &Path) -> Result<Pa
     if opts.keyframes {
         for st in &step_truth {
             for (name, kf) in &st.keyframes {
-                events.push((at(kf.time).0, Ev::Keyframe(name)));
+                events.push((at(kf.time).0, Ev::Keyframe(name.clone())));
             }
         }
     }
@@ -767,7 +722,7 @@ pub fn generate(task: &Task, seed: u64, opts: &Options, out: &Path) -> Result<Pa
                     &naming.topic("/keyframes"),
                     "std_msgs/msg/String",
                     stamp,
-                    &ros::string(name),
+                    &ros::string(&name),
                 )?;
             }
             Ev::Camera(c) => {
@@ -852,9 +807,11 @@ pub fn generate(task: &Task, seed: u64, opts: &Options, out: &Path) -> Result<Pa
     };
     let sidecar = out.join(format!("{stem}.json"));
     let text = serde_json::to_string_pretty(&truth).map_err(|e| SessionError::Option(e.to_string()))?;
-    std::fs::write(&sidecar, text).map_err(|source| SessionError::Io {
-        path: sidecar.clone(),
-        source,
+    std::fs::write(&sidecar, text).map_err(|source| {
+        SessionError::Io(mp_library::IoError {
+            path: sidecar.clone(),
+            source,
+        })
     })?;
     if opts.profile || opts.foxglove {
         let p = out.join(format!("{stem}.profile.toml"));
@@ -873,9 +830,11 @@ pub fn generate(task: &Task, seed: u64, opts: &Options, out: &Path) -> Result<Pa
             let at = text.find("\n[").map_or(text.len(), |i| i + 1);
             text.insert_str(at, &keys);
         }
-        std::fs::write(&p, text).map_err(|source| SessionError::Io {
-            path: p.clone(),
-            source,
+        std::fs::write(&p, text).map_err(|source| {
+            SessionError::Io(mp_library::IoError {
+                path: p.clone(),
+                source,
+            })
         })?;
     }
     Ok(result_path)

@@ -25,12 +25,8 @@ use serde::Deserialize;
 
 #[derive(Debug, thiserror::Error)]
 pub enum PairSetError {
-    #[error("{path}: {source}")]
-    Io {
-        path: PathBuf,
-        #[source]
-        source: std::io::Error,
-    },
+    #[error(transparent)]
+    Io(#[from] mp_library::IoError),
     #[error("{path}: not a pair manifest: {source}")]
     Json {
         path: PathBuf,
@@ -171,9 +167,11 @@ pub fn cube_turns() -> Vec<UnitQuaternion<f64>> {
 /// Reads `dir/pairs.json` in either format.
 pub fn read_pair_set(dir: &Path) -> Result<Vec<Pair>, PairSetError> {
     let path = dir.join("pairs.json");
-    let text = std::fs::read_to_string(&path).map_err(|source| PairSetError::Io {
-        path: path.clone(),
-        source,
+    let text = std::fs::read_to_string(&path).map_err(|source| {
+        PairSetError::Io(mp_library::IoError {
+            path: path.clone(),
+            source,
+        })
     })?;
     let manifest: Manifest = serde_json::from_str(&text).map_err(|source| PairSetError::Json {
         path: path.clone(),

@@ -80,9 +80,11 @@ pub fn source_hash(path: &Path) -> Result<String, SessionError> {
     let (files, _) = mcap_files(path)?;
     let mut bytes = Vec::new();
     for f in files {
-        bytes.push(file_bytes(&f).map_err(|source| SessionError::Io {
-            path: f.clone(),
-            source,
+        bytes.push(file_bytes(&f).map_err(|source| {
+            SessionError::Io(mp_library::IoError {
+                path: f.clone(),
+                source,
+            })
         })?);
     }
     Ok(crate::demos::content_hash(bytes.iter().map(|b| &b[..])))

@@ -52,12 +52,8 @@ pub struct Profile {
 
 #[derive(Debug, thiserror::Error)]
 pub enum ProfileError {
-    #[error("{path}: {source}")]
-    Io {
-        path: PathBuf,
-        #[source]
-        source: std::io::Error,
-    },
+    #[error(transparent)]
+    Io(#[from] mp_library::IoError),
     #[error("{path}: {message}")]
     Parse { path: PathBuf, message: String },
 }
@@ -86,9 +82,11 @@ impl Profile {
     }
 
     pub fn load(path: &Path) -> Result<Self, ProfileError> {
-        let text = std::fs::read_to_string(path).map_err(|source| ProfileError::Io {
-            path: path.to_owned(),
-            source,
+        let text = std::fs::read_to_string(path).map_err(|source| {
+            ProfileError::Io(mp_library::IoError {
+                path: path.to_owned(),
+                source,
+            })
         })?;
         let mut profile: Self = toml::from_str(&text).map_err(|e| ProfileError::Parse {
             path: path.to_owned(),

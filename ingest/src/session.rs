@@ -14,12 +14,8 @@ use crate::tf::TfBuffer;
 
 #[derive(Debug, thiserror::Error)]
 pub enum SessionError {
-    #[error("{path}: {source}")]
-    Io {
-        path: PathBuf,
-        #[source]
-        source: std::io::Error,
-    },
+    #[error(transparent)]
+    Io(#[from] mp_library::IoError),
     #[error("{path}: not an MCAP file or rosbag2 directory ({reason})")]
     NotMcap { path: PathBuf, reason: String },
     #[error("{path}: no .mcap file in this directory")]
@@ -134,9 +130,11 @@ pub fn mcap_files(path: &Path) -> Result<(Vec<PathBuf>, Vec<String>), SessionErr
     if !path.is_dir() {
         return Ok((vec![path.to_owned()], Vec::new()));
     }
-    let rd = std::fs::read_dir(path).map_err(|source| SessionError::Io {
-        path: path.to_owned(),
-        source,
+    let rd = std::fs::read_dir(path).map_err(|source| {
+        SessionError::Io(mp_library::IoError {
+            path: path.to_owned(),
+            source,
+        })
     })?;
     let mut found: Vec<PathBuf> = rd
         .filter_map(|e| e.ok().map(|e| e.path()))
@@ -259,9 +257,11 @@ impl Session {
         s.warnings.extend(bag_warnings);
         let mut infos: BTreeMap<String, CameraInfo> = BTreeMap::new();
         for file in &files {
-            let map = file_bytes(file).map_err(|source| SessionError::Io {
-                path: file.clone(),
-                source,
+            let map = file_bytes(file).map_err(|source| {
+                SessionError::Io(mp_library::IoError {
+                    path: file.clone(),
+                    source,
+                })
             })?;
             if !map.starts_with(b"\x89MCAP0\r\n") {
                 return Err(SessionError::NotMcap {

@@ -92,23 +92,23 @@ fn foreign_samples_give_the_expected_keyframes() {
 }
 
 fn check_against_sidecar(path: &Path, sidecar: &Path, profile: &Profile, origin: Origin) {
-    let truth: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(sidecar).unwrap()).unwrap();
+    let truth = mp_datasets::truth::Truth::read(sidecar).unwrap();
     let s = Session::open(path, profile).unwrap();
     let (steps, got_origin) = keyframes(&s, profile).unwrap();
     assert_eq!(got_origin, origin, "{}", path.display());
-    let want = truth["steps"].as_array().unwrap();
-    assert_eq!(steps.len(), want.len(), "{}", path.display());
-    for (st, w) in steps.iter().zip(want) {
+    assert_eq!(steps.len(), truth.steps.len(), "{}", path.display());
+    for (st, w) in steps.iter().zip(&truth.steps) {
         for kf in [&st.pick, &st.preplace, &st.place] {
-            let k = &w["keyframes"][kf.phase.name()];
-            let dt = (s.rel(kf.time) - k["time"].as_f64().unwrap()).abs();
+            let k = &w.keyframes[kf.phase.name()];
+            let dt = (s.rel(kf.time) - k.time).abs();
             assert!(
                 dt <= FRAME,
                 "{}: {} {dt:.3} s off",
                 path.display(),
                 kf.phase.name()
             );
-            let (te, re) = pose_error(&pose_of(&k["tcp_world"]), &kf.tcp);
+            let want = mp_datasets::truth::pose(&k.tcp_world).unwrap();
+            let (te, re) = pose_error(&want, &kf.tcp);
             assert!(
                 te < 0.005 && re < 2.0,
                 "{}: {} {te:.4} m {re:.2}°",
@@ -269,36 +269,24 @@ fn demo_samples_name_the_right_parts_and_lie_on_the_true_surfaces() {
     for name in mp_datasets::tasks::task_names() {
         let t = mp_datasets::tasks::task(name).unwrap();
         let p = generate(&t, 11, &opts, &out).unwrap();
-        let truth: serde_json::Value =
-            serde_json::from_str(&std::fs::read_to_string(out.join(format!("{name}-0011.json"))).unwrap())
-                .unwrap();
+        let truth = mp_datasets::truth::Truth::read(&out.join(format!("{name}-0011.json"))).unwrap();
         let profile = Profile::default();
         let s = Session::open(&p, &profile).unwrap();
         let demo = mp_ingest::demos::demonstration(&s, &profile, None, "x", "h", 0).unwrap();
         assert_eq!(demo.task, *name);
-        for (k, st) in truth["steps"].as_array().unwrap().iter().enumerate() {
+        for (k, st) in truth.steps.iter().enumerate() {
             let pick = demo
                 .samples
                 .iter()
                 .find(|d| d.step == k as u32 + 1 && d.phase == mp_library::Phase::Pick)
                 .unwrap();
-            assert_eq!(
-                pick.object,
-                st["object"].as_str().unwrap(),
-                "{name} step {}",
-                k + 1
-            );
-            assert_eq!(
-                pick.placement,
-                st["placement"].as_str().unwrap(),
-                "{name} step {}",
-                k + 1
-            );
+            assert_eq!(pick.object, st.object, "{name} step {}", k + 1);
+            assert_eq!(pick.placement, st.placement, "{name} step {}", k + 1);
         }
         // Step 1's object cloud against the object's mesh at its initial pose.
         let first = &demo.samples[0];
         let part = t.parts.iter().find(|p| p.name == first.object).unwrap();
-        let pose = pose_of(&truth["initial_poses_world"][first.object.as_str()]);
+        let pose = mp_datasets::truth::pose(&truth.initial_poses_world[&first.object]).unwrap();
         let verts: Vec<Vec3> = part
             .mesh
             .vertices

@@ -17,12 +17,14 @@ use parquet::file::properties::WriterProperties;
 
 use crate::Pose;
 use crate::pose::{from_row_major, to_row_major};
-use crate::store::StoreError;
+use crate::store_error::StoreError;
 
 fn io(path: &Path) -> impl FnOnce(std::io::Error) -> StoreError + '_ {
-    move |source| StoreError::Io {
-        path: path.to_owned(),
-        source,
+    move |source| {
+        StoreError::Io(crate::IoError {
+            path: path.to_owned(),
+            source,
+        })
     }
 }
 

@@ -11,22 +11,27 @@
 //! - [`phase`]: [`Phase`], pick / preplace / place.
 //! - [`demo`]: a demonstration sample `(P_a, P_b, T_a, T_b, key)`.
 //! - [`store`]: the Parquet demo library (append-only, locked, atomic).
+//! - [`store_error`]: [`StoreError`](store_error::StoreError), why the library could not be read or written.
 //! - [`predictions`]: the policy's output as Parquet (`mp-infer --out`).
 //! - [`report`]: errors as one line, each cause said once.
+//! - [`io_error`]: [`IoError`], the one shape of a failed file operation.
 
 pub mod cloud;
 mod columns;
 pub mod demo;
+pub mod io_error;
 pub mod phase;
 pub mod ply;
 pub mod pose;
 pub mod predictions;
 pub mod report;
 pub mod store;
+pub mod store_error;
 pub mod voxel;
 
 pub use cloud::{CloudError, PointCloud};
 pub use demo::{DemoSample, key_for};
+pub use io_error::IoError;
 pub use phase::Phase;
 pub use ply::PlyError;
 pub use pose::Pose;

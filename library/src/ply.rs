@@ -16,12 +16,8 @@ use crate::PointCloud;
 
 #[derive(Debug, thiserror::Error)]
 pub enum PlyError {
-    #[error("{path}: {source}")]
-    Io {
-        path: PathBuf,
-        #[source]
-        source: std::io::Error,
-    },
+    #[error(transparent)]
+    Io(#[from] crate::IoError),
     #[error("{path}: not a PLY file (no 'ply' magic line)")]
     NotPly { path: PathBuf },
     #[error("{path}: bad header line {line}: {reason}")]
@@ -136,9 +132,11 @@ pub fn read_ply(path: impl AsRef<Path>) -> Result<PointCloud, PlyError> {
 /// into fans); a point cloud has no faces.
 pub fn read_ply_mesh(path: impl AsRef<Path>) -> Result<(PointCloud, Vec<[u32; 3]>), PlyError> {
     let path = path.as_ref();
-    let bytes = std::fs::read(path).map_err(|source| PlyError::Io {
-        path: path.to_owned(),
-        source,
+    let bytes = std::fs::read(path).map_err(|source| {
+        PlyError::Io(crate::IoError {
+            path: path.to_owned(),
+            source,
+        })
     })?;
     parse_ply_mesh(&bytes, path)
 }
@@ -438,9 +436,11 @@ pub fn write_ply(path: impl AsRef<Path>, cloud: &PointCloud) -> Result<(), PlyEr
 /// Writes `cloud` as PLY, `ascii` or binary little-endian.
 pub fn write_ply_format(path: impl AsRef<Path>, cloud: &PointCloud, ascii: bool) -> Result<(), PlyError> {
     let path = path.as_ref();
-    let io = |source| PlyError::Io {
-        path: path.to_owned(),
-        source,
+    let io = |source| {
+        PlyError::Io(crate::IoError {
+            path: path.to_owned(),
+            source,
+        })
     };
     let mut buf = Vec::with_capacity(cloud.len() * 27 + 256);
     let _ = write!(

@@ -25,23 +25,7 @@ use parquet::file::properties::WriterProperties;
 use crate::columns::{Columns, poses, read_batches, strings, write_atomic};
 use crate::{DemoSample, Phase, PointCloud};
 
-#[derive(Debug, thiserror::Error)]
-pub enum StoreError {
-    #[error("{path}: {source}")]
-    Io {
-        path: PathBuf,
-        #[source]
-        source: std::io::Error,
-    },
-    #[error("{path}: {message}")]
-    Parquet { path: PathBuf, message: String },
-    #[error("{path}: the library is locked by another running ingest")]
-    Locked { path: PathBuf },
-    #[error("{path}: column '{column}' is missing or has the wrong type")]
-    Schema { path: PathBuf, column: String },
-    #[error("task name '{0}' cannot be a directory name")]
-    BadTask(String),
-}
+pub use crate::store_error::StoreError;
 
 /// Holds the library's lock while alive: an OS lock on `.lock`, which the
 /// kernel releases when the process ends however it ends (SIGKILL, a
@@ -56,9 +40,11 @@ pub struct Library {
 }
 
 fn io(path: &Path) -> impl FnOnce(std::io::Error) -> StoreError + '_ {
-    move |source| StoreError::Io {
-        path: path.to_owned(),
-        source,
+    move |source| {
+        StoreError::Io(crate::IoError {
+            path: path.to_owned(),
+            source,
+        })
     }
 }
 
@@ -91,7 +77,9 @@ impl Library {
                     }
                     std::thread::sleep(Duration::from_millis(100));
                 }
-                Err(std::fs::TryLockError::Error(e)) => return Err(StoreError::Io { path, source: e }),
+                Err(std::fs::TryLockError::Error(e)) => {
+                    return Err(StoreError::Io(crate::IoError { path, source: e }));
+                }
             }
         }
     }

@@ -56,7 +56,7 @@ fn main() -> anyhow::Result<()> {
             "fitness": r.fitness,
             "inlier_rmse": r.inlier_rmse,
             "score_m": r.score,
-            "strategy": r.strategy,
+            "strategy": r.strategy.name(),
             "ransac_iterations": r.ransac_iterations,
             "icp_iterations": r.icp_iterations,
             "timings_ms": r.timings_ms,

@@ -129,6 +129,40 @@ pub(crate) fn check_voxel(voxel: f64) -> Result<(), RegistrationError> {
     }
 }
 
+/// Which path of the pipeline produced a registration's transform.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Strategy {
+    /// A RANSAC guess, unrefined (refinement made it worse).
+    Ransac,
+    /// A RANSAC guess refined by ICP.
+    RansacIcp,
+    /// A start of the rotation grid, unrefined.
+    Multistart,
+    /// A start of the rotation grid refined by ICP.
+    MultistartIcp,
+    /// Nothing worked (no guess at all): the identity.
+    None,
+}
+
+impl Strategy {
+    /// The name printed and written in JSON ("ransac+icp", ...).
+    pub fn name(self) -> &'static str {
+        match self {
+            Strategy::Ransac => "ransac",
+            Strategy::RansacIcp => "ransac+icp",
+            Strategy::Multistart => "multistart",
+            Strategy::MultistartIcp => "multistart+icp",
+            Strategy::None => "none",
+        }
+    }
+}
+
+impl std::fmt::Display for Strategy {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
 /// The outcome of one registration.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Registration {
@@ -152,9 +186,8 @@ pub struct Registration {
     pub scale: f64,
     pub ransac_iterations: usize,
     pub icp_iterations: usize,
-    /// Which path produced the transform: "ransac", "ransac+icp",
-    /// "multistart", "multistart+icp".
-    pub strategy: &'static str,
+    /// Which path produced the transform.
+    pub strategy: Strategy,
     /// Wall time per stage, milliseconds. Stages whose inputs were already
     /// cached report 0.
     pub timings_ms: BTreeMap<&'static str, f64>,

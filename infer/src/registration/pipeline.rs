@@ -13,7 +13,7 @@ use super::multistart::multistart;
 use super::prepared::PreparedCloud;
 use super::ransac::{RansacConfig, ransac};
 use super::symmetric::{SymmetricConfig, refine_symmetric};
-use super::{Registration, RegistrationConfig, RegistrationError, check_voxel};
+use super::{Registration, RegistrationConfig, RegistrationError, Strategy, check_voxel};
 
 /// Registers `source` onto `target`: the returned transform maps source
 /// points onto the target. Clouds may be raw (any density); they are
@@ -84,7 +84,7 @@ fn refine(
 struct Candidate {
     pose: Pose,
     cost: f64,
-    strategy: &'static str,
+    strategy: Strategy,
 }
 
 /// Whether the cloud is denser than the base voxel: its voxel/2 level
@@ -213,7 +213,7 @@ pub fn register_seeds(
             globals.push(Candidate {
                 pose: g.pose,
                 cost: judge(&g.pose),
-                strategy: "ransac",
+                strategy: Strategy::Ransac,
             });
         }
     }
@@ -223,7 +223,7 @@ pub fn register_seeds(
     // voxel away from one already refined lands in the same place.
     let t = Instant::now();
     let mut refine_distinct =
-        |cands: Vec<Candidate>, strategy: &'static str, limit: usize, kept: &mut Vec<Candidate>| {
+        |cands: Vec<Candidate>, strategy: Strategy, limit: usize, kept: &mut Vec<Candidate>| {
             let mut cands = cands;
             // Stable: equal costs keep their order.
             cands.sort_by(|a, b| a.cost.total_cmp(&b.cost));
@@ -250,7 +250,7 @@ pub fn register_seeds(
                 kept.push(cand);
             }
         };
-    refine_distinct(globals, "ransac+icp", REFINED_PER_PAIR, &mut candidates);
+    refine_distinct(globals, Strategy::RansacIcp, REFINED_PER_PAIR, &mut candidates);
     let icp_ms = ms(t);
     timings.insert("ransac", ransac_ms);
     timings.insert("icp", icp_ms);
@@ -269,10 +269,15 @@ pub fn register_seeds(
             .map(|(p, _)| Candidate {
                 pose: p,
                 cost: judge(&p),
-                strategy: "multistart",
+                strategy: Strategy::Multistart,
             })
             .collect();
-        refine_distinct(starts, "multistart+icp", MULTISTART_REFINED, &mut candidates);
+        refine_distinct(
+            starts,
+            Strategy::MultistartIcp,
+            MULTISTART_REFINED,
+            &mut candidates,
+        );
     }
     timings.insert("multistart", ms(t));
 
@@ -283,12 +288,12 @@ pub fn register_seeds(
     } = choose(&candidates, cfg, &color_off).unwrap_or(Candidate {
         pose: Pose::identity(),
         cost: judge(&Pose::identity()),
-        strategy: "none",
+        strategy: Strategy::None,
     });
     let t = Instant::now();
     let mut scale = 1.0;
     // Geometry refines both ways (see `symmetric`).
-    if cfg.refine && strategy != "none" {
+    if cfg.refine && strategy != Strategy::None {
         // A scale is observable only where the source surrounds its centre
         // (views from several sides); a one-sided view trades it against
         // the shift along the line of sight.
@@ -342,7 +347,7 @@ pub fn register_seeds(
     // it sees finer than the voxel.
     if cfg.refine
         && cfg.icp.use_color
-        && strategy != "none"
+        && strategy != Strategy::None
         && let Some(before) = color_off(&transform)
     {
         let (p1, it) = refine(src, tgt, &transform, cfg, true);
