@@ -304,33 +304,33 @@ impl Session {
                 }
                 continue;
             }
-            let stream =
-                mcap::MessageStream::new_with_options(&map, mcap::read::Options::IgnoreEndMagic.into())
-                    .map_err(|e| SessionError::NotMcap {
-                        path: file.clone(),
-                        reason: e.to_string(),
-                    })?;
+            if map.get(..8) != Some(&b"\x89MCAP0\r\n"[..]) {
+                return Err(SessionError::NotMcap {
+                    path: file.clone(),
+                    reason: "no MCAP magic at the start".into(),
+                });
+            }
             let (mut kept, mut last): (usize, Option<Nanos>) = (0, None);
-            for msg in stream {
-                let msg = match msg {
-                    Ok(m) => m,
-                    Err(e) => {
-                        let upto = match last {
-                            Some(t) if s.start != u64::MAX => {
-                                format!("up to t = {:.3} s", t.saturating_sub(s.start) as f64 * 1e-9)
-                            }
-                            _ => "none".into(),
-                        };
-                        s.warnings.push(format!(
-                            "{}: no summary, and reading stopped at a damaged or cut-off record ({e}): kept {kept} messages ({upto}); whatever was recorded after that is lost",
-                            file.display()
-                        ));
-                        break;
-                    }
-                };
+            let mut records = Vec::new();
+            let scan = linear_messages(&map, |m| {
                 kept += 1;
-                last = Some(last.map_or(msg.log_time, |l| l.max(msg.log_time)));
-                s.take(file, profile, &mut infos, &Record::of(&msg));
+                last = Some(last.map_or(m.log_time, |l| l.max(m.log_time)));
+                records.push(Record::of(m));
+            });
+            for r in &records {
+                s.take(file, profile, &mut infos, r);
+            }
+            if let Err(e) = scan {
+                let upto = match last {
+                    Some(t) if s.start != u64::MAX => {
+                        format!("up to t = {:.3} s", t.saturating_sub(s.start) as f64 * 1e-9)
+                    }
+                    _ => "none".into(),
+                };
+                s.warnings.push(format!(
+                    "{}: no summary, and reading stopped at a damaged or cut-off record ({e}): kept {kept} messages ({upto}); whatever was recorded after that is lost",
+                    file.display()
+                ));
             }
         }
         s.tf.finish();
@@ -644,7 +644,8 @@ pub(crate) fn chunk_messages<'a>(
             ));
         }
     }
-    walk_records(records, summary, f)
+    let mut f = f;
+    walk_records(records, &mut std::borrow::Cow::Borrowed(summary), false, &mut f)
 }
 
 /// A chunk's records, decompressed: at most `size` bytes are produced,
@@ -668,11 +669,14 @@ fn decompress(compression: &str, data: &[u8], size: u64) -> Result<Vec<u8>, Stri
     Ok(out)
 }
 
-/// Calls `f` on every message record of a chunk's records.
+/// Calls `f` on every message record of a chunk's records. With `learn`,
+/// schema and channel records are added to `summary` as they come (a
+/// linear scan, where the file has no summary to hold them).
 fn walk_records(
     data: &[u8],
-    summary: &mcap::Summary,
-    mut f: impl FnMut(&mcap::Message<'_>),
+    summary: &mut std::borrow::Cow<'_, mcap::Summary>,
+    learn: bool,
+    f: &mut impl FnMut(&mcap::Message<'_>),
 ) -> Result<(), String> {
     let mut pos = 0;
     let le = |b: &[u8]| b.iter().rev().fold(0u64, |acc, x| (acc << 8) | *x as u64);
@@ -683,22 +687,105 @@ fn walk_records(
             .get(pos + 9..pos.saturating_add(9).saturating_add(len))
             .ok_or("a record is cut off")?;
         pos += 9 + len;
-        if head[0] != 0x05 {
-            continue; // schemas and channels: the summary has them
+        match head[0] {
+            0x03 | 0x04 if learn => learn_record(head[0], rec, summary.to_mut())?,
+            0x05 => {
+                let fixed = rec.get(..22).ok_or("a message header is cut off")?;
+                let id = le(&fixed[0..2]) as u16;
+                let channel = summary
+                    .channels
+                    .get(&id)
+                    .ok_or_else(|| format!("a message on unknown channel {id}"))?;
+                f(&mcap::Message {
+                    channel: channel.clone(),
+                    sequence: le(&fixed[2..6]) as u32,
+                    log_time: le(&fixed[6..14]),
+                    publish_time: le(&fixed[14..22]),
+                    data: std::borrow::Cow::Borrowed(&rec[22..]),
+                });
+            }
+            _ => {} // schemas and channels: the summary has them
         }
-        let fixed = rec.get(..22).ok_or("a message header is cut off")?;
-        let id = le(&fixed[0..2]) as u16;
-        let channel = summary
-            .channels
-            .get(&id)
-            .ok_or_else(|| format!("a message on unknown channel {id}"))?;
-        f(&mcap::Message {
-            channel: channel.clone(),
-            sequence: le(&fixed[2..6]) as u32,
-            log_time: le(&fixed[6..14]),
-            publish_time: le(&fixed[14..22]),
-            data: std::borrow::Cow::Borrowed(&rec[22..]),
-        });
+    }
+    Ok(())
+}
+
+/// A schema or channel record, into the channel table.
+fn learn_record(op: u8, rec: &[u8], summary: &mut mcap::Summary) -> Result<(), String> {
+    use std::sync::Arc;
+    match mcap::parse_record(op, rec).map_err(|e| e.to_string())? {
+        mcap::records::Record::Schema { header, data } => {
+            summary.schemas.insert(
+                header.id,
+                Arc::new(mcap::Schema {
+                    id: header.id,
+                    name: header.name,
+                    encoding: header.encoding,
+                    data: std::borrow::Cow::Owned(data.into_owned()),
+                }),
+            );
+        }
+        mcap::records::Record::Channel(c) => {
+            let schema = summary.schemas.get(&c.schema_id).cloned();
+            summary.channels.insert(
+                c.id,
+                Arc::new(mcap::Channel {
+                    id: c.id,
+                    topic: c.topic,
+                    schema,
+                    message_encoding: c.message_encoding,
+                    metadata: c.metadata,
+                }),
+            );
+        }
+        _ => {}
+    }
+    Ok(())
+}
+
+/// Every message of a file without a summary (cut off, or never
+/// finished), by a linear scan of its top-level records: schemas and
+/// channels are learnt as they come, chunks are decompressed bounded (see
+/// [`chunk_messages`]) and walked. The mcap crate's linear reader is not
+/// used: it reserves a chunk's stated size before reading it, and a
+/// damaged size aborts the process on a petabyte allocation. Stops with
+/// an error at the first damaged or cut-off record; what came before it
+/// was given to `f`.
+fn linear_messages(map: &[u8], mut f: impl FnMut(&mcap::Message<'_>)) -> Result<(), String> {
+    let mut summary = std::borrow::Cow::Owned(mcap::Summary::default());
+    let le = |b: &[u8]| b.iter().rev().fold(0u64, |acc, x| (acc << 8) | *x as u64);
+    let mut pos = 8;
+    while pos < map.len() {
+        let head = map.get(pos..pos + 9).ok_or("a record header is cut off")?;
+        let len = le(&head[1..9]) as usize;
+        let rec = map
+            .get(pos + 9..pos.saturating_add(9).saturating_add(len))
+            .ok_or("a record is cut off")?;
+        pos += 9 + len;
+        match head[0] {
+            0x02 | 0x0f => break, // the footer, or the data end: the summary section follows
+            0x03..=0x05 => {
+                let mut framed = head.to_vec();
+                framed.extend_from_slice(rec);
+                walk_records(&framed, &mut summary, true, &mut f)?;
+            }
+            0x06 => {
+                let (header, data) = match mcap::parse_record(0x06, rec).map_err(|e| e.to_string())? {
+                    mcap::records::Record::Chunk { header, data } => (header, data),
+                    _ => return Err("a chunk record that does not parse".into()),
+                };
+                let records = if header.compression.is_empty() {
+                    data.into_owned()
+                } else {
+                    decompress(&header.compression, &data, header.uncompressed_size)?
+                };
+                if header.uncompressed_crc != 0 && crc32fast::hash(&records) != header.uncompressed_crc {
+                    return Err("chunk CRC mismatch: its bytes were damaged".into());
+                }
+                walk_records(&records, &mut summary, true, &mut f)?;
+            }
+            _ => {}
+        }
     }
     Ok(())
 }
@@ -723,6 +810,30 @@ mod tests {
             .collect()
     }
 
+    /// A file without a summary whose chunk claims a petabyte of records
+    /// is an error, not an allocation (fuzzing: the mcap crate's linear
+    /// reader reserved the stated size and aborted the process).
+    #[test]
+    fn a_linear_scan_is_bounded_by_the_bytes_that_exist() {
+        let mut body = Vec::new();
+        body.extend(0u64.to_le_bytes()); // message start time
+        body.extend(0u64.to_le_bytes()); // message end time
+        body.extend((1u64 << 50).to_le_bytes()); // uncompressed size
+        body.extend(0u32.to_le_bytes()); // crc
+        body.extend(4u32.to_le_bytes());
+        body.extend(b"zstd");
+        body.extend(8u64.to_le_bytes());
+        body.extend([0x28, 0xb5, 0x2f, 0xfd, 0, 0, 0, 0]);
+        let mut file = b"\x89MCAP0\r\n".to_vec();
+        file.push(0x06);
+        file.extend((body.len() as u64).to_le_bytes());
+        file.extend(body);
+        let mut n = 0;
+        let e = linear_messages(&file, |_| n += 1).unwrap_err();
+        assert!(e.contains("zstd"), "{e}");
+        assert_eq!(n, 0);
+    }
+
     /// A record length flipped to petabytes is an error, not an
     /// allocation (the corpus's flip-01 aborted the process through the
     /// mcap crate's chunk reader).
@@ -732,7 +843,13 @@ mod tests {
         let mut rec = vec![0x05u8];
         rec.extend((1u64 << 50).to_le_bytes());
         rec.extend([0u8; 30]);
-        let e = walk_records(&rec, &summary, |_| {}).unwrap_err();
+        let e = walk_records(
+            &rec,
+            &mut std::borrow::Cow::Borrowed(&summary),
+            false,
+            &mut |_| {},
+        )
+        .unwrap_err();
         assert!(e.contains("cut off"), "{e}");
         let packed = zstd::bulk::compress(&rec, 3).expect("zstd");
         assert_eq!(

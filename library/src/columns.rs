@@ -62,11 +62,22 @@ pub(crate) fn write_atomic(
 /// Every record batch of a Parquet file.
 pub(crate) fn read_batches(path: &Path) -> Result<Vec<RecordBatch>, StoreError> {
     let file = File::open(path).map_err(io(path))?;
-    let reader = ParquetRecordBatchReaderBuilder::try_new(file)
-        .map_err(|e| parquet_error(path, e))?
-        .build()
-        .map_err(|e| parquet_error(path, e))?;
-    reader.map(|b| b.map_err(|e| parquet_error(path, e))).collect()
+    // The parquet crate panics on some damaged pages (fuzzing found one in
+    // its RLE decoder): contained here, a damaged file is that file's
+    // error, and the rest of the library stays readable.
+    let read = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+        let reader = ParquetRecordBatchReaderBuilder::try_new(file)
+            .map_err(|e| parquet_error(path, e))?
+            .build()
+            .map_err(|e| parquet_error(path, e))?;
+        reader.map(|b| b.map_err(|e| parquet_error(path, e))).collect()
+    }));
+    read.unwrap_or_else(|_| {
+        Err(StoreError::Parquet {
+            path: path.to_owned(),
+            message: "damaged data (the Parquet decoder gave up on it)".into(),
+        })
+    })
 }
 
 /// A string column (nulls allowed).
@@ -78,8 +89,7 @@ pub(crate) fn strings(v: impl Iterator<Item = Option<String>>) -> ArrayRef {
     Arc::new(b.finish())
 }
 
-/// A column of row-major 4×4 poses (16 float64; nulls allowed).
-/// A pose column. Every pose written is finite: a NaN that reached a file
+/// A column of row-major 4×4 poses (16 float64; nulls allowed). Every pose written is finite: a NaN that reached a file
 /// would reach a robot; the row's index names the culprit.
 pub(crate) fn poses(v: impl Iterator<Item = Option<Pose>>) -> Result<ArrayRef, ArrowError> {
     let mut b = FixedSizeListBuilder::new(Float64Builder::new(), 16);

@@ -273,6 +273,42 @@ pub fn parse_ply_mesh(bytes: &[u8], path: &Path) -> Result<(PointCloud, Vec<[u32
         _ => None,
     };
 
+    // What the header claims must fit in what the file holds: every row
+    // takes at least one byte per property (a binary scalar or list
+    // count; an ascii value and its separator take two), so a count the
+    // remaining bytes cannot hold is a cut-off file, found before any
+    // allocation or loop is sized by it.
+    let mut left = bytes.len().saturating_sub(pos);
+    for el in &elements {
+        if el.count == 0 {
+            continue;
+        }
+        if el.props.is_empty() {
+            return Err(header_err(
+                lines.len(),
+                &format!("element '{}' has rows but no properties", el.name),
+            ));
+        }
+        let per_row: usize = el
+            .props
+            .iter()
+            .map(|p| match (&format, p) {
+                (Format::Ascii, _) => 2,
+                (Format::Binary { .. }, Property::Scalar { ty, .. }) => ty.size(),
+                (Format::Binary { .. }, Property::List { count, .. }) => count.size(),
+            })
+            .sum();
+        // An ascii file's last value needs no separator after it.
+        let need = el.count.saturating_mul(per_row).saturating_sub(1);
+        if need > left {
+            return Err(PlyError::Truncated {
+                path: path.to_owned(),
+                element: el.name.clone(),
+                row: left / per_row.max(1),
+            });
+        }
+        left -= need;
+    }
     let mut reader = Rows {
         bytes,
         pos,
@@ -567,6 +603,21 @@ mod tests {
         assert!(e.contains("tri.ply") && e.contains("vertex index 9"), "{e}");
         // Cut inside the face list: truncated, not a panic.
         assert!(parse_ply_mesh(&tri[..n - 1], Path::new("tri.ply")).is_err());
+    }
+
+    /// Counts the file cannot hold are errors before anything is sized by
+    /// them (fuzzing found a 115 TB allocation from a vertex count; an
+    /// element with rows and no properties looped for ever).
+    #[test]
+    fn counts_beyond_the_file_are_errors_not_allocations() {
+        let p = Path::new("big.ply");
+        let huge = b"ply\nformat ascii 1.0\nelement vertex 9616985321045\nproperty float x\nproperty float y\nproperty float z\nend_header\n0 0 0\n";
+        assert!(matches!(parse_ply(huge, p), Err(PlyError::Truncated { .. })));
+        let binary = b"ply\nformat binary_little_endian 1.0\nelement vertex 2\nproperty float x\nproperty float y\nproperty float z\nend_header\n\0\0\0\0";
+        assert!(matches!(parse_ply(binary, p), Err(PlyError::Truncated { .. })));
+        let empty = b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\nproperty float z\nelement nothing 1000000000000000000\nend_header\n0 0 0\n";
+        let e = parse_ply(empty, p).unwrap_err().to_string();
+        assert!(e.contains("no properties"), "{e}");
     }
 
     #[test]

@@ -42,8 +42,14 @@ pub fn ply(data: &[u8]) {
     let _ = mp_library::ply::parse_ply_mesh(data, path);
 }
 
-/// The Parquet library reader and the predictions reader.
+/// The Parquet library reader and the predictions reader. The reader
+/// contains the parquet crate's own panics on damaged pages (as an error
+/// for that file); libFuzzer's hook would abort on those caught panics,
+/// so this target puts the default hook back: a panic that escapes still
+/// fails the run.
 pub fn library(data: &[u8]) {
+    static DEFAULT_HOOK: std::sync::Once = std::sync::Once::new();
+    DEFAULT_HOOK.call_once(|| drop(std::panic::take_hook()));
     let dir = scratch("d", b"");
     let _ = std::fs::remove_file(&dir);
     let task = dir.join("task=fuzz");
