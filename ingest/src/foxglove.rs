@@ -189,9 +189,14 @@ impl Decoder {
                     .descriptors
                     .entry(schema.to_owned())
                     .or_insert_with(|| {
-                        let pool = DescriptorPool::decode(schema_data).map_err(|e| {
-                            format!("schema '{schema}' is not a protobuf descriptor set ({e})")
-                        })?;
+                        // prost-reflect panics on some damaged descriptor
+                        // sets (fuzzing found an index out of bounds in its
+                        // name checks): contained, it is this schema's error.
+                        let pool = std::panic::catch_unwind(|| DescriptorPool::decode(schema_data))
+                            .map_err(|_| format!("schema '{schema}' is a damaged protobuf descriptor set"))?
+                            .map_err(|e| {
+                                format!("schema '{schema}' is not a protobuf descriptor set ({e})")
+                            })?;
                         pool.get_message_by_name(schema)
                             .ok_or_else(|| format!("the descriptor set of '{schema}' does not define it"))
                     })

@@ -16,7 +16,7 @@ use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use parquet::file::properties::WriterProperties;
 
 use crate::Pose;
-use crate::pose::{from_row_major, to_row_major};
+use crate::pose::{from_row_major, is_rigid, to_row_major};
 use crate::store_error::StoreError;
 
 fn io(path: &Path) -> impl FnOnce(std::io::Error) -> StoreError + '_ {
@@ -60,16 +60,37 @@ pub(crate) fn write_atomic(
 }
 
 /// Every record batch of a Parquet file.
+/// Rows one Parquet file of the library, or one predictions file, may
+/// hold: ten million (three million episodes of one step).
+pub const MAX_ROWS: u64 = 10_000_000;
+
 pub(crate) fn read_batches(path: &Path) -> Result<Vec<RecordBatch>, StoreError> {
     let file = File::open(path).map_err(io(path))?;
     // The parquet crate panics on some damaged pages (fuzzing found one in
     // its RLE decoder): contained here, a damaged file is that file's
     // error, and the rest of the library stays readable.
     let read = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-        let reader = ParquetRecordBatchReaderBuilder::try_new(file)
-            .map_err(|e| parquet_error(path, e))?
-            .build()
-            .map_err(|e| parquet_error(path, e))?;
+        let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(|e| parquet_error(path, e))?;
+        // Run-length encoding lets a few kilobytes claim a billion rows
+        // (fuzzing found one that decoded for minutes): a file of ours
+        // holds one recording's samples or one run's predictions.
+        let meta = builder.metadata();
+        let claimed = meta
+            .row_groups()
+            .iter()
+            .map(|g| g.num_rows().max(0) as u64)
+            .fold(meta.file_metadata().num_rows().max(0) as u64, u64::max);
+        let in_groups: u64 = meta.row_groups().iter().map(|g| g.num_rows().max(0) as u64).sum();
+        if claimed.max(in_groups) > MAX_ROWS {
+            return Err(StoreError::Parquet {
+                path: path.to_owned(),
+                message: format!(
+                    "claims {} rows, more than the {MAX_ROWS} a library or predictions file may hold (damaged?)",
+                    claimed.max(in_groups)
+                ),
+            });
+        }
+        let reader = builder.build().map_err(|e| parquet_error(path, e))?;
         reader.map(|b| b.map_err(|e| parquet_error(path, e))).collect()
     }));
     read.unwrap_or_else(|_| {
@@ -163,6 +184,12 @@ impl<'a> Columns<'a> {
                     .as_ref()
                     .try_into()
                     .map_err(|_| self.missing(column))?;
+                if !is_rigid(&m) {
+                    return Err(StoreError::Parquet {
+                        path: self.path.to_owned(),
+                        message: format!("row {i} of '{column}' is not a rigid pose"),
+                    });
+                }
                 Ok(Some(from_row_major(&m)))
             })
             .collect()

@@ -30,12 +30,36 @@ pub fn from_row_major(m: &[f64; 16]) -> Pose {
 
 /// The pose of a homogeneous matrix (rotation block re-orthonormalised).
 pub fn from_matrix(m: &Matrix4<f64>) -> Pose {
-    let r: Matrix3<f64> = m.fixed_view::<3, 3>(0, 0).into_owned();
-    let rot = Rotation3::from_matrix_eps(&r, 1e-12, 100, Rotation3::identity());
+    let mut r: Matrix3<f64> = m.fixed_view::<3, 3>(0, 0).into_owned();
+    // The nearest rotation of s·R is R's: scaled to unit size first, since
+    // nalgebra's projection loops for ever on entries of 1e300 (fuzzing
+    // found a Parquet file with one). A block that is not finite has no
+    // nearest rotation; readers refuse it first (`is_rigid`).
+    let scale = r.amax();
+    let rot = if scale.is_finite() && scale > 0.0 {
+        r /= scale;
+        Rotation3::from_matrix_eps(&r, 1e-12, 100, Rotation3::identity())
+    } else {
+        Rotation3::identity()
+    };
     Pose::from_parts(
         Translation3::new(m[(0, 3)], m[(1, 3)], m[(2, 3)]),
         UnitQuaternion::from_rotation_matrix(&rot),
     )
+}
+
+/// Whether a row-major 4×4 matrix is a rigid pose: finite, bottom row
+/// `0 0 0 1`, rotation block orthonormal (to 1e-3, what text written at
+/// six digits keeps) with determinant +1. What readers check before
+/// [`from_row_major`], so a damaged file is an error, not a made-up pose.
+pub fn is_rigid(m: &[f64; 16]) -> bool {
+    if !m.iter().all(|x| x.is_finite()) {
+        return false;
+    }
+    let bottom = (m[12].abs() + m[13].abs() + m[14].abs() + (m[15] - 1.0).abs()) < 1e-6;
+    let r = Matrix3::from_row_slice(&[m[0], m[1], m[2], m[4], m[5], m[6], m[8], m[9], m[10]]);
+    let off = (r.transpose() * r - Matrix3::identity()).amax();
+    bottom && off < 1e-3 && r.determinant() > 0.0
 }
 
 /// Translation error (metres) and rotation error (degrees) between poses.
@@ -61,6 +85,23 @@ mod tests {
         let q = from_row_major(&m);
         let (t, r) = pose_error(&p, &q);
         assert!(t < 1e-12 && r < 1e-9);
+    }
+
+    /// A damaged matrix is no pose, and projecting one never hangs
+    /// (entries of 1e300 looped for ever inside nalgebra's projection).
+    #[test]
+    fn damaged_matrices_are_not_rigid_and_never_hang() {
+        let mut m = to_row_major(&Pose::identity());
+        assert!(is_rigid(&m));
+        m[0] = 1e300;
+        assert!(!is_rigid(&m));
+        let p = from_row_major(&m);
+        assert!(p.rotation.coords.iter().all(|x| x.is_finite()));
+        m[0] = f64::NAN;
+        assert!(!is_rigid(&m));
+        let mut bottom = to_row_major(&Pose::identity());
+        bottom[12] = 1.0;
+        assert!(!is_rigid(&bottom));
     }
 
     #[test]

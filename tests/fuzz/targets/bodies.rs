@@ -23,9 +23,19 @@ fn scratch(ext: &str, data: &[u8]) -> PathBuf {
     path
 }
 
+/// The readers contain their dependencies' panics on damaged data (the
+/// parquet crate's, prost-reflect's) as errors for that input; libFuzzer's
+/// hook would abort on those caught panics, so the targets that reach them
+/// put the default hook back. A panic that escapes still fails the run.
+fn default_panic_hook() {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(|| drop(std::panic::take_hook()));
+}
+
 /// The MCAP / CDR / session reader, and on a session that opens, the
 /// keyframes and the demonstration (the second pass decodes images).
 pub fn session(data: &[u8]) {
+    default_panic_hook();
     let path = scratch("mcap", data);
     let profile = mp_ingest::Profile::default();
     if let Ok(s) = mp_ingest::Session::open(&path, &profile) {
@@ -42,14 +52,9 @@ pub fn ply(data: &[u8]) {
     let _ = mp_library::ply::parse_ply_mesh(data, path);
 }
 
-/// The Parquet library reader and the predictions reader. The reader
-/// contains the parquet crate's own panics on damaged pages (as an error
-/// for that file); libFuzzer's hook would abort on those caught panics,
-/// so this target puts the default hook back: a panic that escapes still
-/// fails the run.
+/// The Parquet library reader and the predictions reader.
 pub fn library(data: &[u8]) {
-    static DEFAULT_HOOK: std::sync::Once = std::sync::Once::new();
-    DEFAULT_HOOK.call_once(|| drop(std::panic::take_hook()));
+    default_panic_hook();
     let dir = scratch("d", b"");
     let _ = std::fs::remove_file(&dir);
     let task = dir.join("task=fuzz");
