@@ -21,6 +21,7 @@ import argparse
 import glob
 import hashlib
 import os
+import shutil
 import sys
 import tempfile
 import time
@@ -35,15 +36,14 @@ _POLICIES: dict = {}
 
 
 def expand(patterns: list[str]) -> list[str]:
-    """Globs (recursive ``**``) expanded and sorted; other paths as given."""
+    """As ``mp-infer`` expands its inputs: a glob (recursive ``**``) by its
+    matches, sorted; a pattern that matches nothing, and any other path,
+    as given (it becomes that log's error row)."""
     out: list[str] = []
     for p in patterns:
-        if any(ch in p for ch in "*?["):
-            out.extend(sorted(glob.glob(p, recursive=True)))
-        else:
-            out.append(p)
-    seen = set()
-    return [p for p in out if not (p in seen or seen.add(p))]
+        found = sorted(glob.glob(p, recursive=True)) if any(ch in p for ch in "*?[") else []
+        out.extend(found or [p])
+    return out
 
 
 def library_blob(root: str) -> dict[str, bytes]:
@@ -74,7 +74,11 @@ def _policy(key: str, blob_ref: list, seeds: int, demos: int | None, threads: in
         dest = Path(root) / rel
         dest.parent.mkdir(parents=True, exist_ok=True)
         dest.write_bytes(data)
-    policy = Policy(root, seeds=seeds, demos=demos, threads=threads)
+    try:
+        policy = Policy(root, seeds=seeds, demos=demos, threads=threads)
+    finally:
+        # The policy holds the demos in memory: the copy can go.
+        shutil.rmtree(root, ignore_errors=True)
     _POLICIES[(key, seeds, demos, threads)] = (root, policy)
     return policy
 
@@ -162,17 +166,19 @@ def run(args) -> int:
         try:
             results.append(ray.get(ref))
         except Exception as e:  # a task that failed after its retries
-            results.append((logs[i], None, f"task failed after {args.retries} retries: {e}", 0.0))
+            results.append((logs[i], None, f"task failed ({e})", 0.0))
         if not args.quiet:
             log, table, error, secs = results[-1]
             status = f"error: {error}" if error else f"{len(table)} predictions"
             print(f"[{i + 1}/{len(logs)}] {log}: {status} ({secs:.2f} s)", file=sys.stderr)
     wall = time.perf_counter() - started
-    ray.shutdown()
 
+    # Written before the cluster goes: tables from `ray.get` may still view
+    # its object store.
     table = assemble(results)
     out = Path(args.out) / "predictions.parquet"
     write_atomic(table, out)
+    ray.shutdown()
     failed = sum(1 for r in results if r[2] is not None)
     task_secs = sum(r[3] for r in results)
     print(
