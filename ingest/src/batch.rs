@@ -14,8 +14,9 @@ use mp_library::DemoSample;
 use mp_library::store::{Library, Lock, StoreError};
 
 use crate::demos::DemoError;
+use crate::mcap_file::McapFile;
 use crate::profile::ProfileError;
-use crate::session::{SessionError, file_bytes, mcap_files};
+use crate::session::{SessionError, mcap_files};
 use crate::{Profile, Session};
 
 /// Why one input was not ingested.
@@ -78,16 +79,16 @@ pub struct Batch {
 /// (a bag's metadata.yaml list), so stray files beside it change nothing.
 pub fn source_hash(path: &Path) -> Result<String, SessionError> {
     let (files, _) = mcap_files(path)?;
-    let mut bytes = Vec::new();
+    let mut h = xxhash_rust::xxh3::Xxh3::new();
     for f in files {
-        bytes.push(file_bytes(&f).map_err(|source| {
+        McapFile::hash_into(&f, &mut h).map_err(|source| {
             SessionError::Io(mp_library::IoError {
                 path: f.clone(),
                 source,
             })
-        })?);
+        })?;
     }
-    Ok(crate::demos::content_hash(bytes.iter().map(|b| &b[..])))
+    Ok(format!("{:016x}", h.digest()))
 }
 
 impl Batch {

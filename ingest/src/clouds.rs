@@ -13,6 +13,7 @@ use mp_library::{PointCloud, voxel_downsample};
 use nalgebra::{Point3, Vector3};
 
 use crate::grid::Grid;
+use crate::mcap_file::{McapFile, chunk_messages, linear_messages};
 use crate::messages::Nanos;
 use crate::perception::{Payload, View, cross_check};
 use crate::profile::Profile;
@@ -148,7 +149,7 @@ pub fn views(
         })
         .collect();
     for file in &session.files {
-        let Ok(map) = crate::session::file_bytes(file) else {
+        let Ok(map) = McapFile::open(file, session.read_limit) else {
             continue;
         };
         let mut take = |msg: &mcap::Message| {
@@ -173,10 +174,7 @@ pub fn views(
         // With a summary, only the chunks whose time range meets a wanted
         // frame are decompressed (a handful, not the whole recording);
         // without one (a recording cut off by a crash), a linear scan.
-        let summary = mcap::Summary::read(&map)
-            .ok()
-            .flatten()
-            .filter(|s| !s.chunk_indexes.is_empty());
+        let summary = map.summary().filter(|s| !s.chunk_indexes.is_empty());
         if let Some(summary) = summary {
             for ci in &summary.chunk_indexes {
                 let near = times
@@ -187,19 +185,12 @@ pub fn views(
                 }
                 // A damaged chunk loses its frames; the warning about a
                 // missing image names the camera and time.
-                let _ = crate::session::chunk_messages(&map, &summary, ci, &mut take);
+                let _ = chunk_messages(&map, &summary, ci, &mut take);
             }
             continue;
         }
-        let Ok(stream) =
-            mcap::MessageStream::new_with_options(&map, mcap::read::Options::IgnoreEndMagic.into())
-        else {
-            continue;
-        };
-        for msg in stream {
-            let Ok(msg) = msg else { break };
-            take(&msg);
-        }
+        // The first pass warned about where the scan stopped.
+        let _ = linear_messages(&map, &mut take);
     }
     times
         .iter()

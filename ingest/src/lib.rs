@@ -5,6 +5,8 @@
 //! - [`images`]: raw and compressed images (ROS 2 and Foxglove) decoded to
 //!   depth, instance ids and colour.
 //! - [`foxglove`]: Foxglove's schemas, in protobuf or JSON.
+//! - [`mcap_file`]: one MCAP file's records, every stated length checked,
+//!   never mapped.
 //! - [`session`]: an MCAP file or rosbag2 directory, read once.
 //! - [`tf`]: the TF buffer (static + dynamic, chained, interpolated).
 //! - [`profile`]: the session profile overriding topics and frames.
@@ -29,6 +31,7 @@ pub mod grid;
 pub mod gripper_mesh;
 pub mod images;
 pub mod keyframes;
+pub mod mcap_file;
 pub mod messages;
 pub mod perception;
 pub mod profile;

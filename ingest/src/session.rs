@@ -1,12 +1,13 @@
 //! Opening a recording: an MCAP file or a rosbag2 directory (see
-//! [`FileBytes`] for how its bytes are held), read once for the small topics (TF, joint states, labels, annotations,
+//! [`McapFile`] for how its bytes are read), read once for the small topics (TF, joint states, labels, annotations,
 //! camera intrinsics), with image streams discovered and counted.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use memmap2::Mmap;
 use rayon::prelude::*;
+
+use crate::mcap_file::{McapFile, READ_LIMIT, ScanEnd, chunk_messages, linear_messages};
 
 use crate::messages::{self, CameraInfo, JointState, Nanos, same_type};
 use crate::profile::{CameraTopics, Profile};
@@ -53,50 +54,13 @@ pub struct Session {
     pub annotations: Vec<(Nanos, String)>,
     pub task: Option<String>,
     pub cameras: Vec<CameraStreams>,
+    /// Files above this size are read at positions (see [`McapFile`]).
+    pub(crate) read_limit: u64,
     /// Problems that did not stop reading: bad messages skipped, a cut-off
     /// file read up to the cut, type mismatches.
     pub warnings: Vec<String>,
     /// Protobuf descriptors of the Foxglove channels, decoded once.
     decoder: crate::foxglove::Decoder,
-}
-
-/// A recording file's bytes: read into memory up to [`READ_LIMIT`], mapped
-/// above it. A file that shrinks while it is read (still being copied,
-/// rotated) then only comes out short, and is read as a cut-off file; a
-/// mapped file that shrinks raises SIGBUS and the process dies, which only
-/// files over the limit still risk.
-pub enum FileBytes {
-    Read(Vec<u8>),
-    Mapped(Mmap),
-}
-
-/// Files up to this size (1 GiB) are read rather than mapped.
-pub const READ_LIMIT: u64 = 1 << 30;
-
-impl std::ops::Deref for FileBytes {
-    type Target = [u8];
-    fn deref(&self) -> &[u8] {
-        match self {
-            FileBytes::Read(v) => v,
-            FileBytes::Mapped(m) => m,
-        }
-    }
-}
-
-/// Opens `path` as [`FileBytes`].
-pub fn file_bytes(path: &Path) -> std::io::Result<FileBytes> {
-    use std::io::Read;
-    let f = std::fs::File::open(path)?;
-    let len = f.metadata()?.len();
-    if len <= READ_LIMIT {
-        let mut v = Vec::with_capacity(len as usize);
-        (&f).take(READ_LIMIT).read_to_end(&mut v)?;
-        return Ok(FileBytes::Read(v));
-    }
-    // SAFETY: a read-only map that lives only while the file is read; the
-    // readers bounds-check every record. Truncation while mapped raises
-    // SIGBUS (see `FileBytes`).
-    Ok(FileBytes::Mapped(unsafe { Mmap::map(&f) }?))
 }
 
 /// The `relative_file_paths` list of a rosbag2 `metadata.yaml`: the bag's
@@ -238,6 +202,13 @@ fn discover_cameras(channels: &BTreeMap<String, Channel>) -> Vec<CameraStreams> 
 impl Session {
     /// Reads `path` (an .mcap file or a rosbag2 directory) under `profile`.
     pub fn open(path: &Path, profile: &Profile) -> Result<Self, SessionError> {
+        Self::open_reading(path, profile, READ_LIMIT)
+    }
+
+    /// [`Session::open`], reading files larger than `read_limit` at
+    /// positions rather than whole (tests compare the two ways).
+    #[doc(hidden)]
+    pub fn open_reading(path: &Path, profile: &Profile, read_limit: u64) -> Result<Self, SessionError> {
         let (files, bag_warnings) = mcap_files(path)?;
         let mut s = Session {
             path: path.to_owned(),
@@ -253,17 +224,18 @@ impl Session {
             cameras: Vec::new(),
             warnings: Vec::new(),
             decoder: Default::default(),
+            read_limit,
         };
         s.warnings.extend(bag_warnings);
         let mut infos: BTreeMap<String, CameraInfo> = BTreeMap::new();
         for file in &files {
-            let map = file_bytes(file).map_err(|source| {
+            let map = McapFile::open(file, read_limit).map_err(|source| {
                 SessionError::Io(mp_library::IoError {
                     path: file.clone(),
                     source,
                 })
             })?;
-            if !map.starts_with(b"\x89MCAP0\r\n") {
+            if !map.has_magic() {
                 return Err(SessionError::NotMcap {
                     path: file.clone(),
                     reason: "it does not start with the MCAP magic bytes".into(),
@@ -273,10 +245,7 @@ impl Session {
             // the small messages (everything but images) are kept, in file
             // order; without one (a cut-off recording), a linear scan that
             // keeps what it can read.
-            let summary = mcap::Summary::read(&map)
-                .ok()
-                .flatten()
-                .filter(|x| !x.chunk_indexes.is_empty());
+            let summary = map.summary().filter(|x| !x.chunk_indexes.is_empty());
             if let Some(summary) = summary {
                 let per_chunk: Vec<Result<Vec<Record>, String>> = summary
                     .chunk_indexes
@@ -304,12 +273,6 @@ impl Session {
                 }
                 continue;
             }
-            if map.get(..8) != Some(&b"\x89MCAP0\r\n"[..]) {
-                return Err(SessionError::NotMcap {
-                    path: file.clone(),
-                    reason: "no MCAP magic at the start".into(),
-                });
-            }
             let (mut kept, mut last): (usize, Option<Nanos>) = (0, None);
             let mut records = Vec::new();
             let scan = linear_messages(&map, |m| {
@@ -320,7 +283,14 @@ impl Session {
             for r in &records {
                 s.take(file, profile, &mut infos, r);
             }
-            if let Err(e) = scan {
+            let cause = match scan {
+                Ok(ScanEnd::Complete) => None,
+                Ok(ScanEnd::CutAtRecord) => {
+                    Some("the file ends between two records, with no summary".to_owned())
+                }
+                Err(e) => Some(format!("reading stopped at a damaged or cut-off record ({e})")),
+            };
+            if let Some(cause) = cause {
                 let upto = match last {
                     Some(t) if s.start != u64::MAX => {
                         format!("up to t = {:.3} s", t.saturating_sub(s.start) as f64 * 1e-9)
@@ -328,7 +298,7 @@ impl Session {
                     _ => "none".into(),
                 };
                 s.warnings.push(format!(
-                    "{}: no summary, and reading stopped at a damaged or cut-off record ({e}): kept {kept} messages ({upto}); whatever was recorded after that is lost",
+                    "{}: no summary, and {cause}: kept {kept} messages ({upto}); whatever was recorded after that is lost",
                     file.display()
                 ));
             }
@@ -599,197 +569,6 @@ pub fn expand_inputs(inputs: &[PathBuf]) -> Vec<PathBuf> {
     out
 }
 
-/// Calls `f` on every message of one indexed chunk, in order. A chunk
-/// stored uncompressed (what `ros2 bag record` writes without a
-/// compression preset) is walked in place: a message's payload is only
-/// borrowed from the map, so an image the caller skips is never touched.
-/// A compressed chunk is decompressed as a stream, bounded by its stated
-/// size, and walked the same way: every record length is checked against
-/// the bytes that exist (the mcap crate's chunk reader sizes a buffer from
-/// a record's length before checking it, and a flipped byte there aborts
-/// the process on a petabyte allocation).
-pub(crate) fn chunk_messages<'a>(
-    map: &'a [u8],
-    summary: &'a mcap::Summary,
-    ci: &mcap::records::ChunkIndex,
-    f: impl FnMut(&mcap::Message<'_>),
-) -> Result<(), String> {
-    let start = ci.chunk_start_offset as usize;
-    let end = start.saturating_add(ci.chunk_length as usize);
-    let body = map
-        .get(start.saturating_add(9)..end)
-        .ok_or("the chunk index points past the end of the file")?;
-    let (header, data) = match mcap::parse_record(0x06, body).map_err(|e| e.to_string())? {
-        mcap::records::Record::Chunk { header, data } => (header, data),
-        _ => return Err("the chunk index does not point at a chunk".into()),
-    };
-    let std::borrow::Cow::Borrowed(data) = data else {
-        return Err("chunk data was not borrowed".into());
-    };
-    let inflated;
-    let records: &[u8] = if header.compression.is_empty() {
-        data
-    } else {
-        inflated = decompress(&header.compression, data, header.uncompressed_size)?;
-        &inflated
-    };
-    // The writer's CRC of the records (0 = none written): a flipped bit in
-    // an uncompressed image would otherwise be ingested as it is.
-    if header.uncompressed_crc != 0 {
-        let crc = crc32fast::hash(records);
-        if crc != header.uncompressed_crc {
-            return Err(format!(
-                "chunk CRC mismatch (recorded {:08x}, computed {crc:08x}): its bytes were damaged",
-                header.uncompressed_crc
-            ));
-        }
-    }
-    let mut f = f;
-    walk_records(records, &mut std::borrow::Cow::Borrowed(summary), false, &mut f)
-}
-
-/// A chunk's records, decompressed: at most `size` bytes are produced,
-/// however the stream claims otherwise, and fewer is an error.
-fn decompress(compression: &str, data: &[u8], size: u64) -> Result<Vec<u8>, String> {
-    use std::io::Read;
-    let mut out = Vec::new();
-    let limit = size.saturating_add(1);
-    let read = match compression {
-        "zstd" => zstd::stream::read::Decoder::new(data).and_then(|d| d.take(limit).read_to_end(&mut out)),
-        "lz4" => lz4::Decoder::new(data).and_then(|d| d.take(limit).read_to_end(&mut out)),
-        c => return Err(format!("chunk compression '{c}' is not zstd or lz4")),
-    };
-    read.map_err(|e| format!("{compression} chunk does not decompress ({e})"))?;
-    if out.len() as u64 != size {
-        return Err(format!(
-            "{compression} chunk decompresses to {} bytes, its header says {size}",
-            out.len()
-        ));
-    }
-    Ok(out)
-}
-
-/// Calls `f` on every message record of a chunk's records. With `learn`,
-/// schema and channel records are added to `summary` as they come (a
-/// linear scan, where the file has no summary to hold them).
-fn walk_records(
-    data: &[u8],
-    summary: &mut std::borrow::Cow<'_, mcap::Summary>,
-    learn: bool,
-    f: &mut impl FnMut(&mcap::Message<'_>),
-) -> Result<(), String> {
-    let mut pos = 0;
-    let le = |b: &[u8]| b.iter().rev().fold(0u64, |acc, x| (acc << 8) | *x as u64);
-    while pos < data.len() {
-        let head = data.get(pos..pos + 9).ok_or("a record header is cut off")?;
-        let len = le(&head[1..9]) as usize;
-        let rec = data
-            .get(pos + 9..pos.saturating_add(9).saturating_add(len))
-            .ok_or("a record is cut off")?;
-        pos += 9 + len;
-        match head[0] {
-            0x03 | 0x04 if learn => learn_record(head[0], rec, summary.to_mut())?,
-            0x05 => {
-                let fixed = rec.get(..22).ok_or("a message header is cut off")?;
-                let id = le(&fixed[0..2]) as u16;
-                let channel = summary
-                    .channels
-                    .get(&id)
-                    .ok_or_else(|| format!("a message on unknown channel {id}"))?;
-                f(&mcap::Message {
-                    channel: channel.clone(),
-                    sequence: le(&fixed[2..6]) as u32,
-                    log_time: le(&fixed[6..14]),
-                    publish_time: le(&fixed[14..22]),
-                    data: std::borrow::Cow::Borrowed(&rec[22..]),
-                });
-            }
-            _ => {} // schemas and channels: the summary has them
-        }
-    }
-    Ok(())
-}
-
-/// A schema or channel record, into the channel table.
-fn learn_record(op: u8, rec: &[u8], summary: &mut mcap::Summary) -> Result<(), String> {
-    use std::sync::Arc;
-    match mcap::parse_record(op, rec).map_err(|e| e.to_string())? {
-        mcap::records::Record::Schema { header, data } => {
-            summary.schemas.insert(
-                header.id,
-                Arc::new(mcap::Schema {
-                    id: header.id,
-                    name: header.name,
-                    encoding: header.encoding,
-                    data: std::borrow::Cow::Owned(data.into_owned()),
-                }),
-            );
-        }
-        mcap::records::Record::Channel(c) => {
-            let schema = summary.schemas.get(&c.schema_id).cloned();
-            summary.channels.insert(
-                c.id,
-                Arc::new(mcap::Channel {
-                    id: c.id,
-                    topic: c.topic,
-                    schema,
-                    message_encoding: c.message_encoding,
-                    metadata: c.metadata,
-                }),
-            );
-        }
-        _ => {}
-    }
-    Ok(())
-}
-
-/// Every message of a file without a summary (cut off, or never
-/// finished), by a linear scan of its top-level records: schemas and
-/// channels are learnt as they come, chunks are decompressed bounded (see
-/// [`chunk_messages`]) and walked. The mcap crate's linear reader is not
-/// used: it reserves a chunk's stated size before reading it, and a
-/// damaged size aborts the process on a petabyte allocation. Stops with
-/// an error at the first damaged or cut-off record; what came before it
-/// was given to `f`.
-fn linear_messages(map: &[u8], mut f: impl FnMut(&mcap::Message<'_>)) -> Result<(), String> {
-    let mut summary = std::borrow::Cow::Owned(mcap::Summary::default());
-    let le = |b: &[u8]| b.iter().rev().fold(0u64, |acc, x| (acc << 8) | *x as u64);
-    let mut pos = 8;
-    while pos < map.len() {
-        let head = map.get(pos..pos + 9).ok_or("a record header is cut off")?;
-        let len = le(&head[1..9]) as usize;
-        let rec = map
-            .get(pos + 9..pos.saturating_add(9).saturating_add(len))
-            .ok_or("a record is cut off")?;
-        pos += 9 + len;
-        match head[0] {
-            0x02 | 0x0f => break, // the footer, or the data end: the summary section follows
-            0x03..=0x05 => {
-                let mut framed = head.to_vec();
-                framed.extend_from_slice(rec);
-                walk_records(&framed, &mut summary, true, &mut f)?;
-            }
-            0x06 => {
-                let (header, data) = match mcap::parse_record(0x06, rec).map_err(|e| e.to_string())? {
-                    mcap::records::Record::Chunk { header, data } => (header, data),
-                    _ => return Err("a chunk record that does not parse".into()),
-                };
-                let records = if header.compression.is_empty() {
-                    data.into_owned()
-                } else {
-                    decompress(&header.compression, &data, header.uncompressed_size)?
-                };
-                if header.uncompressed_crc != 0 && crc32fast::hash(&records) != header.uncompressed_crc {
-                    return Err("chunk CRC mismatch: its bytes were damaged".into());
-                }
-                walk_records(&records, &mut summary, true, &mut f)?;
-            }
-            _ => {}
-        }
-    }
-    Ok(())
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -808,86 +587,6 @@ mod tests {
                 (t.to_string(), ch)
             })
             .collect()
-    }
-
-    /// A file without a summary whose chunk claims a petabyte of records
-    /// is an error, not an allocation (fuzzing: the mcap crate's linear
-    /// reader reserved the stated size and aborted the process).
-    #[test]
-    fn a_linear_scan_is_bounded_by_the_bytes_that_exist() {
-        let mut body = Vec::new();
-        body.extend(0u64.to_le_bytes()); // message start time
-        body.extend(0u64.to_le_bytes()); // message end time
-        body.extend((1u64 << 50).to_le_bytes()); // uncompressed size
-        body.extend(0u32.to_le_bytes()); // crc
-        body.extend(4u32.to_le_bytes());
-        body.extend(b"zstd");
-        body.extend(8u64.to_le_bytes());
-        body.extend([0x28, 0xb5, 0x2f, 0xfd, 0, 0, 0, 0]);
-        let mut file = b"\x89MCAP0\r\n".to_vec();
-        file.push(0x06);
-        file.extend((body.len() as u64).to_le_bytes());
-        file.extend(body);
-        let mut n = 0;
-        let e = linear_messages(&file, |_| n += 1).unwrap_err();
-        assert!(e.contains("zstd"), "{e}");
-        assert_eq!(n, 0);
-    }
-
-    /// A record length flipped to petabytes is an error, not an
-    /// allocation (the corpus's flip-01 aborted the process through the
-    /// mcap crate's chunk reader).
-    #[test]
-    fn chunk_records_are_bounded_by_the_bytes_that_exist() {
-        let summary = mcap::Summary::default();
-        let mut rec = vec![0x05u8];
-        rec.extend((1u64 << 50).to_le_bytes());
-        rec.extend([0u8; 30]);
-        let e = walk_records(
-            &rec,
-            &mut std::borrow::Cow::Borrowed(&summary),
-            false,
-            &mut |_| {},
-        )
-        .unwrap_err();
-        assert!(e.contains("cut off"), "{e}");
-        let packed = zstd::bulk::compress(&rec, 3).expect("zstd");
-        assert_eq!(
-            decompress("zstd", &packed, rec.len() as u64).expect("inflate"),
-            rec
-        );
-        // A stated size that lies either way is refused, without sizing a
-        // buffer from it.
-        assert!(
-            decompress("zstd", &packed, 1 << 50)
-                .unwrap_err()
-                .contains("header says")
-        );
-        assert!(
-            decompress("zstd", &packed, 3)
-                .unwrap_err()
-                .contains("header says")
-        );
-        assert!(decompress("brotli", &packed, 3).unwrap_err().contains("'brotli'"));
-    }
-
-    /// A file that shrinks while it is read (a copy still in progress, a
-    /// rotated log) must not kill the process: with the file mapped, this
-    /// test dies of SIGBUS.
-    #[test]
-    fn a_file_that_shrinks_while_read_does_not_kill_the_reader() {
-        let path = std::env::temp_dir().join(format!("mp-shrink-{}.mcap", std::process::id()));
-        let data: Vec<u8> = (0..1 << 20).map(|i| (i % 251) as u8).collect();
-        std::fs::write(&path, &data).expect("write");
-        let bytes = file_bytes(&path).expect("open");
-        std::fs::OpenOptions::new()
-            .write(true)
-            .open(&path)
-            .and_then(|f| f.set_len(0))
-            .expect("truncate");
-        let sum: u64 = bytes.iter().map(|&b| b as u64).sum();
-        assert_eq!(sum, data.iter().map(|&b| b as u64).sum::<u64>());
-        let _ = std::fs::remove_file(&path);
     }
 
     #[test]

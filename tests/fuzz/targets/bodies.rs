@@ -34,11 +34,18 @@ fn default_panic_hook() {
 
 /// The MCAP / CDR / session reader, and on a session that opens, the
 /// keyframes and the demonstration (the second pass decodes images).
+/// Inputs of odd length are read at positions, as files over the read
+/// limit are, so both ways of reading are fuzzed.
 pub fn session(data: &[u8]) {
     default_panic_hook();
     let path = scratch("mcap", data);
     let profile = mp_ingest::Profile::default();
-    if let Ok(s) = mp_ingest::Session::open(&path, &profile) {
+    let limit = if data.len() % 2 == 1 {
+        0
+    } else {
+        mp_ingest::mcap_file::READ_LIMIT
+    };
+    if let Ok(s) = mp_ingest::Session::open_reading(&path, &profile, limit) {
         let _ = mp_ingest::keyframes(&s, &profile);
         let _ = mp_ingest::demos::demonstration(&s, &profile, Some("fuzz"), "fuzz", "0", 0);
     }
