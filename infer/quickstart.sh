@@ -8,7 +8,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 out="${1:-quickstart-out}"
-cargo build --release -q -p mp-datasets -p mp-ingest -p mp-infer
+cargo build --release -q -p mp-cli
 bin="$(cargo metadata --format-version 1 --no-deps | python3 -c 'import json,sys; print(json.load(sys.stdin)["target_directory"])')/release"
 rm -rf "$out"
 for task in phone-on-base slide-roll; do

@@ -3,9 +3,10 @@
 
 use std::path::{Path, PathBuf};
 
+use mp_cli::infer_log;
 use mp_datasets::score::score;
 use mp_datasets::session::{Options, generate};
-use mp_infer::policy::{DemoBank, Episode, PolicyConfig, infer_log, predict_step};
+use mp_infer::policy::{DemoBank, Episode, PolicyConfig, predict_step};
 use mp_ingest::{Profile, Session};
 use mp_library::pose::pose_error;
 use mp_library::predictions::PredictionRecord;

@@ -5,7 +5,7 @@
 //! Written as PLY plus a `pairs.json` manifest so that any tool (ours,
 //! Open3D, PCL) can be run on exactly the same clouds.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use mp_library::ply::{read_ply, write_ply};
 use mp_library::pose::{from_row_major, to_row_major};
@@ -77,9 +77,28 @@ pub fn benchmark_pairs(per_shape: usize, seed: u64, noise: f64) -> Vec<Pair> {
         .collect()
 }
 
+#[derive(Debug, thiserror::Error)]
+pub enum PairsError {
+    #[error(transparent)]
+    Io(#[from] mp_library::IoError),
+    #[error(transparent)]
+    Ply(#[from] mp_library::ply::PlyError),
+    #[error("{path}: {message}")]
+    Manifest { path: PathBuf, message: String },
+}
+
+fn io(path: &Path) -> impl FnOnce(std::io::Error) -> PairsError + '_ {
+    move |source| {
+        PairsError::Io(mp_library::IoError {
+            path: path.to_owned(),
+            source,
+        })
+    }
+}
+
 /// Writes the pairs as PLY files and `pairs.json` under `dir`.
-pub fn write_pairs(dir: &Path, pairs: &[Pair]) -> anyhow::Result<()> {
-    std::fs::create_dir_all(dir)?;
+pub fn write_pairs(dir: &Path, pairs: &[Pair]) -> Result<(), PairsError> {
+    std::fs::create_dir_all(dir).map_err(io(dir))?;
     let mut manifest = Vec::new();
     for p in pairs {
         let (s, t) = (format!("{}-source.ply", p.name), format!("{}-target.ply", p.name));
@@ -94,24 +113,32 @@ pub fn write_pairs(dir: &Path, pairs: &[Pair]) -> anyhow::Result<()> {
             transform: m.chunks(4).map(|r| r.to_vec()).collect(),
         });
     }
-    std::fs::write(dir.join("pairs.json"), serde_json::to_string_pretty(&manifest)?)?;
+    let path = dir.join("pairs.json");
+    let text = serde_json::to_string_pretty(&manifest).map_err(|e| PairsError::Manifest {
+        path: path.clone(),
+        message: e.to_string(),
+    })?;
+    std::fs::write(&path, text).map_err(io(&path))?;
     Ok(())
 }
 
 /// Reads a directory written by [`write_pairs`] (or by anyone following
 /// its manifest format).
-pub fn read_pairs(dir: &Path) -> anyhow::Result<Vec<Pair>> {
+pub fn read_pairs(dir: &Path) -> Result<Vec<Pair>, PairsError> {
     let path = dir.join("pairs.json");
-    let text = std::fs::read_to_string(&path).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
-    let manifest: Vec<ManifestEntry> =
-        serde_json::from_str(&text).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    let text = std::fs::read_to_string(&path).map_err(io(&path))?;
+    let bad = |message: String| PairsError::Manifest {
+        path: path.clone(),
+        message,
+    };
+    let manifest: Vec<ManifestEntry> = serde_json::from_str(&text).map_err(|e| bad(e.to_string()))?;
     manifest
         .into_iter()
         .map(|m| {
             let flat: Vec<f64> = m.transform.iter().flatten().copied().collect();
             let arr: [f64; 16] = flat
                 .try_into()
-                .map_err(|_| anyhow::anyhow!("{}: transform of '{}' is not 4x4", path.display(), m.name))?;
+                .map_err(|_| bad(format!("transform of '{}' is not 4x4", m.name)))?;
             Ok(Pair {
                 source: read_ply(dir.join(&m.source))?,
                 target: read_ply(dir.join(&m.target))?,

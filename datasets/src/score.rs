@@ -22,6 +22,12 @@ use crate::truth::{Truth, pose};
 pub enum ScoreError {
     #[error("{path}: {message}")]
     Sidecar { path: PathBuf, message: String },
+    #[error(transparent)]
+    Io(#[from] mp_library::IoError),
+    #[error("{path}:{line}: expected episode,step,phase,m00..m33")]
+    Csv { path: PathBuf, line: usize },
+    #[error(transparent)]
+    Predictions(#[from] mp_library::store::StoreError),
 }
 
 /// Per phase of a step: (TCP pose, object pose) at that keyframe, world frame.
@@ -171,18 +177,20 @@ pub fn score(predictions: &[PredictionRecord], tolerance: (f64, f64)) -> Result<
 }
 
 /// Reads predictions from `mp-infer --out` Parquet or `--csv` CSV.
-pub fn read_predictions(path: &Path) -> anyhow::Result<Vec<PredictionRecord>> {
+pub fn read_predictions(path: &Path) -> Result<Vec<PredictionRecord>, ScoreError> {
     if path.extension().is_some_and(|e| e == "csv") {
-        let text = std::fs::read_to_string(path)?;
+        let text = std::fs::read_to_string(path).map_err(|source| {
+            ScoreError::Io(mp_library::IoError {
+                path: path.to_owned(),
+                source,
+            })
+        })?;
         let mut out = Vec::new();
         for (n, line) in text.lines().enumerate().skip(1) {
             let f: Vec<&str> = line.split(',').collect();
-            let bad = || {
-                anyhow::anyhow!(
-                    "{}:{}: expected episode,step,phase,m00..m33",
-                    path.display(),
-                    n + 1
-                )
+            let bad = || ScoreError::Csv {
+                path: path.to_owned(),
+                line: n + 1,
             };
             if f.len() != 19 {
                 return Err(bad());

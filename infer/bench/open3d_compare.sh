@@ -31,7 +31,7 @@ if [ ! -x "$venv/bin/python" ]; then
     "$venv/bin/pip" install -q open3d-cpu numpy
 fi
 
-cargo build --release -q -p mp-datasets -p mp-infer
+cargo build --release -q -p mp-cli
 target_dir="$(cargo metadata --format-version 1 --no-deps | python3 -c 'import json,sys; print(json.load(sys.stdin)["target_directory"])')"
 if [ ! -f "$pairs/pairs.json" ]; then
     "$target_dir/release/mp-datasets" registration-pairs --out "$pairs" --per-shape "$per_shape"

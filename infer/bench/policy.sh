@@ -13,7 +13,7 @@ cd "$(dirname "$0")/../.."
 out="${1:-bench-out/policy}"
 tests="${2:-4}"
 tasks="${TASKS:-phone-on-base stack-wine plug-charger insert-knife put-plate slide-roll stack-blocks open-door}"
-cargo build --release -q -p mp-datasets -p mp-ingest -p mp-infer
+cargo build --release -q -p mp-cli
 bin="$(cargo metadata --format-version 1 --no-deps | python3 -c 'import json,sys; print(json.load(sys.stdin)["target_directory"])')/release"
 infer="${MP_INFER:-$bin/mp-infer}"
 ingest="${MP_INGEST:-$bin/mp-ingest}"

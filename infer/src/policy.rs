@@ -11,12 +11,8 @@
 //! two-way truncated Chamfer distance, see `registration`) wins.
 
 use std::collections::{BTreeMap, HashMap};
-use std::path::Path;
 use std::time::Instant;
 
-use mp_ingest::clouds::observe;
-use mp_ingest::demos::observation_times;
-use mp_ingest::{Profile, Session, keyframes};
 use mp_library::{DemoSample, Phase, PointCloud, Pose};
 use rayon::prelude::*;
 
@@ -287,7 +283,9 @@ impl Prediction {
     }
 }
 
-fn refusal(step: u32, phase: Phase, key: &str, why: String) -> Prediction {
+/// A prediction that declines to act, saying why (a part out of view, no
+/// demo for the key): the step stays in the output so a user sees it.
+pub fn refusal(step: u32, phase: Phase, key: &str, why: String) -> Prediction {
     Prediction {
         step,
         phase,
@@ -417,96 +415,6 @@ pub struct Episode {
     pub scenes: Vec<StepScene>,
     /// What was skipped while reading the log.
     pub warnings: Vec<String>,
-}
-
-/// Runs the policy on one log.
-///
-/// Errors that concern the whole log (unreadable, no task, a task the
-/// library lacks) are returned; a step that cannot be predicted (a part
-/// out of view, no demo for a key) becomes a refusal in the output and
-/// the other steps go on.
-pub fn infer_log(
-    path: &Path,
-    profile: &Profile,
-    bank: &DemoBank,
-    cfg: &PolicyConfig,
-    task_override: Option<&str>,
-) -> Result<Episode, String> {
-    let session = Session::open(path, profile).map_err(|e| e.to_string())?;
-    let task = task_override
-        .map(str::to_owned)
-        .or_else(|| session.task.clone())
-        .ok_or("no task in the log (pass --task)")?;
-    let steps = bank.steps_of(&task);
-    if steps.is_empty() {
-        return Err(format!(
-            "task '{task}' is not in the library (it holds: {})",
-            bank.tasks().join(", ")
-        ));
-    }
-    let expert = keyframes(&session, profile).ok().map(|k| k.0);
-    let times = match &expert {
-        Some(e) => observation_times(&session, e),
-        None => observation_times(&session, &[]),
-    };
-    let voxel = cfg.registration.voxel;
-    // The session's own warnings first (a cut-off file read up to the
-    // cut, damaged chunks): they say why a prediction may be missing.
-    let mut warnings = session.warnings.clone();
-    let views = observe(&session, profile, &times, voxel, &mut warnings);
-    let mut out = Vec::new();
-    let mut scenes = Vec::new();
-    for (k, (step, object, placement)) in steps.iter().enumerate() {
-        let phases = Phase::ALL;
-        let keys = phases.map(|ph| mp_library::key_for(ph, object, placement));
-        let refuse_all = |out: &mut Vec<Prediction>, why: &str| {
-            for (phase, key) in phases.iter().zip(&keys) {
-                out.push(refusal(*step, *phase, key, why.to_owned()));
-            }
-        };
-        let Some(view) = views.get(k) else {
-            refuse_all(
-                &mut out,
-                "needs the scene after the previous step, which this log does not show",
-            );
-            continue;
-        };
-        let find = |name: &str| {
-            session
-                .labels
-                .iter()
-                .find(|(_, n)| *n == name)
-                .and_then(|(id, _)| view.get(id))
-                .filter(|c| c.len() >= 3)
-        };
-        let (ob, pl) = (find(object), find(placement));
-        if let (Some(o), Some(p)) = (ob, pl) {
-            scenes.push(StepScene {
-                step: *step,
-                object: (object.clone(), o.clone()),
-                placement: (placement.clone(), p.clone()),
-            });
-        }
-        let (Some(ob), Some(pl)) = (ob, pl) else {
-            let missing = if ob.is_none() { object } else { placement };
-            refuse_all(&mut out, &format!("the {missing} is not in view"));
-            continue;
-        };
-        let mut preds = predict_step(bank, cfg, *step, object, placement, ob, pl);
-        for (i, p) in preds.iter_mut().enumerate() {
-            p.expert = expert
-                .as_ref()
-                .and_then(|e| e.get(k))
-                .map(|s| [&s.pick, &s.preplace, &s.place][i].tcp);
-        }
-        out.extend(preds);
-    }
-    Ok(Episode {
-        task,
-        predictions: out,
-        scenes,
-        warnings,
-    })
 }
 
 /// The policy on one step's observed object and placement clouds (world

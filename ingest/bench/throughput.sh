@@ -13,7 +13,7 @@ out="${1:-bench-out/throughput}"
 compress="--uncompressed"
 [ "${2:-}" = "--zstd" ] && compress=""
 hold="${HOLD:-60}"
-cargo build --release -q -p mp-datasets -p mp-ingest
+cargo build --release -q -p mp-cli
 bin="$(cargo metadata --format-version 1 --no-deps | python3 -c 'import json,sys; print(json.load(sys.stdin)["target_directory"])')/release"
 file="$out/phone-on-base-0000.mcap"
 if [ ! -f "$file" ]; then

@@ -1,0 +1,10 @@
+//! The application layer of matchpolicy: the binaries (`src/bin/`) and
+//! the glue they share, over the library crates (`mp-ingest`, `mp-infer`,
+//! `mp-viz`, `mp-datasets`, all peers over `mp-library`).
+//!
+//! - [`episode`]: one recording through the policy (read, observe,
+//!   predict), shared by `mp-infer` and the Python bindings.
+
+pub mod episode;
+
+pub use episode::infer_log;
