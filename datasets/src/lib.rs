@@ -11,11 +11,15 @@
 //! - [`compressed`]: image_transport's jpeg, png and compressedDepth.
 //! - [`foxglove`]: Foxglove's protobuf schemas, for sessions outside ROS.
 //! - [`recording`]: MCAP writing, bare or as a rosbag2 directory.
+//! - [`session`]: one simulated episode, written: it draws the scene
+//!   (`scene`), plans the expert (`expert`), records the cameras and
+//!   state as MCAP, and writes the truth sidecar.
 //! - [`truth`]: the ground-truth sidecar, one serde type for its writer and readers.
 //! - [`score`]: predictions judged against the sidecars, symmetry-aware.
 
 pub mod compressed;
 pub mod defects;
+mod expert;
 pub mod foxglove;
 pub mod mesh;
 pub mod pairs;
@@ -23,6 +27,7 @@ pub mod recording;
 pub mod render;
 pub mod rng;
 pub mod ros;
+mod scene;
 pub mod score;
 pub mod session;
 pub mod tasks;

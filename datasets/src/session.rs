@@ -5,15 +5,16 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use mp_library::{Phase, Pose};
-use nalgebra::{Translation3, UnitQuaternion, Vector3};
+use mp_library::Pose;
 
 use crate::defects::{self, Defects};
+use crate::expert::{OPEN, Script};
 use crate::recording::{Recording, RecordingError};
 use crate::render::{Camera, Floor, Frame, Instance, SceneMesh};
 use crate::ros::{self, Stamp, Transform};
+use crate::scene::{Scene, t};
 use crate::tasks::Task;
-use crate::truth::{CameraTruth, KeyframeTruth, StepTruth, Truth, rows};
+use crate::truth::Truth;
 use crate::{Mesh, Rng};
 use crate::{compressed, foxglove};
 
@@ -94,31 +95,6 @@ pub enum SessionError {
     Option(String),
 }
 
-const OPEN: f64 = 0.08;
-const HOLD: f64 = 0.02;
-
-fn t(x: f64, y: f64, z: f64) -> Pose {
-    Pose::from_parts(Translation3::new(x, y, z), UnitQuaternion::identity())
-}
-
-fn yaw(a: f64) -> Pose {
-    Pose::from_parts(
-        Translation3::identity(),
-        UnitQuaternion::from_axis_angle(&Vector3::z_axis(), a),
-    )
-}
-
-fn smooth(s: f64) -> f64 {
-    let s = s.clamp(0.0, 1.0);
-    s * s * (3.0 - 2.0 * s)
-}
-
-fn interpolate(a: &Pose, b: &Pose, s: f64) -> Pose {
-    let s = smooth(s);
-    let tr = a.translation.vector.lerp(&b.translation.vector, s);
-    Pose::from_parts(Translation3::from(tr), a.rotation.slerp(&b.rotation, s))
-}
-
 /// The gripper at a given opening, in the TCP frame (z: approach, y: the
 /// fingers' closing direction).
 pub fn gripper_mesh(opening: f64) -> Mesh {
@@ -135,24 +111,6 @@ pub fn gripper_mesh(opening: f64) -> Mesh {
         );
     }
     m
-}
-
-/// What moves during the episode.
-enum Motion {
-    /// TCP from one pose to another.
-    Move(Pose, Pose),
-    /// The held object turns about the step's hinge from one angle share
-    /// to another (0 = start, 1 = goal).
-    Turn(f64, f64),
-    Hold(Pose),
-}
-
-struct Segment {
-    start: f64,
-    duration: f64,
-    motion: Motion,
-    opening: (f64, f64),
-    carrying: Option<(usize, usize)>,
 }
 
 /// Topic and frame names for a session (defaults, or the profile's).
@@ -200,21 +158,6 @@ impl Naming {
     }
 }
 
-/// A spot in the square of half-width `half` at least `gap` from every
-/// spot taken so far (the last try after 200, if the table is crowded),
-/// recorded as taken.
-fn free_spot(rng: &mut Rng, placed: &mut Vec<[f64; 2]>, half: f64, gap: f64) -> [f64; 2] {
-    let mut xy = [0.0, 0.0];
-    for _ in 0..200 {
-        xy = [rng.range(-half, half), rng.range(-half, half)];
-        if placed.iter().all(|q| (q[0] - xy[0]).hypot(q[1] - xy[1]) > gap) {
-            break;
-        }
-    }
-    placed.push(xy);
-    xy
-}
-
 /// Simulates one episode of `task` and writes it under `out`; returns the
 /// recording's path (a file, or the rosbag2 directory).
 pub fn generate(task: &Task, seed: u64, opts: &Options, out: &Path) -> Result<PathBuf, SessionError> {
@@ -244,304 +187,8 @@ pub fn generate(task: &Task, seed: u64, opts: &Options, out: &Path) -> Result<Pa
         },
         profile: opts.profile,
     };
-
-    // Scene: parts at random poses, placements first; attached parts where
-    // their placement is; two distractors.
-    let mut poses: Vec<Pose> = vec![Pose::identity(); task.parts.len()];
-    let mut placed: Vec<[f64; 2]> = Vec::new();
-    let placements: Vec<&str> = task.steps.iter().map(|s| s.placement).collect();
-    let mut order: Vec<usize> = (0..task.parts.len()).collect();
-    order.sort_by_key(|&i| !placements.contains(&task.parts[i].name));
-    for i in order {
-        let name = task.parts[i].name;
-        if let Some((_, parent, rel)) = task.attached.iter().find(|a| a.0 == name) {
-            let p = task.parts.iter().position(|q| q.name == *parent).unwrap_or(0);
-            poses[i] = poses[p] * rel;
-            continue;
-        }
-        let xy = free_spot(&mut rng, &mut placed, 0.2, 0.17);
-        let a = if task.name == "open-door" {
-            rng.range(-0.4, 0.4)
-        } else {
-            rng.range(-std::f64::consts::PI, std::f64::consts::PI)
-        };
-        poses[i] = t(xy[0], xy[1], 0.0) * yaw(a);
-    }
-    let mut distractors: Vec<(Mesh, Pose)> = Vec::new();
-    for _ in 0..2 {
-        let mut m = Mesh {
-            texture: 0.025,
-            ..Default::default()
-        };
-        let (sx, sy, sz) = (
-            rng.range(0.015, 0.03),
-            rng.range(0.015, 0.03),
-            rng.range(0.01, 0.03),
-        );
-        let color = [
-            rng.range(40.0, 230.0) as u8,
-            rng.range(40.0, 230.0) as u8,
-            rng.range(40.0, 230.0) as u8,
-        ];
-        m.add_box([0.0, 0.0, sz], [sx, sy, sz], color);
-        let xy = free_spot(&mut rng, &mut placed, 0.27, 0.14);
-        distractors.push((m, t(xy[0], xy[1], 0.0) * yaw(rng.range(-3.0, 3.0))));
-    }
-    // Instance ids drawn anew per episode, as real segmenters do.
-    let id_max: u16 = if opts.mask16 { 60_000 } else { 250 };
-    let mut ids: Vec<u16> = Vec::new();
-    while ids.len() < task.parts.len() + 3 {
-        let id = 1 + rng.below(id_max as usize) as u16;
-        if !ids.contains(&id) {
-            ids.push(id);
-        }
-    }
-    let gripper_id = ids[task.parts.len()];
-    let distractor_ids = [ids[task.parts.len() + 1], ids[task.parts.len() + 2]];
-
-    // Cameras around the table.
-    let cameras: Vec<Camera> = (0..opts.cameras)
-        .map(|k| {
-            let az = 2.0 * std::f64::consts::PI * k as f64 / opts.cameras as f64 + 0.4 + rng.range(-0.1, 0.1);
-            let (r, z) = (0.78, 0.55 + rng.range(-0.05, 0.05));
-            let names = ["front", "left", "right", "back"];
-            Camera::look_at(
-                names[k],
-                [r * az.cos(), r * az.sin(), z],
-                [0.0, 0.0, 0.05],
-                opts.width,
-                opts.height,
-                58.0,
-            )
-        })
-        .collect();
-
-    // The expert's script.
-    let home = t(0.0, 0.0, 0.42)
-        * Pose::from_parts(
-            Translation3::identity(),
-            UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI),
-        );
-    let mut segs: Vec<Segment> = Vec::new();
-    let mut clock = 0.0;
-    let mut tcp = home;
-    let push = |segs: &mut Vec<Segment>,
-                clock: &mut f64,
-                duration: f64,
-                motion: Motion,
-                opening: (f64, f64),
-                carrying| {
-        segs.push(Segment {
-            start: *clock,
-            duration,
-            motion,
-            opening,
-            carrying,
-        });
-        *clock += duration;
-    };
-    push(
-        &mut segs,
-        &mut clock,
-        0.5 + opts.hold.max(0.0),
-        Motion::Hold(tcp),
-        (OPEN, OPEN),
-        None,
-    );
-    let mut step_truth = Vec::new();
-    let mut object_poses = poses.clone();
-    for (si, step) in task.steps.iter().enumerate() {
-        let oi = task.parts.iter().position(|p| p.name == step.object).unwrap_or(0);
-        let pi = task
-            .parts
-            .iter()
-            .position(|p| p.name == step.placement)
-            .unwrap_or(0);
-        let pick = object_poses[oi] * step.grasp;
-        let goal_obj = object_poses[pi] * step.goal;
-        let place = goal_obj * step.grasp;
-        let back = t(0.0, 0.0, -0.1);
-        let mut kf = BTreeMap::new();
-        push(
-            &mut segs,
-            &mut clock,
-            1.5,
-            Motion::Move(tcp, pick * back),
-            (OPEN, OPEN),
-            None,
-        );
-        push(
-            &mut segs,
-            &mut clock,
-            1.0,
-            Motion::Move(pick * back, pick),
-            (OPEN, OPEN),
-            None,
-        );
-        push(&mut segs, &mut clock, 0.3, Motion::Hold(pick), (OPEN, OPEN), None);
-        kf.insert(
-            Phase::Pick.name().to_owned(),
-            KeyframeTruth {
-                time: clock + 0.3,
-                tcp_world: rows(&pick),
-            },
-        );
-        push(&mut segs, &mut clock, 0.6, Motion::Hold(pick), (OPEN, HOLD), None);
-        let carry = Some((oi, si));
-        // To the preplace pose (turning about the hinge, or lifting and
-        // flying), a pause there (the preplace keyframe), then the final
-        // approach to the place pose.
-        let (preplace, final_motion, final_duration) = if step.hinge.is_some() {
-            let preplace = hinge_tcp(task, si, &object_poses, 0.8);
-            push(
-                &mut segs,
-                &mut clock,
-                2.0,
-                Motion::Turn(0.0, 0.8),
-                (HOLD, HOLD),
-                carry,
-            );
-            (preplace, Motion::Turn(0.8, 1.0), 0.8)
-        } else {
-            let lift = t(0.0, 0.0, 0.12) * pick;
-            let preplace = t(0.0, 0.0, 0.08) * place;
-            push(
-                &mut segs,
-                &mut clock,
-                1.0,
-                Motion::Move(pick, lift),
-                (HOLD, HOLD),
-                carry,
-            );
-            push(
-                &mut segs,
-                &mut clock,
-                1.5,
-                Motion::Move(lift, preplace),
-                (HOLD, HOLD),
-                carry,
-            );
-            (preplace, Motion::Move(preplace, place), 1.0)
-        };
-        push(
-            &mut segs,
-            &mut clock,
-            0.6,
-            Motion::Hold(preplace),
-            (HOLD, HOLD),
-            carry,
-        );
-        kf.insert(
-            Phase::Preplace.name().to_owned(),
-            KeyframeTruth {
-                time: clock - 0.3,
-                tcp_world: rows(&preplace),
-            },
-        );
-        push(
-            &mut segs,
-            &mut clock,
-            final_duration,
-            final_motion,
-            (HOLD, HOLD),
-            carry,
-        );
-        kf.insert(
-            Phase::Place.name().to_owned(),
-            KeyframeTruth {
-                time: clock + 0.3,
-                tcp_world: rows(&place),
-            },
-        );
-        push(
-            &mut segs,
-            &mut clock,
-            0.6,
-            Motion::Hold(place),
-            (HOLD, OPEN),
-            None,
-        );
-        push(
-            &mut segs,
-            &mut clock,
-            0.8,
-            Motion::Move(place, place * back),
-            (OPEN, OPEN),
-            None,
-        );
-        tcp = place * back;
-        object_poses[oi] = goal_obj;
-        step_truth.push(StepTruth {
-            step: si + 1,
-            object: step.object.into(),
-            placement: step.placement.into(),
-            keyframes: kf,
-        });
-    }
-    push(
-        &mut segs,
-        &mut clock,
-        0.5 + opts.hold.max(0.0),
-        Motion::Hold(tcp),
-        (OPEN, OPEN),
-        None,
-    );
-    let duration = clock;
-
-    // State at time s: TCP pose, opening, and every part's pose.
-    let state = |s: f64| -> (Pose, f64, Vec<Pose>) {
-        let mut parts = poses.clone();
-        let mut tcp = home;
-        let mut opening = OPEN;
-        for seg in &segs {
-            let u = ((s - seg.start) / seg.duration).clamp(0.0, 1.0);
-            if s < seg.start {
-                break;
-            }
-            opening = seg.opening.0 + (seg.opening.1 - seg.opening.0) * u;
-            tcp = match &seg.motion {
-                Motion::Move(a, b) => interpolate(a, b, u),
-                Motion::Hold(p) => *p,
-                Motion::Turn(a, b) => {
-                    let (_, si) = seg.carrying.unwrap_or((0, 0));
-                    hinge_tcp(
-                        task,
-                        si,
-                        &parts_at_step(task, &poses, si),
-                        a + (b - a) * smooth(u),
-                    )
-                }
-            };
-            if let Some((oi, si)) = seg.carrying {
-                parts[oi] = tcp * task.steps[si].grasp.inverse();
-            }
-        }
-        // Objects released earlier stay at their goals.
-        let mut settled = poses.clone();
-        for (si, step) in task.steps.iter().enumerate() {
-            let oi = task.parts.iter().position(|p| p.name == step.object).unwrap_or(0);
-            let pi = task
-                .parts
-                .iter()
-                .position(|p| p.name == step.placement)
-                .unwrap_or(0);
-            // Released when the gripper starts opening, 0.3 s before the
-            // place keyframe (the midpoint of the opening).
-            let release = step_truth[si].keyframes[Phase::Place.name()].time - 0.3;
-            if s >= release - 1e-9 {
-                settled[oi] = settled[pi] * step.goal;
-            }
-        }
-        for (i, p) in parts.iter_mut().enumerate() {
-            let carried = segs.iter().any(|seg| {
-                seg.carrying.map(|c| c.0) == Some(i) && s >= seg.start && s <= seg.start + seg.duration
-            });
-            if !carried {
-                *p = settled[i];
-            }
-        }
-        (tcp, opening, parts)
-    };
+    let scene = Scene::draw(task, opts, &mut rng);
+    let script = Script::plan(task, &scene.poses, opts.hold);
 
     // Write.
     std::fs::create_dir_all(out).map_err(|source| {
@@ -564,7 +211,81 @@ pub fn generate(task: &Task, seed: u64, opts: &Options, out: &Path) -> Result<Pa
         let p = out.join(format!("{stem}.mcap"));
         (p.clone(), p)
     };
-    let mut rec = Recording::create(&mcap_path, !opts.uncompressed)?;
+    let labels = record(task, seed, opts, &naming, &scene, &script, &mcap_path)?;
+
+    let recording = result_path
+        .file_name()
+        .map(|f| f.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let truth = Truth::of_episode(
+        task,
+        seed,
+        recording,
+        &naming,
+        labels,
+        &scene.poses,
+        script.steps,
+        &scene.cameras,
+    );
+    let sidecar = out.join(format!("{stem}.json"));
+    let text = serde_json::to_string_pretty(&truth).map_err(|e| SessionError::Option(e.to_string()))?;
+    std::fs::write(&sidecar, text).map_err(|source| {
+        SessionError::Io(mp_library::IoError {
+            path: sidecar.clone(),
+            source,
+        })
+    })?;
+    if opts.profile || opts.foxglove {
+        let p = out.join(format!("{stem}.profile.toml"));
+        let mut text = if opts.profile {
+            profile_toml(&naming, &scene.cameras, opts.compressed)
+        } else {
+            String::from("# Session profile for this recording (see recording-conventions.md)\n")
+        };
+        if opts.foxglove {
+            // Foxglove has no joint-state schema: the profile names the
+            // opening's topic and field (top-level keys, before any table).
+            let keys = format!(
+                "gripper_topic = \"{}\"\ngripper_field = \"opening\"\n",
+                naming.topic("/gripper")
+            );
+            let at = text.find("\n[").map_or(text.len(), |i| i + 1);
+            text.insert_str(at, &keys);
+        }
+        std::fs::write(&p, text).map_err(|source| {
+            SessionError::Io(mp_library::IoError {
+                path: p.clone(),
+                source,
+            })
+        })?;
+    }
+    Ok(result_path)
+}
+
+/// Records the episode as MCAP at `mcap_path`: static transforms and the
+/// task, then states, labels, keyframes and camera frames in time order.
+/// Returns the instance labels it recorded (the sidecar holds them too).
+#[allow(clippy::too_many_arguments)]
+fn record(
+    task: &Task,
+    seed: u64,
+    opts: &Options,
+    naming: &Naming,
+    scene: &Scene,
+    script: &Script,
+    mcap_path: &Path,
+) -> Result<BTreeMap<u16, String>, SessionError> {
+    let Scene {
+        poses,
+        distractors,
+        ids,
+        gripper_id,
+        distractor_ids,
+        cameras,
+    } = scene;
+    let (gripper_id, duration) = (*gripper_id, script.duration);
+    let state = |s: f64| script.state(task, poses, s);
+    let mut rec = Recording::create(mcap_path, !opts.uncompressed)?;
     let mut labels: BTreeMap<u16, String> = BTreeMap::new();
     for (i, p) in task.parts.iter().enumerate() {
         labels.insert(ids[i], p.name.to_owned());
@@ -653,7 +374,7 @@ pub fn generate(task: &Task, seed: u64, opts: &Options, out: &Path) -> Result<Pa
         events.push((at(k as f64 + 0.001).0, Ev::Labels));
     }
     if opts.keyframes {
-        for st in &step_truth {
+        for st in &script.steps {
             for (name, kf) in &st.keyframes {
                 events.push((at(kf.time).0, Ev::Keyframe(name.clone())));
             }
@@ -767,120 +488,12 @@ pub fn generate(task: &Task, seed: u64, opts: &Options, out: &Path) -> Result<Pa
                         &mut brng,
                     );
                 }
-                write_frame(&mut rec, &naming, cam, stamp, &frame, opts)?;
+                write_frame(&mut rec, naming, cam, stamp, &frame, opts)?;
             }
         }
     }
     rec.finish(opts.rosbag2)?;
-
-    let truth = Truth {
-        task: task.name.into(),
-        description: task.description.into(),
-        seed,
-        recording: result_path
-            .file_name()
-            .map(|f| f.to_string_lossy().into_owned())
-            .unwrap_or_default(),
-        world_frame: naming.world.clone(),
-        gripper_frame: naming.tcp.clone(),
-        symmetry: task.symmetry,
-        tolerance_translation_m: task.tolerance.0,
-        tolerance_rotation_deg: task.tolerance.1,
-        labels,
-        initial_poses_world: task
-            .parts
-            .iter()
-            .enumerate()
-            .map(|(i, p)| (p.name.to_owned(), rows(&poses[i])))
-            .collect(),
-        steps: step_truth,
-        cameras: cameras
-            .iter()
-            .map(|c| CameraTruth {
-                name: c.name.clone(),
-                width: c.width,
-                height: c.height,
-                k: c.k(),
-                pose_world: rows(&c.pose),
-            })
-            .collect(),
-    };
-    let sidecar = out.join(format!("{stem}.json"));
-    let text = serde_json::to_string_pretty(&truth).map_err(|e| SessionError::Option(e.to_string()))?;
-    std::fs::write(&sidecar, text).map_err(|source| {
-        SessionError::Io(mp_library::IoError {
-            path: sidecar.clone(),
-            source,
-        })
-    })?;
-    if opts.profile || opts.foxglove {
-        let p = out.join(format!("{stem}.profile.toml"));
-        let mut text = if opts.profile {
-            profile_toml(&naming, &cameras, opts.compressed)
-        } else {
-            String::from("# Session profile for this recording (see recording-conventions.md)\n")
-        };
-        if opts.foxglove {
-            // Foxglove has no joint-state schema: the profile names the
-            // opening's topic and field (top-level keys, before any table).
-            let keys = format!(
-                "gripper_topic = \"{}\"\ngripper_field = \"opening\"\n",
-                naming.topic("/gripper")
-            );
-            let at = text.find("\n[").map_or(text.len(), |i| i + 1);
-            text.insert_str(at, &keys);
-        }
-        std::fs::write(&p, text).map_err(|source| {
-            SessionError::Io(mp_library::IoError {
-                path: p.clone(),
-                source,
-            })
-        })?;
-    }
-    Ok(result_path)
-}
-
-/// The parts' poses at the start of step `si` (earlier steps' objects at
-/// their goals).
-fn parts_at_step(task: &Task, initial: &[Pose], si: usize) -> Vec<Pose> {
-    let mut p = initial.to_vec();
-    for step in &task.steps[..si] {
-        let oi = task.parts.iter().position(|q| q.name == step.object).unwrap_or(0);
-        let pi = task
-            .parts
-            .iter()
-            .position(|q| q.name == step.placement)
-            .unwrap_or(0);
-        p[oi] = p[pi] * step.goal;
-    }
-    p
-}
-
-/// TCP pose when the hinged object of step `si` has turned share `s` of the
-/// way from its start to its goal.
-fn hinge_tcp(task: &Task, si: usize, parts: &[Pose], s: f64) -> Pose {
-    let step = &task.steps[si];
-    let oi = task.parts.iter().position(|q| q.name == step.object).unwrap_or(0);
-    let pi = task
-        .parts
-        .iter()
-        .position(|q| q.name == step.placement)
-        .unwrap_or(0);
-    let start = parts[pi].inverse() * parts[oi];
-    let goal = step.goal;
-    let (origin, axis) = step.hinge.unwrap_or(([0.0; 3], [0.0, 0.0, 1.0]));
-    let delta = start.inverse() * goal;
-    let angle = delta.rotation.angle()
-        * delta
-            .rotation
-            .axis()
-            .map_or(1.0, |a| a.dot(&Vector3::from(axis)).signum());
-    let turn = Pose::from_parts(
-        Translation3::identity(),
-        UnitQuaternion::from_axis_angle(&nalgebra::Unit::new_normalize(Vector3::from(axis)), angle * s),
-    );
-    let o = t(origin[0], origin[1], origin[2]);
-    parts[pi] * start * o * turn * o.inverse() * step.grasp
+    Ok(labels)
 }
 
 /// One image on `topic` in the session's envelope: ROS 2 or Foxglove,

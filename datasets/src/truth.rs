@@ -94,3 +94,49 @@ impl Truth {
         serde_json::from_str(&text).map_err(|e| e.to_string())
     }
 }
+
+impl Truth {
+    /// The sidecar of one generated episode: what was recorded, where the
+    /// parts started, the expert's keyframes and the cameras.
+    #[allow(clippy::too_many_arguments)]
+    pub(crate) fn of_episode(
+        task: &crate::tasks::Task,
+        seed: u64,
+        recording: String,
+        naming: &crate::session::Naming,
+        labels: BTreeMap<u16, String>,
+        poses: &[Pose],
+        steps: Vec<StepTruth>,
+        cameras: &[crate::render::Camera],
+    ) -> Truth {
+        Truth {
+            task: task.name.into(),
+            description: task.description.into(),
+            seed,
+            recording,
+            world_frame: naming.world.clone(),
+            gripper_frame: naming.tcp.clone(),
+            symmetry: task.symmetry,
+            tolerance_translation_m: task.tolerance.0,
+            tolerance_rotation_deg: task.tolerance.1,
+            labels,
+            initial_poses_world: task
+                .parts
+                .iter()
+                .zip(poses)
+                .map(|(p, pose)| (p.name.to_owned(), rows(pose)))
+                .collect(),
+            steps,
+            cameras: cameras
+                .iter()
+                .map(|c| CameraTruth {
+                    name: c.name.clone(),
+                    width: c.width,
+                    height: c.height,
+                    k: c.k(),
+                    pose_world: rows(&c.pose),
+                })
+                .collect(),
+        }
+    }
+}
