@@ -152,3 +152,53 @@ fn bad_input_gets_a_typed_error_not_a_panic() {
     let r = register(&line, &line, &cfg, 0).unwrap();
     assert!(r.transform.translation.vector.iter().all(|v| v.is_finite()));
 }
+
+/// Seeds that agree stop early: on a clean, fully overlapping pair the
+/// first two RANSAC guesses land on one mode, so the other three seeds are
+/// never drawn, and the answer is the one all five seeds give. Off, every
+/// seed runs.
+#[test]
+fn seeds_that_agree_stop_early_with_the_same_answer() {
+    let model = make_pair("bracket", 1, 0.0).unwrap().target;
+    let truth = Pose::from_parts(
+        nalgebra::Translation3::new(0.03, -0.02, 0.01),
+        nalgebra::UnitQuaternion::from_euler_angles(0.3, -0.2, 0.9),
+    );
+    let moved = PointCloud {
+        points: model
+            .points
+            .iter()
+            .map(|p| {
+                let q = truth.inverse() * nalgebra::Point3::new(p[0] as f64, p[1] as f64, p[2] as f64);
+                [q.x as f32, q.y as f32, q.z as f32]
+            })
+            .collect(),
+        ..model.clone()
+    };
+    let on = RegistrationConfig::default();
+    let off = RegistrationConfig {
+        stop_when_seeds_agree: false,
+        ..RegistrationConfig::default()
+    };
+    let run = |cfg: &RegistrationConfig| {
+        let s = PreparedCloud::new(&moved, cfg.voxel, &cfg.normals, None, "source").unwrap();
+        let t = PreparedCloud::new(&model, cfg.voxel, &cfg.normals, None, "target").unwrap();
+        mp_infer::registration::register_seeds(&s, &t, cfg, &[0, 1, 2, 3, 4])
+    };
+    let (early, all) = (run(&on), run(&off));
+    assert!(
+        early.ransac_iterations < all.ransac_iterations,
+        "{} vs {} hypotheses",
+        early.ransac_iterations,
+        all.ransac_iterations
+    );
+    for r in [&early, &all] {
+        let e = truth.inverse() * r.transform;
+        assert!(
+            e.translation.vector.norm() < 0.002 && e.rotation.angle().to_degrees() < 1.0,
+            "{} m, {}°",
+            e.translation.vector.norm(),
+            e.rotation.angle().to_degrees()
+        );
+    }
+}

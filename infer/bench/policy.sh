@@ -8,6 +8,10 @@
 # build's (an older commit's, for a before/after) on the same sessions; SPEED=0
 # skips the speed table. DEFECTS="--calib-error 2,0.3 --mask-bleed 1.5
 # --flying-pixels" records demos and tests alike as a real rig would.
+# BASELINE=/path/to/old/mp-infer adds, per task, the baseline's 10-demo
+# success and both builds' seconds per episode at 10 demos × 5 seeds, the
+# two run alternately ROUNDS times (default 2; best of each) on the same
+# library and logs, with the ratio baseline / new.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 out="${1:-bench-out/policy}"
@@ -30,7 +34,13 @@ ok = sum(r["success"] for r in rows)
 print(f"{ok}/{len(rows)}")'
 }
 
-printf "%-14s %10s %10s %12s %10s\n" task "1 demo" "10 demos" "s/ep (10)" "whole (10)"
+base="${BASELINE:-}"
+per_log() { tail -1 "$1" | sed -E 's/.*\(([0-9.]+) s per log\).*/\1/'; }
+if [ -n "$base" ]; then
+    printf "%-14s %10s %10s %10s %11s %11s %7s\n" task "1 demo" "10 demos" "10 (base)" "s/ep base" "s/ep new" ratio
+else
+    printf "%-14s %10s %10s %12s %10s\n" task "1 demo" "10 demos" "s/ep (10)" "whole (10)"
+fi
 for task in $tasks; do
     if [ ! -d "$out/$task/test" ]; then
         "$bin/mp-datasets" generate --task "$task" --episodes 10 --seed 0 ${DEFECTS:-} --out "$out/$task/demos" 2>/dev/null
@@ -39,8 +49,20 @@ for task in $tasks; do
     rm -rf "$out/$task/lib"
     "$ingest" --library "$out/$task/lib" "$out/$task"/demos/*.mcap 2>/dev/null
     "$infer" --library "$out/$task/lib" --demos 1 --out "$out/$task/p1.parquet" "$out/$task"/test/*.mcap > "$out/$task/p1.txt"
+    if [ -n "$base" ]; then
+        best_base=""; best_new=""
+        for _ in $(seq "${ROUNDS:-2}"); do
+            "$base" --library "$out/$task/lib" --demos 10 --out "$out/$task/b10.parquet" "$out/$task"/test/*.mcap > "$out/$task/b10.txt"
+            "$infer" --library "$out/$task/lib" --demos 10 --out "$out/$task/p10.parquet" "$out/$task"/test/*.mcap > "$out/$task/p10.txt"
+            best_base=$(python3 -c "import sys; v=[float(x) for x in sys.argv[1:] if x]; print(min(v))" "$best_base" "$(per_log "$out/$task/b10.txt")")
+            best_new=$(python3 -c "import sys; v=[float(x) for x in sys.argv[1:] if x]; print(min(v))" "$best_new" "$(per_log "$out/$task/p10.txt")")
+        done
+        ratio=$(python3 -c "import sys; print(f'{float(sys.argv[1]) / float(sys.argv[2]):.2f}')" "$best_base" "$best_new")
+        printf "%-14s %10s %10s %10s %11s %11s %7s\n" "$task" "$(rate "$out/$task/p1.parquet")" "$(rate "$out/$task/p10.parquet")" "$(rate "$out/$task/b10.parquet")" "$best_base" "$best_new" "$ratio"
+        continue
+    fi
     "$infer" --library "$out/$task/lib" --demos 10 --out "$out/$task/p10.parquet" "$out/$task"/test/*.mcap > "$out/$task/p10.txt"
-    per=$(tail -1 "$out/$task/p10.txt" | sed -E 's/.*\(([0-9.]+) s per log\).*/\1/')
+    per=$(per_log "$out/$task/p10.txt")
     whole="-"
     if [ -n "${VARIANTS:-}" ]; then
         "$infer" --library "$out/$task/lib" --demos 10 --variant whole --out "$out/$task/pw.parquet" "$out/$task"/test/*.mcap > "$out/$task/pw.txt"

@@ -78,6 +78,13 @@ pub struct RegistrationConfig {
     /// The same cap for the other direction (target points to the moved
     /// source). Default 2.5·voxel.
     pub score_cap_target: f64,
+    /// Stop drawing RANSAC seeds once the two best guesses so far agree
+    /// (within two voxels and 3°, the test that also keeps them from being
+    /// refined twice): further seeds on the same correspondences land on
+    /// the same mode, and on large clouds each costs a quarter of the
+    /// registration. Seeds that disagree (a hard pair, a near-symmetric
+    /// part) all run. Default true.
+    pub stop_when_seeds_agree: bool,
 }
 
 impl RegistrationConfig {
@@ -96,6 +103,7 @@ impl RegistrationConfig {
             score_cap: 10.0 * voxel,
             score_cap_target: 2.5 * voxel,
             color_weight: 0.01,
+            stop_when_seeds_agree: true,
         }
     }
 }

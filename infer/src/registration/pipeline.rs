@@ -207,6 +207,10 @@ pub fn register_seeds(
     let (mut ransac_iterations, mut icp_iterations) = (0, 0);
     let t = Instant::now();
     let mut globals: Vec<Candidate> = Vec::new();
+    let near = |a: &Pose, b: &Pose| {
+        let d = a.inverse() * b;
+        d.translation.vector.norm() < 2.0 * cfg.voxel && d.rotation.angle() < 3f64.to_radians()
+    };
     for &seed in seeds {
         if let Some(g) = ransac(sf.points(), tf.points(), &tf.tree, &corres, &rcfg, seed) {
             ransac_iterations += g.iterations;
@@ -215,6 +219,14 @@ pub fn register_seeds(
                 cost: judge(&g.pose),
                 strategy: Strategy::Ransac,
             });
+        }
+        if cfg.stop_when_seeds_agree && globals.len() >= 2 {
+            // The two best so far, earlier seeds first among equals.
+            let mut order: Vec<&Candidate> = globals.iter().collect();
+            order.sort_by(|a, b| a.cost.total_cmp(&b.cost));
+            if near(&order[0].pose, &order[1].pose) {
+                break;
+            }
         }
     }
     let ransac_ms = ms(t);
@@ -230,10 +242,7 @@ pub fn register_seeds(
             let mut refined: Vec<Pose> = Vec::new();
             for c0 in cands {
                 let mut cand = c0;
-                let near = refined.iter().any(|r| {
-                    let d = r.inverse() * c0.pose;
-                    d.translation.vector.norm() < 2.0 * cfg.voxel && d.rotation.angle() < 3f64.to_radians()
-                });
+                let near = refined.iter().any(|r| near(r, &c0.pose));
                 if cfg.refine && !near && refined.len() < limit {
                     refined.push(c0.pose);
                     let (p1, it) = refine(src, tgt, &c0.pose, cfg, false);
