@@ -136,6 +136,50 @@ fn a_damaged_input_fails_the_run_but_not_the_batch() {
     assert_eq!(samples, 3, "{log}");
 }
 
+/// `--inspect` over a batch: an unreadable input is named and the inputs
+/// after it are still inspected; the exit status says one failed.
+#[test]
+fn inspect_goes_on_past_an_unreadable_input() {
+    let (dir, good) = dir_with_session("inspect", 5);
+    let gone = dir.join("gone.mcap");
+    let out = Command::new(env!("CARGO_BIN_EXE_mp-ingest"))
+        .arg("--inspect")
+        .arg(&gone)
+        .arg(&good)
+        .output()
+        .expect("run mp-ingest");
+    let (stdout, stderr) = (
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr),
+    );
+    assert_eq!(out.status.code(), Some(2), "{stderr}");
+    assert!(stderr.contains("gone.mcap"), "{stderr}");
+    assert!(
+        stdout.contains("keyframes (") && stdout.contains("step 1 pick"),
+        "the good input after it was inspected: {stdout}"
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// A recording that fails for a plain reason (a profile naming cameras it
+/// does not have) is not called damaged: only lost bytes are damage, not
+/// every warning that came before the failure.
+#[test]
+fn a_failure_after_a_harmless_warning_is_not_called_damage() {
+    let (dir, good) = dir_with_session("plain-failure", 6);
+    let profile = dir.join("wrong.toml");
+    std::fs::write(
+        &profile,
+        "[cameras.top]\ncolor = \"/top/rgb\"\ndepth = \"/top/depth\"\ninfo = \"/top/info\"\nmask = \"/top/seg\"\n",
+    )
+    .expect("profile");
+    let (code, log) = ingest(&dir.join("lib"), &profile, &good);
+    assert!(!code, "{log}");
+    assert!(log.contains("/top/"), "the cause is the missing topics: {log}");
+    assert!(!log.contains("is damaged"), "{log}");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
 #[test]
 fn the_same_recording_twice_in_a_batch_is_ingested_once() {
     let (dir, session) = dir_with_session("twice", 6);

@@ -73,7 +73,7 @@ pub fn make_pair(shape_name: &str, seed: u64, noise: f64) -> Option<Pair> {
 pub fn benchmark_pairs(per_shape: usize, seed: u64, noise: f64) -> Vec<Pair> {
     crate::shape_names()
         .iter()
-        .flat_map(|s| (0..per_shape).filter_map(move |k| make_pair(s, seed + k as u64, noise)))
+        .flat_map(|s| (0..per_shape).filter_map(move |k| make_pair(s, seed.wrapping_add(k as u64), noise)))
         .collect()
 }
 

@@ -345,7 +345,9 @@ fn record(
                 &ros::tf_message(stamp, &tfs),
             )
         };
-    let stamp0 = Stamp(1_700_000_000_000_000_000 + seed * 1_000_000_000);
+    // One episode's clock per seed, a second of epoch apart (seeds past
+    // ten million share clocks rather than overflow).
+    let stamp0 = Stamp(1_700_000_000_000_000_000 + (seed % 10_000_000) * 1_000_000_000);
     let at = |s: f64| Stamp(stamp0.0 + (s * 1e9).round() as u64);
     let static_items: Vec<_> = statics.iter().map(|(f, p)| tf_of(&naming.world, f, p)).collect();
     write_tf(&mut rec, "/tf_static", at(0.0), &static_items)?;

@@ -141,7 +141,7 @@ impl Batch {
             &hash,
             self.now_ms,
         )
-        .map_err(|error| match session.warnings.first() {
+        .map_err(|error| match session.damage.first() {
             Some(w) => BatchError::Damaged {
                 error,
                 damage: w.clone(),

@@ -26,6 +26,9 @@ pub const MAGIC: &[u8] = b"\x89MCAP0\r\n";
 /// read at positions.
 pub const READ_LIMIT: u64 = 1 << 30;
 
+/// The largest uncompressed chunk read (1 GiB).
+pub const MAX_CHUNK: u64 = 1 << 30;
+
 /// A recording file's bytes, in memory or read where they are needed.
 pub enum McapFile {
     Memory(Vec<u8>),
@@ -223,6 +226,15 @@ fn walk_chunk(
 /// A chunk's records, decompressed: at most `size` bytes are produced,
 /// however the stream claims otherwise, and fewer is an error.
 fn decompress(compression: &str, data: &[u8], size: u64) -> Result<Vec<u8>, String> {
+    // A stated size is also a claim: a few kilobytes of zstd can expand to
+    // gigabytes. Writers chunk at megabytes (rosbag2 and the mcap CLI
+    // default to 768 KiB-8 MiB; one chunk holds at least one message, so a
+    // raw 4K frame makes 25 MB), so a gigabyte is damage, not a recording.
+    if size > MAX_CHUNK {
+        return Err(format!(
+            "{compression} chunk claims {size} bytes uncompressed, more than the {MAX_CHUNK} a chunk may hold here"
+        ));
+    }
     let mut out = Vec::new();
     let limit = size.saturating_add(1);
     let read = match compression {
@@ -426,6 +438,11 @@ mod tests {
         // buffer from it.
         assert!(
             decompress("zstd", &packed, 1 << 50)
+                .unwrap_err()
+                .contains("claims")
+        );
+        assert!(
+            decompress("zstd", &packed, MAX_CHUNK)
                 .unwrap_err()
                 .contains("header says")
         );

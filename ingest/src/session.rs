@@ -54,6 +54,9 @@ pub struct Session {
     pub annotations: Vec<(Nanos, String)>,
     pub task: Option<String>,
     pub cameras: Vec<CameraStreams>,
+    /// The warnings that say bytes were lost (a damaged chunk skipped, a
+    /// scan stopped at a cut): when ingest then fails, they are its cause.
+    pub damage: Vec<String>,
     /// Files above this size are read at positions (see [`McapFile`]).
     pub(crate) read_limit: u64,
     /// Problems that did not stop reading: bad messages skipped, a cut-off
@@ -224,6 +227,7 @@ impl Session {
             cameras: Vec::new(),
             warnings: Vec::new(),
             decoder: Default::default(),
+            damage: Vec::new(),
             read_limit,
         };
         s.warnings.extend(bag_warnings);
@@ -264,10 +268,12 @@ impl Session {
                             }
                         }
                         Err(e) => {
-                            s.warnings.push(format!(
+                            let w = format!(
                                 "{}: skipped a damaged chunk ({e}); the other chunks were kept",
                                 file.display()
-                            ));
+                            );
+                            s.damage.push(w.clone());
+                            s.warnings.push(w);
                         }
                     }
                 }
@@ -297,10 +303,12 @@ impl Session {
                     }
                     _ => "none".into(),
                 };
-                s.warnings.push(format!(
+                let w = format!(
                     "{}: no summary, and {cause}: kept {kept} messages ({upto}); whatever was recorded after that is lost",
                     file.display()
-                ));
+                );
+                s.damage.push(w.clone());
+                s.warnings.push(w);
             }
         }
         s.tf.finish();

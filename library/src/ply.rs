@@ -415,10 +415,16 @@ impl<'a> Rows<'a> {
                         Property::List { count, item } => {
                             let end = self.pos + count.size();
                             let b = self.bytes.get(self.pos..end).ok_or_else(truncated)?;
+                            // A float count (`list float int`) may claim 1e30:
+                            // the span is checked, never wrapped.
                             let n = count.read(b, *big).max(0.0) as usize;
-                            let items = self.bytes.get(end..end + n * item.size()).ok_or_else(truncated)?;
+                            let stop = n
+                                .checked_mul(item.size())
+                                .and_then(|len| end.checked_add(len))
+                                .ok_or_else(truncated)?;
+                            let items = self.bytes.get(end..stop).ok_or_else(truncated)?;
                             list.extend(items.chunks_exact(item.size()).map(|c| item.read(c, *big)));
-                            self.pos = end + n * item.size();
+                            self.pos = stop;
                             out.push(f64::NAN);
                         }
                     }
@@ -601,6 +607,13 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("tri.ply") && e.contains("vertex index 9"), "{e}");
+        // A float list count of 1e30 overflows the span: an error, not a
+        // wrapped range.
+        let mut huge = b"ply\nformat binary_little_endian 1.0\nelement vertex 1\nproperty float x\nproperty float y\nproperty float z\nelement face 1\nproperty list float int vertex_indices\nend_header\n".to_vec();
+        huge.extend([0u8; 12]);
+        huge.extend(1e30f32.to_le_bytes());
+        huge.extend([0u8; 16]);
+        assert!(parse_ply_mesh(&huge, Path::new("huge.ply")).is_err());
         // Cut inside the face list: truncated, not a panic.
         assert!(parse_ply_mesh(&tri[..n - 1], Path::new("tri.ply")).is_err());
     }

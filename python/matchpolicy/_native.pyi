@@ -39,7 +39,7 @@ def register(
     target_colors: npt.ArrayLike | None = None,
 ) -> RegistrationResult:
     """Registers `source` onto `target` ((N, 3) arrays, metres). Colours
-    are (N, 3), uint8 or floats in [0, 1]."""
+    are (N, 3), integers 0-255 (uint8, int64, ...) or floats in [0, 1]."""
 
 def ingest(
     paths: Sequence[str | PathLike[str]],

@@ -48,8 +48,13 @@ fn arrow_err(e: arrow::error::ArrowError) -> PyErr {
     fail(&e)
 }
 
-/// An (N, 3) array of points, with optional (N, 3) colours: uint8 as they
-/// are, any other dtype read as Open3D's floats in [0, 1].
+/// numpy's dtype kind of `a` ("u", "i", "f", ...), if it has one.
+fn dtype_kind(a: &Bound<'_, PyAny>) -> Option<String> {
+    a.getattr("dtype").ok()?.getattr("kind").ok()?.extract().ok()
+}
+
+/// An (N, 3) array of points, with optional (N, 3) colours: integers as
+/// 0-255 (uint8 as they are), floats as Open3D's [0, 1].
 fn cloud(
     what: &str,
     points: &PyArrayLike2<'_, f64, AllowTypeChange>,
@@ -76,6 +81,21 @@ fn cloud(
                     .into_iter()
                     .filter(|r| r.len() == 3)
                     .map(|r| [r[0], r[1], r[2]])
+                    .collect()
+            } else if matches!(dtype_kind(c).as_deref(), Some("i" | "u")) {
+                // Integers are 0-255 whatever their width (numpy's default
+                // int64 included); read as floats they would all be white.
+                let ci: PyArrayLike2<i64, AllowTypeChange> = c.extract()?;
+                let a = ci.as_array();
+                if let Some(v) = a.iter().find(|v| !(0..=255).contains(*v)) {
+                    return Err(PyValueError::new_err(format!(
+                        "{what}_colors: integer colours must be 0-255, found {v}"
+                    )));
+                }
+                a.rows()
+                    .into_iter()
+                    .filter(|r| r.len() == 3)
+                    .map(|r| [r[0] as u8, r[1] as u8, r[2] as u8])
                     .collect()
             } else {
                 let cf: PyArrayLike2<f64, AllowTypeChange> = c.extract()?;
@@ -494,7 +514,7 @@ fn generate(py: Python<'_>, task: &str, out: PathBuf, episodes: u64, seed: u64) 
     py.detach(|| {
         (0..episodes)
             .map(|k| {
-                mp_datasets::session::generate(&t, seed + k, &options, &out)
+                mp_datasets::session::generate(&t, seed.wrapping_add(k), &options, &out)
                     .map(|p| p.display().to_string())
                     .map_err(|e| fail(&e))
             })

@@ -59,6 +59,11 @@ def test_float32_and_colours_are_accepted():
     assert np.abs(a.transform[:3, 3] + 0.003).max() < 0.0015
     # uint8 and the same colours as floats in [0, 1] are the same input.
     assert np.array_equal(a.transform, b.transform)
+    # numpy's default integers are 0-255 too, not floats to clamp.
+    c = mp.register(source, target, source_colors=colors.astype(np.int64), target_colors=colors.astype(np.int64))
+    assert np.array_equal(a.transform, c.transform)
+    with pytest.raises(ValueError, match="0-255"):
+        mp.register(source, target, source_colors=colors.astype(np.int64) + 100)
 
 
 def test_same_seed_same_result():

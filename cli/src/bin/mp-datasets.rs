@@ -216,7 +216,7 @@ fn main() -> anyhow::Result<()> {
             };
             let started = std::time::Instant::now();
             for k in 0..episodes {
-                let path = mp_datasets::session::generate(&t, seed + k, &opts, &out)?;
+                let path = mp_datasets::session::generate(&t, seed.wrapping_add(k), &opts, &out)?;
                 eprintln!("[{}/{episodes}] {}", k + 1, path.display());
             }
             eprintln!(

@@ -52,7 +52,9 @@ struct Args {
 
 const EXIT_STATUS: &str = "Exit status: 0 when every input was ingested (or was in the library \
 already); 2 when some inputs failed (each named where it failed and again in a summary at the end; \
-the rest were ingested); 1 when the run could not start (the library locked or unwritable, a bad profile).";
+the rest were ingested); 1 when the run could not start (the library locked or unwritable, a bad profile). \
+With --inspect: 0 when every input was read and has keyframes, 2 when some could not be read or have \
+none (they would not ingest; each is named and the rest are still inspected).";
 
 struct Totals {
     episodes: usize,
@@ -279,12 +281,23 @@ fn main() -> ExitCode {
             // were ingested.
             return Ok(t.failed == 0);
         }
+        // An input that cannot be read is named and the rest are still
+        // inspected; it, or one with no keyframes (it would not ingest),
+        // makes the exit status 2.
         let mut all = true;
         for input in &args.inputs {
             let given = args.profile.as_ref().map(|_| &profile);
-            let (profile, _) = Profile::for_recording(given, input)?;
-            all &= inspect(input, &profile, args.task.as_deref())
-                .with_context(|| format!("inspecting {}", input.display()))?;
+            let inspected = Profile::for_recording(given, input)
+                .map_err(anyhow::Error::from)
+                .and_then(|(profile, _)| inspect(input, &profile, args.task.as_deref()))
+                .with_context(|| format!("inspecting {}", input.display()));
+            match inspected {
+                Ok(ok) => all &= ok,
+                Err(e) => {
+                    eprintln!("error: {}", mp_library::report::one_line(e.chain()));
+                    all = false;
+                }
+            }
         }
         Ok(all)
     };
