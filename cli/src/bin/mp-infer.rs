@@ -128,14 +128,25 @@ impl Shard {
     /// Whether a log belongs to this shard: by its content hash (the
     /// library's), so renaming or reordering the inputs moves nothing; an
     /// unreadable log goes by its name, so its error row is in one shard.
+    ///
+    /// A log this machine cannot read may be readable on another, which
+    /// then shards it by content: it could be inferred twice or not at
+    /// all, so the fallback is said on stderr.
     fn holds(&self, log: &str) -> bool {
-        let key = mp_ingest::batch::source_hash(std::path::Path::new(log))
-            .ok()
-            .and_then(|h| u64::from_str_radix(&h, 16).ok())
-            .unwrap_or_else(|| {
-                let h = mp_ingest::demos::content_hash([log.as_bytes()]);
-                u64::from_str_radix(&h, 16).unwrap_or(0)
-            });
+        let by_name = || {
+            let h = mp_ingest::demos::content_hash([log.as_bytes()]);
+            u64::from_str_radix(&h, 16).unwrap_or(0)
+        };
+        let key = match mp_ingest::batch::source_hash(std::path::Path::new(log)) {
+            Ok(h) => u64::from_str_radix(&h, 16).unwrap_or_else(|_| by_name()),
+            Err(e) => {
+                eprintln!(
+                    "warning: {log}: sharded by its name, not its content, since it cannot be read here ({e}); \
+                     if another shard's machine can read it, it may be inferred there too"
+                );
+                by_name()
+            }
+        };
         key % self.count == self.index
     }
 
