@@ -64,8 +64,50 @@ pub(crate) fn write_atomic(
 /// hold: ten million (three million episodes of one step).
 pub const MAX_ROWS: u64 = 10_000_000;
 
+/// A Parquet file's bytes as the parquet crate reads them, except that a
+/// read at the end is an error. Its page-header reader skips fields by
+/// copying through `Read::take`, which stops quietly at the end of the
+/// input: a damaged header listing billions of fields past the end spun
+/// for minutes (fuzzing found a 13 KB file). With the end an error, such a
+/// header is a damaged file at once. A well-formed file is never read past
+/// its end.
+struct Strict(bytes::Bytes);
+
+impl parquet::file::reader::Length for Strict {
+    fn len(&self) -> u64 {
+        self.0.len() as u64
+    }
+}
+
+impl parquet::file::reader::ChunkReader for Strict {
+    type T = StrictRead;
+
+    fn get_read(&self, start: u64) -> parquet::errors::Result<StrictRead> {
+        self.0.get_read(start).map(StrictRead)
+    }
+
+    fn get_bytes(&self, start: u64, length: usize) -> parquet::errors::Result<bytes::Bytes> {
+        self.0.get_bytes(start, length)
+    }
+}
+
+struct StrictRead(bytes::buf::Reader<bytes::Bytes>);
+
+impl std::io::Read for StrictRead {
+    fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
+        let n = self.0.read(buf)?;
+        if n == 0 && !buf.is_empty() {
+            return Err(std::io::Error::new(
+                std::io::ErrorKind::UnexpectedEof,
+                "a page header runs past the end of the file",
+            ));
+        }
+        Ok(n)
+    }
+}
+
 pub(crate) fn read_batches(path: &Path) -> Result<Vec<RecordBatch>, StoreError> {
-    let file = File::open(path).map_err(io(path))?;
+    let file = Strict(bytes::Bytes::from(std::fs::read(path).map_err(io(path))?));
     // The parquet crate panics on some damaged pages (fuzzing found one in
     // its RLE decoder): contained here, a damaged file is that file's
     // error, and the rest of the library stays readable.
