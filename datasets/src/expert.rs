@@ -95,12 +95,7 @@ impl Script {
         let mut step_truth = Vec::new();
         let mut object_poses = poses.to_vec();
         for (si, step) in task.steps.iter().enumerate() {
-            let oi = task.parts.iter().position(|p| p.name == step.object).unwrap_or(0);
-            let pi = task
-                .parts
-                .iter()
-                .position(|p| p.name == step.placement)
-                .unwrap_or(0);
+            let (oi, pi) = part_indices(task, step);
             let pick = object_poses[oi] * step.grasp;
             let goal_obj = object_poses[pi] * step.goal;
             let place = goal_obj * step.grasp;
@@ -264,12 +259,7 @@ impl Script {
         // Objects released earlier stay at their goals.
         let mut settled = poses.to_vec();
         for (si, step) in task.steps.iter().enumerate() {
-            let oi = task.parts.iter().position(|p| p.name == step.object).unwrap_or(0);
-            let pi = task
-                .parts
-                .iter()
-                .position(|p| p.name == step.placement)
-                .unwrap_or(0);
+            let (oi, pi) = part_indices(task, step);
             // Released when the gripper starts opening, 0.3 s before the
             // place keyframe (the midpoint of the opening).
             let release = self.steps[si].keyframes[Phase::Place.name()].time - 0.3;
@@ -289,17 +279,18 @@ impl Script {
     }
 }
 
+/// The indices of a step's object and placement among the task's parts.
+fn part_indices(task: &Task, step: &crate::tasks::Step) -> (usize, usize) {
+    let find = |name: &str| task.parts.iter().position(|p| p.name == name).unwrap_or(0);
+    (find(step.object), find(step.placement))
+}
+
 /// The parts' poses at the start of step `si` (earlier steps' objects at
 /// their goals).
 fn parts_at_step(task: &Task, initial: &[Pose], si: usize) -> Vec<Pose> {
     let mut p = initial.to_vec();
     for step in &task.steps[..si] {
-        let oi = task.parts.iter().position(|q| q.name == step.object).unwrap_or(0);
-        let pi = task
-            .parts
-            .iter()
-            .position(|q| q.name == step.placement)
-            .unwrap_or(0);
+        let (oi, pi) = part_indices(task, step);
         p[oi] = p[pi] * step.goal;
     }
     p
@@ -309,12 +300,7 @@ fn parts_at_step(task: &Task, initial: &[Pose], si: usize) -> Vec<Pose> {
 /// way from its start to its goal.
 fn hinge_tcp(task: &Task, si: usize, parts: &[Pose], s: f64) -> Pose {
     let step = &task.steps[si];
-    let oi = task.parts.iter().position(|q| q.name == step.object).unwrap_or(0);
-    let pi = task
-        .parts
-        .iter()
-        .position(|q| q.name == step.placement)
-        .unwrap_or(0);
+    let (oi, pi) = part_indices(task, step);
     let start = parts[pi].inverse() * parts[oi];
     let goal = step.goal;
     let (origin, axis) = step.hinge.unwrap_or(([0.0; 3], [0.0, 0.0, 1.0]));
