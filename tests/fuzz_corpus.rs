@@ -46,3 +46,38 @@ fn the_library_corpus_replays() {
         "an empty corpus tests nothing"
     );
 }
+
+/// The fuzzers' Parquet finds are each refused as that file's damage,
+/// and the well-formed files beside them (ours and pyarrow's) still read:
+/// the size checks reject lies, not layouts.
+#[test]
+fn damaged_parquet_files_are_named_and_good_ones_read() {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fuzz/corpus/library");
+    let read = |name: &str| mp_library::store::read_file(&dir.join(name));
+    // A footer list claiming 1.7 billion elements (once a 175 GB
+    // allocation that aborted the process).
+    let err = read("crash-footer-list-alloc.parquet").unwrap_err().to_string();
+    assert!(
+        err.contains("damaged footer") && err.contains("elements"),
+        "{err}"
+    );
+    // A footer of booleans the parquet crate took 3 s to skip.
+    let err = read("slow-unit-704dac0dc3b641691d51e837bc9e901ab2ee69ec")
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("damaged footer"), "{err}");
+    // A page header listing 247 million fields past the end of the file
+    // (once minutes of empty reads).
+    let err = read("timeout-313c155554b9fa0f36515b9bafe18674750a9400")
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("damaged page header"), "{err}");
+    for good in ["samples.parquet", "samples-pyarrow.parquet"] {
+        let samples = read(good).unwrap_or_else(|e| panic!("{good}: {e}"));
+        assert!(!samples.is_empty(), "{good}");
+    }
+    for good in ["predictions.parquet", "predictions-pyarrow.parquet"] {
+        let rows = mp_library::predictions::read(&dir.join(good)).unwrap_or_else(|e| panic!("{good}: {e}"));
+        assert!(!rows.is_empty(), "{good}");
+    }
+}

@@ -108,9 +108,15 @@ impl std::io::Read for StrictRead {
 
 pub(crate) fn read_batches(path: &Path) -> Result<Vec<RecordBatch>, StoreError> {
     let file = Strict(bytes::Bytes::from(std::fs::read(path).map_err(io(path))?));
+    let damaged = |crate::thrift_bounds::Damage(why)| StoreError::Parquet {
+        path: path.to_owned(),
+        message: why,
+    };
+    crate::thrift_bounds::check_footer(&file.0).map_err(damaged)?;
     // The parquet crate panics on some damaged pages (fuzzing found one in
     // its RLE decoder): contained here, a damaged file is that file's
     // error, and the rest of the library stays readable.
+    let file_bytes = file.0.clone();
     let read = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
         let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(|e| parquet_error(path, e))?;
         // Run-length encoding lets a few kilobytes claim a billion rows
@@ -132,6 +138,7 @@ pub(crate) fn read_batches(path: &Path) -> Result<Vec<RecordBatch>, StoreError> 
                 ),
             });
         }
+        crate::thrift_bounds::check_pages(&file_bytes, meta).map_err(damaged)?;
         let reader = builder.build().map_err(|e| parquet_error(path, e))?;
         reader.map(|b| b.map_err(|e| parquet_error(path, e))).collect()
     }));

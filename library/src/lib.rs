@@ -27,6 +27,7 @@ pub mod predictions;
 pub mod report;
 pub mod store;
 pub mod store_error;
+mod thrift_bounds;
 pub mod voxel;
 
 pub use cloud::{CloudError, PointCloud};
