@@ -43,121 +43,64 @@ impl Default for CorrespondenceConfig {
 /// (source index, target index) pairs.
 pub type Correspondences = Vec<(u32, u32)>;
 
-/// Squared distance between two features. On x86_64 with explicit SSE2
-/// (part of the x86_64 baseline, so always present): LLVM leaves the
-/// 33-wide loop scalar, and this is the innermost loop of the matcher.
-#[inline]
+/// Squared distance between two features, as the matcher computes it:
+/// `|a|² + |b|² − 2 a·b`, each sum a chain of fused multiply-adds over the
+/// bins in order. The dot-product form turns the distance matrix into a
+/// matrix product (one FMA per bin and pair, where the difference form
+/// takes three operations), and fused operations round the same with or
+/// without hardware FMA, so every machine and every split of the work
+/// gets the same bits. FPFH bins sum to 100 per histogram, so the
+/// cancellation costs about 1e-3 of a squared distance of order 10²-10⁴:
+/// only exact near-ties can turn.
+#[cfg(test)]
 fn dist2(a: &Feature, b: &Feature) -> f32 {
-    #[cfg(target_arch = "x86_64")]
-    {
-        use std::arch::x86_64::_mm_storeu_ps;
-        let mut lanes = [0.0f32; 4];
-        // SAFETY: SSE2 is part of the x86_64 baseline; the store writes the
-        // four floats of `lanes`.
-        unsafe { _mm_storeu_ps(lanes.as_mut_ptr(), lane_sums(a, b)) };
-        let d = a[32] - b[32];
-        (lanes[0] + lanes[1]) + (lanes[2] + lanes[3]) + d * d
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        let mut s = 0.0f32;
-        for k in 0..FPFH_BINS {
-            let d = a[k] - b[k];
-            s += d * d;
-        }
-        s
-    }
+    combine(norm2(a), norm2(b), dot(a, b))
 }
 
-/// The squared differences of bins 0..32, summed into four lanes (two
-/// accumulators, added at the end): the part of [`dist2`] that the SSE
-/// forms share, so that they all add the same products in the same order.
-#[cfg(target_arch = "x86_64")]
+fn dot(a: &Feature, b: &Feature) -> f32 {
+    a.iter().zip(b).fold(0.0, |s, (x, y)| x.mul_add(*y, s))
+}
+
+fn norm2(a: &Feature) -> f32 {
+    dot(a, a)
+}
+
 #[inline(always)]
-fn lane_sums(a: &Feature, b: &Feature) -> std::arch::x86_64::__m128 {
-    use std::arch::x86_64::{_mm_add_ps, _mm_loadu_ps, _mm_mul_ps, _mm_setzero_ps, _mm_sub_ps};
-    let (pa, pb) = (a.as_ptr(), b.as_ptr());
-    // SAFETY: SSE2 is part of the x86_64 baseline; every load reads four
-    // floats at offsets 0..32, inside the 33-float arrays.
-    unsafe {
-        let mut acc0 = _mm_setzero_ps();
-        let mut acc1 = _mm_setzero_ps();
-        for k in (0..32).step_by(8) {
-            let d0 = _mm_sub_ps(_mm_loadu_ps(pa.add(k)), _mm_loadu_ps(pb.add(k)));
-            let d1 = _mm_sub_ps(_mm_loadu_ps(pa.add(k + 4)), _mm_loadu_ps(pb.add(k + 4)));
-            acc0 = _mm_add_ps(acc0, _mm_mul_ps(d0, d0));
-            acc1 = _mm_add_ps(acc1, _mm_mul_ps(d1, d1));
+fn combine(na: f32, nb: f32, dot: f32) -> f32 {
+    (na + nb) - (dot + dot)
+}
+
+/// Targets per block: one AVX register's lanes.
+const LANES: usize = 8;
+
+/// The target features bin-major in blocks of [`LANES`], so that one load
+/// gives one bin of eight targets; a missing target's norm is infinite,
+/// which no distance beats.
+struct Blocks {
+    bins: Vec<[[f32; LANES]; FPFH_BINS]>,
+    norms: Vec<[f32; LANES]>,
+    len: usize,
+}
+
+impl Blocks {
+    fn new(f: &[Feature]) -> Self {
+        // An even number of blocks: the vector matcher takes them in pairs.
+        let n = f.len().div_ceil(2 * LANES) * 2;
+        let mut bins = vec![[[0.0; LANES]; FPFH_BINS]; n];
+        let mut norms = vec![[f32::INFINITY; LANES]; n];
+        for (j, x) in f.iter().enumerate() {
+            let (b, l) = (j / LANES, j % LANES);
+            for k in 0..FPFH_BINS {
+                bins[b][k][l] = x[k];
+            }
+            norms[b][l] = norm2(x);
         }
-        _mm_add_ps(acc0, acc1)
-    }
-}
-
-/// [`dist2`] of four rows against one target, bit for bit the same sums:
-/// the target stays in cache for all four, and the four horizontal sums
-/// are done as one 4×4 transpose and two vector adds.
-#[inline(always)]
-fn dist2_x4(rows: [&Feature; 4], b: &Feature) -> [f32; 4] {
-    #[cfg(target_arch = "x86_64")]
-    {
-        reduce_x4(rows.map(|a| lane_sums(a, b)), rows, b)
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        rows.map(|a| dist2(a, b))
-    }
-}
-
-/// [`dist2_x4`] with AVX: one 8-lane register holds exactly the two 4-lane
-/// accumulators of the SSE form (same products, added in the same order),
-/// so the distances are bit for bit the same on machines with and without
-/// AVX, in half the instructions.
-///
-/// # Safety
-/// The CPU must support AVX.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx")]
-#[inline]
-unsafe fn dist2_x4_avx(rows: [&Feature; 4], b: &Feature) -> [f32; 4] {
-    use std::arch::x86_64::{
-        _mm_add_ps, _mm256_add_ps, _mm256_castps256_ps128, _mm256_extractf128_ps, _mm256_loadu_ps,
-        _mm256_mul_ps, _mm256_setzero_ps, _mm256_sub_ps,
-    };
-    let pb = b.as_ptr();
-    let sums = rows.map(|a| {
-        let pa = a.as_ptr();
-        let mut acc = _mm256_setzero_ps();
-        for k in (0..32).step_by(8) {
-            // SAFETY: eight floats at offsets 0..32, inside the arrays.
-            let d = unsafe { _mm256_sub_ps(_mm256_loadu_ps(pa.add(k)), _mm256_loadu_ps(pb.add(k))) };
-            acc = _mm256_add_ps(acc, _mm256_mul_ps(d, d));
+        Self {
+            bins,
+            norms,
+            len: f.len(),
         }
-        _mm_add_ps(_mm256_castps256_ps128(acc), _mm256_extractf128_ps(acc, 1))
-    });
-    reduce_x4(sums, rows, b)
-}
-
-/// Lane sums of four rows' accumulators, plus the 33rd bin: the same
-/// `(l0 + l1) + (l2 + l3) + d²` as [`dist2`], four rows at a time.
-#[cfg(target_arch = "x86_64")]
-#[inline(always)]
-fn reduce_x4(sums: [std::arch::x86_64::__m128; 4], rows: [&Feature; 4], b: &Feature) -> [f32; 4] {
-    use std::arch::x86_64::{_MM_TRANSPOSE4_PS, _mm_add_ps, _mm_set_ps, _mm_storeu_ps};
-    let [mut l0, mut l1, mut l2, mut l3] = sums;
-    let last = |a: &Feature| {
-        let d = a[32] - b[32];
-        d * d
-    };
-    let mut out = [0.0f32; 4];
-    // SAFETY: SSE2 is part of the x86_64 baseline; the store writes the
-    // four floats of `out`.
-    unsafe {
-        // Lane r of `lk` is now lane k of row r's sum.
-        _MM_TRANSPOSE4_PS(&mut l0, &mut l1, &mut l2, &mut l3);
-        let tail = _mm_set_ps(last(rows[3]), last(rows[2]), last(rows[1]), last(rows[0]));
-        let total = _mm_add_ps(_mm_add_ps(_mm_add_ps(l0, l1), _mm_add_ps(l2, l3)), tail);
-        _mm_storeu_ps(out.as_mut_ptr(), total);
     }
-    out
 }
 
 /// Nearest target for every source feature and nearest source for every
@@ -176,68 +119,179 @@ type BlockResult = (Vec<u32>, Vec<(f32, u32)>);
 
 /// Row minima of one block of source rows against every target, and the
 /// block's partial column minima.
-fn block_minima(rows: &[Feature], base: u32, tgt: &[Feature]) -> BlockResult {
+fn block_minima(rows: &[Feature], na: &[f32], base: u32, tgt: &Blocks) -> BlockResult {
     #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx") {
-        // SAFETY: AVX was just detected.
-        return unsafe { block_minima_avx(rows, base, tgt) };
+    if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+        // SAFETY: AVX2 and FMA were just detected.
+        return unsafe { block_minima_avx2(rows, na, base, tgt) };
     }
-    block_minima_with(rows, base, tgt, dist2_x4)
+    block_minima_scalar(rows, na, base, tgt)
 }
 
-/// # Safety
-/// The CPU must support AVX.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx")]
-unsafe fn block_minima_avx(rows: &[Feature], base: u32, tgt: &[Feature]) -> BlockResult {
-    // SAFETY: this function only runs where AVX is present.
-    block_minima_with(rows, base, tgt, |r, b| unsafe { dist2_x4_avx(r, b) })
-}
-
-#[inline(always)]
-fn block_minima_with(
-    rows: &[Feature],
-    base: u32,
-    tgt: &[Feature],
-    dist_x4: impl Fn([&Feature; 4], &Feature) -> [f32; 4],
-) -> BlockResult {
+/// [`block_minima`] one pair at a time: the definition the vector form
+/// must equal bit for bit.
+fn block_minima_scalar(rows: &[Feature], na: &[f32], base: u32, tgt: &Blocks) -> BlockResult {
     let mut row_best = vec![(f32::INFINITY, 0u32); rows.len()];
-    let mut col_best = vec![(f32::INFINITY, 0u32); tgt.len()];
-    let quads = rows.len() / 4 * 4;
-    for (j, t) in tgt.iter().enumerate() {
-        let mut visit = |r: usize, d: f32| {
-            if d < row_best[r].0 {
-                row_best[r] = (d, j as u32);
+    let mut col_best = vec![(f32::INFINITY, 0u32); tgt.len];
+    for (j, col) in col_best.iter_mut().enumerate() {
+        let (b, l) = (j / LANES, j % LANES);
+        for (r, (row, best)) in rows.iter().zip(&mut row_best).enumerate() {
+            let dot = (0..FPFH_BINS).fold(0.0f32, |s, k| row[k].mul_add(tgt.bins[b][k][l], s));
+            let d = combine(na[r], tgt.norms[b][l], dot);
+            if d < best.0 {
+                *best = (d, j as u32);
             }
-            if d < col_best[j].0 {
-                col_best[j] = (d, base + r as u32);
+            if d < col.0 {
+                *col = (d, base + r as u32);
             }
-        };
-        for r in (0..quads).step_by(4) {
-            let d = dist_x4([&rows[r], &rows[r + 1], &rows[r + 2], &rows[r + 3]], t);
-            for (k, d) in d.into_iter().enumerate() {
-                visit(r + k, d);
-            }
-        }
-        for (r, s) in rows.iter().enumerate().skip(quads) {
-            visit(r, dist2(s, t));
         }
     }
     (row_best.into_iter().map(|x| x.1).collect(), col_best)
 }
 
+/// [`block_minima_scalar`] with AVX2 and FMA: four source rows against
+/// sixteen targets (two blocks) per step, one broadcast bin of each row
+/// times one bin of eight targets. Eight accumulators hide the FMA
+/// latency (four would leave the units idle half the time). Each lane
+/// runs the scalar form's chain of fused multiply-adds in the same order,
+/// so the distances are the same bits; minima keep the first of equals per
+/// lane, and lanes are merged by (distance, index), which is the scalar
+/// form's first of equals.
+///
+/// # Safety
+/// The CPU must support AVX2 and FMA.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn block_minima_avx2(rows: &[Feature], na: &[f32], base: u32, tgt: &Blocks) -> BlockResult {
+    use std::arch::x86_64::*;
+    let inf = _mm256_set1_ps(f32::INFINITY);
+    let zero = _mm256_setzero_ps();
+    // Per row: the best distance and target index in each lane.
+    let mut row_best = vec![(inf, zero); rows.len()];
+    let mut col_best = vec![(f32::INFINITY, 0u32); tgt.len];
+    let lane_offsets = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+    let quads = rows.len() / 4 * 4;
+    for (pair, (bins, norms)) in tgt
+        .bins
+        .chunks_exact(2)
+        .zip(tgt.norms.chunks_exact(2))
+        .enumerate()
+    {
+        let first = pair * 2 * LANES;
+        // SAFETY (every load here): eight floats of one `[f32; 8]`.
+        let nb = unsafe {
+            [
+                _mm256_loadu_ps(norms[0].as_ptr()),
+                _mm256_loadu_ps(norms[1].as_ptr()),
+            ]
+        };
+        let jv = [0, 1].map(|h| {
+            _mm256_castsi256_ps(_mm256_add_epi32(
+                _mm256_set1_epi32((first + h * LANES) as i32),
+                lane_offsets,
+            ))
+        });
+        let mut cols = [(inf, zero); 2];
+        let mut visit = |r: usize, best: &mut (__m256, __m256), dot: [__m256; 2]| {
+            let iv = _mm256_castsi256_ps(_mm256_set1_epi32((base + r as u32) as i32));
+            let nr = _mm256_set1_ps(na[r]);
+            for h in 0..2 {
+                let d = _mm256_sub_ps(_mm256_add_ps(nr, nb[h]), _mm256_add_ps(dot[h], dot[h]));
+                let m = _mm256_cmp_ps::<_CMP_LT_OQ>(d, best.0);
+                *best = (_mm256_blendv_ps(best.0, d, m), _mm256_blendv_ps(best.1, jv[h], m));
+                let m = _mm256_cmp_ps::<_CMP_LT_OQ>(d, cols[h].0);
+                cols[h] = (
+                    _mm256_blendv_ps(cols[h].0, d, m),
+                    _mm256_blendv_ps(cols[h].1, iv, m),
+                );
+            }
+        };
+        for (q, (p, best)) in rows.chunks_exact(4).zip(row_best.chunks_exact_mut(4)).enumerate() {
+            let mut acc = [[zero; 2]; 4];
+            for k in 0..FPFH_BINS {
+                let t = unsafe {
+                    [
+                        _mm256_loadu_ps(bins[0][k].as_ptr()),
+                        _mm256_loadu_ps(bins[1][k].as_ptr()),
+                    ]
+                };
+                for (a, row) in acc.iter_mut().zip(p) {
+                    let x = _mm256_set1_ps(row[k]);
+                    a[0] = _mm256_fmadd_ps(x, t[0], a[0]);
+                    a[1] = _mm256_fmadd_ps(x, t[1], a[1]);
+                }
+            }
+            for (i, (dot, best)) in acc.into_iter().zip(best).enumerate() {
+                visit(q * 4 + i, best, dot);
+            }
+        }
+        for (r, (row, best)) in rows.iter().zip(&mut row_best).enumerate().skip(quads) {
+            let mut acc = [zero; 2];
+            for k in 0..FPFH_BINS {
+                let x = _mm256_set1_ps(row[k]);
+                let t = unsafe {
+                    [
+                        _mm256_loadu_ps(bins[0][k].as_ptr()),
+                        _mm256_loadu_ps(bins[1][k].as_ptr()),
+                    ]
+                };
+                acc = [_mm256_fmadd_ps(x, t[0], acc[0]), _mm256_fmadd_ps(x, t[1], acc[1])];
+            }
+            visit(r, best, acc);
+        }
+        for (h, (cd, ci)) in cols.into_iter().enumerate() {
+            let (d, i) = lanes(cd, ci);
+            let at = first + h * LANES;
+            for (l, col) in col_best.iter_mut().skip(at).take(LANES).enumerate() {
+                *col = (d[l], i[l]);
+            }
+        }
+    }
+    let rows_best = row_best
+        .into_iter()
+        .map(|(d, i)| {
+            let (d, i) = lanes(d, i);
+            let mut best = (f32::INFINITY, 0u32);
+            for (d, i) in d.into_iter().zip(i) {
+                if d < best.0 || (d == best.0 && i < best.1) {
+                    best = (d, i);
+                }
+            }
+            best.1
+        })
+        .collect();
+    (rows_best, col_best)
+}
+
+/// The eight lanes of a distance vector and its index vector.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx")]
+fn lanes(d: std::arch::x86_64::__m256, i: std::arch::x86_64::__m256) -> ([f32; LANES], [u32; LANES]) {
+    use std::arch::x86_64::_mm256_storeu_ps;
+    let (mut d8, mut i8) = ([0.0f32; LANES], [0u32; LANES]);
+    // SAFETY: each store writes the eight lanes of an 8-element array.
+    unsafe {
+        _mm256_storeu_ps(d8.as_mut_ptr(), d);
+        _mm256_storeu_ps(i8.as_mut_ptr().cast(), i);
+    }
+    (d8, i8)
+}
+
 fn brute_force(src: &[Feature], tgt: &[Feature]) -> (Vec<u32>, Vec<u32>) {
     const BLOCK: usize = 64;
+    let blocks = Blocks::new(tgt);
+    let na: Vec<f32> = src.iter().map(norm2).collect();
     // Each block of source rows yields its rows' minima and a partial column
     // minimum; partial minima are merged in block order.
-    let blocks: Vec<BlockResult> = src
+    let results: Vec<BlockResult> = src
         .par_chunks(BLOCK)
+        .zip(na.par_chunks(BLOCK))
         .enumerate()
-        .map(|(b, rows)| block_minima(rows, (b * BLOCK) as u32, tgt))
+        .map(|(b, (rows, na))| block_minima(rows, na, (b * BLOCK) as u32, &blocks))
         .collect();
     let mut s2t = Vec::with_capacity(src.len());
     let mut t2s = vec![(f32::INFINITY, 0u32); tgt.len()];
-    for (rows, cols) in blocks {
+    for (rows, cols) in results {
         s2t.extend(rows);
         for (best, c) in t2s.iter_mut().zip(cols) {
             if c.0 < best.0 {
@@ -308,25 +362,39 @@ mod tests {
         let (a, b) = (feats(1, 5)[0], feats(1, 6)[0]);
         let plain: f32 = a.iter().zip(&b).map(|(x, y)| (x - y) * (x - y)).sum();
         assert!((dist2(&a, &b) - plain).abs() <= 1e-3 * plain.max(1.0));
-        assert_eq!(dist2(&a, &a), 0.0);
+        assert!(dist2(&a, &a).abs() <= 1e-6 * norm2(&a));
     }
 
     #[test]
-    fn four_row_kernels_give_dist2_bit_for_bit() {
-        // The matcher's four-row forms (SSE, and AVX where the CPU has it)
-        // must equal one-pair `dist2` exactly, or results would depend on
-        // the block layout and on the machine.
-        let rows = feats(4, 9);
-        let quad = [&rows[0], &rows[1], &rows[2], &rows[3]];
-        for t in feats(50, 10) {
-            let one = quad.map(|r| dist2(r, &t).to_bits());
-            assert_eq!(dist2_x4(quad, &t).map(f32::to_bits), one);
-            #[cfg(target_arch = "x86_64")]
-            if std::arch::is_x86_feature_detected!("avx") {
-                // SAFETY: AVX was just detected.
-                let avx = unsafe { dist2_x4_avx(quad, &t) };
-                assert_eq!(avx.map(f32::to_bits), one);
-            }
+    fn the_vector_matcher_gives_the_scalar_answer_bit_for_bit() {
+        // Row counts and target counts off the 4-row and 8-lane grid, and
+        // planted duplicates (exact ties) to exercise the first-of-equals
+        // rule: the vector form must equal the scalar one exactly, or the
+        // matches would depend on the machine.
+        let mut rows = feats(67, 9);
+        let mut tgt = feats(29, 10);
+        tgt[20] = tgt[3];
+        rows[50] = rows[6];
+        tgt[11] = rows[6];
+        let blocks = Blocks::new(&tgt);
+        let na: Vec<f32> = rows.iter().map(norm2).collect();
+        let scalar = block_minima_scalar(&rows, &na, 100, &blocks);
+        assert_eq!(scalar.0[6], 11);
+        assert_eq!(scalar.1[11].1, 106, "the first of two equal rows");
+        let bits = |r: &BlockResult| {
+            (
+                r.0.clone(),
+                r.1.iter().map(|c| (c.0.to_bits(), c.1)).collect::<Vec<_>>(),
+            )
+        };
+        let vector = block_minima(&rows, &na, 100, &blocks);
+        assert_eq!(bits(&vector), bits(&scalar));
+        // And the scalar form is the definition: nearest by `dist2`,
+        // first of equals.
+        for (r, row) in rows.iter().enumerate() {
+            let d: Vec<f32> = tgt.iter().map(|t| dist2(row, t)).collect();
+            let first = (0..d.len()).min_by(|&a, &b| d[a].total_cmp(&d[b])).unwrap();
+            assert_eq!(scalar.0[r] as usize, first);
         }
     }
 
