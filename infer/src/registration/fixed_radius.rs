@@ -182,9 +182,44 @@ impl FixedRadiusGrid {
 }
 
 /// Nearest of a run (a whole number of lanes), kept per lane so that the
-/// loop is a vector compare-and-select, then reduced across lanes.
+/// loop is a vector compare-and-select, then reduced across lanes. Where
+/// the CPU has AVX2 the same loop runs eight lanes per instruction (the
+/// x86_64 baseline gives four): the arithmetic is the same, without fused
+/// multiply-adds, so the answer is the same bits.
 #[inline]
 fn scan(q: &[f32; 3], x: &[f32], y: &[f32], z: &[f32], index: &[u32], max_d2: f32) -> Option<(usize, f32)> {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: AVX2 was just detected.
+        return unsafe { scan_avx2(q, x, y, z, index, max_d2) };
+    }
+    scan_lanes(q, x, y, z, index, max_d2)
+}
+
+/// # Safety
+/// The CPU must support AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn scan_avx2(
+    q: &[f32; 3],
+    x: &[f32],
+    y: &[f32],
+    z: &[f32],
+    index: &[u32],
+    max_d2: f32,
+) -> Option<(usize, f32)> {
+    scan_lanes(q, x, y, z, index, max_d2)
+}
+
+#[inline(always)]
+fn scan_lanes(
+    q: &[f32; 3],
+    x: &[f32],
+    y: &[f32],
+    z: &[f32],
+    index: &[u32],
+    max_d2: f32,
+) -> Option<(usize, f32)> {
     let mut best_d2 = [max_d2; LANES];
     let mut best_i = [u32::MAX; LANES];
     let lanes = x

@@ -11,7 +11,7 @@
 //!   distance tests), and only the best few of each batch pay for a full
 //!   k-d tree validation over every source point.
 
-use nalgebra::{Isometry3, Point3};
+use nalgebra::{Isometry3, Point3, Vector3};
 use rayon::prelude::*;
 
 use super::correspondence::Correspondences;
@@ -70,16 +70,79 @@ struct Hypothesis {
     corr_inliers: usize,
 }
 
-fn hypothesis(
-    index: usize,
-    seed: u64,
-    src: &[[f32; 3]],
-    tgt: &[[f32; 3]],
-    corres: &Correspondences,
-    cfg: &RansacConfig,
-) -> Option<Hypothesis> {
+/// The correspondences' points, gathered once per call into one array per
+/// coordinate: every hypothesis counts its inliers over all of them, and
+/// contiguous arrays let that count run as vector code, where indexing the
+/// clouds through the pairs was a gather per point.
+struct Pairs {
+    s: [Vec<f32>; 3],
+    t: [Vec<f32>; 3],
+}
+
+impl Pairs {
+    fn new(src: &[[f32; 3]], tgt: &[[f32; 3]], corres: &Correspondences) -> Self {
+        let axis = |cloud: &[[f32; 3]], a: usize, pick: fn(&(u32, u32)) -> u32| -> Vec<f32> {
+            corres.iter().map(|c| cloud[pick(c) as usize][a]).collect()
+        };
+        Self {
+            s: [0, 1, 2].map(|a| axis(src, a, |c| c.0)),
+            t: [0, 1, 2].map(|a| axis(tgt, a, |c| c.1)),
+        }
+    }
+
+    fn len(&self) -> usize {
+        self.s[0].len()
+    }
+
+    fn source(&self, k: usize) -> Vector3<f64> {
+        v3([self.s[0][k], self.s[1][k], self.s[2][k]])
+    }
+
+    fn target(&self, k: usize) -> Vector3<f64> {
+        v3([self.t[0][k], self.t[1][k], self.t[2][k]])
+    }
+
+    /// Pairs that `m` (the transform's top three rows, in f32) brings
+    /// within `max2` (squared). Where the CPU has AVX2 the same arithmetic
+    /// runs eight pairs at a time (no fused operations, so the same count).
+    fn inliers(&self, m: &[[f32; 4]; 3], max2: f32) -> usize {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: AVX2 was just detected.
+            return unsafe { self.inliers_avx2(m, max2) };
+        }
+        self.inliers_lanes(m, max2)
+    }
+
+    /// # Safety
+    /// The CPU must support AVX2.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn inliers_avx2(&self, m: &[[f32; 4]; 3], max2: f32) -> usize {
+        self.inliers_lanes(m, max2)
+    }
+
+    #[inline(always)]
+    fn inliers_lanes(&self, m: &[[f32; 4]; 3], max2: f32) -> usize {
+        let [sx, sy, sz] = &self.s;
+        let [tx, ty, tz] = &self.t;
+        let n = self.len();
+        let (sx, sy, sz, tx, ty, tz) = (&sx[..n], &sy[..n], &sz[..n], &tx[..n], &ty[..n], &tz[..n]);
+        let mut count = 0usize;
+        for k in 0..n {
+            let p = [sx[k], sy[k], sz[k]];
+            let x = m[0][0] * p[0] + m[0][1] * p[1] + m[0][2] * p[2] + m[0][3] - tx[k];
+            let y = m[1][0] * p[0] + m[1][1] * p[1] + m[1][2] * p[2] + m[1][3] - ty[k];
+            let z = m[2][0] * p[0] + m[2][1] * p[1] + m[2][2] * p[2] + m[2][3] - tz[k];
+            count += usize::from(x * x + y * y + z * z <= max2);
+        }
+        count
+    }
+}
+
+fn hypothesis(index: usize, seed: u64, pairs: &Pairs, cfg: &RansacConfig) -> Option<Hypothesis> {
     let mut rng = SplitMix64::for_item(seed, index as u64);
-    let n = corres.len();
+    let n = pairs.len();
     let a = rng.below(n);
     let mut b = rng.below(n);
     while b == a {
@@ -89,8 +152,8 @@ fn hypothesis(
     while c == a || c == b {
         c = rng.below(n);
     }
-    let s = [a, b, c].map(|k| v3(src[corres[k].0 as usize]));
-    let t = [a, b, c].map(|k| v3(tgt[corres[k].1 as usize]));
+    let s = [a, b, c].map(|k| pairs.source(k));
+    let t = [a, b, c].map(|k| pairs.target(k));
     for (i, j) in [(0, 1), (0, 2), (1, 2)] {
         let ds = (s[i] - s[j]).norm();
         let dt = (t[i] - t[j]).norm();
@@ -107,23 +170,12 @@ fn hypothesis(
     }
     // Correspondence score with the transform in f32: this is a filter, not
     // the reported number.
-    let m = pose.to_homogeneous().cast::<f32>();
-    let max2f = max2 as f32;
-    let corr_inliers = corres
-        .iter()
-        .filter(|&&(i, j)| {
-            let p = src[i as usize];
-            let q = tgt[j as usize];
-            let x = m[(0, 0)] * p[0] + m[(0, 1)] * p[1] + m[(0, 2)] * p[2] + m[(0, 3)] - q[0];
-            let y = m[(1, 0)] * p[0] + m[(1, 1)] * p[1] + m[(1, 2)] * p[2] + m[(1, 3)] - q[1];
-            let z = m[(2, 0)] * p[0] + m[(2, 1)] * p[1] + m[(2, 2)] * p[2] + m[(2, 3)] - q[2];
-            x * x + y * y + z * z <= max2f
-        })
-        .count();
+    let h = pose.to_homogeneous().cast::<f32>();
+    let m = [0, 1, 2].map(|r| [h[(r, 0)], h[(r, 1)], h[(r, 2)], h[(r, 3)]]);
     Some(Hypothesis {
         index,
         pose,
-        corr_inliers,
+        corr_inliers: pairs.inliers(&m, max2 as f32),
     })
 }
 
@@ -141,6 +193,7 @@ pub fn ransac(
     if corres.len() < 3 {
         return None;
     }
+    let pairs = Pairs::new(src, tgt, corres);
     let batch = cfg.batch.max(1);
     let mut best: Option<(Fit, Hypothesis)> = None;
     let mut best_corr = 0usize;
@@ -151,7 +204,7 @@ pub fn ransac(
         let end = (drawn + batch).min(cfg.max_iterations);
         let mut hyps: Vec<Hypothesis> = (drawn..end)
             .into_par_iter()
-            .filter_map(|i| hypothesis(i, seed, src, tgt, corres, cfg))
+            .filter_map(|i| hypothesis(i, seed, &pairs, cfg))
             .collect();
         drawn = end;
         hyps.sort_by(|a, b| b.corr_inliers.cmp(&a.corr_inliers).then(a.index.cmp(&b.index)));
