@@ -202,3 +202,68 @@ fn seeds_that_agree_stop_early_with_the_same_answer() {
         );
     }
 }
+
+/// A large source whose RANSAC seeds agree skips the multi-start that its
+/// low fitness alone would call for (part of it is seen only by the
+/// source, as a one-sided view of a large placement sees what the demo's
+/// did not), and lands where the run with the multi-start lands.
+#[test]
+fn a_large_source_whose_seeds_agree_skips_the_multistart() {
+    let model = make_pair("bracket", 1, 0.0).unwrap().target;
+    let truth = Pose::from_parts(
+        nalgebra::Translation3::new(0.02, 0.01, -0.01),
+        nalgebra::UnitQuaternion::from_euler_angles(-0.2, 0.1, 0.6),
+    );
+    let mut points: Vec<[f32; 3]> = model
+        .points
+        .iter()
+        .map(|p| {
+            let q = truth.inverse() * nalgebra::Point3::new(p[0] as f64, p[1] as f64, p[2] as f64);
+            [q.x as f32, q.y as f32, q.z as f32]
+        })
+        .collect();
+    // A 6 × 6 cm slab 10 cm away, at 2 mm spacing: about a fifth of the source.
+    let n = points.len();
+    for i in 0..30 {
+        for j in 0..30 {
+            points.push([0.1 + 0.002 * i as f32, 0.002 * j as f32, 0.1]);
+        }
+    }
+    let source = PointCloud {
+        points,
+        colors: None,
+        normals: None,
+    };
+    let trusting = RegistrationConfig::default();
+    let mut doubting = RegistrationConfig::default();
+    doubting.multistart.trust_agreeing_seeds_above = usize::MAX;
+    let run = |cfg: &RegistrationConfig| {
+        let s = PreparedCloud::new(&source, cfg.voxel, &cfg.normals, None, "source").unwrap();
+        let t = PreparedCloud::new(&model, cfg.voxel, &cfg.normals, None, "target").unwrap();
+        assert!(
+            s.level(1).points().len()
+                >= RegistrationConfig::default()
+                    .multistart
+                    .trust_agreeing_seeds_above,
+            "the source must be large"
+        );
+        mp_infer::registration::register_seeds(&s, &t, cfg, &[0, 1, 2, 3, 4])
+    };
+    let (trusted, doubted) = (run(&trusting), run(&doubting));
+    assert!(
+        doubted.fitness < trusting.multistart.below_fitness,
+        "fitness {}",
+        doubted.fitness
+    );
+    assert!(doubted.multistart, "a low fitness runs the multi-start");
+    assert!(!trusted.multistart, "agreeing seeds on {n} points are trusted");
+    for r in [&trusted, &doubted] {
+        let e = truth.inverse() * r.transform;
+        assert!(
+            e.translation.vector.norm() < 0.002 && e.rotation.angle().to_degrees() < 1.0,
+            "{} m, {}°",
+            e.translation.vector.norm(),
+            e.rotation.angle().to_degrees()
+        );
+    }
+}

@@ -194,6 +194,8 @@ pub struct Registration {
     pub scale: f64,
     pub ransac_iterations: usize,
     pub icp_iterations: usize,
+    /// Whether the multi-start fallback ran (see [`MultistartConfig`]).
+    pub multistart: bool,
     /// Which path produced the transform.
     pub strategy: Strategy,
     /// Wall time per stage, milliseconds. Stages whose inputs were already

@@ -29,6 +29,13 @@ pub struct MultistartConfig {
     /// Always run when the source has fewer points than this at the base
     /// voxel. Default 400.
     pub small_points: usize,
+    /// Skip the run that a low fitness alone would call for when the
+    /// source has at least this many points at the base voxel and two
+    /// RANSAC seeds agree on the best pose. Default 1600: a large part has
+    /// features enough for RANSAC, and its one-sided view overlaps a demo's
+    /// by 0.78-0.95 (below `below_fitness`) whatever the pose, so the
+    /// low fitness says nothing there. A print's disagreement still runs it.
+    pub trust_agreeing_seeds_above: usize,
     /// Starting rotations. Default 96.
     pub rotations: usize,
     /// Coarse ICP iterations for a start that survives every round of
@@ -52,6 +59,7 @@ impl MultistartConfig {
             below_fitness: 0.97,
             above_color_disagreement: 0.08,
             small_points: 400,
+            trust_agreeing_seeds_above: 1600,
             rotations: 96,
             iterations: 15,
             keep: 6,

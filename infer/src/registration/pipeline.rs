@@ -207,6 +207,7 @@ pub fn register_seeds(
     let (mut ransac_iterations, mut icp_iterations) = (0, 0);
     let t = Instant::now();
     let mut globals: Vec<Candidate> = Vec::new();
+    let mut seeds_agree = false;
     let near = |a: &Pose, b: &Pose| {
         let d = a.inverse() * b;
         d.translation.vector.norm() < 2.0 * cfg.voxel && d.rotation.angle() < 3f64.to_radians()
@@ -225,6 +226,7 @@ pub fn register_seeds(
             let mut order: Vec<&Candidate> = globals.iter().collect();
             order.sort_by(|a, b| a.cost.total_cmp(&b.cost));
             if near(&order[0].pose, &order[1].pose) {
+                seeds_agree = true;
                 break;
             }
         }
@@ -268,11 +270,17 @@ pub fn register_seeds(
     // Weak: the shape does not fit well enough to trust features alone,
     // or it fits and the print does not (a printed, near-symmetric part on
     // its other turn, which RANSAC's seeds may all agree on).
+    // A large source whose seeds agree is trusted on fitness (see
+    // `trust_agreeing_seeds_above`).
+    let trusted = seeds_agree && sb.points().len() >= cfg.multistart.trust_agreeing_seeds_above;
     let weak = choose(&candidates, cfg, &color_off).is_none_or(|b| {
-        evaluate(sj.points(), &tgt.level(2).tree, &b.pose, max_d).fitness < cfg.multistart.below_fitness
+        (!trusted
+            && evaluate(sj.points(), &tgt.level(2).tree, &b.pose, max_d).fitness
+                < cfg.multistart.below_fitness)
             || color_off(&b.pose).is_some_and(|off| off > cfg.multistart.above_color_disagreement)
     });
-    if weak || sb.points().len() < cfg.multistart.small_points {
+    let ran_multistart = weak || sb.points().len() < cfg.multistart.small_points;
+    if ran_multistart {
         let starts: Vec<Candidate> = multistart(src, tgt, &cfg.icp, &cfg.multistart, max_d)
             .into_iter()
             .map(|(p, _)| Candidate {
@@ -381,6 +389,7 @@ pub fn register_seeds(
         scale,
         ransac_iterations,
         icp_iterations,
+        multistart: ran_multistart,
         strategy,
         timings_ms: timings,
     }
