@@ -223,7 +223,17 @@ pub(crate) fn check_footer(bytes: &[u8]) -> Result<(), Damage> {
 pub(crate) fn check_pages(bytes: &[u8], meta: &ParquetMetaData) -> Result<(), Damage> {
     for (g, group) in meta.row_groups().iter().enumerate() {
         for (c, column) in group.columns().iter().enumerate() {
-            let (start, len) = column.byte_range();
+            // `byte_range()`'s reading, without its assertion (a panic) on
+            // negative values.
+            let start = column
+                .dictionary_page_offset()
+                .unwrap_or(column.data_page_offset());
+            let len = column.compressed_size();
+            let (Ok(start), Ok(len)) = (u64::try_from(start), u64::try_from(len)) else {
+                return damage(format!(
+                    "column {c} of row group {g} states a negative offset ({start}) or size ({len})"
+                ));
+            };
             let end = start
                 .checked_add(len)
                 .filter(|&end| end <= bytes.len() as u64)
