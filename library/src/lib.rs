@@ -15,6 +15,7 @@
 //! - [`predictions`]: the policy's output as Parquet (`mp-infer --out`).
 //! - [`report`]: errors as one line, each cause said once.
 //! - [`io_error`]: [`IoError`], the one shape of a failed file operation.
+//! - `thrift_bounds` (private): a Parquet file's stated sizes checked against its bytes before the parquet crate reads it.
 
 pub mod cloud;
 mod columns;
