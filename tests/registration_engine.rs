@@ -153,6 +153,28 @@ fn bad_input_gets_a_typed_error_not_a_panic() {
     assert!(r.transform.translation.vector.iter().all(|v| v.is_finite()));
 }
 
+/// The model's points in a frame where `truth` maps them back onto it.
+fn seen_from(model: &PointCloud, truth: &Pose) -> Vec<[f32; 3]> {
+    model
+        .points
+        .iter()
+        .map(|p| {
+            let q = truth.inverse() * nalgebra::Point3::new(p[0] as f64, p[1] as f64, p[2] as f64);
+            [q.x as f32, q.y as f32, q.z as f32]
+        })
+        .collect()
+}
+
+fn assert_within_2mm_1deg(truth: &Pose, found: &Pose) {
+    let e = truth.inverse() * found;
+    assert!(
+        e.translation.vector.norm() < 0.002 && e.rotation.angle().to_degrees() < 1.0,
+        "{} m, {}°",
+        e.translation.vector.norm(),
+        e.rotation.angle().to_degrees()
+    );
+}
+
 /// Seeds that agree stop early: on a clean, fully overlapping pair the
 /// first two RANSAC guesses land on one mode, so the other three seeds are
 /// never drawn, and the answer is the one all five seeds give. Off, every
@@ -165,14 +187,7 @@ fn seeds_that_agree_stop_early_with_the_same_answer() {
         nalgebra::UnitQuaternion::from_euler_angles(0.3, -0.2, 0.9),
     );
     let moved = PointCloud {
-        points: model
-            .points
-            .iter()
-            .map(|p| {
-                let q = truth.inverse() * nalgebra::Point3::new(p[0] as f64, p[1] as f64, p[2] as f64);
-                [q.x as f32, q.y as f32, q.z as f32]
-            })
-            .collect(),
+        points: seen_from(&model, &truth),
         ..model.clone()
     };
     let on = RegistrationConfig::default();
@@ -193,13 +208,7 @@ fn seeds_that_agree_stop_early_with_the_same_answer() {
         all.ransac_iterations
     );
     for r in [&early, &all] {
-        let e = truth.inverse() * r.transform;
-        assert!(
-            e.translation.vector.norm() < 0.002 && e.rotation.angle().to_degrees() < 1.0,
-            "{} m, {}°",
-            e.translation.vector.norm(),
-            e.rotation.angle().to_degrees()
-        );
+        assert_within_2mm_1deg(&truth, &r.transform);
     }
 }
 
@@ -214,14 +223,7 @@ fn a_large_source_whose_seeds_agree_skips_the_multistart() {
         nalgebra::Translation3::new(0.02, 0.01, -0.01),
         nalgebra::UnitQuaternion::from_euler_angles(-0.2, 0.1, 0.6),
     );
-    let mut points: Vec<[f32; 3]> = model
-        .points
-        .iter()
-        .map(|p| {
-            let q = truth.inverse() * nalgebra::Point3::new(p[0] as f64, p[1] as f64, p[2] as f64);
-            [q.x as f32, q.y as f32, q.z as f32]
-        })
-        .collect();
+    let mut points = seen_from(&model, &truth);
     // A 6 × 6 cm slab 10 cm away, at 2 mm spacing: about a fifth of the source.
     let n = points.len();
     for i in 0..30 {
@@ -258,12 +260,6 @@ fn a_large_source_whose_seeds_agree_skips_the_multistart() {
     assert!(doubted.multistart, "a low fitness runs the multi-start");
     assert!(!trusted.multistart, "agreeing seeds on {n} points are trusted");
     for r in [&trusted, &doubted] {
-        let e = truth.inverse() * r.transform;
-        assert!(
-            e.translation.vector.norm() < 0.002 && e.rotation.angle().to_degrees() < 1.0,
-            "{} m, {}°",
-            e.translation.vector.norm(),
-            e.rotation.angle().to_degrees()
-        );
+        assert_within_2mm_1deg(&truth, &r.transform);
     }
 }

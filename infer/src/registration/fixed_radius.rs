@@ -14,6 +14,8 @@
 //! depend on the layout, on which thread built a grid, or on whether a grid
 //! was used at all.
 
+use std::ops::Range;
+
 /// Lanes of the distance scan: two SSE registers or one AVX register.
 const LANES: usize = 8;
 
@@ -170,80 +172,62 @@ impl FixedRadiusGrid {
         let (first, len) = self.runs[s];
         let (a, b) = (first as usize, (first + len) as usize);
         let r = self.radius * (1.0 + SLACK);
-        scan(
-            q,
-            &self.x[a..b],
-            &self.y[a..b],
-            &self.z[a..b],
-            &self.index[a..b],
-            r * r,
-        )
+        self.scan(q, a..b, r * r)
     }
-}
 
-/// Nearest of a run (a whole number of lanes), kept per lane so that the
-/// loop is a vector compare-and-select, then reduced across lanes. Where
-/// the CPU has AVX2 the same loop runs eight lanes per instruction (the
-/// x86_64 baseline gives four): the arithmetic is the same, without fused
-/// multiply-adds, so the answer is the same bits.
-#[inline]
-fn scan(q: &[f32; 3], x: &[f32], y: &[f32], z: &[f32], index: &[u32], max_d2: f32) -> Option<(usize, f32)> {
+    /// Nearest of the run `run` (a whole number of lanes), kept per lane
+    /// so that the loop is a vector compare-and-select, then reduced
+    /// across lanes. Where the CPU has AVX2 the same loop runs eight lanes
+    /// per instruction (the x86_64 baseline gives four): the arithmetic is
+    /// the same, without fused multiply-adds, so the answer is the same bits.
+    #[inline]
+    fn scan(&self, q: &[f32; 3], run: Range<usize>, max_d2: f32) -> Option<(usize, f32)> {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: AVX2 was just detected.
+            return unsafe { self.scan_avx2(q, run, max_d2) };
+        }
+        self.scan_lanes(q, run, max_d2)
+    }
+
+    /// # Safety
+    /// The CPU must support AVX2.
     #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx2") {
-        // SAFETY: AVX2 was just detected.
-        return unsafe { scan_avx2(q, x, y, z, index, max_d2) };
+    #[target_feature(enable = "avx2")]
+    unsafe fn scan_avx2(&self, q: &[f32; 3], run: Range<usize>, max_d2: f32) -> Option<(usize, f32)> {
+        self.scan_lanes(q, run, max_d2)
     }
-    scan_lanes(q, x, y, z, index, max_d2)
-}
 
-/// # Safety
-/// The CPU must support AVX2.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-unsafe fn scan_avx2(
-    q: &[f32; 3],
-    x: &[f32],
-    y: &[f32],
-    z: &[f32],
-    index: &[u32],
-    max_d2: f32,
-) -> Option<(usize, f32)> {
-    scan_lanes(q, x, y, z, index, max_d2)
-}
+    #[inline(always)]
+    fn scan_lanes(&self, q: &[f32; 3], run: Range<usize>, max_d2: f32) -> Option<(usize, f32)> {
+        let (x, y, z) = (&self.x[run.clone()], &self.y[run.clone()], &self.z[run.clone()]);
+        let index = &self.index[run];
 
-#[inline(always)]
-fn scan_lanes(
-    q: &[f32; 3],
-    x: &[f32],
-    y: &[f32],
-    z: &[f32],
-    index: &[u32],
-    max_d2: f32,
-) -> Option<(usize, f32)> {
-    let mut best_d2 = [max_d2; LANES];
-    let mut best_i = [u32::MAX; LANES];
-    let lanes = x
-        .chunks_exact(LANES)
-        .zip(y.chunks_exact(LANES))
-        .zip(z.chunks_exact(LANES).zip(index.chunks_exact(LANES)));
-    for ((xc, yc), (zc, ic)) in lanes {
-        for l in 0..LANES {
-            let (dx, dy, dz) = (xc[l] - q[0], yc[l] - q[1], zc[l] - q[2]);
-            let d2 = dx * dx + dy * dy + dz * dz;
-            // `|` and `&`, not `||` and `&&`: no branch, so it vectorises.
-            let take = (d2 < best_d2[l]) | ((d2 == best_d2[l]) & (ic[l] < best_i[l]));
-            best_d2[l] = if take { d2 } else { best_d2[l] };
-            best_i[l] = if take { ic[l] } else { best_i[l] };
+        let mut best_d2 = [max_d2; LANES];
+        let mut best_i = [u32::MAX; LANES];
+        let lanes = x
+            .chunks_exact(LANES)
+            .zip(y.chunks_exact(LANES))
+            .zip(z.chunks_exact(LANES).zip(index.chunks_exact(LANES)));
+        for ((xc, yc), (zc, ic)) in lanes {
+            for l in 0..LANES {
+                let (dx, dy, dz) = (xc[l] - q[0], yc[l] - q[1], zc[l] - q[2]);
+                let d2 = dx * dx + dy * dy + dz * dz;
+                // `|` and `&`, not `||` and `&&`: no branch, so it vectorises.
+                let take = (d2 < best_d2[l]) | ((d2 == best_d2[l]) & (ic[l] < best_i[l]));
+                best_d2[l] = if take { d2 } else { best_d2[l] };
+                best_i[l] = if take { ic[l] } else { best_i[l] };
+            }
         }
-    }
-    let (mut d2, mut i) = (best_d2[0], best_i[0]);
-    for l in 1..LANES {
-        if best_d2[l] < d2 || (best_d2[l] == d2 && best_i[l] < i) {
-            d2 = best_d2[l];
-            i = best_i[l];
+        let (mut d2, mut i) = (best_d2[0], best_i[0]);
+        for l in 1..LANES {
+            if best_d2[l] < d2 || (best_d2[l] == d2 && best_i[l] < i) {
+                d2 = best_d2[l];
+                i = best_i[l];
+            }
         }
+        (i != u32::MAX).then_some((i as usize, d2))
     }
-    (i != u32::MAX).then_some((i as usize, d2))
 }
 
 #[cfg(test)]

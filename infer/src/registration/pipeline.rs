@@ -207,10 +207,16 @@ pub fn register_seeds(
     let (mut ransac_iterations, mut icp_iterations) = (0, 0);
     let t = Instant::now();
     let mut globals: Vec<Candidate> = Vec::new();
-    let mut seeds_agree = false;
     let near = |a: &Pose, b: &Pose| {
         let d = a.inverse() * b;
         d.translation.vector.norm() < 2.0 * cfg.voxel && d.rotation.angle() < 3f64.to_radians()
+    };
+    // The two best guesses so far (earlier seeds first among equals) are
+    // the same pose.
+    let agree = |globals: &[Candidate]| {
+        let mut order: Vec<&Candidate> = globals.iter().collect();
+        order.sort_by(|a, b| a.cost.total_cmp(&b.cost));
+        order.len() >= 2 && near(&order[0].pose, &order[1].pose)
     };
     for &seed in seeds {
         if let Some(g) = ransac(sf.points(), tf.points(), &tf.tree, &corres, &rcfg, seed) {
@@ -221,16 +227,11 @@ pub fn register_seeds(
                 strategy: Strategy::Ransac,
             });
         }
-        if cfg.stop_when_seeds_agree && globals.len() >= 2 {
-            // The two best so far, earlier seeds first among equals.
-            let mut order: Vec<&Candidate> = globals.iter().collect();
-            order.sort_by(|a, b| a.cost.total_cmp(&b.cost));
-            if near(&order[0].pose, &order[1].pose) {
-                seeds_agree = true;
-                break;
-            }
+        if cfg.stop_when_seeds_agree && agree(&globals) {
+            break;
         }
     }
+    let seeds_agree = agree(&globals);
     let ransac_ms = ms(t);
     // Seeds mostly agree: refine the best-scoring guess of each distinct
     // pose only (at most `REFINED_PER_PAIR`), since refining a guess a
