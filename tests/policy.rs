@@ -80,6 +80,65 @@ fn reference_tasks_meet_their_floors() {
     }
 }
 
+/// Demos go in rounds, and a sure match ends them: the run that stops
+/// early has registered exactly the first demos of the exhaustive run,
+/// with the same results, and chose the best of those.
+#[test]
+fn a_sure_match_ends_the_demo_rounds() {
+    let dir = scratch("rounds");
+    let demos = record("phone-on-base", 4, 0, &dir.join("demos"));
+    let test = record("phone-on-base", 1, 700, &dir.join("test"));
+    let rounds = PolicyConfig {
+        seeds: 2,
+        demos_per_round: Some(1),
+        ..PolicyConfig::default()
+    };
+    let all = PolicyConfig {
+        demos_per_round: None,
+        ..rounds.clone()
+    };
+    let never_sure = PolicyConfig {
+        sure_fitness: f64::INFINITY,
+        ..rounds.clone()
+    };
+    let bank = DemoBank::new(demo_samples(&demos), &rounds);
+    let run = |cfg: &PolicyConfig| {
+        infer_log(&test[0], &Profile::default(), &bank, cfg, None)
+            .unwrap()
+            .predictions
+    };
+    let (early, full, late) = (run(&rounds), run(&all), run(&never_sure));
+    for ((e, f), l) in early.iter().zip(&full).zip(&late) {
+        assert_eq!(f.candidates.len(), 4, "{}: every demo without rounds", f.phase);
+        assert_eq!(
+            l.candidates, f.candidates,
+            "{}: rounds that never stop see every demo",
+            f.phase
+        );
+        let n = e.candidates.len();
+        assert!(
+            n < 4,
+            "{}: a sure first match should end the rounds, saw {n}",
+            e.phase
+        );
+        assert_eq!(
+            e.candidates[..],
+            f.candidates[..n],
+            "{}: the same registrations",
+            e.phase
+        );
+        let best = (0..n)
+            .min_by(|&i, &j| f.candidates[i].score.total_cmp(&f.candidates[j].score))
+            .unwrap();
+        assert_eq!(
+            e.demo_index,
+            Some(best),
+            "{}: the best of the demos seen",
+            e.phase
+        );
+    }
+}
+
 fn moved(g: &Pose, c: &mp_library::PointCloud) -> mp_library::PointCloud {
     c.transformed(g)
 }

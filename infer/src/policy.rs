@@ -42,6 +42,23 @@ pub struct PolicyConfig {
     /// Leave out demos recorded from this source (content hash): how
     /// `--holdout` runs a library's own sessions against the rest.
     pub exclude_source: Option<String>,
+    /// Demos are registered this many at a time (per key, in the bank's
+    /// order), and the rest are skipped once every key has a sure match
+    /// (see `sure_fitness`). `None` registers them all at once. Default
+    /// `Some(2)`. The rounds do not depend on the thread count, so
+    /// neither does the result.
+    pub demos_per_round: Option<usize>,
+    /// A key's best match so far is sure when every part it registers
+    /// fits at least this well (fitness, see `Registration::fitness`) or
+    /// is a large part whose seeds agreed (`Registration::
+    /// seeds_agree_on_large`: a one-sided view of a rack overlaps a demo's
+    /// by 0.79-0.97 at its right pose), and,
+    /// where both carry a print, agrees on it (albedo disagreement at most
+    /// the multi-start's `above_color_disagreement`). Default 0.98: right
+    /// registrations of whole parts score 0.98-1.0; with one demo the
+    /// benchmark tasks already succeed on 107 of 108 keyframes, so a
+    /// demo that fits this well leaves the others little to add.
+    pub sure_fitness: f64,
     pub registration: RegistrationConfig,
 }
 
@@ -53,6 +70,8 @@ impl Default for PolicyConfig {
             min_fitness: 0.3,
             variant: Variant::default(),
             exclude_source: None,
+            demos_per_round: Some(2),
+            sure_fitness: 0.98,
             registration: RegistrationConfig::default(),
         }
     }
@@ -318,9 +337,10 @@ fn usable(d: &Demo, cfg: &PolicyConfig) -> bool {
 /// Registrations by (source, bank cloud), best over the seeds.
 type Cache = HashMap<(Source, usize), Registration>;
 
-/// Registers every (source, target) pair the keys need that is not cached
-/// yet, in parallel, in a fixed order.
-fn fill(bank: &DemoBank, keys: &[&str], obs: &Observed, cfg: &PolicyConfig, cache: &mut Cache) {
+/// Registers every (source, target) pair that the first `demos` usable
+/// demos of each key need and that is not cached yet, in parallel, in a
+/// fixed order.
+fn fill(bank: &DemoBank, keys: &[&str], demos: usize, obs: &Observed, cfg: &PolicyConfig, cache: &mut Cache) {
     let mut jobs: Vec<(Source, usize)> = Vec::new();
     for key in keys {
         for d in bank
@@ -329,6 +349,7 @@ fn fill(bank: &DemoBank, keys: &[&str], obs: &Observed, cfg: &PolicyConfig, cach
             .into_iter()
             .flatten()
             .filter(|d| usable(d, cfg))
+            .take(demos)
         {
             for side in [d.a, d.b] {
                 if let Side::Register { source, target, .. } = side
@@ -399,6 +420,28 @@ fn best_match(
     best.map(|(i, ta, tb, f, _)| (i, ta, tb, f, candidates))
 }
 
+/// Whether the key's best match so far is sure (see
+/// `PolicyConfig::sure_fitness`); a key without demos has nothing to wait
+/// for.
+fn sure(bank: &DemoBank, key: &str, cache: &Cache, cfg: &PolicyConfig) -> bool {
+    let Some(demos) = bank.by_key.get(key) else {
+        return true;
+    };
+    let Some((index, ..)) = best_match(bank, key, cache, cfg) else {
+        return false;
+    };
+    let max_off = cfg.registration.multistart.above_color_disagreement;
+    [demos[index].a, demos[index].b]
+        .into_iter()
+        .all(|side| match side {
+            Side::Known(_) => true,
+            Side::Register { source, target, .. } => cache.get(&(source, target)).is_some_and(|r| {
+                (r.fitness >= cfg.sure_fitness || r.seeds_agree_on_large)
+                    && r.color_disagreement.is_none_or(|off| off <= max_off)
+            }),
+        })
+}
+
 /// The observed parts of one step, as the policy saw them (world frame).
 #[derive(Clone, Debug)]
 pub struct StepScene {
@@ -449,7 +492,24 @@ pub fn predict_step(
     let mut cache = Cache::new();
     let started = Instant::now();
     let key_refs: Vec<&str> = keys.iter().map(String::as_str).collect();
-    fill(bank, &key_refs, &obs, cfg, &mut cache);
+    let most = key_refs
+        .iter()
+        .map(|k| {
+            bank.by_key
+                .get(*k)
+                .map_or(0, |v| v.iter().filter(|d| usable(d, cfg)).count())
+        })
+        .max()
+        .unwrap_or(0);
+    let round = cfg.demos_per_round.unwrap_or(most).max(1);
+    let mut demos = 0;
+    while demos < most {
+        demos += round;
+        fill(bank, &key_refs, demos, &obs, cfg, &mut cache);
+        if key_refs.iter().all(|k| sure(bank, k, &cache, cfg)) {
+            break;
+        }
+    }
     let per_phase_ms = started.elapsed().as_secs_f64() * 1e3 / 3.0;
     let mut out = Vec::new();
     let mut a_pick = None;

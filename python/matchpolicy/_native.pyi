@@ -75,6 +75,7 @@ class Policy:
         demos: int | None = None,
         min_fitness: float = 0.3,
         threads: int | None = None,
+        all_demos: bool = False,
     ) -> None: ...
     def tasks(self) -> list[str]: ...
     def predict(

@@ -391,8 +391,10 @@ impl Policy {
     /// `seeds` RANSAC seeds per demo, the first `demos` demos per key,
     /// `threads` worker threads (default: all cores; a Ray task gives its
     /// own CPU count). Results are the same on any thread count.
+    /// `all_demos=True` registers every demo instead of stopping once each
+    /// key has a sure match (mp-infer's `--all-demos`).
     #[new]
-    #[pyo3(signature = (library, seeds=5, demos=None, min_fitness=0.3, threads=None))]
+    #[pyo3(signature = (library, seeds=5, demos=None, min_fitness=0.3, threads=None, all_demos=false))]
     fn new(
         py: Python<'_>,
         library: PathBuf,
@@ -400,12 +402,15 @@ impl Policy {
         demos: Option<usize>,
         min_fitness: f64,
         threads: Option<usize>,
+        all_demos: bool,
     ) -> PyResult<Self> {
+        let defaults = PolicyConfig::default();
         let config = PolicyConfig {
             seeds,
             demos,
             min_fitness,
-            ..PolicyConfig::default()
+            demos_per_round: if all_demos { None } else { defaults.demos_per_round },
+            ..defaults
         };
         let pool = rayon::ThreadPoolBuilder::new()
             .num_threads(threads.unwrap_or(0))

@@ -44,6 +44,13 @@ struct Args {
     /// Use the first N demos per key.
     #[arg(long)]
     demos: Option<usize>,
+    /// Register every demo. By default demos are registered two at a time
+    /// and the rest skipped once each key's best match fits surely (every
+    /// part at fitness 0.98, or large with agreeing seeds, and its print
+    /// agreeing): 3-4x faster at 10 demos, the same success on the
+    /// benchmark tasks.
+    #[arg(long)]
+    all_demos: bool,
     /// Below this mean fitness a step is reported as "no confident action".
     #[arg(long, default_value_t = 0.3)]
     min_fitness: f64,
@@ -192,6 +199,11 @@ fn run(args: &Args) -> anyhow::Result<bool> {
     let cfg = PolicyConfig {
         seeds: args.seeds,
         demos: args.demos,
+        demos_per_round: if args.all_demos {
+            None
+        } else {
+            PolicyConfig::default().demos_per_round
+        },
         min_fitness: args.min_fitness,
         variant: match args.variant {
             VariantArg::PartAware => Variant::PartAware,

@@ -196,6 +196,10 @@ pub struct Registration {
     pub icp_iterations: usize,
     /// Whether the multi-start fallback ran (see [`MultistartConfig`]).
     pub multistart: bool,
+    /// Whether the source is large and two RANSAC seeds agreed on where it
+    /// goes (see `MultistartConfig::trust_agreeing_seeds_above`): a pose
+    /// to trust even where a one-sided view keeps the fitness low.
+    pub seeds_agree_on_large: bool,
     /// Which path produced the transform.
     pub strategy: Strategy,
     /// Wall time per stage, milliseconds. Stages whose inputs were already

@@ -10,7 +10,7 @@ use super::correspondence::match_features;
 use super::evaluate::{color_disagreement, evaluate, truncated_chamfer};
 use super::icp::{IcpConfig, icp_level_tracked};
 use super::multistart::multistart;
-use super::prepared::PreparedCloud;
+use super::prepared::{Level, PreparedCloud};
 use super::ransac::{RansacConfig, ransac};
 use super::symmetric::{SymmetricConfig, refine_symmetric};
 use super::{Registration, RegistrationConfig, RegistrationError, Strategy, check_voxel};
@@ -95,7 +95,7 @@ fn dense(c: &PreparedCloud) -> bool {
 }
 
 /// The finest level that is finer than the base level.
-fn finest(c: &PreparedCloud) -> &super::prepared::Level {
+fn finest(c: &PreparedCloud) -> &Level {
     c.level(if dense(c) { 2 } else { 1 })
 }
 
@@ -125,6 +125,19 @@ fn choose(
 /// The symmetric refinement is kept unless it raises the score by more
 /// than this many voxels.
 const SYMMETRIC_SLACK: f64 = 0.1;
+
+/// Share of a large source's points that two seeds' poses must lay on
+/// each other (within the RANSAC distance) for the seeds to agree though
+/// their poses differ: the turns of a symmetric part (a plate about its
+/// axis, seen face on) fit alike, and neither the rotation grid nor more
+/// seeds can tell them apart by shape.
+const SELF_COVER: f64 = 0.95;
+
+/// Whether `turn` (source frame to source frame) lays the level's points
+/// on themselves: a symmetry of what the source shows.
+fn covers_itself(level: &Level, turn: &Pose, max_d: f64) -> bool {
+    evaluate(level.points(), &level.tree, turn, max_d).fitness >= SELF_COVER
+}
 
 /// Distinct RANSAC guesses refined per pair in [`register_seeds`].
 const REFINED_PER_PAIR: usize = 2;
@@ -211,12 +224,18 @@ pub fn register_seeds(
         let d = a.inverse() * b;
         d.translation.vector.norm() < 2.0 * cfg.voxel && d.rotation.angle() < 3f64.to_radians()
     };
-    // The two best guesses so far (earlier seeds first among equals) are
-    // the same pose.
+    let large = sb.points().len() >= cfg.multistart.trust_agreeing_seeds_above;
+    // The two best guesses so far (earlier seeds first among equals) put
+    // the source in the same place: the same pose, or, for a large source,
+    // poses that differ by a turn under which the source covers itself
+    // (see `SELF_COVER`).
     let agree = |globals: &[Candidate]| {
         let mut order: Vec<&Candidate> = globals.iter().collect();
         order.sort_by(|a, b| a.cost.total_cmp(&b.cost));
-        order.len() >= 2 && near(&order[0].pose, &order[1].pose)
+        let [a, b, ..] = order[..] else {
+            return false;
+        };
+        near(&a.pose, &b.pose) || (large && covers_itself(sj, &(a.pose.inverse() * b.pose), max_d))
     };
     for &seed in seeds {
         if let Some(g) = ransac(sf.points(), tf.points(), &tf.tree, &corres, &rcfg, seed) {
@@ -273,7 +292,7 @@ pub fn register_seeds(
     // its other turn, which RANSAC's seeds may all agree on).
     // A large source whose seeds agree is trusted on fitness (see
     // `trust_agreeing_seeds_above`).
-    let trusted = seeds_agree && sb.points().len() >= cfg.multistart.trust_agreeing_seeds_above;
+    let trusted = seeds_agree && large;
     let weak = choose(&candidates, cfg, &color_off).is_none_or(|b| {
         (!trusted
             && evaluate(sj.points(), &tgt.level(2).tree, &b.pose, max_d).fitness
@@ -391,7 +410,66 @@ pub fn register_seeds(
         ransac_iterations,
         icp_iterations,
         multistart: ran_multistart,
+        seeds_agree_on_large: trusted,
         strategy,
         timings_ms: timings,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::{UnitQuaternion, Vector3};
+
+    /// A 20 cm disc seen face on covers itself under any turn about its
+    /// axis, and under no tilt; a pose a voxel off is no symmetry either.
+    #[test]
+    fn a_disc_covers_itself_under_turns_about_its_axis_only() {
+        let mut points = Vec::new();
+        for i in -60..=60 {
+            for j in -60..=60 {
+                let (x, y) = (i as f32 * 0.0017, j as f32 * 0.0017);
+                if x * x + y * y <= 0.1 * 0.1 {
+                    points.push([x, y, 0.0]);
+                }
+            }
+        }
+        let cloud = PointCloud {
+            points,
+            ..PointCloud::default()
+        };
+        let cfg = RegistrationConfig::default();
+        let disc = PreparedCloud::new(&cloud, cfg.voxel, &cfg.normals, None, "disc").unwrap();
+        let level = disc.level(1);
+        assert!(level.points().len() >= cfg.multistart.trust_agreeing_seeds_above);
+        let d = cfg.ransac.max_correspondence_distance;
+        let about = |axis: Vector3<f64>, deg: f64| {
+            Pose::from_parts(
+                Default::default(),
+                UnitQuaternion::from_scaled_axis(axis * deg.to_radians()),
+            )
+        };
+        // The stored cloud is in its canonical frame: the axis is the
+        // direction of least spread.
+        let frame = disc.frame();
+        let axis = frame.rotation.inverse() * Vector3::z();
+        for deg in [30.0, 90.0, 137.0, 180.0] {
+            assert!(
+                covers_itself(level, &about(axis, deg), d),
+                "{deg}° about the axis"
+            );
+        }
+        let across = axis
+            .cross(&Vector3::x())
+            .try_normalize(1e-6)
+            .unwrap_or(axis.cross(&Vector3::y()).normalize());
+        for deg in [30.0, 90.0] {
+            assert!(!covers_itself(level, &about(across, deg), d), "{deg}° tilt");
+        }
+        let shifted = Pose::from_parts(
+            nalgebra::Translation3::from(across * 0.1),
+            UnitQuaternion::identity(),
+        );
+        assert!(!covers_itself(level, &shifted, d), "shifted by half the disc");
     }
 }
