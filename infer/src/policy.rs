@@ -9,6 +9,11 @@
 //! of `P_ab`, and for pick the gripper's `T̂_a` is the demo's pick pose,
 //! known exactly. The best (demo, seed) by mean registration score (the
 //! two-way truncated Chamfer distance, see `registration`) wins.
+//!
+//! Demos are registered a round at a time (two per key by default), and
+//! once every key's best match so far is sure the rest are skipped: most
+//! of a 10-demo run's time went to demos that could not beat a first one
+//! fitting to 0.98 (`PolicyConfig::demos_per_round`, `sure_fitness`).
 
 use std::collections::{BTreeMap, HashMap};
 use std::time::Instant;
@@ -50,15 +55,21 @@ pub struct PolicyConfig {
     pub demos_per_round: Option<usize>,
     /// A key's best match so far is sure when every part it registers
     /// fits at least this well (fitness, see `Registration::fitness`) or
-    /// is a large part whose seeds agreed (`Registration::
-    /// seeds_agree_on_large`: a one-sided view of a rack overlaps a demo's
-    /// by 0.79-0.97 at its right pose), and,
+    /// is a large part whose seeds agreed and fits `sure_fitness_large`,
+    /// and,
     /// where both carry a print, agrees on it (albedo disagreement at most
     /// the multi-start's `above_color_disagreement`). Default 0.98: right
     /// registrations of whole parts score 0.98-1.0; with one demo the
     /// benchmark tasks already succeed on 107 of 108 keyframes, so a
     /// demo that fits this well leaves the others little to add.
     pub sure_fitness: f64,
+    /// The fitness that is sure for a large part whose RANSAC seeds
+    /// agreed (`Registration::seeds_agree_on_large`). Default 0.95: a
+    /// one-sided view of a rack overlaps a demo's by 0.79-0.97 at its
+    /// right pose, so 0.98 would never stop there; with no bar at all, a
+    /// door whose seeds agreed on its flipped turn ended the rounds on a
+    /// miscalibrated rig (open-door lost 1 of 12 keyframes).
+    pub sure_fitness_large: f64,
     pub registration: RegistrationConfig,
 }
 
@@ -72,6 +83,7 @@ impl Default for PolicyConfig {
             exclude_source: None,
             demos_per_round: Some(2),
             sure_fitness: 0.98,
+            sure_fitness_large: 0.95,
             registration: RegistrationConfig::default(),
         }
     }
@@ -436,7 +448,8 @@ fn sure(bank: &DemoBank, key: &str, cache: &Cache, cfg: &PolicyConfig) -> bool {
         .all(|side| match side {
             Side::Known(_) => true,
             Side::Register { source, target, .. } => cache.get(&(source, target)).is_some_and(|r| {
-                (r.fitness >= cfg.sure_fitness || r.seeds_agree_on_large)
+                (r.fitness >= cfg.sure_fitness
+                    || (r.seeds_agree_on_large && r.fitness >= cfg.sure_fitness_large))
                     && r.color_disagreement.is_none_or(|off| off <= max_off)
             }),
         })

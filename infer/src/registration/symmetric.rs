@@ -74,6 +74,11 @@ pub struct SymmetricOutcome {
     pub iterations: usize,
 }
 
+/// The refinement stops once a step moves no point of the part by more
+/// than this, metres: a hundredth of a millimetre, nothing against a 4 mm
+/// voxel.
+const CONVERGED: f64 = 1e-5;
+
 type M7 = SMatrix<f64, 7, 7>;
 type V7 = SVector<f64, 7>;
 
@@ -245,7 +250,17 @@ pub fn refine_symmetric(
         let lo = 1.0 - cfg.max_scale_change;
         let hi = 1.0 + cfg.max_scale_change;
         m.s = (m.s * x[6].exp()).clamp(lo, hi);
-        if w.norm() * radius.max(1e-3) + v.norm() + x[6].abs() * radius < 1e-7 {
+        // The step, as the farthest a point of the part moves. A scale
+        // held at 1 (a rigid refinement) still gets a proposed step from
+        // the solve, which the clamp then drops: it moves nothing, so it
+        // does not count (counted, it kept 68 of pairs-dev's 80
+        // refinements from ever converging).
+        let scale_step = if cfg.max_scale_change > 0.0 {
+            x[6].abs()
+        } else {
+            0.0
+        };
+        if w.norm() * radius.max(1e-3) + v.norm() + scale_step * radius < CONVERGED {
             break;
         }
     }
@@ -254,5 +269,60 @@ pub fn refine_symmetric(
         pose,
         scale: m.s,
         iterations,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::registration::{PreparedCloud, RegistrationConfig};
+    use mp_library::{PointCloud, Pose};
+
+    fn bumpy(scale: f32, shift: [f32; 3]) -> PointCloud {
+        let mut points = Vec::new();
+        for i in -40..=40 {
+            for j in -40..=40 {
+                let (x, y) = (i as f32 * 0.002, j as f32 * 0.002);
+                let z = 0.01 * (25.0 * x).sin() * (18.0 * y).cos();
+                points.push([x * scale + shift[0], y * scale + shift[1], z * scale + shift[2]]);
+            }
+        }
+        PointCloud {
+            points,
+            ..PointCloud::default()
+        }
+    }
+
+    /// A rigid refinement of a part onto a 3 % larger copy: the solve
+    /// proposes a scale step every iteration, which the clamp drops. It
+    /// must still converge before the cap, and near the truth.
+    #[test]
+    fn a_rigid_refinement_converges_though_the_sizes_differ() {
+        let cfg = RegistrationConfig::default();
+        let prep = |c: &PointCloud| PreparedCloud::new(c, cfg.voxel, &cfg.normals, None, "test").unwrap();
+        let (s, t) = (
+            prep(&bumpy(1.0, [0.0; 3])),
+            prep(&bumpy(1.03, [0.001, -0.0005, 0.0])),
+        );
+        // Both were moved into their canonical frames; from the source's
+        // frame to the target's, the truth is the shift.
+        let truth = t.frame().inverse()
+            * Pose::from_parts(
+                nalgebra::Translation3::new(0.001, -0.0005, 0.0),
+                Default::default(),
+            )
+            * s.frame();
+        let rigid = SymmetricConfig {
+            max_scale_change: 0.0,
+            ..cfg.symmetric.clone()
+        };
+        let r = refine_symmetric(s.level(1), t.level(1), t.level(1), &truth, &rigid);
+        assert!(
+            r.iterations < rigid.max_iterations,
+            "{} iterations: never converged",
+            r.iterations
+        );
+        let (dt, dr) = mp_library::pose::pose_error(&r.pose, &truth);
+        assert!(dt < 1e-3 && dr < 0.5, "{:.2} mm {dr:.2}°", dt * 1e3);
     }
 }
