@@ -54,11 +54,10 @@ pub struct PolicyConfig {
     /// neither does the result.
     pub demos_per_round: Option<usize>,
     /// A key's best match so far is sure when every part it registers
-    /// fits at least this well (fitness, see `Registration::fitness`) or
+    /// fits at least this well (fitness, see `Registration::fitness`), or
     /// is a large part whose seeds agreed and fits `sure_fitness_large`,
-    /// and,
-    /// where both carry a print, agrees on it (albedo disagreement at most
-    /// the multi-start's `above_color_disagreement`). Default 0.98: right
+    /// and, where both carry a print, agrees on it (albedo disagreement at
+    /// most the multi-start's `above_color_disagreement`). Default 0.98: right
     /// registrations of whole parts score 0.98-1.0; with one demo the
     /// benchmark tasks already succeed on 107 of 108 keyframes, so a
     /// demo that fits this well leaves the others little to add.

@@ -422,7 +422,8 @@ mod tests {
     use nalgebra::{UnitQuaternion, Vector3};
 
     /// A 20 cm disc seen face on covers itself under any turn about its
-    /// axis, and under no tilt; a pose a voxel off is no symmetry either.
+    /// axis, and under no tilt; a shift by half the disc is no symmetry
+    /// either.
     #[test]
     fn a_disc_covers_itself_under_turns_about_its_axis_only() {
         let mut points = Vec::new();
