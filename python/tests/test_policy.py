@@ -73,3 +73,21 @@ def test_the_gil_is_released_while_rust_works(policy, test_logs):
         t.join()
     (a0, a1), (b0, b1) = spans[1], spans[2]
     assert a0 < b1 and b0 < a1, spans
+
+
+def test_all_demos_matches_mp_infer_all_demos(bins, library, test_logs, tmp_path):
+    # The exhaustive run (no stopping once a match is sure) is the same
+    # configuration from Python as from the command line.
+    log = test_logs[0]
+    out = tmp_path / "all.parquet"
+    subprocess.run(
+        [bins / "mp-infer", "--library", library, "--seeds", "2", "--all-demos", "--out", out, log],
+        check=True,
+        capture_output=True,
+    )
+    cli = pq.read_table(out)
+    ours = mp.Policy(library, seeds=2, all_demos=True).predict(log)
+    assert ours.column("demo").to_pylist() == cli.column("demo").to_pylist()
+    a, b = mp.poses(ours), mp.poses(cli)
+    assert np.array_equal(np.isnan(a), np.isnan(b))
+    assert np.array_equal(a[~np.isnan(a)], b[~np.isnan(b)])
