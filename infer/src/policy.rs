@@ -11,9 +11,10 @@
 //! two-way truncated Chamfer distance, see `registration`) wins.
 //!
 //! Demos are registered a round at a time (two per key by default), and
-//! once every key's best match so far is sure the rest are skipped: most
-//! of a 10-demo run's time went to demos that could not beat a first one
-//! fitting to 0.98 (`PolicyConfig::demos_per_round`, `sure_fitness`).
+//! once every key's best match so far is sure (it fits to 0.98, or a
+//! second demo gives the same action) the rest are skipped: most of a
+//! 10-demo run's time went to demos that could not beat a first one
+//! (`PolicyConfig::demos_per_round`, `sure_fitness`).
 
 use std::collections::{BTreeMap, HashMap};
 use std::time::Instant;
@@ -21,6 +22,7 @@ use std::time::Instant;
 use mp_library::{DemoSample, Phase, PointCloud, Pose};
 use rayon::prelude::*;
 
+use crate::registration::evaluate::evaluate;
 use crate::registration::{PreparedCloud, Registration, RegistrationConfig, register_seeds};
 
 /// Which cloud each observed part is registered onto.
@@ -53,11 +55,14 @@ pub struct PolicyConfig {
     /// `Some(2)`. The rounds do not depend on the thread count, so
     /// neither does the result.
     pub demos_per_round: Option<usize>,
-    /// A key's best match so far is sure when every part it registers
-    /// fits at least this well (fitness, see `Registration::fitness`), or
-    /// is a large part whose seeds agreed and fits `sure_fitness_large`,
-    /// and, where both carry a print, agrees on it (albedo disagreement at
-    /// most the multi-start's `above_color_disagreement`). Default 0.98: right
+    /// A key's best match so far is sure when, where both clouds carry a
+    /// print, it agrees on it (albedo disagreement at most the multi-start's
+    /// `above_color_disagreement`), and either every part it registers
+    /// fits at least this well (fitness, see `Registration::fitness`; a
+    /// large part whose seeds agreed, `sure_fitness_large`) or another
+    /// demo whose print agrees gives the same action (the same grasp, or a
+    /// motion that puts the observed object in the same place up to its
+    /// symmetry). Default 0.98: right
     /// registrations of whole parts score 0.98-1.0; with one demo the
     /// benchmark tasks already succeed on 107 of 108 keyframes, so a
     /// demo that fits this well leaves the others little to add.
@@ -431,10 +436,11 @@ fn best_match(
     best.map(|(i, ta, tb, f, _)| (i, ta, tb, f, candidates))
 }
 
-/// Whether the key's best match so far is sure (see
-/// `PolicyConfig::sure_fitness`); a key without demos has nothing to wait
-/// for.
-fn sure(bank: &DemoBank, key: &str, cache: &Cache, cfg: &PolicyConfig) -> bool {
+/// Whether the key's best match so far is sure: its print agrees, and it
+/// fits well (see `PolicyConfig::sure_fitness`) or another demo gives the
+/// same action (see `same_action`). A key without demos has nothing to
+/// wait for.
+fn sure(bank: &DemoBank, key: &str, cache: &Cache, cfg: &PolicyConfig, obs_b: &PreparedCloud) -> bool {
     let Some(demos) = bank.by_key.get(key) else {
         return true;
     };
@@ -442,16 +448,75 @@ fn sure(bank: &DemoBank, key: &str, cache: &Cache, cfg: &PolicyConfig) -> bool {
         return false;
     };
     let max_off = cfg.registration.multistart.above_color_disagreement;
-    [demos[index].a, demos[index].b]
-        .into_iter()
-        .all(|side| match side {
-            Side::Known(_) => true,
-            Side::Register { source, target, .. } => cache.get(&(source, target)).is_some_and(|r| {
-                (r.fitness >= cfg.sure_fitness
-                    || (r.seeds_agree_on_large && r.fitness >= cfg.sure_fitness_large))
-                    && r.color_disagreement.is_none_or(|off| off <= max_off)
-            }),
+    let registered = |d: &Demo| {
+        [d.a, d.b].into_iter().filter_map(move |side| match side {
+            Side::Known(_) => None,
+            Side::Register { source, target, .. } => Some(cache.get(&(source, target))),
         })
+    };
+    let print_agrees = |d: &Demo| {
+        registered(d).all(|r| r.is_some_and(|r| r.color_disagreement.is_none_or(|off| off <= max_off)))
+    };
+    let best = &demos[index];
+    if !print_agrees(best) {
+        return false;
+    }
+    let fits = registered(best).all(|r| {
+        r.is_some_and(|r| {
+            r.fitness >= cfg.sure_fitness || (r.seeds_agree_on_large && r.fitness >= cfg.sure_fitness_large)
+        })
+    });
+    // Or a second demo agrees on the action: two demos recorded apart do
+    // not share a wrong turn by chance.
+    fits || action(best, cache).is_some_and(|a| {
+        demos
+            .iter()
+            .enumerate()
+            .filter(|(i, d)| *i != index && usable(d, cfg) && print_agrees(d))
+            .filter_map(|(_, d)| action(d, cache))
+            .any(|b| same_action(&a, &b, best.sample.phase, obs_b, cfg))
+    })
+}
+
+/// Two demos' grasps within this (metres, degrees) are the same grasp.
+const SAME_GRASP: (f64, f64) = (0.002, 2.0);
+
+/// Share of the observed object's points that two motions must put in
+/// the same place (within the RANSAC distance) to be the same motion.
+const SAME_PLACE: f64 = 0.95;
+
+/// Whether two demos' actions are the same: at pick, the same grasp; after
+/// it, motions that put the observed object in the same place, up to the
+/// object's own symmetry (a bottle turned about its axis is the same
+/// bottle, though the two motions differ by centimetres and tens of
+/// degrees).
+fn same_action(a: &Pose, b: &Pose, phase: Phase, object: &PreparedCloud, cfg: &PolicyConfig) -> bool {
+    if phase == Phase::Pick {
+        let (t, r) = mp_library::pose::pose_error(a, b);
+        return t <= SAME_GRASP.0 && r <= SAME_GRASP.1;
+    }
+    // The object's points are stored in its canonical frame.
+    let level = object.level(1);
+    let f = *object.frame();
+    let turn = f.inverse() * b.inverse() * a * f;
+    let d = cfg.registration.ransac.max_correspondence_distance;
+    evaluate(level.points(), &level.tree, &turn, d).fitness >= SAME_PLACE
+}
+
+/// The action a demo's registrations give: the gripper's pose relative to
+/// the object at pick (`T̂_b⁻¹ T̂_a`), the object's motion otherwise
+/// (`T̂_a⁻¹ T̂_b`); `None` before both sides are registered.
+fn action(d: &Demo, cache: &Cache) -> Option<Pose> {
+    let pose = |side: Side| match side {
+        Side::Known(p) => Some(p),
+        Side::Register { source, target, then } => cache.get(&(source, target)).map(|r| then * r.transform),
+    };
+    let (ta, tb) = (pose(d.a)?, pose(d.b)?);
+    Some(if d.sample.phase == Phase::Pick {
+        tb.inverse() * ta
+    } else {
+        ta.inverse() * tb
+    })
 }
 
 /// The observed parts of one step, as the policy saw them (world frame).
@@ -518,7 +583,7 @@ pub fn predict_step(
     while demos < most {
         demos += round;
         fill(bank, &key_refs, demos, &obs, cfg, &mut cache);
-        if key_refs.iter().all(|k| sure(bank, k, &cache, cfg)) {
+        if key_refs.iter().all(|k| sure(bank, k, &cache, cfg, obs.b)) {
             break;
         }
     }
@@ -578,4 +643,75 @@ fn finite_pose(p: &Pose) -> bool {
         .iter()
         .chain(p.rotation.coords.iter())
         .all(|x| x.is_finite())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::{Translation3, UnitQuaternion, Vector3};
+
+    /// A bottle-like cylinder standing at (0.3, 0.1): motions that differ
+    /// by a turn about its axis put it in the same place; a shift or a
+    /// tilt does not. Grasps compare as poses.
+    #[test]
+    fn same_action_is_the_same_place_up_to_the_objects_symmetry() {
+        let mut points = Vec::new();
+        for k in 0..60 {
+            for i in 0..90 {
+                let a = i as f32 * std::f32::consts::TAU / 90.0;
+                points.push([0.3 + 0.035 * a.cos(), 0.1 + 0.035 * a.sin(), k as f32 * 0.003]);
+            }
+        }
+        let cloud = PointCloud {
+            points,
+            ..PointCloud::default()
+        };
+        let cfg = PolicyConfig::default();
+        let r = &cfg.registration;
+        let object = PreparedCloud::canonical(&cloud, r.voxel, &r.normals, "bottle").unwrap();
+        let motion = Pose::from_parts(
+            Translation3::new(0.1, -0.2, 0.05),
+            UnitQuaternion::from_euler_angles(0.0, 0.0, 0.4),
+        );
+        let about_axis = |deg: f64| {
+            let c = Translation3::new(0.3, 0.1, 0.0);
+            Pose::from_parts(
+                c,
+                UnitQuaternion::from_axis_angle(&Vector3::z_axis(), deg.to_radians()),
+            ) * c.inverse()
+        };
+        for deg in [40.0, 90.0, 180.0] {
+            let turned = motion * about_axis(deg);
+            assert!(
+                same_action(&motion, &turned, Phase::Place, &object, &cfg),
+                "{deg}° about the axis"
+            );
+            assert!(
+                !same_action(&motion, &turned, Phase::Pick, &object, &cfg),
+                "a grasp {deg}° off"
+            );
+        }
+        let shifted =
+            Pose::from_parts(Translation3::new(0.02, 0.0, 0.0), UnitQuaternion::identity()) * motion;
+        assert!(
+            !same_action(&motion, &shifted, Phase::Place, &object, &cfg),
+            "2 cm apart"
+        );
+        let tilted = motion
+            * Pose::from_parts(
+                Translation3::new(0.3, 0.1, 0.0),
+                UnitQuaternion::from_euler_angles(0.5, 0.0, 0.0),
+            )
+            * Pose::from_parts(Translation3::new(-0.3, -0.1, 0.0), UnitQuaternion::identity());
+        assert!(
+            !same_action(&motion, &tilted, Phase::Place, &object, &cfg),
+            "tilted"
+        );
+        let nudged =
+            Pose::from_parts(Translation3::new(0.001, 0.0, 0.0), UnitQuaternion::identity()) * motion;
+        assert!(
+            same_action(&motion, &nudged, Phase::Pick, &object, &cfg),
+            "a grasp 1 mm off"
+        );
+    }
 }
