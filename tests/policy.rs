@@ -82,7 +82,8 @@ fn reference_tasks_meet_their_floors() {
 
 /// Demos go in rounds, and a sure match ends them: the run that stops
 /// early has registered exactly the first demos of the exhaustive run,
-/// with the same results, and chose the best of those.
+/// with the same results, and chose the best of those. Where no fit is
+/// sure, a second demo must agree first, so one round is never enough.
 #[test]
 fn a_sure_match_ends_the_demo_rounds() {
     let dir = scratch("rounds");
@@ -97,8 +98,9 @@ fn a_sure_match_ends_the_demo_rounds() {
         demos_per_round: None,
         ..rounds.clone()
     };
-    let never_sure = PolicyConfig {
+    let no_fit_is_sure = PolicyConfig {
         sure_fitness: f64::INFINITY,
+        sure_fitness_large: f64::INFINITY,
         ..rounds.clone()
     };
     let bank = DemoBank::new(demo_samples(&demos), &rounds);
@@ -107,13 +109,16 @@ fn a_sure_match_ends_the_demo_rounds() {
             .unwrap()
             .predictions
     };
-    let (early, full, late) = (run(&rounds), run(&all), run(&never_sure));
+    let (early, full, late) = (run(&rounds), run(&all), run(&no_fit_is_sure));
     for ((e, f), l) in early.iter().zip(&full).zip(&late) {
         assert_eq!(f.candidates.len(), 4, "{}: every demo without rounds", f.phase);
+        let m = l.candidates.len();
+        assert!(m >= 2, "{}: one demo cannot agree with another, saw {m}", l.phase);
         assert_eq!(
-            l.candidates, f.candidates,
-            "{}: rounds that never stop see every demo",
-            f.phase
+            l.candidates[..],
+            f.candidates[..m],
+            "{}: the same registrations",
+            l.phase
         );
         let n = e.candidates.len();
         assert!(
