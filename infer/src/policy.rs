@@ -673,15 +673,17 @@ mod tests {
             Translation3::new(0.1, -0.2, 0.05),
             UnitQuaternion::from_euler_angles(0.0, 0.0, 0.4),
         );
-        let about_axis = |deg: f64| {
+        // A turn about the bottle's foot.
+        let about_foot = |q: UnitQuaternion<f64>| {
             let c = Translation3::new(0.3, 0.1, 0.0);
-            Pose::from_parts(
-                c,
-                UnitQuaternion::from_axis_angle(&Vector3::z_axis(), deg.to_radians()),
-            ) * c.inverse()
+            Pose::from_parts(c, q) * c.inverse()
         };
-        for deg in [40.0, 90.0, 180.0] {
-            let turned = motion * about_axis(deg);
+        for deg in [40.0f64, 90.0, 180.0] {
+            let turned = motion
+                * about_foot(UnitQuaternion::from_axis_angle(
+                    &Vector3::z_axis(),
+                    deg.to_radians(),
+                ));
             assert!(
                 same_action(&motion, &turned, Phase::Place, &object, &cfg),
                 "{deg}° about the axis"
@@ -697,12 +699,7 @@ mod tests {
             !same_action(&motion, &shifted, Phase::Place, &object, &cfg),
             "2 cm apart"
         );
-        let tilted = motion
-            * Pose::from_parts(
-                Translation3::new(0.3, 0.1, 0.0),
-                UnitQuaternion::from_euler_angles(0.5, 0.0, 0.0),
-            )
-            * Pose::from_parts(Translation3::new(-0.3, -0.1, 0.0), UnitQuaternion::identity());
+        let tilted = motion * about_foot(UnitQuaternion::from_euler_angles(0.5, 0.0, 0.0));
         assert!(
             !same_action(&motion, &tilted, Phase::Place, &object, &cfg),
             "tilted"
