@@ -83,7 +83,9 @@ fn reference_tasks_meet_their_floors() {
 /// Demos go in rounds, and a sure match ends them: the run that stops
 /// early has registered exactly the first demos of the exhaustive run,
 /// with the same results, and chose the best of those. Where no fit is
-/// sure, a second demo must agree first, so one round is never enough.
+/// sure, a second demo must agree first, so one round is never enough;
+/// and every key here registers the phone, a small part, whose fit alone
+/// is sure only beside a second demo's.
 #[test]
 fn a_sure_match_ends_the_demo_rounds() {
     let dir = scratch("rounds");
@@ -121,6 +123,11 @@ fn a_sure_match_ends_the_demo_rounds() {
             l.phase
         );
         let n = e.candidates.len();
+        assert!(
+            n >= 2,
+            "{}: a small part's fit waits for a second demo, saw {n}",
+            e.phase
+        );
         assert!(
             n < 4,
             "{}: a sure first match should end the rounds, saw {n}",

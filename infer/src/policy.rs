@@ -10,9 +10,10 @@
 //! known exactly. The best (demo, seed) by mean registration score (the
 //! two-way truncated Chamfer distance, see `registration`) wins.
 //!
-//! Demos are registered a round at a time (two per key by default), and
+//! Demos are registered a round at a time (one per key by default), and
 //! once every key's best match so far is sure (it fits to 0.98, or a
-//! second demo gives the same action) the rest are skipped: most of a
+//! second demo gives the same action; a small part's fit waits for a
+//! second demo) the rest are skipped: most of a
 //! 10-demo run's time went to demos that could not beat a first one
 //! (`PolicyConfig::demos_per_round`, `sure_fitness`).
 
@@ -52,7 +53,10 @@ pub struct PolicyConfig {
     /// Demos are registered this many at a time (per key, in the bank's
     /// order), and the rest are skipped once every key has a sure match
     /// (see `sure_fitness`). `None` registers them all at once. Default
-    /// `Some(2)`. The rounds do not depend on the thread count, so
+    /// `Some(1)`: a key's parts are registered side by side, which fills
+    /// two cores, and a large part (a door, a plate) that is sure after one
+    /// demo then costs one demo (rounds of two: open-door 0.58 → 0.45 s
+    /// per episode). The rounds do not depend on the thread count, so
     /// neither does the result.
     pub demos_per_round: Option<usize>,
     /// A key's best match so far is sure when, where both clouds carry a
@@ -62,7 +66,9 @@ pub struct PolicyConfig {
     /// large part whose seeds agreed, `sure_fitness_large`) or another
     /// demo whose print agrees gives the same action (the same grasp, or a
     /// motion that puts the observed object in the same place up to its
-    /// symmetry). Default 0.98: right
+    /// symmetry). A fit alone is sure after one demo only where every
+    /// registered part is large (`trust_agreeing_seeds_above` points);
+    /// a small part waits for a second demo. Default 0.98: right
     /// registrations of whole parts score 0.98-1.0; with one demo the
     /// benchmark tasks already succeed on 107 of 108 keyframes, so a
     /// demo that fits this well leaves the others little to add.
@@ -85,7 +91,7 @@ impl Default for PolicyConfig {
             min_fitness: 0.3,
             variant: Variant::default(),
             exclude_source: None,
-            demos_per_round: Some(2),
+            demos_per_round: Some(1),
             sure_fitness: 0.98,
             sure_fitness_large: 0.95,
             registration: RegistrationConfig::default(),
@@ -344,6 +350,16 @@ struct Observed<'a> {
     b: &'a PreparedCloud,
 }
 
+impl<'a> Observed<'a> {
+    fn source(&self, bank: &'a DemoBank, source: Source) -> &'a PreparedCloud {
+        match source {
+            Source::ObservedA => self.a,
+            Source::ObservedB => self.b,
+            Source::Bank(i) => &bank.clouds[i],
+        }
+    }
+}
+
 fn usable(d: &Demo, cfg: &PolicyConfig) -> bool {
     cfg.exclude_source
         .as_ref()
@@ -381,12 +397,12 @@ fn fill(bank: &DemoBank, keys: &[&str], demos: usize, obs: &Observed, cfg: &Poli
     let done: Vec<Registration> = jobs
         .par_iter()
         .map(|&(source, target)| {
-            let src = match source {
-                Source::ObservedA => obs.a,
-                Source::ObservedB => obs.b,
-                Source::Bank(i) => &bank.clouds[i],
-            };
-            register_seeds(src, &bank.clouds[target], &cfg.registration, &seeds)
+            register_seeds(
+                obs.source(bank, source),
+                &bank.clouds[target],
+                &cfg.registration,
+                &seeds,
+            )
         })
         .collect();
     cache.extend(jobs.into_iter().zip(done));
@@ -440,7 +456,7 @@ fn best_match(
 /// fits well (see `PolicyConfig::sure_fitness`) or another demo gives the
 /// same action (see `same_action`). A key without demos has nothing to
 /// wait for.
-fn sure(bank: &DemoBank, key: &str, cache: &Cache, cfg: &PolicyConfig, obs_b: &PreparedCloud) -> bool {
+fn sure(bank: &DemoBank, key: &str, cache: &Cache, cfg: &PolicyConfig, obs: &Observed) -> bool {
     let Some(demos) = bank.by_key.get(key) else {
         return true;
     };
@@ -461,11 +477,28 @@ fn sure(bank: &DemoBank, key: &str, cache: &Cache, cfg: &PolicyConfig, obs_b: &P
     if !print_agrees(best) {
         return false;
     }
-    let fits = registered(best).all(|r| {
-        r.is_some_and(|r| {
-            r.fitness >= cfg.sure_fitness || (r.seeds_agree_on_large && r.fitness >= cfg.sure_fitness_large)
-        })
-    });
+    // A fit alone is sure for a small part only once a second demo has
+    // been registered too (whose better score would have won): at 1.5
+    // voxels a small part fits 0.95-1.0 under right and wrong poses alike.
+    let large = |side: Side| match side {
+        Side::Known(_) => true,
+        Side::Register { source, .. } => {
+            obs.source(bank, source).level(1).points().len()
+                >= cfg.registration.multistart.trust_agreeing_seeds_above
+        }
+    };
+    let compared = demos
+        .iter()
+        .filter(|d| usable(d, cfg) && registered(d).all(|r| r.is_some()))
+        .count()
+        >= 2;
+    let fits = (compared || (large(best.a) && large(best.b)))
+        && registered(best).all(|r| {
+            r.is_some_and(|r| {
+                r.fitness >= cfg.sure_fitness
+                    || (r.seeds_agree_on_large && r.fitness >= cfg.sure_fitness_large)
+            })
+        });
     // Or a second demo agrees on the action: two demos recorded apart do
     // not share a wrong turn by chance.
     fits || action(best, cache).is_some_and(|a| {
@@ -474,7 +507,7 @@ fn sure(bank: &DemoBank, key: &str, cache: &Cache, cfg: &PolicyConfig, obs_b: &P
             .enumerate()
             .filter(|(i, d)| *i != index && usable(d, cfg) && print_agrees(d))
             .filter_map(|(_, d)| action(d, cache))
-            .any(|b| same_action(&a, &b, best.sample.phase, obs_b, cfg))
+            .any(|b| same_action(&a, &b, best.sample.phase, obs.b, cfg))
     })
 }
 
@@ -583,7 +616,7 @@ pub fn predict_step(
     while demos < most {
         demos += round;
         fill(bank, &key_refs, demos, &obs, cfg, &mut cache);
-        if key_refs.iter().all(|k| sure(bank, k, &cache, cfg, obs.b)) {
+        if key_refs.iter().all(|k| sure(bank, k, &cache, cfg, &obs)) {
             break;
         }
     }
