@@ -55,7 +55,7 @@ pub struct PolicyConfig {
     /// (see `sure_fitness`). `None` registers them all at once. Default
     /// `Some(1)`: a key's parts are registered side by side, which fills
     /// two cores, and a large part (a door, a plate) that is sure after one
-    /// demo then costs one demo (rounds of two: open-door 0.58 → 0.45 s
+    /// demo then costs one demo (against rounds of two, open-door 0.58 → 0.45 s
     /// per episode). The rounds do not depend on the thread count, so
     /// neither does the result.
     pub demos_per_round: Option<usize>,
