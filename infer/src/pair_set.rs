@@ -67,6 +67,13 @@ impl Pair {
     /// closest right answer, translation measured at `centroid` (the source
     /// cloud's, as `score_pairs.py` does).
     pub fn error(&self, estimate: &Pose, centroid: &Vector3<f64>) -> (f64, f64) {
+        self.closest(estimate, centroid)
+            .map_or((f64::INFINITY, f64::INFINITY), |(_, r, t)| (r, t))
+    }
+
+    /// The right answer closest to `estimate` (1 cm counting as 1°), with
+    /// the error against it as in [`Pair::error`].
+    pub fn closest(&self, estimate: &Pose, centroid: &Vector3<f64>) -> Option<(&Pose, f64, f64)> {
         let c = Point3::from(*centroid);
         let pc = estimate * c;
         self.equivalents
@@ -74,10 +81,10 @@ impl Pair {
             .map(|g| {
                 let t = (pc - g * c).norm();
                 let r = estimate.rotation.angle_to(&g.rotation).to_degrees();
-                (t / 0.01 + r, r, t)
+                (t / 0.01 + r, g, r, t)
             })
             .min_by(|a, b| a.0.total_cmp(&b.0))
-            .map_or((f64::INFINITY, f64::INFINITY), |(_, r, t)| (r, t))
+            .map(|(_, g, r, t)| (g, r, t))
     }
 }
 

@@ -6,7 +6,9 @@
 //! (`../shared/pairs-dev`). `--results` writes the transforms in
 //! `score_pairs.py`'s input format; `--score` judges another engine's
 //! results file with the same scorer, which is how
-//! `infer/bench/open3d_compare.sh` puts Open3D beside us.
+//! `infer/bench/open3d_compare.sh` puts Open3D beside us. Each miss is
+//! told apart as a search miss or a score miss (see `Miss`), which says
+//! whether robustness work should search harder or score better.
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
@@ -14,7 +16,7 @@ use std::path::PathBuf;
 use anyhow::Context;
 use clap::{Parser, ValueEnum};
 use mp_infer::pair_set::{Pair, read_pair_set};
-use mp_infer::registration::{Matcher, RegistrationConfig, register};
+use mp_infer::registration::{Matcher, PreparedCloud, RegistrationConfig, ranking_cost, register};
 use mp_library::Pose;
 use mp_library::pose::{from_row_major, to_row_major};
 
@@ -84,6 +86,48 @@ struct Row {
     rot_deg: f64,
     trans_m: f64,
     ms: f64,
+}
+
+/// A pair missed at 2°/2 mm, and the engine's ranking cost (metres, see
+/// `ranking_cost`) at the answer and at the closest right one.
+struct Miss {
+    id: String,
+    object: String,
+    answer: f64,
+    truth: f64,
+}
+
+impl Miss {
+    /// The search missed the truth (it ranks better than the answer), or
+    /// the score cannot see it (it ranks the answer better).
+    fn kind(&self) -> &'static str {
+        if self.truth < self.answer {
+            "search"
+        } else {
+            "score"
+        }
+    }
+}
+
+/// The ranking cost of the answer and of the closest right answer.
+fn miss_costs(
+    p: &Pair,
+    source: &mp_library::PointCloud,
+    target: &mp_library::PointCloud,
+    answer: &Pose,
+    cfg: &RegistrationConfig,
+) -> anyhow::Result<(f64, f64)> {
+    let s = PreparedCloud::new(source, cfg.voxel, &cfg.normals, None, "source")
+        .with_context(|| format!("pair {}", p.id))?;
+    let t = PreparedCloud::new(target, cfg.voxel, &cfg.normals, None, "target")
+        .with_context(|| format!("pair {}", p.id))?;
+    let truth = p
+        .closest(answer, &source.centroid())
+        .map_or(*p.truth(), |(g, ..)| *g);
+    Ok((
+        ranking_cost(&s, &t, answer, cfg),
+        ranking_cost(&s, &t, &truth, cfg),
+    ))
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -172,6 +216,7 @@ fn main() -> anyhow::Result<()> {
     let mut stages: BTreeMap<&'static str, Vec<f64>> = BTreeMap::new();
     let mut rows = Vec::new();
     let mut results = Vec::new();
+    let mut misses: Vec<Miss> = Vec::new();
     if !args.json {
         println!(
             "{:24} {:>5} {:>8} {:>9} {:>8} {:>8} {:16}",
@@ -202,11 +247,23 @@ fn main() -> anyhow::Result<()> {
         let (rot_deg, trans_m) = p.error(&transform, &source.centroid());
         let ok5 = rot_deg < 5.0 && trans_m < 0.005;
         let ok2 = rot_deg < 2.0 && trans_m < 0.002;
+        let miss = if ok2 {
+            None
+        } else {
+            let (answer, truth) = miss_costs(p, &source, &target, &transform, &cfg)?;
+            Some(Miss {
+                id: p.id.clone(),
+                object: p.object.clone(),
+                answer,
+                truth,
+            })
+        };
         if args.json {
             println!(
                 "{}",
                 serde_json::json!({"pair": p.id, "object": p.object, "rotation_deg": rot_deg, "translation_m": trans_m,
-                    "fitness": fitness, "ms": ms, "success_5deg_5mm": ok5, "success_2deg_2mm": ok2, "strategy": strategy})
+                    "fitness": fitness, "ms": ms, "success_5deg_5mm": ok5, "success_2deg_2mm": ok2, "strategy": strategy,
+                    "miss": miss.as_ref().map(|m| serde_json::json!({"kind": m.kind(), "cost": m.answer, "cost_at_truth": m.truth}))})
             );
         } else {
             println!(
@@ -233,6 +290,7 @@ fn main() -> anyhow::Result<()> {
             trans_m,
             ms,
         });
+        misses.extend(miss);
     }
     if let Some(path) = &args.results {
         let text = serde_json::to_string(&serde_json::json!({"results": results}))?;
@@ -282,6 +340,30 @@ fn main() -> anyhow::Result<()> {
         line(k, &summary(v, &args));
     }
     line("overall", &overall);
+    if !misses.is_empty() {
+        let search = misses.iter().filter(|m| m.kind() == "search").count();
+        println!(
+            "\nmisses at 2°/2 mm, and what the engine ranks them by (`ranking_cost`, mm) at the answer and at the closest right one:"
+        );
+        println!(
+            "  {search} \"search\" (the truth ranks better: the search missed it), {} \"score\" (the answer ranks better: the score cannot tell)",
+            misses.len() - search
+        );
+        println!(
+            "  {:8} {:28} {:>10} {:>10}  kind",
+            "pair", "object", "answer", "truth"
+        );
+        for m in &misses {
+            println!(
+                "  {:8} {:28} {:10.3} {:10.3}  {}",
+                m.id,
+                m.object,
+                m.answer * 1e3,
+                m.truth * 1e3,
+                m.kind()
+            );
+        }
+    }
     if !stages.is_empty() {
         println!("\nper pair on {} threads (ms):", rayon::current_num_threads());
         println!("  {:20} {:>9} {:>9}", "stage", "median", "mean");

@@ -139,6 +139,38 @@ fn covers_itself(level: &Level, turn: &Pose, max_d: f64) -> bool {
     evaluate(level.points(), &level.tree, turn, max_d).fitness >= SELF_COVER
 }
 
+/// A pose's shape cost between two base levels (see `truncated_chamfer`).
+fn shape_cost(sj: &Level, tj: &Level, pose: &Pose, cfg: &RegistrationConfig) -> f64 {
+    truncated_chamfer(
+        sj.points(),
+        &sj.tree,
+        tj.points(),
+        &tj.tree,
+        pose,
+        cfg.score_cap,
+        cfg.score_cap_target,
+    )
+}
+
+/// A pose's print disagreement between two base levels, where both carry
+/// a print (see `color_disagreement`).
+fn print_off(sj: &Level, tj: &Level, pose: &Pose, cfg: &RegistrationConfig) -> Option<f64> {
+    let max_d = cfg.ransac.max_correspondence_distance;
+    color_disagreement(sj.points(), sj.albedo(), &tj.tree, tj.albedo(), pose, max_d)
+}
+
+/// What the engine ranks a pose by (lower is better), for any pose in the
+/// caller's frames: the shape cost plus `color_weight` times the print's
+/// disagreement, as [`Registration::score`] and
+/// [`Registration::color_disagreement`] report them for its answer. It
+/// tells a miss's kind apart: where the truth costs less than the answer,
+/// the search missed it; where it costs more, the score cannot see it.
+pub fn ranking_cost(src: &PreparedCloud, tgt: &PreparedCloud, pose: &Pose, cfg: &RegistrationConfig) -> f64 {
+    let (sj, tj) = (src.level(1), tgt.level(1));
+    let local = tgt.frame().inverse() * pose * src.frame();
+    shape_cost(sj, tj, &local, cfg) + cfg.color_weight * print_off(sj, tj, &local, cfg).unwrap_or(0.0)
+}
+
 /// Distinct RANSAC guesses refined per pair in [`register_seeds`].
 const REFINED_PER_PAIR: usize = 2;
 /// Multi-start poses refined (they arrive refined at the base level).
@@ -197,18 +229,8 @@ pub fn register_seeds(
     // disagreement where both clouds carry one (see `choose`).
     let max_d = cfg.ransac.max_correspondence_distance;
     let (sj, tj) = (src.level(1), tgt.level(1));
-    let color_off = |p: &Pose| color_disagreement(sj.points(), sj.albedo(), &tj.tree, tj.albedo(), p, max_d);
-    let judge = |p: &Pose| {
-        truncated_chamfer(
-            sj.points(),
-            &sj.tree,
-            tj.points(),
-            &tj.tree,
-            p,
-            cfg.score_cap,
-            cfg.score_cap_target,
-        )
-    };
+    let color_off = |p: &Pose| print_off(sj, tj, p, cfg);
+    let judge = |p: &Pose| shape_cost(sj, tj, p, cfg);
 
     let scale = sf.voxel / cfg.voxel;
     let rcfg = RansacConfig {
@@ -420,6 +442,53 @@ pub fn register_seeds(
 mod tests {
     use super::*;
     use nalgebra::{UnitQuaternion, Vector3};
+
+    /// `ranking_cost` gives, for a registration's answer in the caller's
+    /// frames, what the engine ranked that answer by (its shape cost plus
+    /// the weighted print term), and a pose a centimetre off costs more.
+    #[test]
+    fn ranking_cost_is_what_the_engine_ranks_its_answer_by() {
+        // Three printed faces of a 10 cm corner, seen from inside.
+        let (mut points, mut colors) = (Vec::new(), Vec::new());
+        for i in 0..50 {
+            for j in 0..50 {
+                let (u, v) = (i as f32 * 0.002, j as f32 * 0.002);
+                for p in [[u, v, 0.0], [u, 0.0, v], [0.0, u, v]] {
+                    let g = (128.0 + 100.0 * ((p[0] + 2.0 * p[1] + 3.0 * p[2]) * 60.0).sin()) as u8;
+                    points.push(p);
+                    colors.push([g, g, g]);
+                }
+            }
+        }
+        let source = PointCloud {
+            points,
+            colors: Some(colors),
+            ..PointCloud::default()
+        };
+        let truth = Pose::from_parts(
+            nalgebra::Translation3::new(0.05, -0.02, 0.01),
+            UnitQuaternion::from_euler_angles(0.2, -0.1, 0.4),
+        );
+        let target = source.transformed(&truth);
+        let cfg = RegistrationConfig::default();
+        let s = PreparedCloud::new(&source, cfg.voxel, &cfg.normals, None, "source").unwrap();
+        let t = PreparedCloud::new(&target, cfg.voxel, &cfg.normals, None, "target").unwrap();
+        let r = register_prepared(&s, &t, &cfg, 0);
+        let print = r.color_disagreement.expect("both clouds are printed");
+        let cost = ranking_cost(&s, &t, &r.transform, &cfg);
+        let ranked = r.score + cfg.color_weight * print;
+        assert!(
+            (cost - ranked).abs() < 1e-6,
+            "{cost} against the engine's {ranked}"
+        );
+        let (err, _) = mp_library::pose::pose_error(&r.transform, &truth);
+        assert!(err < 1e-3, "the corner registers ({:.2} mm off)", err * 1e3);
+        let shifted = Pose::from_parts(
+            nalgebra::Translation3::new(0.01, 0.0, 0.0),
+            UnitQuaternion::identity(),
+        ) * r.transform;
+        assert!(ranking_cost(&s, &t, &shifted, &cfg) > cost + 1e-3);
+    }
 
     /// A 20 cm disc seen face on covers itself under any turn about its
     /// axis, and under no tilt; a shift by half the disc is no symmetry
