@@ -1,4 +1,4 @@
-//! A hash grid for fixed-radius neighbour queries on camera-scale point
+//! A grid for fixed-radius neighbour queries on camera-scale point
 //! sets (the alignment's correspondences, the clusters of an object).
 
 use std::collections::HashMap;
@@ -30,7 +30,7 @@ impl std::hash::Hasher for CellHasher {
     }
 }
 
-type Cells = HashMap<u64, Vec<usize>, std::hash::BuildHasherDefault<CellHasher>>;
+type Cells = HashMap<u64, Vec<u32>, std::hash::BuildHasherDefault<CellHasher>>;
 
 /// A cell's three indices packed in one word, 21 bits each (a million
 /// cells either way, kilometres at these sizes).
@@ -39,24 +39,132 @@ fn pack(k: [i64; 3]) -> u64 {
         .fold(0u64, |acc, &x| (acc << 21) | (x as u64 & 0x1F_FFFF))
 }
 
-/// A hash grid over points for fixed-radius neighbours: the cell is the
+/// A grid over points for fixed-radius neighbours: the cell is the
 /// radius, so a point's neighbours are in its cell and the 26 around it.
 pub struct Grid {
     cell: f64,
-    cells: Cells,
+    cells: Layout,
 }
+
+/// Where a cell's points are listed.
+enum Layout {
+    /// Every cell of the points' bounding box (one more on each side) in
+    /// an array, each cell's points a run of `order`: a lookup is an index,
+    /// not a hash. The camera-scale sets the alignment asks about fit in
+    /// a few million cells.
+    Dense {
+        low: [i64; 3],
+        dims: [usize; 3],
+        /// `starts[c]..starts[c + 1]` is cell `c`'s run.
+        starts: Vec<u32>,
+        /// Point indices, ascending within each run.
+        order: Vec<u32>,
+    },
+    /// A hash map, for sets too wide for the array.
+    Sparse(Cells),
+}
+
+/// The most cells a dense layout may have (about 16 MB of run starts).
+const MAX_DENSE_CELLS: usize = 1 << 22;
 
 impl Grid {
     pub fn new(points: &[Point3<f64>], cell: f64) -> Self {
+        Self::dense(points, cell).unwrap_or_else(|| Self::sparse(points, cell))
+    }
+
+    fn sparse(points: &[Point3<f64>], cell: f64) -> Self {
         let mut cells = Cells::default();
         for (i, p) in points.iter().enumerate() {
-            cells.entry(pack(Self::key(p, cell))).or_default().push(i);
+            // Camera-scale sets: a few million points at most.
+            cells.entry(pack(Self::key(p, cell))).or_default().push(i as u32);
         }
-        Self { cell, cells }
+        Self {
+            cell,
+            cells: Layout::Sparse(cells),
+        }
+    }
+
+    /// `None` where the array would be too large (or there are no points,
+    /// or more than `u32` can count).
+    fn dense(points: &[Point3<f64>], cell: f64) -> Option<Self> {
+        if points.is_empty() || points.len() >= u32::MAX as usize {
+            return None;
+        }
+        let keys: Vec<[i64; 3]> = points.iter().map(|p| Self::key(p, cell)).collect();
+        let mut low = [i64::MAX; 3];
+        let mut high = [i64::MIN; 3];
+        for k in &keys {
+            for a in 0..3 {
+                low[a] = low[a].min(k[a] - 1);
+                high[a] = high[a].max(k[a] + 1);
+            }
+        }
+        let mut dims = [0usize; 3];
+        let mut total = 1usize;
+        for a in 0..3 {
+            dims[a] = usize::try_from(high[a].checked_sub(low[a])?.checked_add(1)?).ok()?;
+            total = total.checked_mul(dims[a])?;
+        }
+        if total > MAX_DENSE_CELLS {
+            return None;
+        }
+        let flat = |k: &[i64; 3]| {
+            let c = [0, 1, 2].map(|a| (k[a] - low[a]) as usize);
+            (c[2] * dims[1] + c[1]) * dims[0] + c[0]
+        };
+        // A counting sort by cell, stable: each run lists its points in
+        // ascending order, as the hash map's pushes did.
+        let mut starts = vec![0u32; total + 1];
+        for k in &keys {
+            starts[flat(k) + 1] += 1;
+        }
+        for c in 0..total {
+            starts[c + 1] += starts[c];
+        }
+        let mut next = starts.clone();
+        let mut order = vec![0u32; points.len()];
+        for (i, k) in keys.iter().enumerate() {
+            let c = flat(k);
+            order[next[c] as usize] = i as u32;
+            next[c] += 1;
+        }
+        Some(Self {
+            cell,
+            cells: Layout::Dense {
+                low,
+                dims,
+                starts,
+                order,
+            },
+        })
     }
 
     fn key(p: &Point3<f64>, cell: f64) -> [i64; 3] {
         [p.x, p.y, p.z].map(|x| (x / cell).floor() as i64)
+    }
+
+    /// The indices of the points in cell `k`, in ascending order.
+    #[inline]
+    fn run(&self, k: [i64; 3]) -> &[u32] {
+        match &self.cells {
+            Layout::Dense {
+                low,
+                dims,
+                starts,
+                order,
+            } => {
+                let mut c = [0usize; 3];
+                for a in 0..3 {
+                    match usize::try_from(k[a].wrapping_sub(low[a])) {
+                        Ok(v) if v < dims[a] => c[a] = v,
+                        _ => return &[],
+                    }
+                }
+                let f = (c[2] * dims[1] + c[1]) * dims[0] + c[0];
+                &order[starts[f] as usize..starts[f + 1] as usize]
+            }
+            Layout::Sparse(cells) => cells.get(&pack(k)).map_or(&[], |v| v.as_slice()),
+        }
     }
 
     /// The nearest of `points` (the ones the grid was built on) within the
@@ -67,10 +175,8 @@ impl Grid {
         for dx in -1..=1 {
             for dy in -1..=1 {
                 for dz in -1..=1 {
-                    let Some(c) = self.cells.get(&pack([k[0] + dx, k[1] + dy, k[2] + dz])) else {
-                        continue;
-                    };
-                    for &j in c {
+                    for &j in self.run([k[0] + dx, k[1] + dy, k[2] + dz]) {
+                        let j = j as usize;
                         let d = (points[j] - p).norm_squared();
                         if best.is_none_or(|(b, _)| d < b) {
                             best = Some((d, j));
@@ -91,10 +197,67 @@ impl Grid {
         let k = Self::key(p, self.cell);
         let r2 = self.cell * self.cell;
         (0..27)
-            .flat_map(move |n: i64| {
-                let cell = pack([k[0] + n / 9 - 1, k[1] + (n / 3) % 3 - 1, k[2] + n % 3 - 1]);
-                self.cells.get(&cell).into_iter().flatten().copied()
-            })
+            .flat_map(move |n: i64| self.run([k[0] + n / 9 - 1, k[1] + (n / 3) % 3 - 1, k[2] + n % 3 - 1]))
+            .map(|&j| j as usize)
             .filter(move |&j| (points[j] - p).norm_squared() <= r2)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The array and the hash map give the same answers, nearest and
+    /// within, for queries on, near and far from a curved sheet (ties to
+    /// the lower index: exact duplicates included).
+    #[test]
+    fn the_dense_layout_answers_as_the_hash_map_does() {
+        let mut points: Vec<Point3<f64>> = (0..4000)
+            .map(|i| {
+                let (u, v) = ((i % 80) as f64 * 0.004, (i / 80) as f64 * 0.004);
+                Point3::new(
+                    u,
+                    v,
+                    0.03 * (15.0 * u).sin() + 0.001 * ((i * 7919) % 13) as f64 / 13.0,
+                )
+            })
+            .collect();
+        points.push(points[17]);
+        for cell in [0.006, 0.012] {
+            let dense = Grid::dense(&points, cell).expect("small enough for the array");
+            let sparse = Grid::sparse(&points, cell);
+            let (mut hits, mut misses) = (0, 0);
+            for i in 0..3000 {
+                let q = Point3::new(
+                    (i % 61) as f64 * 0.0055 - 0.01,
+                    (i / 61) as f64 * 0.0045 - 0.01,
+                    ((i * 31) % 17) as f64 * 0.004 - 0.03,
+                );
+                let a = dense.nearest(&points, &q);
+                assert_eq!(a, sparse.nearest(&points, &q), "{q:?} at {cell}");
+                if a.is_some() {
+                    hits += 1;
+                } else {
+                    misses += 1;
+                }
+                let mut w: Vec<usize> = dense.within(&points, &q).collect();
+                let mut v: Vec<usize> = sparse.within(&points, &q).collect();
+                w.sort();
+                v.sort();
+                assert_eq!(w, v, "{q:?} at {cell}");
+            }
+            assert!(
+                hits > 300 && misses > 300,
+                "both kinds of query: {hits} hits, {misses} misses"
+            );
+            assert_eq!(dense.nearest(&points, &points[4000]), Some(17));
+        }
+        // A set too wide for the array falls back to the map.
+        let wide = [Point3::new(0.0, 0.0, 0.0), Point3::new(1e4, 1e4, 1e4)];
+        assert!(Grid::dense(&wide, 0.01).is_none());
+        assert_eq!(
+            Grid::new(&wide, 0.01).nearest(&wide, &Point3::new(1e4, 1e4, 1e4)),
+            Some(1)
+        );
     }
 }
