@@ -151,6 +151,36 @@ fn a_sure_match_ends_the_demo_rounds() {
     }
 }
 
+/// A large part that fits its first demo well ends the rounds there: the
+/// door and its frame are large, so one demo's sure fit is enough, where
+/// a small part would wait for a second.
+#[test]
+fn a_large_parts_sure_fit_ends_the_rounds_at_the_first_demo() {
+    let dir = scratch("rounds-large");
+    let demos = record("open-door", 2, 0, &dir.join("demos"));
+    let test = record("open-door", 1, 700, &dir.join("test"));
+    let cfg = PolicyConfig {
+        seeds: 2,
+        demos_per_round: Some(1),
+        ..PolicyConfig::default()
+    };
+    let bank = DemoBank::new(demo_samples(&demos), &cfg);
+    let predictions = infer_log(&test[0], &Profile::default(), &bank, &cfg, None)
+        .unwrap()
+        .predictions;
+    assert!(!predictions.is_empty());
+    for p in &predictions {
+        assert_eq!(
+            p.candidates.len(),
+            1,
+            "{}: a sure first fit of large parts ends the rounds (fitness {:.3})",
+            p.phase,
+            p.fitness
+        );
+        assert!(p.tcp.is_some(), "{}: an action", p.phase);
+    }
+}
+
 fn moved(g: &Pose, c: &mp_library::PointCloud) -> mp_library::PointCloud {
     c.transformed(g)
 }

@@ -67,8 +67,10 @@ pub struct PolicyConfig {
     /// demo whose print agrees gives the same action (the same grasp, or a
     /// motion that puts the observed object in the same place up to its
     /// symmetry). A fit alone is sure after one demo only where every
-    /// registered part is large (`trust_agreeing_seeds_above` points);
-    /// a small part waits for a second demo. Default 0.98: right
+    /// registered part is large (its source has at least
+    /// `MultistartConfig::trust_agreeing_seeds_above` points at the base
+    /// voxel); a small part waits for a second demo where the key has
+    /// one. Default 0.98: right
     /// registrations of whole parts score 0.98-1.0; with one demo the
     /// benchmark tasks already succeed on 107 of 108 keyframes, so a
     /// demo that fits this well leaves the others little to add.
@@ -453,9 +455,9 @@ fn best_match(
 }
 
 /// Whether the key's best match so far is sure: its print agrees, and it
-/// fits well (see `PolicyConfig::sure_fitness`) or another demo gives the
-/// same action (see `same_action`). A key without demos has nothing to
-/// wait for.
+/// fits well (see `PolicyConfig::sure_fitness`; a small part's fit only
+/// beside a second demo's) or another demo gives the same action (see
+/// `same_action`). A key without demos has nothing to wait for.
 fn sure(bank: &DemoBank, key: &str, cache: &Cache, cfg: &PolicyConfig, obs: &Observed) -> bool {
     let Some(demos) = bank.by_key.get(key) else {
         return true;
@@ -487,11 +489,13 @@ fn sure(bank: &DemoBank, key: &str, cache: &Cache, cfg: &PolicyConfig, obs: &Obs
                 >= cfg.registration.multistart.trust_agreeing_seeds_above
         }
     };
+    // A key with one usable demo has no second to wait for.
+    let usable_demos = demos.iter().filter(|d| usable(d, cfg)).count();
     let compared = demos
         .iter()
         .filter(|d| usable(d, cfg) && registered(d).all(|r| r.is_some()))
         .count()
-        >= 2;
+        >= usable_demos.min(2);
     let fits = (compared || (large(best.a) && large(best.b)))
         && registered(best).all(|r| {
             r.is_some_and(|r| {

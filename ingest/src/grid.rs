@@ -48,9 +48,9 @@ pub struct Grid {
 
 /// Where a cell's points are listed.
 enum Layout {
-    /// Every cell of the points' bounding box (one more on each side) in
-    /// an array, each cell's points a run of `order`: a lookup is an index,
-    /// not a hash. The camera-scale sets the alignment asks about fit in
+    /// Every cell of the points' bounding box in an array, each cell's
+    /// points a run of `order`: a lookup is an index, not a hash (a cell
+    /// outside the box is empty). The camera-scale sets the alignment asks about fit in
     /// a few million cells.
     Dense {
         low: [i64; 3],
@@ -85,18 +85,23 @@ impl Grid {
     }
 
     /// `None` where the array would be too large (or there are no points,
-    /// or more than `u32` can count).
+    /// more than `u32` can count, or a point is not finite or so far out
+    /// that its cell's neighbours cannot be numbered).
     fn dense(points: &[Point3<f64>], cell: f64) -> Option<Self> {
         if points.is_empty() || points.len() >= u32::MAX as usize {
             return None;
         }
+        const FAR: i64 = 1 << 40;
         let keys: Vec<[i64; 3]> = points.iter().map(|p| Self::key(p, cell)).collect();
         let mut low = [i64::MAX; 3];
         let mut high = [i64::MIN; 3];
-        for k in &keys {
+        for (k, p) in keys.iter().zip(points) {
+            if !(p.x.is_finite() && p.y.is_finite() && p.z.is_finite()) || k.iter().any(|v| v.abs() > FAR) {
+                return None;
+            }
             for a in 0..3 {
-                low[a] = low[a].min(k[a] - 1);
-                high[a] = high[a].max(k[a] + 1);
+                low[a] = low[a].min(k[a]);
+                high[a] = high[a].max(k[a]);
             }
         }
         let mut dims = [0usize; 3];
@@ -175,7 +180,11 @@ impl Grid {
         for dx in -1..=1 {
             for dy in -1..=1 {
                 for dz in -1..=1 {
-                    for &j in self.run([k[0] + dx, k[1] + dy, k[2] + dz]) {
+                    for &j in self.run([
+                        k[0].wrapping_add(dx),
+                        k[1].wrapping_add(dy),
+                        k[2].wrapping_add(dz),
+                    ]) {
                         let j = j as usize;
                         let d = (points[j] - p).norm_squared();
                         if best.is_none_or(|(b, _)| d < b) {
@@ -197,7 +206,13 @@ impl Grid {
         let k = Self::key(p, self.cell);
         let r2 = self.cell * self.cell;
         (0..27)
-            .flat_map(move |n: i64| self.run([k[0] + n / 9 - 1, k[1] + (n / 3) % 3 - 1, k[2] + n % 3 - 1]))
+            .flat_map(move |n: i64| {
+                self.run([
+                    k[0].wrapping_add(n / 9 - 1),
+                    k[1].wrapping_add((n / 3) % 3 - 1),
+                    k[2].wrapping_add(n % 3 - 1),
+                ])
+            })
             .map(|&j| j as usize)
             .filter(move |&j| (points[j] - p).norm_squared() <= r2)
     }
@@ -240,10 +255,8 @@ mod tests {
                 } else {
                     misses += 1;
                 }
-                let mut w: Vec<usize> = dense.within(&points, &q).collect();
-                let mut v: Vec<usize> = sparse.within(&points, &q).collect();
-                w.sort();
-                v.sort();
+                let w: Vec<usize> = dense.within(&points, &q).collect();
+                let v: Vec<usize> = sparse.within(&points, &q).collect();
                 assert_eq!(w, v, "{q:?} at {cell}");
             }
             assert!(
@@ -252,12 +265,29 @@ mod tests {
             );
             assert_eq!(dense.nearest(&points, &points[4000]), Some(17));
         }
-        // A set too wide for the array falls back to the map.
+        // A set too wide for the array, or with a point at infinity, falls
+        // back to the map; queries at infinity find nothing.
         let wide = [Point3::new(0.0, 0.0, 0.0), Point3::new(1e4, 1e4, 1e4)];
         assert!(Grid::dense(&wide, 0.01).is_none());
         assert_eq!(
             Grid::new(&wide, 0.01).nearest(&wide, &Point3::new(1e4, 1e4, 1e4)),
             Some(1)
+        );
+        let odd = [Point3::new(0.0, 0.0, 0.0), Point3::new(f64::INFINITY, 0.0, 0.0)];
+        assert!(Grid::dense(&odd, 0.01).is_none());
+        assert_eq!(
+            Grid::new(&odd, 0.01).nearest(&odd, &Point3::new(0.001, 0.0, 0.0)),
+            Some(0)
+        );
+        let grid = Grid::new(&points, 0.01);
+        assert_eq!(
+            grid.nearest(&points, &Point3::new(f64::INFINITY, 0.0, f64::NAN)),
+            None
+        );
+        assert_eq!(
+            grid.within(&points, &Point3::new(f64::NEG_INFINITY, 0.0, 0.0))
+                .count(),
+            0
         );
     }
 }

@@ -48,8 +48,8 @@ struct Args {
     /// and the rest skipped once each key's best match is sure (its print
     /// agreeing, and every part at fitness 0.98, 0.95 for a large part
     /// whose seeds agreed, or a second demo giving the same action; a
-    /// small part always waits for a second demo): 2-4x faster at 10
-    /// demos, the same success on the benchmark tasks.
+    /// small part's fit waits for a second demo where there is one): 2-4x
+    /// faster at 10 demos, the same success on the benchmark tasks.
     #[arg(long)]
     all_demos: bool,
     /// Below this mean fitness a step is reported as "no confident action".

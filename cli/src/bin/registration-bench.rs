@@ -89,7 +89,8 @@ struct Row {
 }
 
 /// A pair missed at 2°/2 mm, and the engine's ranking cost (metres, see
-/// `ranking_cost`) at the answer and at the closest right one.
+/// `ranking_cost`) at the answer and at the closest right one. With
+/// `--score`, the answer is the other engine's, judged by our score.
 struct Miss {
     id: String,
     object: String,
@@ -98,8 +99,10 @@ struct Miss {
 }
 
 impl Miss {
-    /// The search missed the truth (it ranks better than the answer), or
-    /// the score cannot see it (it ranks the answer better).
+    /// The search missed the truth (it ranks better than the answer; the
+    /// last refinements, which accept up to 0.1 voxel of cost, count as
+    /// search here), or the score cannot see it (it ranks the answer
+    /// better).
     fn kind(&self) -> &'static str {
         if self.truth < self.answer {
             "search"
@@ -121,12 +124,12 @@ fn miss_costs(
         .with_context(|| format!("pair {}", p.id))?;
     let t = PreparedCloud::new(target, cfg.voxel, &cfg.normals, None, "target")
         .with_context(|| format!("pair {}", p.id))?;
-    let truth = p
-        .closest(answer, &source.centroid())
-        .map_or(*p.truth(), |(g, ..)| *g);
+    let Some((truth, ..)) = p.closest(answer, &source.centroid()) else {
+        anyhow::bail!("pair {}: no right answer to compare with", p.id);
+    };
     Ok((
         ranking_cost(&s, &t, answer, cfg),
-        ranking_cost(&s, &t, &truth, cfg),
+        ranking_cost(&s, &t, truth, cfg),
     ))
 }
 

@@ -471,8 +471,14 @@ mod tests {
         );
         let target = source.transformed(&truth);
         let cfg = RegistrationConfig::default();
+        // The target in its canonical frame, the source in the caller's:
+        // the cost must be the same pose's either way.
         let s = PreparedCloud::new(&source, cfg.voxel, &cfg.normals, None, "source").unwrap();
-        let t = PreparedCloud::new(&target, cfg.voxel, &cfg.normals, None, "target").unwrap();
+        let t = PreparedCloud::canonical(&target, cfg.voxel, &cfg.normals, "target").unwrap();
+        assert!(
+            t.frame().translation.vector.norm() > 0.01,
+            "a frame other than the caller's"
+        );
         let r = register_prepared(&s, &t, &cfg, 0);
         let print = r.color_disagreement.expect("both clouds are printed");
         let cost = ranking_cost(&s, &t, &r.transform, &cfg);
