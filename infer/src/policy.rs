@@ -114,6 +114,20 @@ enum Side {
     },
 }
 
+impl Side {
+    /// The part's estimated pose `T̂` and the registration it comes from
+    /// (none for a known pose); `None` before it is registered.
+    fn estimate(self, cache: &Cache) -> Option<(Pose, Option<&Registration>)> {
+        match self {
+            Side::Known(p) => Some((p, None)),
+            Side::Register { source, target, then } => {
+                let r = cache.get(&(source, target))?;
+                Some((then * r.transform, Some(r)))
+            }
+        }
+    }
+}
+
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 enum Source {
     /// The observed placement (part a of a (pre)place).
@@ -419,16 +433,14 @@ fn best_match(
 ) -> Option<(usize, Pose, Pose, f64, Vec<Candidate>)> {
     let demos = bank.by_key.get(key)?;
     let resolve = |side: Side| -> Option<(Pose, Option<(f64, f64)>)> {
-        match side {
-            Side::Known(p) => Some((p, None)),
-            Side::Register { source, target, then } => {
-                let r = cache.get(&(source, target))?;
-                // A printed part's wrong turn fits the shape as well as the
-                // right one; its print does not.
-                let cost = r.score + cfg.registration.color_weight * r.color_disagreement.unwrap_or(0.0);
-                Some((then * r.transform, Some((r.fitness, cost))))
-            }
-        }
+        let (pose, r) = side.estimate(cache)?;
+        // A printed part's wrong turn fits the shape as well as the right
+        // one; its print does not.
+        let fit = r.map(|r| {
+            let cost = r.score + cfg.registration.color_weight * r.color_disagreement.unwrap_or(0.0);
+            (r.fitness, cost)
+        });
+        Some((pose, fit))
     };
     // Demos are ranked on the registration score, not on fitness: at 1.5
     // voxels a small part fits 0.95-1.0 under right and wrong poses alike.
@@ -544,11 +556,7 @@ fn same_action(a: &Pose, b: &Pose, phase: Phase, object: &PreparedCloud, cfg: &P
 /// the object at pick (`T̂_b⁻¹ T̂_a`), the object's motion otherwise
 /// (`T̂_a⁻¹ T̂_b`); `None` before both sides are registered.
 fn action(d: &Demo, cache: &Cache) -> Option<Pose> {
-    let pose = |side: Side| match side {
-        Side::Known(p) => Some(p),
-        Side::Register { source, target, then } => cache.get(&(source, target)).map(|r| then * r.transform),
-    };
-    let (ta, tb) = (pose(d.a)?, pose(d.b)?);
+    let (ta, tb) = (d.a.estimate(cache)?.0, d.b.estimate(cache)?.0);
     Some(if d.sample.phase == Phase::Pick {
         tb.inverse() * ta
     } else {

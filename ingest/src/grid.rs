@@ -67,6 +67,19 @@ enum Layout {
 /// The most cells a dense layout may have (about 16 MB of run starts).
 const MAX_DENSE_CELLS: usize = 1 << 22;
 
+/// Cell `k`'s place in a dense layout's array, `None` outside its box.
+#[inline]
+fn dense_index(low: &[i64; 3], dims: &[usize; 3], k: [i64; 3]) -> Option<usize> {
+    let mut c = [0usize; 3];
+    for a in 0..3 {
+        match usize::try_from(k[a].wrapping_sub(low[a])) {
+            Ok(v) if v < dims[a] => c[a] = v,
+            _ => return None,
+        }
+    }
+    Some((c[2] * dims[1] + c[1]) * dims[0] + c[0])
+}
+
 impl Grid {
     pub fn new(points: &[Point3<f64>], cell: f64) -> Self {
         Self::dense(points, cell).unwrap_or_else(|| Self::sparse(points, cell))
@@ -113,23 +126,22 @@ impl Grid {
         if total > MAX_DENSE_CELLS {
             return None;
         }
-        let flat = |k: &[i64; 3]| {
-            let c = [0, 1, 2].map(|a| (k[a] - low[a]) as usize);
-            (c[2] * dims[1] + c[1]) * dims[0] + c[0]
-        };
+        let cells: Vec<usize> = keys
+            .iter()
+            .map(|k| dense_index(&low, &dims, *k))
+            .collect::<Option<_>>()?;
         // A counting sort by cell, stable: each run lists its points in
         // ascending order, as the hash map's pushes did.
         let mut starts = vec![0u32; total + 1];
-        for k in &keys {
-            starts[flat(k) + 1] += 1;
+        for &c in &cells {
+            starts[c + 1] += 1;
         }
         for c in 0..total {
             starts[c + 1] += starts[c];
         }
         let mut next = starts.clone();
         let mut order = vec![0u32; points.len()];
-        for (i, k) in keys.iter().enumerate() {
-            let c = flat(k);
+        for (i, &c) in cells.iter().enumerate() {
             order[next[c] as usize] = i as u32;
             next[c] += 1;
         }
@@ -157,17 +169,10 @@ impl Grid {
                 dims,
                 starts,
                 order,
-            } => {
-                let mut c = [0usize; 3];
-                for a in 0..3 {
-                    match usize::try_from(k[a].wrapping_sub(low[a])) {
-                        Ok(v) if v < dims[a] => c[a] = v,
-                        _ => return &[],
-                    }
-                }
-                let f = (c[2] * dims[1] + c[1]) * dims[0] + c[0];
-                &order[starts[f] as usize..starts[f + 1] as usize]
-            }
+            } => match dense_index(low, dims, k) {
+                Some(f) => &order[starts[f] as usize..starts[f + 1] as usize],
+                None => &[],
+            },
             Layout::Sparse(cells) => cells.get(&pack(k)).map_or(&[], |v| v.as_slice()),
         }
     }

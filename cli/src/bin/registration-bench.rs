@@ -104,11 +104,11 @@ impl Miss {
     /// search here), or the score cannot see it (it ranks the answer
     /// better).
     fn kind(&self) -> &'static str {
-        if self.truth < self.answer {
-            "search"
-        } else {
-            "score"
-        }
+        if self.search() { "search" } else { "score" }
+    }
+
+    fn search(&self) -> bool {
+        self.truth < self.answer
     }
 }
 
@@ -344,7 +344,7 @@ fn main() -> anyhow::Result<()> {
     }
     line("overall", &overall);
     if !misses.is_empty() {
-        let search = misses.iter().filter(|m| m.kind() == "search").count();
+        let search = misses.iter().filter(|m| m.search()).count();
         println!(
             "\nmisses at 2°/2 mm, and what the engine ranks them by (`ranking_cost`, mm) at the answer and at the closest right one:"
         );
