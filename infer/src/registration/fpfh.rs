@@ -75,6 +75,20 @@ fn pair_features(p1: [f64; 3], n1: [f64; 3], p2: [f64; 3], n2: [f64; 3]) -> Opti
     Some([f0, f1, f2])
 }
 
+/// atan(u)'s Taylor coefficients, 1/(2k+1).
+const ATAN_SERIES: [f64; 10] = {
+    let mut c = [0.0; 10];
+    let mut k = 0;
+    while k < 10 {
+        c[k] = 1.0 / (2 * k + 1) as f64;
+        k += 1;
+    }
+    c
+};
+
+/// Past tan(π/8), atan is reduced by π/4 (see [`atan2`]).
+const TAN_PI_8: f64 = 0.414_213_562_373_095;
+
 /// `y.atan2(x)` to within 1e-9 rad, several times faster than libm's
 /// (it ran once per neighbour pair and was a fifth of FPFH's time). A bin
 /// can differ from Open3D's only for an angle within 1e-9 rad of a bin
@@ -90,24 +104,15 @@ fn atan2(y: f64, x: f64) -> f64 {
     let t = lo / hi;
     // atan(t) = π/4 + atan(u) with |u| ≤ tan(π/8) ≈ 0.414 once t is past
     // tan(π/8); the Taylor series then converges to 1e-9 in ten terms.
-    let (base, u) = if t > 0.414_213_562_373_095 {
+    let (base, u) = if t > TAN_PI_8 {
         (FRAC_PI_4, (t - 1.0) / (t + 1.0))
     } else {
         (0.0, t)
     };
     let u2 = u * u;
-    const C: [f64; 10] = {
-        let mut c = [0.0; 10];
-        let mut k = 0;
-        while k < 10 {
-            c[k] = 1.0 / (2 * k + 1) as f64;
-            k += 1;
-        }
-        c
-    };
-    let mut p = C[9];
+    let mut p = ATAN_SERIES[9];
     for k in (0..9).rev() {
-        p = C[k] - u2 * p;
+        p = ATAN_SERIES[k] - u2 * p;
     }
     let mut a = base + u * p;
     if ax < ay {
@@ -158,8 +163,37 @@ pub fn compute_fpfh(
         .collect()
 }
 
+/// A pair's three bins (one per histogram); a degenerate pair counts in
+/// bin 5/5/5, as Open3D counts it (its features are zero).
+#[inline]
+fn pair_bins(p: [f64; 3], n: [f64; 3], q: [f64; 3], m: [f64; 3]) -> [usize; 3] {
+    match pair_features(p, n, q, m) {
+        Some(f) => [
+            bin(11.0 * (f[0] + std::f64::consts::PI) / (2.0 * std::f64::consts::PI)),
+            bin(11.0 * (f[1] + 1.0) * 0.5),
+            bin(11.0 * (f[2] + 1.0) * 0.5),
+        ],
+        None => [bin(11.0 * 0.5); 3],
+    }
+}
+
+/// One point's SPFH. Where the CPU has AVX2, four neighbour pairs go
+/// through one instruction stream ([`pair_bins4`]): the pair features'
+/// branches are coin flips on real clouds, and their mispredictions cost
+/// more than computing both sides in lanes.
 #[inline(never)]
 fn spfh_of(i: usize, points: &[[f32; 3]], normals: &[[f32; 3]], nb: &[(usize, f32)]) -> [f64; FPFH_BINS] {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: AVX2 was just detected.
+        return unsafe { spfh_avx2(i, points, normals, nb) };
+    }
+    spfh_scalar(i, points, normals, nb)
+}
+
+/// [`spfh_of`] one pair at a time: the definition the vector form must
+/// equal bit for bit.
+fn spfh_scalar(i: usize, points: &[[f32; 3]], normals: &[[f32; 3]], nb: &[(usize, f32)]) -> [f64; FPFH_BINS] {
     let mut h = [0.0f64; FPFH_BINS];
     if nb.len() <= 1 {
         return h;
@@ -167,19 +201,166 @@ fn spfh_of(i: usize, points: &[[f32; 3]], normals: &[[f32; 3]], nb: &[(usize, f3
     let incr = 100.0 / (nb.len() - 1) as f64;
     let (p, n) = (widen(points[i]), widen(normals[i]));
     for &(j, _) in nb.iter().filter(|n| n.0 != i) {
-        let Some(f) = pair_features(p, n, widen(points[j]), widen(normals[j])) else {
-            // Open3D counts a degenerate pair in bin 5/5/5 (its
-            // features are zero); do the same.
-            h[bin(11.0 * 0.5)] += incr;
-            h[11 + bin(11.0 * 0.5)] += incr;
-            h[22 + bin(11.0 * 0.5)] += incr;
-            continue;
-        };
-        h[bin(11.0 * (f[0] + std::f64::consts::PI) / (2.0 * std::f64::consts::PI))] += incr;
-        h[11 + bin(11.0 * (f[1] + 1.0) * 0.5)] += incr;
-        h[22 + bin(11.0 * (f[2] + 1.0) * 0.5)] += incr;
+        let b = pair_bins(p, n, widen(points[j]), widen(normals[j]));
+        h[b[0]] += incr;
+        h[11 + b[1]] += incr;
+        h[22 + b[2]] += incr;
     }
     h
+}
+
+/// # Safety
+/// The CPU must support AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn spfh_avx2(
+    i: usize,
+    points: &[[f32; 3]],
+    normals: &[[f32; 3]],
+    nb: &[(usize, f32)],
+) -> [f64; FPFH_BINS] {
+    let mut h = [0.0f64; FPFH_BINS];
+    if nb.len() <= 1 {
+        return h;
+    }
+    let incr = 100.0 / (nb.len() - 1) as f64;
+    let (p, n) = (widen(points[i]), widen(normals[i]));
+    let mut others = nb.iter().map(|n| n.0).filter(|&j| j != i);
+    let mut quad = [0usize; 4];
+    loop {
+        let mut k = 0;
+        while k < 4 {
+            let Some(j) = others.next() else { break };
+            quad[k] = j;
+            k += 1;
+        }
+        // Bins are added in neighbour order, as the scalar form adds them.
+        if k < 4 {
+            for &j in &quad[..k] {
+                let b = pair_bins(p, n, widen(points[j]), widen(normals[j]));
+                h[b[0]] += incr;
+                h[11 + b[1]] += incr;
+                h[22 + b[2]] += incr;
+            }
+            return h;
+        }
+        // SAFETY: AVX2 is enabled in this function.
+        let b = unsafe { pair_bins4(p, n, quad, points, normals) };
+        for l in 0..4 {
+            h[b[0][l] as usize] += incr;
+            h[11 + b[1][l] as usize] += incr;
+            h[22 + b[2][l] as usize] += incr;
+        }
+    }
+}
+
+/// [`pair_bins`] of `p` with four neighbours, one per lane: the scalar
+/// form's operations in its order, each branch a blend, no fused
+/// multiply-adds, so every lane's bins are the scalar form's.
+///
+/// # Safety
+/// The CPU must support AVX2; the indices must be in range.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+unsafe fn pair_bins4(
+    p: [f64; 3],
+    n: [f64; 3],
+    quad: [usize; 4],
+    points: &[[f32; 3]],
+    normals: &[[f32; 3]],
+) -> [[i32; 4]; 3] {
+    use std::arch::x86_64::*;
+    use std::f64::consts::{FRAC_PI_2, FRAC_PI_4, PI};
+    let lanes = |c: &[[f32; 3]], k: usize| {
+        _mm256_setr_pd(
+            c[quad[0]][k] as f64,
+            c[quad[1]][k] as f64,
+            c[quad[2]][k] as f64,
+            c[quad[3]][k] as f64,
+        )
+    };
+    let (mul, add, sub, div) = (_mm256_mul_pd, _mm256_add_pd, _mm256_sub_pd, _mm256_div_pd);
+    let sign = _mm256_set1_pd(-0.0);
+    let zero = _mm256_setzero_pd();
+    let neg = |x| _mm256_xor_pd(x, sign);
+    let abs = |x| _mm256_andnot_pd(sign, x);
+    // `if m { b } else { a }`
+    let pick = |m, b, a| _mm256_blendv_pd(a, b, m);
+    let dot = |a: [__m256d; 3], b: [__m256d; 3]| add(add(mul(a[0], b[0]), mul(a[1], b[1])), mul(a[2], b[2]));
+    let cross = |a: [__m256d; 3], b: [__m256d; 3]| {
+        [
+            sub(mul(a[1], b[2]), mul(a[2], b[1])),
+            sub(mul(a[2], b[0]), mul(a[0], b[2])),
+            sub(mul(a[0], b[1]), mul(a[1], b[0])),
+        ]
+    };
+    let n1 = n.map(|x| _mm256_set1_pd(x));
+    let n2 = [lanes(normals, 0), lanes(normals, 1), lanes(normals, 2)];
+    let q = [lanes(points, 0), lanes(points, 1), lanes(points, 2)];
+    let dp = [0, 1, 2].map(|k| sub(q[k], _mm256_set1_pd(p[k])));
+    let d = _mm256_sqrt_pd(dot(dp, dp));
+    let angle1 = div(dot(n1, dp), d);
+    let angle2 = div(dot(n2, dp), d);
+    let swap = _mm256_cmp_pd::<_CMP_LT_OQ>(abs(angle1), abs(angle2));
+    let na = [0, 1, 2].map(|k| pick(swap, n2[k], n1[k]));
+    let nb = [0, 1, 2].map(|k| pick(swap, n1[k], n2[k]));
+    let dp = dp.map(|x| pick(swap, neg(x), x));
+    let f2 = pick(swap, neg(angle2), angle1);
+    let v = cross(dp, na);
+    let vn = _mm256_sqrt_pd(dot(v, v));
+    let v = v.map(|x| div(x, vn));
+    let w = cross(na, v);
+    let f1 = dot(v, nb);
+
+    // atan2(dot(w, nb), dot(na, nb)), as `atan2` computes it.
+    let (y, x) = (dot(w, nb), dot(na, nb));
+    let (ax, ay) = (abs(x), abs(y));
+    let steep = _mm256_cmp_pd::<_CMP_LT_OQ>(ax, ay);
+    let (lo, hi) = (pick(steep, ax, ay), pick(steep, ay, ax));
+    let t = div(lo, hi);
+    let one = _mm256_set1_pd(1.0);
+    let far = _mm256_cmp_pd::<_CMP_GT_OQ>(t, _mm256_set1_pd(TAN_PI_8));
+    let base = pick(far, _mm256_set1_pd(FRAC_PI_4), zero);
+    let u = pick(far, div(sub(t, one), add(t, one)), t);
+    let u2 = mul(u, u);
+    let mut s = _mm256_set1_pd(ATAN_SERIES[9]);
+    for k in (0..9).rev() {
+        s = sub(_mm256_set1_pd(ATAN_SERIES[k]), mul(u2, s));
+    }
+    let mut a = add(base, mul(u, s));
+    a = pick(steep, sub(_mm256_set1_pd(FRAC_PI_2), a), a);
+    a = pick(
+        _mm256_cmp_pd::<_CMP_LT_OQ>(x, zero),
+        sub(_mm256_set1_pd(PI), a),
+        a,
+    );
+    a = pick(_mm256_cmp_pd::<_CMP_LT_OQ>(y, zero), neg(a), a);
+    let f0 = pick(_mm256_cmp_pd::<_CMP_EQ_OQ>(hi, zero), zero, a);
+
+    let degenerate = _mm256_or_pd(
+        _mm256_cmp_pd::<_CMP_EQ_OQ>(d, zero),
+        _mm256_cmp_pd::<_CMP_EQ_OQ>(vn, zero),
+    );
+    let (eleven, half) = (_mm256_set1_pd(11.0), _mm256_set1_pd(0.5));
+    // `bin`: max with 0 first (MAXPD returns its second operand, 0, for a
+    // NaN, as f64::max does), then at most 10, then truncate.
+    let bin = |x| {
+        let x = pick(degenerate, _mm256_set1_pd(5.5), x);
+        let x = _mm256_min_pd(_mm256_max_pd(x, zero), _mm256_set1_pd(10.0));
+        let mut out = [0i32; 4];
+        // SAFETY: `out` holds four i32.
+        unsafe { _mm_storeu_si128(out.as_mut_ptr().cast(), _mm256_cvttpd_epi32(x)) };
+        out
+    };
+    [
+        bin(div(
+            mul(eleven, add(f0, _mm256_set1_pd(PI))),
+            _mm256_set1_pd(2.0 * PI),
+        )),
+        bin(mul(mul(eleven, add(f1, one)), half)),
+        bin(mul(mul(eleven, add(f2, one)), half)),
+    ]
 }
 
 #[inline(never)]
@@ -218,6 +399,49 @@ fn fpfh_of(i: usize, spfh: &[[f64; FPFH_BINS]], nb: &[(usize, f32)]) -> Feature 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_vector_spfh_is_the_scalar_one_bit_for_bit() {
+        use crate::registration::rigid::SplitMix64;
+        let mut rng = SplitMix64::for_item(11, 0);
+        let mut unit = || (rng.next_u64() >> 11) as f64 / (1u64 << 53) as f64 * 2.0 - 1.0;
+        let mut pts: Vec<[f32; 3]> = Vec::new();
+        let mut nrm: Vec<[f32; 3]> = Vec::new();
+        for _ in 0..600 {
+            let p = [unit() * 0.02, unit() * 0.02, unit() * 0.005];
+            let n = [unit(), unit(), unit() + 2.0];
+            let l = (n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt();
+            pts.push(p.map(|x| x as f32));
+            nrm.push(n.map(|x| (x / l) as f32));
+        }
+        // Degenerate pairs: a duplicate point (d = 0), a neighbour along the
+        // normal (v = 0), axis-aligned normals (ties between the angles),
+        // and a normal that is not finite.
+        pts.push(pts[0]);
+        nrm.push(nrm[0]);
+        pts.push([pts[1][0], pts[1][1], pts[1][2] + 0.003]);
+        nrm.push(nrm[1]);
+        for k in 0..8 {
+            pts.push([0.001 * k as f32, 0.0, 0.0]);
+            nrm.push([0.0, 0.0, 1.0]);
+        }
+        pts.push([0.0, 0.001, 0.0]);
+        nrm.push([f32::NAN, 0.0, 1.0]);
+        let tree = KdTree::new(&pts);
+        let mut nb = Vec::new();
+        let mut pairs = 0;
+        for i in 0..pts.len() {
+            tree.neighbors(&pts[i], 0.02, 100, &mut nb);
+            pairs += nb.len();
+            let scalar = spfh_scalar(i, &pts, &nrm, &nb);
+            let fast = spfh_of(i, &pts, &nrm, &nb);
+            assert!(
+                scalar.iter().zip(&fast).all(|(a, b)| a.to_bits() == b.to_bits()),
+                "point {i}: {scalar:?} against {fast:?}"
+            );
+        }
+        assert!(pairs > 30_000, "{pairs}");
+    }
 
     #[test]
     fn fast_atan2_matches_libm() {
