@@ -150,6 +150,14 @@ impl FixedRadiusGrid {
     /// the radius may be returned: callers apply their own threshold.
     #[inline]
     pub fn nearest(&self, q: &[f32; 3]) -> Option<(usize, f32)> {
+        let run = self.run_of(q)?;
+        let r = self.radius * (1.0 + SLACK);
+        self.scan(q, run, r * r)
+    }
+
+    /// The run of entries that a query at `q` scans.
+    #[inline]
+    fn run_of(&self, q: &[f32; 3]) -> Option<Range<usize>> {
         let mut c = [0u64; 3];
         for a in 0..3 {
             let v = (q[a] - self.origin[a]) * self.inv_cell;
@@ -170,9 +178,7 @@ impl FixedRadiusGrid {
             }
         }
         let (first, len) = self.runs[s];
-        let (a, b) = (first as usize, (first + len) as usize);
-        let r = self.radius * (1.0 + SLACK);
-        self.scan(q, a..b, r * r)
+        Some(first as usize..(first + len) as usize)
     }
 
     /// Nearest of the run `run` (a whole number of lanes), kept per lane
@@ -190,43 +196,106 @@ impl FixedRadiusGrid {
         self.scan_lanes(q, run, max_d2)
     }
 
+    /// [`FixedRadiusGrid::scan_lanes`] in AVX2 registers, written out: the
+    /// compiler split the generic form's mixed float and integer lanes into
+    /// shuffles that cost as much as the arithmetic.
+    ///
     /// # Safety
     /// The CPU must support AVX2.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2")]
     unsafe fn scan_avx2(&self, q: &[f32; 3], run: Range<usize>, max_d2: f32) -> Option<(usize, f32)> {
-        self.scan_lanes(q, run, max_d2)
+        use std::arch::x86_64::*;
+        let start = run.start;
+        let (x, y, z) = (&self.x[run.clone()], &self.y[run.clone()], &self.z[run]);
+        let (qx, qy, qz) = (_mm256_set1_ps(q[0]), _mm256_set1_ps(q[1]), _mm256_set1_ps(q[2]));
+        let mut best = _mm256_set1_ps(max_d2);
+        let mut best_k = _mm256_set1_epi32(-1);
+        let mut k = _mm256_setzero_si256();
+        let one = _mm256_set1_epi32(1);
+        let lanes = x
+            .chunks_exact(LANES)
+            .zip(y.chunks_exact(LANES))
+            .zip(z.chunks_exact(LANES));
+        for ((xc, yc), zc) in lanes {
+            // SAFETY: each chunk holds `LANES` (8) f32.
+            let (vx, vy, vz) = unsafe {
+                (
+                    _mm256_loadu_ps(xc.as_ptr()),
+                    _mm256_loadu_ps(yc.as_ptr()),
+                    _mm256_loadu_ps(zc.as_ptr()),
+                )
+            };
+            let (dx, dy, dz) = (
+                _mm256_sub_ps(vx, qx),
+                _mm256_sub_ps(vy, qy),
+                _mm256_sub_ps(vz, qz),
+            );
+            let d2 = _mm256_add_ps(
+                _mm256_add_ps(_mm256_mul_ps(dx, dx), _mm256_mul_ps(dy, dy)),
+                _mm256_mul_ps(dz, dz),
+            );
+            let take = _mm256_cmp_ps::<_CMP_LT_OQ>(d2, best);
+            best = _mm256_blendv_ps(best, d2, take);
+            best_k = _mm256_blendv_epi8(best_k, k, _mm256_castps_si256(take));
+            k = _mm256_add_epi32(k, one);
+        }
+        let (mut d2, mut kk) = ([0.0f32; LANES], [0u32; LANES]);
+        // SAFETY: both arrays hold eight 32-bit lanes.
+        unsafe {
+            _mm256_storeu_ps(d2.as_mut_ptr(), best);
+            _mm256_storeu_si256(kk.as_mut_ptr().cast(), best_k);
+        }
+        self.merge(start, &d2, &kk, max_d2)
     }
 
     #[inline(always)]
     fn scan_lanes(&self, q: &[f32; 3], run: Range<usize>, max_d2: f32) -> Option<(usize, f32)> {
-        let (x, y, z) = (&self.x[run.clone()], &self.y[run.clone()], &self.z[run.clone()]);
-        let index = &self.index[run];
-
+        let start = run.start;
+        let (x, y, z) = (&self.x[run.clone()], &self.y[run.clone()], &self.z[run]);
         let mut best_d2 = [max_d2; LANES];
-        let mut best_i = [u32::MAX; LANES];
+        let mut best_k = [u32::MAX; LANES];
         let lanes = x
             .chunks_exact(LANES)
             .zip(y.chunks_exact(LANES))
-            .zip(z.chunks_exact(LANES).zip(index.chunks_exact(LANES)));
-        for ((xc, yc), (zc, ic)) in lanes {
+            .zip(z.chunks_exact(LANES));
+        for (k, ((xc, yc), zc)) in lanes.enumerate() {
             for l in 0..LANES {
                 let (dx, dy, dz) = (xc[l] - q[0], yc[l] - q[1], zc[l] - q[2]);
                 let d2 = dx * dx + dy * dy + dz * dz;
-                // `|` and `&`, not `||` and `&&`: no branch, so it vectorises.
-                let take = (d2 < best_d2[l]) | ((d2 == best_d2[l]) & (ic[l] < best_i[l]));
+                let take = d2 < best_d2[l];
                 best_d2[l] = if take { d2 } else { best_d2[l] };
-                best_i[l] = if take { ic[l] } else { best_i[l] };
+                best_k[l] = if take { k as u32 } else { best_k[l] };
             }
         }
-        let (mut d2, mut i) = (best_d2[0], best_i[0]);
-        for l in 1..LANES {
-            if best_d2[l] < d2 || (best_d2[l] == d2 && best_i[l] < i) {
-                d2 = best_d2[l];
-                i = best_i[l];
-            }
+        self.merge(start, &best_d2, &best_k, max_d2)
+    }
+
+    /// The lanes' minima merged: the least distance, then the lowest index
+    /// among the lanes that hold it (usually one). A run lists its points
+    /// by ascending index, so within a lane the first of equal distances,
+    /// which a strict `<` keeps, is the lower index: the indices need not
+    /// be read until here.
+    #[inline(always)]
+    fn merge(
+        &self,
+        start: usize,
+        best_d2: &[f32; LANES],
+        best_k: &[u32; LANES],
+        max_d2: f32,
+    ) -> Option<(usize, f32)> {
+        let d2 = best_d2.iter().copied().fold(max_d2, f32::min);
+        if d2 >= max_d2 {
+            return None;
         }
-        (i != u32::MAX).then_some((i as usize, d2))
+        let mut holders = (0..LANES).fold(0u32, |m, l| m | (((best_d2[l] == d2) as u32) << l));
+        let mut i = u32::MAX;
+        while holders != 0 {
+            let l = holders.trailing_zeros() as usize;
+            holders &= holders - 1;
+            i = i.min(self.index[start + best_k[l] as usize * LANES + l]);
+        }
+        Some((i as usize, d2))
     }
 }
 
@@ -283,6 +352,17 @@ mod tests {
             "the test must see both: {hits} hits, {misses} misses"
         );
         let grid = FixedRadiusGrid::new(&pts, 0.01).expect("grid");
+        // The portable lanes give what the CPU's vector form gave above.
+        let mut scanned = 0;
+        for p in pts.iter().step_by(7) {
+            let q = [p[0] + 0.003, p[1] - 0.002, p[2] + 0.001];
+            if let Some(run) = grid.run_of(&q) {
+                scanned += 1;
+                let max2 = 0.01 * 0.01;
+                assert_eq!(grid.scan_lanes(&q, run.clone(), max2), grid.scan(&q, run, max2));
+            }
+        }
+        assert!(scanned > 300, "{scanned}");
         assert!(grid.nearest(&[f32::NAN, 0.0, 0.0]).is_none());
         assert!(grid.nearest(&[5.0, 5.0, 5.0]).is_none());
         assert!(FixedRadiusGrid::new(&[], 0.01).is_none());
