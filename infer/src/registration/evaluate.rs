@@ -113,12 +113,14 @@ pub fn evaluate_serial(
 /// its nearest in `tree`, capped at `cap`; chunk sums added in order.
 /// `grid`: answer through the tree's fixed-radius grid for `cap` (a cap of
 /// a few voxels), else through the k-d tree itself (a cap of many voxels,
-/// where a grid cell would list most of a small cloud).
+/// where a grid cell would list most of a small cloud), asking a grid of a
+/// quarter of the cap first: a point found within it is the nearest, and
+/// most points of a candidate worth scoring have one.
 fn mean_capped(points: &[[f32; 3]], tree: &KdTree, pose: &Isometry3<f64>, cap: f64, grid: bool) -> f64 {
     if points.is_empty() {
         return cap;
     }
-    let near = grid.then(|| tree.within(cap as f32));
+    let near = tree.within(if grid { cap } else { 0.25 * cap } as f32);
     let parts: Vec<f64> = points
         .par_chunks(CHUNK)
         .map(|c| {
@@ -126,9 +128,11 @@ fn mean_capped(points: &[[f32; 3]], tree: &KdTree, pose: &Isometry3<f64>, cap: f
                 .map(|p| {
                     let q = pose * Point3::new(p[0] as f64, p[1] as f64, p[2] as f64);
                     let q = [q.x as f32, q.y as f32, q.z as f32];
-                    match &near {
-                        Some(n) => n.nearest(&q),
-                        None => tree.nearest(&q),
+                    let found = near.nearest(&q);
+                    if grid {
+                        found
+                    } else {
+                        found.or_else(|| tree.nearest(&q))
                     }
                     .map_or(cap, |(_, d2)| (d2 as f64).sqrt().min(cap))
                 })
