@@ -27,21 +27,41 @@ pub struct FixedRadiusGrid {
     radius: f32,
     origin: [f32; 3],
     inv_cell: f32,
-    /// Open-addressing table: cell key → (first entry, entries), `EMPTY`
-    /// marks a free slot.
-    keys: Vec<u64>,
-    runs: Vec<(u32, u32)>,
-    shift: u32,
+    cells: Cells,
     x: Vec<f32>,
     y: Vec<f32>,
     z: Vec<f32>,
     index: Vec<u32>,
 }
 
+/// Where a cell's run is found.
+enum Cells {
+    /// One slot per cell of the points' bounding box, `(first entry,
+    /// entries)`: a lookup is an index (the hash probe was a tenth of ICP's
+    /// time). For every box up to `DENSE_PER_ENTRY` slots per entry.
+    Dense {
+        dims: [usize; 3],
+        limit: [f32; 3],
+        runs: Vec<(u32, u32)>,
+    },
+    /// Open-addressing table: cell key → (first entry, entries), `EMPTY`
+    /// marks a free slot. For clouds wide against the radius.
+    Hashed {
+        keys: Vec<u64>,
+        runs: Vec<(u32, u32)>,
+        shift: u32,
+    },
+}
+
+/// The dense layout's memory bound: at most this many slots (8 bytes) per
+/// (cell, point) entry, which itself takes 16.
+const DENSE_PER_ENTRY: usize = 4;
+
 const EMPTY: u64 = u64::MAX;
 
 /// Cells per axis at most, so that a key packs three coordinates.
 const AXIS_CELLS: f32 = (1u32 << 21) as f32;
+const AXIS_MASK: u64 = (1 << 21) - 1;
 
 #[inline]
 fn slot(key: u64, shift: u32) -> usize {
@@ -92,10 +112,25 @@ impl FixedRadiusGrid {
         pairs.sort_unstable();
 
         let cells = pairs.chunk_by(|a, b| a.0 == b.0).count();
-        let bits = (2 * cells).next_power_of_two().trailing_zeros().max(4);
-        let shift = 64 - bits;
-        let mut keys = vec![EMPTY; 1 << bits];
-        let mut runs = vec![(0u32, 0u32); 1 << bits];
+        // The highest cell any point reaches, per axis (coordinates are
+        // monotone in the point's).
+        let dims = [0, 1, 2].map(|a| coord(hi[a] + r, a) as usize + 1);
+        let volume = dims.iter().try_fold(1usize, |v, &d| v.checked_mul(d));
+        let mut table = match volume {
+            Some(v) if v <= DENSE_PER_ENTRY * pairs.len() => Cells::Dense {
+                dims,
+                limit: dims.map(|d| d as f32),
+                runs: vec![(0, 0); v],
+            },
+            _ => {
+                let bits = (2 * cells).next_power_of_two().trailing_zeros().max(4);
+                Cells::Hashed {
+                    keys: vec![EMPTY; 1 << bits],
+                    runs: vec![(0u32, 0u32); 1 << bits],
+                    shift: 64 - bits,
+                }
+            }
+        };
         let padded = pairs.len() + cells * (LANES - 1);
         let (mut x, mut y, mut z) = (
             Vec::with_capacity(padded),
@@ -119,20 +154,28 @@ impl FixedRadiusGrid {
                 z.push(f32::INFINITY);
                 index.push(u32::MAX);
             }
-            let mut s = slot(run[0].0, shift);
-            while keys[s] != EMPTY {
-                s = (s + 1) & ((1 << bits) - 1);
+            let found = (first, x.len() as u32 - first);
+            let key = run[0].0;
+            match &mut table {
+                Cells::Dense { dims, runs, .. } => {
+                    let c = [key & AXIS_MASK, (key >> 21) & AXIS_MASK, key >> 42].map(|c| c as usize);
+                    runs[(c[2] * dims[1] + c[1]) * dims[0] + c[0]] = found;
+                }
+                Cells::Hashed { keys, runs, shift } => {
+                    let mut s = slot(key, *shift);
+                    while keys[s] != EMPTY {
+                        s = (s + 1) & (keys.len() - 1);
+                    }
+                    keys[s] = key;
+                    runs[s] = found;
+                }
             }
-            keys[s] = run[0].0;
-            runs[s] = (first, x.len() as u32 - first);
         }
         Some(Self {
             radius,
             origin,
             inv_cell,
-            keys,
-            runs,
-            shift,
+            cells: table,
             x,
             y,
             z,
@@ -158,27 +201,41 @@ impl FixedRadiusGrid {
     /// The run of entries that a query at `q` scans.
     #[inline]
     fn run_of(&self, q: &[f32; 3]) -> Option<Range<usize>> {
-        let mut c = [0u64; 3];
-        for a in 0..3 {
-            let v = (q[a] - self.origin[a]) * self.inv_cell;
-            // Also false for NaN: no answer rather than a wrong one.
-            if !(0.0..AXIS_CELLS).contains(&v) {
-                return None;
+        let (first, len) = match &self.cells {
+            Cells::Dense { dims, limit, runs } => {
+                let mut c = [0usize; 3];
+                for a in 0..3 {
+                    let v = (q[a] - self.origin[a]) * self.inv_cell;
+                    // Also false for NaN: no answer rather than a wrong one.
+                    if !(0.0..limit[a]).contains(&v) {
+                        return None;
+                    }
+                    // Below 2^21: the 32-bit conversion is one instruction.
+                    c[a] = v as i32 as usize;
+                }
+                runs[(c[2] * dims[1] + c[1]) * dims[0] + c[0]]
             }
-            c[a] = v as u64;
-        }
-        let key = (c[2] << 42) | (c[1] << 21) | c[0];
-        let mask = self.keys.len() - 1;
-        let mut s = slot(key, self.shift);
-        loop {
-            match self.keys[s] {
-                k if k == key => break,
-                EMPTY => return None,
-                _ => s = (s + 1) & mask,
+            Cells::Hashed { keys, runs, shift } => {
+                let mut c = [0u64; 3];
+                for a in 0..3 {
+                    let v = (q[a] - self.origin[a]) * self.inv_cell;
+                    if !(0.0..AXIS_CELLS).contains(&v) {
+                        return None;
+                    }
+                    c[a] = v as i32 as u64;
+                }
+                let key = (c[2] << 42) | (c[1] << 21) | c[0];
+                let mut s = slot(key, *shift);
+                loop {
+                    match keys[s] {
+                        k if k == key => break runs[s],
+                        EMPTY => return None,
+                        _ => s = (s + 1) & (keys.len() - 1),
+                    }
+                }
             }
-        }
-        let (first, len) = self.runs[s];
-        Some(first as usize..(first + len) as usize)
+        };
+        (len > 0).then(|| first as usize..(first + len) as usize)
     }
 
     /// Nearest of the run `run` (a whole number of lanes), kept per lane
@@ -321,8 +378,10 @@ mod tests {
         pts.push(pts[20]);
         let tree = KdTree::new(&pts);
         let (mut hits, mut misses) = (0, 0);
+        let mut layouts = Vec::new();
         for radius in [0.002f32, 0.006, 0.02] {
             let grid = FixedRadiusGrid::new(&pts, radius).expect("grid");
+            layouts.push(matches!(grid.cells, Cells::Dense { .. }));
             for _ in 0..3000 {
                 let q = [
                     uniform() * 0.24 - 0.02,
@@ -346,6 +405,29 @@ mod tests {
             let g = FixedRadiusGrid::new(&pts, radius).expect("grid");
             assert_eq!(g.nearest(&pts[3000]), Some((10, 0.0)));
             assert_eq!(g.nearest(&pts[3001]), Some((20, 0.0)));
+        }
+        assert_eq!(layouts, [true; 3]);
+        // Two clusters a kilometre apart: too sparse a box for the dense
+        // layout, answered through the hash table the same way.
+        let far: Vec<[f32; 3]> = pts[..500]
+            .iter()
+            .chain(&pts[500..1000])
+            .enumerate()
+            .map(|(i, p)| if i < 500 { *p } else { [p[0] + 1000.0, p[1], p[2]] })
+            .collect();
+        let (tree, grid) = (
+            KdTree::new(&far),
+            FixedRadiusGrid::new(&far, 0.006).expect("grid"),
+        );
+        assert!(matches!(grid.cells, Cells::Hashed { .. }));
+        for (k, p) in far.iter().enumerate().step_by(5) {
+            let q = [p[0] + 0.001, p[1] - 0.002, p[2]];
+            let (j, d2) = tree.nearest(&q).expect("tree");
+            assert_eq!(
+                grid.nearest(&q).map(|g| (far[g.0], g.1)),
+                Some((far[j], d2)),
+                "query {k}"
+            );
         }
         assert!(
             hits > 1000 && misses > 1000,
