@@ -61,7 +61,6 @@ const EMPTY: u64 = u64::MAX;
 
 /// Cells per axis at most, so that a key packs three coordinates.
 const AXIS_CELLS: f32 = (1u32 << 21) as f32;
-const AXIS_MASK: u64 = (1 << 21) - 1;
 
 #[inline]
 fn slot(key: u64, shift: u32) -> usize {
@@ -94,88 +93,77 @@ impl FixedRadiusGrid {
         }
         let inv_cell = 1.0 / cell;
         let coord = |v: f32, a: usize| ((v - origin[a]) * inv_cell) as u64;
-        let key = |c: [u64; 3]| (c[2] << 42) | (c[1] << 21) | c[0];
 
-        // Every (cell, point) pair with the point within r of the cell.
-        let mut pairs: Vec<(u64, u32)> = Vec::with_capacity(points.len() * 4);
-        for (i, p) in points.iter().enumerate() {
-            let span = |a: usize| (coord(p[a] - r, a), coord(p[a] + r, a));
-            let (sx, sy, sz) = (span(0), span(1), span(2));
-            for cz in sz.0..=sz.1 {
-                for cy in sy.0..=sy.1 {
-                    for cx in sx.0..=sx.1 {
-                        pairs.push((key([cx, cy, cz]), i as u32));
-                    }
-                }
-            }
-        }
-        pairs.sort_unstable();
-
-        let cells = pairs.chunk_by(|a, b| a.0 == b.0).count();
+        // The cells of side 2r that each point lies within r of.
+        let span = |p: &[f32; 3], a: usize| coord(p[a] - r, a)..=coord(p[a] + r, a);
+        let spans = |p: &[f32; 3]| [span(p, 0), span(p, 1), span(p, 2)];
+        let entries: usize = points
+            .iter()
+            .map(|p| {
+                spans(p)
+                    .iter()
+                    .map(|s| (s.end() - s.start() + 1) as usize)
+                    .product::<usize>()
+            })
+            .sum();
         // The highest cell any point reaches, per axis (coordinates are
         // monotone in the point's).
         let dims = [0, 1, 2].map(|a| coord(hi[a] + r, a) as usize + 1);
         let volume = dims.iter().try_fold(1usize, |v, &d| v.checked_mul(d));
-        let mut table = match volume {
-            Some(v) if v <= DENSE_PER_ENTRY * pairs.len() => Cells::Dense {
-                dims,
-                limit: dims.map(|d| d as f32),
-                runs: vec![(0, 0); v],
-            },
-            _ => {
-                let bits = (2 * cells).next_power_of_two().trailing_zeros().max(4);
-                Cells::Hashed {
-                    keys: vec![EMPTY; 1 << bits],
-                    runs: vec![(0u32, 0u32); 1 << bits],
-                    shift: 64 - bits,
-                }
-            }
-        };
-        let padded = pairs.len() + cells * (LANES - 1);
-        let (mut x, mut y, mut z) = (
-            Vec::with_capacity(padded),
-            Vec::with_capacity(padded),
-            Vec::with_capacity(padded),
-        );
-        let mut index = Vec::with_capacity(padded);
-        for run in pairs.chunk_by(|a, b| a.0 == b.0) {
-            let first = x.len() as u32;
-            for &(_, i) in run {
-                let p = points[i as usize];
-                x.push(p[0]);
-                y.push(p[1]);
-                z.push(p[2]);
-                index.push(i);
-            }
-            // Pad to whole lanes with points at infinity, which never win.
-            while x.len() % LANES != 0 {
-                x.push(f32::INFINITY);
-                y.push(f32::INFINITY);
-                z.push(f32::INFINITY);
-                index.push(u32::MAX);
-            }
-            let found = (first, x.len() as u32 - first);
-            let key = run[0].0;
-            match &mut table {
-                Cells::Dense { dims, runs, .. } => {
-                    let c = [key & AXIS_MASK, (key >> 21) & AXIS_MASK, key >> 42].map(|c| c as usize);
-                    runs[(c[2] * dims[1] + c[1]) * dims[0] + c[0]] = found;
-                }
-                Cells::Hashed { keys, runs, shift } => {
-                    let mut s = slot(key, *shift);
-                    while keys[s] != EMPTY {
-                        s = (s + 1) & (keys.len() - 1);
+        let (cells, x, y, z, index) = match volume {
+            Some(v) if v <= DENSE_PER_ENTRY * entries => {
+                // A counting sort over the box: points enter each cell's run
+                // in ascending index, as the hashed layout's sort puts them.
+                let at = |c: [u64; 3]| (c[2] as usize * dims[1] + c[1] as usize) * dims[0] + c[0] as usize;
+                let each_cell = |p: &[f32; 3], f: &mut dyn FnMut(usize)| {
+                    let [sx, sy, sz] = spans(p);
+                    for cz in sz {
+                        for cy in sy.clone() {
+                            for cx in sx.clone() {
+                                f(at([cx, cy, cz]));
+                            }
+                        }
                     }
-                    keys[s] = key;
-                    runs[s] = found;
+                };
+                let mut count = vec![0u32; v];
+                for p in points {
+                    each_cell(p, &mut |c| count[c] += 1);
                 }
+                let mut runs = vec![(0u32, 0u32); v];
+                let mut total = 0u32;
+                for (run, &n) in runs.iter_mut().zip(&count) {
+                    if n > 0 {
+                        let padded = n.div_ceil(LANES as u32) * LANES as u32;
+                        *run = (total, padded);
+                        total += padded;
+                    }
+                }
+                // Padding: points at infinity, which never win.
+                let total = total as usize;
+                let (mut x, mut y, mut z) = (
+                    vec![f32::INFINITY; total],
+                    vec![f32::INFINITY; total],
+                    vec![f32::INFINITY; total],
+                );
+                let mut index = vec![u32::MAX; total];
+                let mut cursor: Vec<u32> = runs.iter().map(|r| r.0).collect();
+                for (i, p) in points.iter().enumerate() {
+                    each_cell(p, &mut |c| {
+                        let k = cursor[c] as usize;
+                        cursor[c] += 1;
+                        (x[k], y[k], z[k], index[k]) = (p[0], p[1], p[2], i as u32);
+                    });
+                }
+                let limit = dims.map(|d| d as f32);
+                (Cells::Dense { dims, limit, runs }, x, y, z, index)
             }
-        }
+            _ => hashed(points, entries, spans),
+        };
         Some(Self {
             radius,
             origin,
             inv_cell,
-            cells: table,
+            cells,
             x,
             y,
             z,
@@ -354,6 +342,64 @@ impl FixedRadiusGrid {
         }
         Some((i as usize, d2))
     }
+}
+
+/// The hashed layout: every (cell, point) pair sorted, runs in key order.
+#[allow(clippy::type_complexity)]
+fn hashed(
+    points: &[[f32; 3]],
+    entries: usize,
+    spans: impl Fn(&[f32; 3]) -> [std::ops::RangeInclusive<u64>; 3],
+) -> (Cells, Vec<f32>, Vec<f32>, Vec<f32>, Vec<u32>) {
+    let key = |c: [u64; 3]| (c[2] << 42) | (c[1] << 21) | c[0];
+    let mut pairs: Vec<(u64, u32)> = Vec::with_capacity(entries);
+    for (i, p) in points.iter().enumerate() {
+        let [sx, sy, sz] = spans(p);
+        for cz in sz {
+            for cy in sy.clone() {
+                for cx in sx.clone() {
+                    pairs.push((key([cx, cy, cz]), i as u32));
+                }
+            }
+        }
+    }
+    pairs.sort_unstable();
+    let cells = pairs.chunk_by(|a, b| a.0 == b.0).count();
+    let bits = (2 * cells).next_power_of_two().trailing_zeros().max(4);
+    let shift = 64 - bits;
+    let mut keys = vec![EMPTY; 1 << bits];
+    let mut runs = vec![(0u32, 0u32); 1 << bits];
+    let padded = pairs.len() + cells * (LANES - 1);
+    let (mut x, mut y, mut z) = (
+        Vec::with_capacity(padded),
+        Vec::with_capacity(padded),
+        Vec::with_capacity(padded),
+    );
+    let mut index = Vec::with_capacity(padded);
+    for run in pairs.chunk_by(|a, b| a.0 == b.0) {
+        let first = x.len() as u32;
+        for &(_, i) in run {
+            let p = points[i as usize];
+            x.push(p[0]);
+            y.push(p[1]);
+            z.push(p[2]);
+            index.push(i);
+        }
+        // Pad to whole lanes with points at infinity, which never win.
+        while x.len() % LANES != 0 {
+            x.push(f32::INFINITY);
+            y.push(f32::INFINITY);
+            z.push(f32::INFINITY);
+            index.push(u32::MAX);
+        }
+        let mut s = slot(run[0].0, shift);
+        while keys[s] != EMPTY {
+            s = (s + 1) & (keys.len() - 1);
+        }
+        keys[s] = run[0].0;
+        runs[s] = (first, x.len() as u32 - first);
+    }
+    (Cells::Hashed { keys, runs, shift }, x, y, z, index)
 }
 
 #[cfg(test)]
