@@ -5,6 +5,7 @@ use std::collections::BTreeMap;
 use std::time::Instant;
 
 use mp_library::{PointCloud, Pose};
+use rayon::prelude::*;
 
 use super::correspondence::match_features;
 use super::evaluate::{color_disagreement, evaluate, truncated_chamfer};
@@ -283,15 +284,28 @@ pub fn register_seeds(
             let mut cands = cands;
             // Stable: equal costs keep their order.
             cands.sort_by(|a, b| a.cost.total_cmp(&b.cost));
-            let mut refined: Vec<Pose> = Vec::new();
-            for c0 in cands {
+            // Which guesses are refined depends on the guesses alone, so
+            // the refinements run side by side (a small part's ICP is one
+            // chunk of points, serial within itself; pairs-dev's median
+            // pair −7 %) and are taken in order.
+            let mut chosen: Vec<usize> = Vec::new();
+            for (k, c0) in cands.iter().enumerate() {
+                let near = chosen.iter().any(|&r| near(&cands[r].pose, &c0.pose));
+                if cfg.refine && !near && chosen.len() < limit {
+                    chosen.push(k);
+                }
+            }
+            let refined: Vec<(Pose, usize, f64)> = chosen
+                .par_iter()
+                .map(|&k| {
+                    let (p1, it) = refine(src, tgt, &cands[k].pose, cfg, false);
+                    (p1, it, judge(&p1))
+                })
+                .collect();
+            for (k, c0) in cands.into_iter().enumerate() {
                 let mut cand = c0;
-                let near = refined.iter().any(|r| near(r, &c0.pose));
-                if cfg.refine && !near && refined.len() < limit {
-                    refined.push(c0.pose);
-                    let (p1, it) = refine(src, tgt, &c0.pose, cfg, false);
+                if let Some(&(p1, it, c1)) = chosen.iter().position(|&r| r == k).map(|i| &refined[i]) {
                     icp_iterations += it;
-                    let c1 = judge(&p1);
                     if c1 <= c0.cost {
                         cand = Candidate {
                             pose: p1,
