@@ -206,3 +206,54 @@ pub fn color_disagreement(
     let (n, s) = parts.iter().fold((0, 0.0), |a, b| (a.0 + b.0, a.1 + b.1));
     (n > 0).then(|| s / n as f64)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::registration::rigid::SplitMix64;
+
+    /// The wide cap's narrow grid in front of the k-d tree gives what the
+    /// tree alone gave, bit for bit, for poses that put the points on the
+    /// surface, beside it and far off it.
+    #[test]
+    fn the_wide_cap_answers_as_the_tree_does() {
+        let mut rng = SplitMix64::for_item(3, 0);
+        let mut uniform = move || (rng.next_u64() >> 40) as f32 / (1u64 << 24) as f32;
+        let target: Vec<[f32; 3]> = (0..2000)
+            .map(|_| {
+                let (u, v) = (uniform() * 0.1, uniform() * 0.1);
+                [u, v, 0.02 * (30.0 * u).sin()]
+            })
+            .collect();
+        let source: Vec<[f32; 3]> = target.iter().step_by(3).copied().collect();
+        let tree = KdTree::new(&target);
+        let cap = 0.04;
+        let mut hits_and_misses = [0usize; 2];
+        for shift in [0.0, 0.003, 0.012, 0.03, 0.2] {
+            let pose = Isometry3::translation(shift, -0.5 * shift, shift);
+            let by_tree: f64 = source
+                .chunks(CHUNK)
+                .map(|c| {
+                    c.iter()
+                        .map(|p| {
+                            let q = pose * Point3::new(p[0] as f64, p[1] as f64, p[2] as f64);
+                            let (_, d2) = tree.nearest(&[q.x as f32, q.y as f32, q.z as f32]).expect("tree");
+                            hits_and_misses[usize::from((d2 as f64).sqrt() > 0.25 * cap)] += 1;
+                            (d2 as f64).sqrt().min(cap)
+                        })
+                        .sum::<f64>()
+                })
+                .collect::<Vec<f64>>()
+                .iter()
+                .sum::<f64>()
+                / source.len() as f64;
+            let got = mean_capped(&source, &tree, &pose, cap, false);
+            assert_eq!(
+                got.to_bits(),
+                by_tree.to_bits(),
+                "shift {shift}: {got} against {by_tree}"
+            );
+        }
+        assert!(hits_and_misses.iter().all(|&n| n > 500), "{hits_and_misses:?}");
+    }
+}

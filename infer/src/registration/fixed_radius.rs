@@ -233,12 +233,15 @@ impl FixedRadiusGrid {
     /// the same, without fused multiply-adds, so the answer is the same bits.
     #[inline]
     fn scan(&self, q: &[f32; 3], run: Range<usize>, max_d2: f32) -> Option<(usize, f32)> {
+        // Lanes keep a point strictly nearer than their best so far; from
+        // the next float up, a point at exactly `max_d2` counts too.
+        let bound = max_d2.next_up();
         #[cfg(target_arch = "x86_64")]
         if std::arch::is_x86_feature_detected!("avx2") {
             // SAFETY: AVX2 was just detected.
-            return unsafe { self.scan_avx2(q, run, max_d2) };
+            return unsafe { self.scan_avx2(q, run, bound) };
         }
-        self.scan_lanes(q, run, max_d2)
+        self.scan_lanes(q, run, bound)
     }
 
     /// [`FixedRadiusGrid::scan_lanes`] in AVX2 registers, written out: the
@@ -249,12 +252,12 @@ impl FixedRadiusGrid {
     /// The CPU must support AVX2.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2")]
-    unsafe fn scan_avx2(&self, q: &[f32; 3], run: Range<usize>, max_d2: f32) -> Option<(usize, f32)> {
+    unsafe fn scan_avx2(&self, q: &[f32; 3], run: Range<usize>, bound: f32) -> Option<(usize, f32)> {
         use std::arch::x86_64::*;
         let start = run.start;
         let (x, y, z) = (&self.x[run.clone()], &self.y[run.clone()], &self.z[run]);
         let (qx, qy, qz) = (_mm256_set1_ps(q[0]), _mm256_set1_ps(q[1]), _mm256_set1_ps(q[2]));
-        let mut best = _mm256_set1_ps(max_d2);
+        let mut best = _mm256_set1_ps(bound);
         let mut best_k = _mm256_set1_epi32(-1);
         let mut k = _mm256_setzero_si256();
         let one = _mm256_set1_epi32(1);
@@ -291,14 +294,14 @@ impl FixedRadiusGrid {
             _mm256_storeu_ps(d2.as_mut_ptr(), best);
             _mm256_storeu_si256(kk.as_mut_ptr().cast(), best_k);
         }
-        self.merge(start, &d2, &kk, max_d2)
+        self.merge(start, &d2, &kk, bound)
     }
 
     #[inline(always)]
-    fn scan_lanes(&self, q: &[f32; 3], run: Range<usize>, max_d2: f32) -> Option<(usize, f32)> {
+    fn scan_lanes(&self, q: &[f32; 3], run: Range<usize>, bound: f32) -> Option<(usize, f32)> {
         let start = run.start;
         let (x, y, z) = (&self.x[run.clone()], &self.y[run.clone()], &self.z[run]);
-        let mut best_d2 = [max_d2; LANES];
+        let mut best_d2 = [bound; LANES];
         let mut best_k = [u32::MAX; LANES];
         let lanes = x
             .chunks_exact(LANES)
@@ -313,7 +316,7 @@ impl FixedRadiusGrid {
                 best_k[l] = if take { k as u32 } else { best_k[l] };
             }
         }
-        self.merge(start, &best_d2, &best_k, max_d2)
+        self.merge(start, &best_d2, &best_k, bound)
     }
 
     /// The lanes' minima merged: the least distance, then the lowest index
@@ -327,10 +330,10 @@ impl FixedRadiusGrid {
         start: usize,
         best_d2: &[f32; LANES],
         best_k: &[u32; LANES],
-        max_d2: f32,
+        bound: f32,
     ) -> Option<(usize, f32)> {
-        let d2 = best_d2.iter().copied().fold(max_d2, f32::min);
-        if d2 >= max_d2 {
+        let d2 = best_d2.iter().copied().fold(bound, f32::min);
+        if d2 >= bound {
             return None;
         }
         let mut holders = (0..LANES).fold(0u32, |m, l| m | (((best_d2[l] == d2) as u32) << l));
@@ -407,6 +410,62 @@ mod tests {
     use super::*;
     use crate::registration::neighbors::KdTree;
     use crate::registration::rigid::SplitMix64;
+
+    /// The definition, by brute force: the least squared distance (the
+    /// scan's arithmetic) at most the slackened radius squared, ties to
+    /// the lowest index.
+    fn nearest_by_definition(pts: &[[f32; 3]], q: &[f32; 3], radius: f32) -> Option<(usize, f32)> {
+        let r = radius * (1.0 + SLACK);
+        let max2 = r * r;
+        let mut best: Option<(usize, f32)> = None;
+        for (i, p) in pts.iter().enumerate() {
+            let (dx, dy, dz) = (p[0] - q[0], p[1] - q[1], p[2] - q[2]);
+            let d2 = dx * dx + dy * dy + dz * dz;
+            if d2 <= max2 && best.is_none_or(|b| d2 < b.1) {
+                best = Some((i, d2));
+            }
+        }
+        best
+    }
+
+    #[test]
+    fn ties_go_to_the_lowest_index_in_both_layouts() {
+        // A lattice (many equal distances) with every fifth point repeated
+        // at a later index, so that equal points sit in different lanes.
+        let mut pts: Vec<[f32; 3]> = Vec::new();
+        for i in 0..12 {
+            for j in 0..12 {
+                pts.push([i as f32 * 0.004, j as f32 * 0.004, ((i + j) % 3) as f32 * 0.002]);
+            }
+        }
+        let n = pts.len();
+        for k in (0..n).step_by(5) {
+            pts.push(pts[k]);
+        }
+        // The same cloud a kilometre from a copy of its first row: too
+        // sparse a box for the dense layout.
+        let mut far = pts.clone();
+        far.extend(pts[..12].iter().map(|p| [p[0] + 1000.0, p[1], p[2]]));
+        let mut layouts = Vec::new();
+        for cloud in [&pts, &far] {
+            for radius in [0.002f32, 0.004, 0.0085] {
+                let grid = FixedRadiusGrid::new(cloud, radius).expect("grid");
+                layouts.push(matches!(grid.cells, Cells::Dense { .. }));
+                for (k, p) in cloud.iter().enumerate() {
+                    // On a point, midway between lattice points, and at
+                    // exactly one spacing from one (a distance at the radius).
+                    for q in [*p, [p[0] + 0.002, p[1], p[2]], [p[0] + 0.002, p[1] + 0.002, p[2]]] {
+                        assert_eq!(
+                            grid.nearest(&q),
+                            nearest_by_definition(cloud, &q, radius),
+                            "point {k}, query {q:?}, radius {radius}"
+                        );
+                    }
+                }
+            }
+        }
+        assert_eq!(layouts, [true, true, true, false, false, false]);
+    }
 
     #[test]
     fn answers_exactly_what_the_tree_answers() {
@@ -486,8 +545,11 @@ mod tests {
             let q = [p[0] + 0.003, p[1] - 0.002, p[2] + 0.001];
             if let Some(run) = grid.run_of(&q) {
                 scanned += 1;
-                let max2 = 0.01 * 0.01;
-                assert_eq!(grid.scan_lanes(&q, run.clone(), max2), grid.scan(&q, run, max2));
+                let max2 = 0.01f32 * 0.01;
+                assert_eq!(
+                    grid.scan_lanes(&q, run.clone(), max2.next_up()),
+                    grid.scan(&q, run, max2)
+                );
             }
         }
         assert!(scanned > 300, "{scanned}");

@@ -259,7 +259,7 @@ unsafe fn spfh_avx2(
 /// multiply-adds, so every lane's bins are the scalar form's.
 ///
 /// # Safety
-/// The CPU must support AVX2; the indices must be in range.
+/// The CPU must support AVX2.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
 #[inline]
@@ -414,19 +414,27 @@ mod tests {
             pts.push(p.map(|x| x as f32));
             nrm.push(n.map(|x| (x / l) as f32));
         }
-        // Degenerate pairs: a duplicate point (d = 0), a neighbour along the
-        // normal (v = 0), axis-aligned normals (ties between the angles),
-        // and a normal that is not finite.
+        // Degenerate pairs: a duplicate point (d = 0), axis-aligned normals
+        // (ties between the angles), a neighbour along both points' common
+        // normal (d > 0 but v = 0), and a normal that is not finite.
         pts.push(pts[0]);
         nrm.push(nrm[0]);
-        pts.push([pts[1][0], pts[1][1], pts[1][2] + 0.003]);
-        nrm.push(nrm[1]);
         for k in 0..8 {
             pts.push([0.001 * k as f32, 0.0, 0.0]);
             nrm.push([0.0, 0.0, 1.0]);
         }
+        pts.push([0.0, 0.0, 0.002]);
+        nrm.push([0.0, 0.0, 1.0]);
         pts.push([0.0, 0.001, 0.0]);
         nrm.push([f32::NAN, 0.0, 1.0]);
+        // Isolated clusters of 2 to 6 points: 1 to 5 neighbours each, so
+        // every remainder after whole groups of four (0 to 3) is seen.
+        for size in 2..=6 {
+            for k in 0..size {
+                pts.push([1.0 + 0.1 * size as f32, 0.001 * k as f32, 0.0]);
+                nrm.push([0.0, (0.1 * k as f32).sin(), (0.1 * k as f32).cos()]);
+            }
+        }
         let tree = KdTree::new(&pts);
         let mut nb = Vec::new();
         let mut pairs = 0;
