@@ -80,6 +80,20 @@ fn reference_tasks_meet_their_floors() {
     }
 }
 
+/// `n` demos of `task` and one test log, recorded under `name`, and the
+/// policy in rounds of one demo (two seeds, to keep the tests short).
+fn in_rounds_of_one(task: &str, n: u64, name: &str) -> (Vec<PathBuf>, Vec<PathBuf>, PolicyConfig) {
+    let dir = scratch(name);
+    let demos = record(task, n, 0, &dir.join("demos"));
+    let test = record(task, 1, 700, &dir.join("test"));
+    let cfg = PolicyConfig {
+        seeds: 2,
+        demos_per_round: Some(1),
+        ..PolicyConfig::default()
+    };
+    (demos, test, cfg)
+}
+
 /// Demos go in rounds, and a sure match ends them: the run that stops
 /// early has registered exactly the first demos of the exhaustive run,
 /// with the same results, and chose the best of those. Where no fit is
@@ -88,14 +102,7 @@ fn reference_tasks_meet_their_floors() {
 /// is sure only beside a second demo's.
 #[test]
 fn a_sure_match_ends_the_demo_rounds() {
-    let dir = scratch("rounds");
-    let demos = record("phone-on-base", 4, 0, &dir.join("demos"));
-    let test = record("phone-on-base", 1, 700, &dir.join("test"));
-    let rounds = PolicyConfig {
-        seeds: 2,
-        demos_per_round: Some(1),
-        ..PolicyConfig::default()
-    };
+    let (demos, test, rounds) = in_rounds_of_one("phone-on-base", 4, "rounds");
     let all = PolicyConfig {
         demos_per_round: None,
         ..rounds.clone()
@@ -156,14 +163,7 @@ fn a_sure_match_ends_the_demo_rounds() {
 /// a small part would wait for a second.
 #[test]
 fn a_large_parts_sure_fit_ends_the_rounds_at_the_first_demo() {
-    let dir = scratch("rounds-large");
-    let demos = record("open-door", 2, 0, &dir.join("demos"));
-    let test = record("open-door", 1, 700, &dir.join("test"));
-    let cfg = PolicyConfig {
-        seeds: 2,
-        demos_per_round: Some(1),
-        ..PolicyConfig::default()
-    };
+    let (demos, test, cfg) = in_rounds_of_one("open-door", 2, "rounds-large");
     let bank = DemoBank::new(demo_samples(&demos), &cfg);
     let predictions = infer_log(&test[0], &Profile::default(), &bank, &cfg, None)
         .unwrap()

@@ -28,10 +28,28 @@ pub struct FixedRadiusGrid {
     origin: [f32; 3],
     inv_cell: f32,
     cells: Cells,
+    entries: Entries,
+}
+
+/// Every cell's run, one after another: coordinates apart (so that a scan
+/// loads whole lanes) and each point's index, padded to whole lanes with
+/// points at infinity (which never win) and index `u32::MAX`.
+struct Entries {
     x: Vec<f32>,
     y: Vec<f32>,
     z: Vec<f32>,
     index: Vec<u32>,
+}
+
+impl Entries {
+    fn padding(len: usize) -> Self {
+        Self {
+            x: vec![f32::INFINITY; len],
+            y: vec![f32::INFINITY; len],
+            z: vec![f32::INFINITY; len],
+            index: vec![u32::MAX; len],
+        }
+    }
 }
 
 /// Where a cell's run is found.
@@ -110,53 +128,8 @@ impl FixedRadiusGrid {
         // monotone in the point's).
         let dims = [0, 1, 2].map(|a| coord(hi[a] + r, a) as usize + 1);
         let volume = dims.iter().try_fold(1usize, |v, &d| v.checked_mul(d));
-        let (cells, x, y, z, index) = match volume {
-            Some(v) if v <= DENSE_PER_ENTRY * entries => {
-                // A counting sort over the box: points enter each cell's run
-                // in ascending index, as the hashed layout's sort puts them.
-                let at = |c: [u64; 3]| (c[2] as usize * dims[1] + c[1] as usize) * dims[0] + c[0] as usize;
-                let each_cell = |p: &[f32; 3], f: &mut dyn FnMut(usize)| {
-                    let [sx, sy, sz] = spans(p);
-                    for cz in sz {
-                        for cy in sy.clone() {
-                            for cx in sx.clone() {
-                                f(at([cx, cy, cz]));
-                            }
-                        }
-                    }
-                };
-                let mut count = vec![0u32; v];
-                for p in points {
-                    each_cell(p, &mut |c| count[c] += 1);
-                }
-                let mut runs = vec![(0u32, 0u32); v];
-                let mut total = 0u32;
-                for (run, &n) in runs.iter_mut().zip(&count) {
-                    if n > 0 {
-                        let padded = n.div_ceil(LANES as u32) * LANES as u32;
-                        *run = (total, padded);
-                        total += padded;
-                    }
-                }
-                // Padding: points at infinity, which never win.
-                let total = total as usize;
-                let (mut x, mut y, mut z) = (
-                    vec![f32::INFINITY; total],
-                    vec![f32::INFINITY; total],
-                    vec![f32::INFINITY; total],
-                );
-                let mut index = vec![u32::MAX; total];
-                let mut cursor: Vec<u32> = runs.iter().map(|r| r.0).collect();
-                for (i, p) in points.iter().enumerate() {
-                    each_cell(p, &mut |c| {
-                        let k = cursor[c] as usize;
-                        cursor[c] += 1;
-                        (x[k], y[k], z[k], index[k]) = (p[0], p[1], p[2], i as u32);
-                    });
-                }
-                let limit = dims.map(|d| d as f32);
-                (Cells::Dense { dims, limit, runs }, x, y, z, index)
-            }
+        let (cells, entries) = match volume {
+            Some(v) if v <= DENSE_PER_ENTRY * entries => dense(points, dims, v, spans),
             _ => hashed(points, entries, spans),
         };
         Some(Self {
@@ -164,10 +137,7 @@ impl FixedRadiusGrid {
             origin,
             inv_cell,
             cells,
-            x,
-            y,
-            z,
-            index,
+            entries,
         })
     }
 
@@ -189,30 +159,24 @@ impl FixedRadiusGrid {
     /// The run of entries that a query at `q` scans.
     #[inline]
     fn run_of(&self, q: &[f32; 3]) -> Option<Range<usize>> {
-        let (first, len) = match &self.cells {
-            Cells::Dense { dims, limit, runs } => {
-                let mut c = [0usize; 3];
-                for a in 0..3 {
-                    let v = (q[a] - self.origin[a]) * self.inv_cell;
-                    // Also false for NaN: no answer rather than a wrong one.
-                    if !(0.0..limit[a]).contains(&v) {
-                        return None;
-                    }
-                    // Below 2^21: the 32-bit conversion is one instruction.
-                    c[a] = v as i32 as usize;
-                }
-                runs[(c[2] * dims[1] + c[1]) * dims[0] + c[0]]
+        let limit = match &self.cells {
+            Cells::Dense { limit, .. } => *limit,
+            Cells::Hashed { .. } => [AXIS_CELLS; 3],
+        };
+        let mut c = [0usize; 3];
+        for a in 0..3 {
+            let v = (q[a] - self.origin[a]) * self.inv_cell;
+            // Also false for NaN: no answer rather than a wrong one.
+            if !(0.0..limit[a]).contains(&v) {
+                return None;
             }
+            // Below 2^21: the 32-bit conversion is one instruction.
+            c[a] = v as i32 as usize;
+        }
+        let (first, len) = match &self.cells {
+            Cells::Dense { dims, runs, .. } => runs[(c[2] * dims[1] + c[1]) * dims[0] + c[0]],
             Cells::Hashed { keys, runs, shift } => {
-                let mut c = [0u64; 3];
-                for a in 0..3 {
-                    let v = (q[a] - self.origin[a]) * self.inv_cell;
-                    if !(0.0..AXIS_CELLS).contains(&v) {
-                        return None;
-                    }
-                    c[a] = v as i32 as u64;
-                }
-                let key = (c[2] << 42) | (c[1] << 21) | c[0];
+                let key = ((c[2] as u64) << 42) | ((c[1] as u64) << 21) | c[0] as u64;
                 let mut s = slot(key, *shift);
                 loop {
                     match keys[s] {
@@ -255,7 +219,8 @@ impl FixedRadiusGrid {
     unsafe fn scan_avx2(&self, q: &[f32; 3], run: Range<usize>, bound: f32) -> Option<(usize, f32)> {
         use std::arch::x86_64::*;
         let start = run.start;
-        let (x, y, z) = (&self.x[run.clone()], &self.y[run.clone()], &self.z[run]);
+        let e = &self.entries;
+        let (x, y, z) = (&e.x[run.clone()], &e.y[run.clone()], &e.z[run]);
         let (qx, qy, qz) = (_mm256_set1_ps(q[0]), _mm256_set1_ps(q[1]), _mm256_set1_ps(q[2]));
         let mut best = _mm256_set1_ps(bound);
         let mut best_k = _mm256_set1_epi32(-1);
@@ -300,7 +265,8 @@ impl FixedRadiusGrid {
     #[inline(always)]
     fn scan_lanes(&self, q: &[f32; 3], run: Range<usize>, bound: f32) -> Option<(usize, f32)> {
         let start = run.start;
-        let (x, y, z) = (&self.x[run.clone()], &self.y[run.clone()], &self.z[run]);
+        let e = &self.entries;
+        let (x, y, z) = (&e.x[run.clone()], &e.y[run.clone()], &e.z[run]);
         let mut best_d2 = [bound; LANES];
         let mut best_k = [u32::MAX; LANES];
         let lanes = x
@@ -341,19 +307,63 @@ impl FixedRadiusGrid {
         while holders != 0 {
             let l = holders.trailing_zeros() as usize;
             holders &= holders - 1;
-            i = i.min(self.index[start + best_k[l] as usize * LANES + l]);
+            i = i.min(self.entries.index[start + best_k[l] as usize * LANES + l]);
         }
         Some((i as usize, d2))
     }
 }
 
-/// The hashed layout: every (cell, point) pair sorted, runs in key order.
-#[allow(clippy::type_complexity)]
-fn hashed(
+/// The cells of side 2r that a point lies within r of, per axis.
+type Spans = [std::ops::RangeInclusive<u64>; 3];
+
+/// The dense layout: a counting sort over the box's `volume` cells, so
+/// that points enter each cell's run in ascending index, as the hashed
+/// layout's sort puts them.
+fn dense(
     points: &[[f32; 3]],
-    entries: usize,
-    spans: impl Fn(&[f32; 3]) -> [std::ops::RangeInclusive<u64>; 3],
-) -> (Cells, Vec<f32>, Vec<f32>, Vec<f32>, Vec<u32>) {
+    dims: [usize; 3],
+    volume: usize,
+    spans: impl Fn(&[f32; 3]) -> Spans,
+) -> (Cells, Entries) {
+    let at = |c: [u64; 3]| (c[2] as usize * dims[1] + c[1] as usize) * dims[0] + c[0] as usize;
+    let each_cell = |p: &[f32; 3], f: &mut dyn FnMut(usize)| {
+        let [sx, sy, sz] = spans(p);
+        for cz in sz {
+            for cy in sy.clone() {
+                for cx in sx.clone() {
+                    f(at([cx, cy, cz]));
+                }
+            }
+        }
+    };
+    let mut count = vec![0u32; volume];
+    for p in points {
+        each_cell(p, &mut |c| count[c] += 1);
+    }
+    let mut runs = vec![(0u32, 0u32); volume];
+    let mut total = 0u32;
+    for (run, &n) in runs.iter_mut().zip(&count) {
+        if n > 0 {
+            let padded = n.div_ceil(LANES as u32) * LANES as u32;
+            *run = (total, padded);
+            total += padded;
+        }
+    }
+    let mut e = Entries::padding(total as usize);
+    let mut cursor: Vec<u32> = runs.iter().map(|r| r.0).collect();
+    for (i, p) in points.iter().enumerate() {
+        each_cell(p, &mut |c| {
+            let k = cursor[c] as usize;
+            cursor[c] += 1;
+            (e.x[k], e.y[k], e.z[k], e.index[k]) = (p[0], p[1], p[2], i as u32);
+        });
+    }
+    let limit = dims.map(|d| d as f32);
+    (Cells::Dense { dims, limit, runs }, e)
+}
+
+/// The hashed layout: every (cell, point) pair sorted, runs in key order.
+fn hashed(points: &[[f32; 3]], entries: usize, spans: impl Fn(&[f32; 3]) -> Spans) -> (Cells, Entries) {
     let key = |c: [u64; 3]| (c[2] << 42) | (c[1] << 21) | c[0];
     let mut pairs: Vec<(u64, u32)> = Vec::with_capacity(entries);
     for (i, p) in points.iter().enumerate() {
@@ -373,36 +383,36 @@ fn hashed(
     let mut keys = vec![EMPTY; 1 << bits];
     let mut runs = vec![(0u32, 0u32); 1 << bits];
     let padded = pairs.len() + cells * (LANES - 1);
-    let (mut x, mut y, mut z) = (
-        Vec::with_capacity(padded),
-        Vec::with_capacity(padded),
-        Vec::with_capacity(padded),
-    );
-    let mut index = Vec::with_capacity(padded);
+    let mut e = Entries {
+        x: Vec::with_capacity(padded),
+        y: Vec::with_capacity(padded),
+        z: Vec::with_capacity(padded),
+        index: Vec::with_capacity(padded),
+    };
     for run in pairs.chunk_by(|a, b| a.0 == b.0) {
-        let first = x.len() as u32;
+        let first = e.x.len() as u32;
         for &(_, i) in run {
             let p = points[i as usize];
-            x.push(p[0]);
-            y.push(p[1]);
-            z.push(p[2]);
-            index.push(i);
+            e.x.push(p[0]);
+            e.y.push(p[1]);
+            e.z.push(p[2]);
+            e.index.push(i);
         }
-        // Pad to whole lanes with points at infinity, which never win.
-        while x.len() % LANES != 0 {
-            x.push(f32::INFINITY);
-            y.push(f32::INFINITY);
-            z.push(f32::INFINITY);
-            index.push(u32::MAX);
+        // Pad to whole lanes.
+        while !e.x.len().is_multiple_of(LANES) {
+            e.x.push(f32::INFINITY);
+            e.y.push(f32::INFINITY);
+            e.z.push(f32::INFINITY);
+            e.index.push(u32::MAX);
         }
         let mut s = slot(run[0].0, shift);
         while keys[s] != EMPTY {
             s = (s + 1) & (keys.len() - 1);
         }
         keys[s] = run[0].0;
-        runs[s] = (first, x.len() as u32 - first);
+        runs[s] = (first, e.x.len() as u32 - first);
     }
-    (Cells::Hashed { keys, runs, shift }, x, y, z, index)
+    (Cells::Hashed { keys, runs, shift }, e)
 }
 
 #[cfg(test)]

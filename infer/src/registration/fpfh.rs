@@ -201,12 +201,17 @@ fn spfh_scalar(i: usize, points: &[[f32; 3]], normals: &[[f32; 3]], nb: &[(usize
     let incr = 100.0 / (nb.len() - 1) as f64;
     let (p, n) = (widen(points[i]), widen(normals[i]));
     for &(j, _) in nb.iter().filter(|n| n.0 != i) {
-        let b = pair_bins(p, n, widen(points[j]), widen(normals[j]));
-        h[b[0]] += incr;
-        h[11 + b[1]] += incr;
-        h[22 + b[2]] += incr;
+        count(&mut h, pair_bins(p, n, widen(points[j]), widen(normals[j])), incr);
     }
     h
+}
+
+/// One pair counted in each of the three histograms.
+#[inline]
+fn count(h: &mut [f64; FPFH_BINS], b: [usize; 3], incr: f64) {
+    h[b[0]] += incr;
+    h[11 + b[1]] += incr;
+    h[22 + b[2]] += incr;
 }
 
 /// # Safety
@@ -237,19 +242,14 @@ unsafe fn spfh_avx2(
         // Bins are added in neighbour order, as the scalar form adds them.
         if k < 4 {
             for &j in &quad[..k] {
-                let b = pair_bins(p, n, widen(points[j]), widen(normals[j]));
-                h[b[0]] += incr;
-                h[11 + b[1]] += incr;
-                h[22 + b[2]] += incr;
+                count(&mut h, pair_bins(p, n, widen(points[j]), widen(normals[j])), incr);
             }
             return h;
         }
         // SAFETY: AVX2 is enabled in this function.
         let b = unsafe { pair_bins4(p, n, quad, points, normals) };
         for l in 0..4 {
-            h[b[0][l] as usize] += incr;
-            h[11 + b[1][l] as usize] += incr;
-            h[22 + b[2][l] as usize] += incr;
+            count(&mut h, b.map(|lanes| lanes[l] as usize), incr);
         }
     }
 }
