@@ -188,65 +188,111 @@ pub fn register_prepared(
     register_seeds(src, tgt, cfg, &[seed])
 }
 
-/// The best of several RANSAC seeds on one pair, as Match Policy runs
-/// "several seeds per demo". What does not depend on the seed (features,
-/// correspondences, the multi-start grid) is computed once, so `S` seeds
-/// cost far less than `S` calls of [`register_prepared`]; with one seed
-/// the two are the same. Seeds are tried in order and ties keep the
-/// earlier one, so the result does not depend on the thread count.
-pub fn register_seeds(
+/// Whether two poses put the source in the same place: within two voxels
+/// and 3°.
+fn near(a: &Pose, b: &Pose, voxel: f64) -> bool {
+    let d = a.inverse() * b;
+    d.translation.vector.norm() < 2.0 * voxel && d.rotation.angle() < 3f64.to_radians()
+}
+
+/// Candidates from one search, and what it cost.
+struct Found {
+    candidates: Vec<Candidate>,
+    icp_iterations: usize,
+    timings: Vec<(&'static str, f64)>,
+}
+
+/// Refines the best-scoring guess of each distinct pose among `cands` (at
+/// most `limit`; a guess a voxel from one already refined lands in the
+/// same place) and keeps a refinement where it scores no worse. Every
+/// guess is returned, best first; equal costs keep their order.
+fn refine_distinct(
+    src: &PreparedCloud,
+    tgt: &PreparedCloud,
+    cfg: &RegistrationConfig,
+    mut cands: Vec<Candidate>,
+    strategy: Strategy,
+    limit: usize,
+) -> (Vec<Candidate>, usize) {
+    let (sj, tj) = (src.level(1), tgt.level(1));
+    cands.sort_by(|a, b| a.cost.total_cmp(&b.cost));
+    // Which guesses are refined depends on the guesses alone, so the
+    // refinements run side by side (a small part's ICP is one chunk of
+    // points, serial within itself; pairs-dev's median pair −7 %) and are
+    // taken in order.
+    let mut chosen: Vec<usize> = Vec::new();
+    for (k, c0) in cands.iter().enumerate() {
+        let close = chosen.iter().any(|&r| near(&cands[r].pose, &c0.pose, cfg.voxel));
+        if cfg.refine && !close && chosen.len() < limit {
+            chosen.push(k);
+        }
+    }
+    let refined: Vec<(Pose, usize, f64)> = chosen
+        .par_iter()
+        .map(|&k| {
+            let (p1, it) = refine(src, tgt, &cands[k].pose, cfg, false);
+            (p1, it, shape_cost(sj, tj, &p1, cfg))
+        })
+        .collect();
+    let mut iterations = 0;
+    for (&k, &(p1, it, c1)) in chosen.iter().zip(&refined) {
+        iterations += it;
+        if c1 <= cands[k].cost {
+            cands[k] = Candidate {
+                pose: p1,
+                cost: c1,
+                strategy,
+            };
+        }
+    }
+    (cands, iterations)
+}
+
+/// What the feature path found: RANSAC's guesses over the seeds, refined.
+struct Global {
+    found: Found,
+    ransac_iterations: usize,
+    /// The two best guesses put the source in the same place (see `agree`).
+    seeds_agree: bool,
+}
+
+/// Features → correspondences → RANSAC per seed → ICP of the distinct
+/// guesses.
+fn global_search(
     src: &PreparedCloud,
     tgt: &PreparedCloud,
     cfg: &RegistrationConfig,
     seeds: &[u64],
-) -> Registration {
-    let total = Instant::now();
-    let mut timings = BTreeMap::new();
-
+) -> Global {
+    let mut timings = Vec::new();
     let t = Instant::now();
-    // The two clouds are independent until matching: prepare them side by
-    // side (each preparation is itself parallel, but not wide enough to
-    // fill the cores on small clouds).
-    let (sb, tb) = rayon::join(|| src.level(1), || tgt.level(1));
+    let (sb, tb) = (src.level(1), tgt.level(1));
     let small = sb.points().len().min(tb.points().len()) < cfg.fine_features_below;
     let fine = small && dense(src) && dense(tgt);
     let k = if fine { 2 } else { 1 };
     let (sf, tf) = (src.level(k), tgt.level(k));
-    timings.insert("downsample_normals", ms(t));
+    timings.push(("downsample_normals", ms(t)));
 
     let t = Instant::now();
     let (fs, ft) = rayon::join(
         || sf.features(&cfg.fpfh, cfg.voxel),
         || tf.features(&cfg.fpfh, cfg.voxel),
     );
-    timings.insert("fpfh", ms(t));
+    timings.push(("fpfh", ms(t)));
 
     let t = Instant::now();
     let corres = match_features(fs, ft, &cfg.correspondence);
-    timings.insert("correspondences", ms(t));
+    timings.push(("correspondences", ms(t)));
 
-    // Candidates are judged on the two-way truncated Chamfer distance
-    // between the base levels (see `truncated_chamfer`), plus their print's
-    // disagreement where both clouds carry one (see `choose`).
     let max_d = cfg.ransac.max_correspondence_distance;
-    let (sj, tj) = (src.level(1), tgt.level(1));
-    let color_off = |p: &Pose| print_off(sj, tj, p, cfg);
-    let judge = |p: &Pose| shape_cost(sj, tj, p, cfg);
-
     let scale = sf.voxel / cfg.voxel;
     let rcfg = RansacConfig {
-        max_correspondence_distance: cfg.ransac.max_correspondence_distance * scale,
+        max_correspondence_distance: max_d * scale,
         ..cfg.ransac.clone()
     };
-    // Every candidate is kept; `choose` takes the best of them.
-    let mut candidates: Vec<Candidate> = Vec::new();
-    let (mut ransac_iterations, mut icp_iterations) = (0, 0);
     let t = Instant::now();
+    let mut ransac_iterations = 0;
     let mut globals: Vec<Candidate> = Vec::new();
-    let near = |a: &Pose, b: &Pose| {
-        let d = a.inverse() * b;
-        d.translation.vector.norm() < 2.0 * cfg.voxel && d.rotation.angle() < 3f64.to_radians()
-    };
     let large = sb.points().len() >= cfg.multistart.trust_agreeing_seeds_above;
     // The two best guesses so far (earlier seeds first among equals) put
     // the source in the same place: the same pose, or, for a large source,
@@ -258,14 +304,14 @@ pub fn register_seeds(
         let [a, b, ..] = order[..] else {
             return false;
         };
-        near(&a.pose, &b.pose) || (large && covers_itself(sj, &(a.pose.inverse() * b.pose), max_d))
+        near(&a.pose, &b.pose, cfg.voxel) || (large && covers_itself(sb, &(a.pose.inverse() * b.pose), max_d))
     };
     for &seed in seeds {
         if let Some(g) = ransac(sf.points(), tf.points(), &tf.tree, &corres, &rcfg, seed) {
             ransac_iterations += g.iterations;
             globals.push(Candidate {
                 pose: g.pose,
-                cost: judge(&g.pose),
+                cost: shape_cost(sb, tb, &g.pose, cfg),
                 strategy: Strategy::Ransac,
             });
         }
@@ -274,85 +320,127 @@ pub fn register_seeds(
         }
     }
     let seeds_agree = agree(&globals);
-    let ransac_ms = ms(t);
+    timings.push(("ransac", ms(t)));
     // Seeds mostly agree: refine the best-scoring guess of each distinct
-    // pose only (at most `REFINED_PER_PAIR`), since refining a guess a
-    // voxel away from one already refined lands in the same place.
+    // pose only (at most `REFINED_PER_PAIR`).
     let t = Instant::now();
-    let mut refine_distinct =
-        |cands: Vec<Candidate>, strategy: Strategy, limit: usize, kept: &mut Vec<Candidate>| {
-            let mut cands = cands;
-            // Stable: equal costs keep their order.
-            cands.sort_by(|a, b| a.cost.total_cmp(&b.cost));
-            // Which guesses are refined depends on the guesses alone, so
-            // the refinements run side by side (a small part's ICP is one
-            // chunk of points, serial within itself; pairs-dev's median
-            // pair −7 %) and are taken in order.
-            let mut chosen: Vec<usize> = Vec::new();
-            for (k, c0) in cands.iter().enumerate() {
-                let near = chosen.iter().any(|&r| near(&cands[r].pose, &c0.pose));
-                if cfg.refine && !near && chosen.len() < limit {
-                    chosen.push(k);
-                }
-            }
-            let refined: Vec<(Pose, usize, f64)> = chosen
-                .par_iter()
-                .map(|&k| {
-                    let (p1, it) = refine(src, tgt, &cands[k].pose, cfg, false);
-                    (p1, it, judge(&p1))
-                })
-                .collect();
-            for (k, c0) in cands.into_iter().enumerate() {
-                let mut cand = c0;
-                if let Some(&(p1, it, c1)) = chosen.iter().position(|&r| r == k).map(|i| &refined[i]) {
-                    icp_iterations += it;
-                    if c1 <= c0.cost {
-                        cand = Candidate {
-                            pose: p1,
-                            cost: c1,
-                            strategy,
-                        };
-                    }
-                }
-                kept.push(cand);
-            }
-        };
-    refine_distinct(globals, Strategy::RansacIcp, REFINED_PER_PAIR, &mut candidates);
-    let icp_ms = ms(t);
-    timings.insert("ransac", ransac_ms);
-    timings.insert("icp", icp_ms);
+    let (candidates, icp_iterations) =
+        refine_distinct(src, tgt, cfg, globals, Strategy::RansacIcp, REFINED_PER_PAIR);
+    timings.push(("icp", ms(t)));
+    Global {
+        found: Found {
+            candidates,
+            icp_iterations,
+            timings,
+        },
+        ransac_iterations,
+        seeds_agree,
+    }
+}
 
+/// The multi-start's poses, scored and the best refined.
+fn multistart_search(src: &PreparedCloud, tgt: &PreparedCloud, cfg: &RegistrationConfig) -> Found {
     let t = Instant::now();
+    let (sj, tj) = (src.level(1), tgt.level(1));
+    let max_d = cfg.ransac.max_correspondence_distance;
+    let starts: Vec<Candidate> = multistart(src, tgt, &cfg.icp, &cfg.multistart, max_d)
+        .into_iter()
+        .map(|(p, _)| Candidate {
+            pose: p,
+            cost: shape_cost(sj, tj, &p, cfg),
+            strategy: Strategy::Multistart,
+        })
+        .collect();
+    let (candidates, icp_iterations) =
+        refine_distinct(src, tgt, cfg, starts, Strategy::MultistartIcp, MULTISTART_REFINED);
+    Found {
+        candidates,
+        icp_iterations,
+        timings: vec![("multistart", ms(t))],
+    }
+}
+
+/// The best of several RANSAC seeds on one pair, as Match Policy runs
+/// "several seeds per demo". What does not depend on the seed (features,
+/// correspondences, the multi-start grid) is computed once, so `S` seeds
+/// cost far less than `S` calls of [`register_prepared`]; with one seed
+/// the two are the same. Seeds are tried in order and ties keep the
+/// earlier one, so the result does not depend on the thread count.
+///
+/// Stage timings are each stage's own wall time; for a small source the
+/// feature path and the multi-start run side by side, so they overlap.
+pub fn register_seeds(
+    src: &PreparedCloud,
+    tgt: &PreparedCloud,
+    cfg: &RegistrationConfig,
+    seeds: &[u64],
+) -> Registration {
+    let total = Instant::now();
+    let t = Instant::now();
+    // The two clouds are independent until matching: prepare them side by
+    // side (each preparation is itself parallel, but not wide enough to
+    // fill the cores on small clouds).
+    let (sb, tb) = rayon::join(|| src.level(1), || tgt.level(1));
+    let small = sb.points().len().min(tb.points().len()) < cfg.fine_features_below;
+    let level_ms = ms(t);
+
+    // Candidates are judged on the two-way truncated Chamfer distance
+    // between the base levels (see `truncated_chamfer`), plus their print's
+    // disagreement where both clouds carry one (see `choose`).
+    let max_d = cfg.ransac.max_correspondence_distance;
+    let (sj, tj) = (sb, tb);
+    let color_off = |p: &Pose| print_off(sj, tj, p, cfg);
+    let judge = |p: &Pose| shape_cost(sj, tj, p, cfg);
+
+    // A small source always gets the multi-start, which needs no features:
+    // it runs beside the feature path. Each path's tail (one refinement of
+    // a few hundred points, serial within itself) then overlaps the other's
+    // parallel work instead of leaving a core idle. The candidates are
+    // listed in the same order either way, so the choice is the same.
+    let always = sb.points().len() < cfg.multistart.small_points;
+    let (global, early) = if always {
+        let (g, m) = rayon::join(
+            || global_search(src, tgt, cfg, seeds),
+            || multistart_search(src, tgt, cfg),
+        );
+        (g, Some(m))
+    } else {
+        (global_search(src, tgt, cfg, seeds), None)
+    };
+    let seeds_agree = global.seeds_agree;
+    let large = sb.points().len() >= cfg.multistart.trust_agreeing_seeds_above;
     // Weak: the shape does not fit well enough to trust features alone,
     // or it fits and the print does not (a printed, near-symmetric part on
     // its other turn, which RANSAC's seeds may all agree on).
     // A large source whose seeds agree is trusted on fitness (see
     // `trust_agreeing_seeds_above`).
     let trusted = seeds_agree && large;
-    let weak = choose(&candidates, cfg, &color_off).is_none_or(|b| {
-        (!trusted
-            && evaluate(sj.points(), &tgt.level(2).tree, &b.pose, max_d).fitness
-                < cfg.multistart.below_fitness)
-            || color_off(&b.pose).is_some_and(|off| off > cfg.multistart.above_color_disagreement)
+    let late = early.is_none().then(|| {
+        let weak = choose(&global.found.candidates, cfg, &color_off).is_none_or(|b| {
+            (!trusted
+                && evaluate(sj.points(), &tgt.level(2).tree, &b.pose, max_d).fitness
+                    < cfg.multistart.below_fitness)
+                || color_off(&b.pose).is_some_and(|off| off > cfg.multistart.above_color_disagreement)
+        });
+        weak.then(|| multistart_search(src, tgt, cfg))
     });
-    let ran_multistart = weak || sb.points().len() < cfg.multistart.small_points;
-    if ran_multistart {
-        let starts: Vec<Candidate> = multistart(src, tgt, &cfg.icp, &cfg.multistart, max_d)
-            .into_iter()
-            .map(|(p, _)| Candidate {
-                pose: p,
-                cost: judge(&p),
-                strategy: Strategy::Multistart,
-            })
-            .collect();
-        refine_distinct(
-            starts,
-            Strategy::MultistartIcp,
-            MULTISTART_REFINED,
-            &mut candidates,
-        );
+    let starts = early.or(late.flatten());
+    let ran_multistart = starts.is_some();
+
+    // Every candidate is kept; `choose` takes the best of them.
+    let mut timings = BTreeMap::new();
+    timings.insert("downsample_normals", level_ms);
+    timings.insert("multistart", 0.0);
+    let mut candidates: Vec<Candidate> = Vec::new();
+    let mut icp_iterations = 0;
+    for found in std::iter::once(global.found).chain(starts) {
+        candidates.extend(found.candidates);
+        icp_iterations += found.icp_iterations;
+        for (stage, t) in found.timings {
+            *timings.entry(stage).or_insert(0.0) += t;
+        }
     }
-    timings.insert("multistart", ms(t));
+    let ransac_iterations = global.ransac_iterations;
 
     let Candidate {
         pose: mut transform,
