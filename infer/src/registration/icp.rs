@@ -14,7 +14,7 @@ use nalgebra::{Isometry3, Matrix6, Point3, Vector3, Vector6};
 use rayon::prelude::*;
 
 use super::evaluate::CHUNK;
-use super::neighbors::KdTree;
+use super::neighbors::{KdTree, Within};
 use super::v3;
 
 #[derive(Clone, Debug, PartialEq)]
@@ -269,6 +269,7 @@ impl Normal {
 fn accumulate(
     src: &IcpSource<'_>,
     tgt: &IcpTarget<'_>,
+    near: &Within<'_>,
     pose: &Isometry3<f64>,
     range: std::ops::Range<usize>,
     max2: f64,
@@ -278,7 +279,6 @@ fn accumulate(
     let lambda = lambda.unwrap_or(1.0);
     let (sg, sc) = (lambda.sqrt(), (1.0 - lambda).sqrt());
     let mut acc = Normal::zero();
-    let near = tgt.tree.within(max2.sqrt() as f32);
     for i in range {
         let p = (pose * Point3::from(v3(src.points[i]))).coords;
         let Some((j, d2)) = near.nearest(&[p.x as f32, p.y as f32, p.z as f32]) else {
@@ -357,6 +357,8 @@ pub fn icp_level_tracked(
         .iter()
         .map(|p| (v3(*p) - centroid).norm())
         .fold(0.0, f64::max);
+    // Fetched once per level: the grid lookup takes a lock.
+    let near = tgt.tree.within(max2.sqrt() as f32);
     let mut it = 0;
     while it < max_iterations {
         it += 1;
@@ -364,7 +366,15 @@ pub fn icp_level_tracked(
             .into_par_iter()
             .map(|c| {
                 let lambda = colored.then_some(cfg.lambda_geometric);
-                accumulate(src, tgt, &pose, c * CHUNK..((c + 1) * CHUNK).min(n), max2, lambda)
+                accumulate(
+                    src,
+                    tgt,
+                    &near,
+                    &pose,
+                    c * CHUNK..((c + 1) * CHUNK).min(n),
+                    max2,
+                    lambda,
+                )
             })
             .collect();
         let mut sys = Normal::zero();

@@ -268,6 +268,11 @@ fn global_search(
     let t = Instant::now();
     let (sb, tb) = (src.level(1), tgt.level(1));
     let small = sb.points().len().min(tb.points().len()) < cfg.fine_features_below;
+    if small {
+        // Both voxel/2 levels are needed (to tell density, then for the
+        // features or the last refinement): build them side by side.
+        rayon::join(|| src.level(2), || tgt.level(2));
+    }
     let fine = small && dense(src) && dense(tgt);
     let k = if fine { 2 } else { 1 };
     let (sf, tf) = (src.level(k), tgt.level(k));
