@@ -106,7 +106,14 @@ fn smallest_axis(points: &[[f32; 3]], nb: &[(usize, f32)]) -> Vector3<f64> {
         let d = Vector3::new(q[0] as f64, q[1] as f64, q[2] as f64) - mean;
         cov += d * d.transpose();
     }
-    let eig = SymmetricEigen::new(cov);
+    closed_form_axis(&cov).unwrap_or_else(|| iterative_axis(&cov))
+}
+
+/// The eigenvector of the smallest eigenvalue, by nalgebra's iterative
+/// solver: the reference, and the fallback where the closed form is
+/// ill-conditioned.
+fn iterative_axis(cov: &Matrix3<f64>) -> Vector3<f64> {
+    let eig = SymmetricEigen::new(*cov);
     let mut k = 0;
     for i in 1..3 {
         if eig.eigenvalues[i] < eig.eigenvalues[k] {
@@ -116,9 +123,115 @@ fn smallest_axis(points: &[[f32; 3]], nb: &[(usize, f32)]) -> Vector3<f64> {
     eig.eigenvectors.column(k).into_owned()
 }
 
+/// Below this gap between the two smallest eigenvalues (relative to the
+/// largest) the smallest axis is left to the iterative solver: the closed
+/// form's error grows as the gap closes (an edge's or a line's
+/// neighbourhood, where the axis is barely defined at all).
+const MIN_RELATIVE_GAP: f64 = 1e-3;
+
+/// The smallest axis in closed form: the eigenvalues from the
+/// characteristic cubic (trigonometric solution), the eigenvector as the
+/// longest cross product of two rows of `cov − λ I`. Where the gap is wide
+/// it agrees with the iterative solver to ~1e-13, so almost every normal
+/// (stored as f32) is the same bits, at a fifth of the cost (the solver
+/// was a twentieth of a small pair's registration). `None` where the gap
+/// is narrow.
+fn closed_form_axis(cov: &Matrix3<f64>) -> Option<Vector3<f64>> {
+    let scale = cov.amax();
+    if !(scale > 0.0 && scale.is_finite()) {
+        return None;
+    }
+    let a = cov / scale;
+    let off = a[(0, 1)].powi(2) + a[(0, 2)].powi(2) + a[(1, 2)].powi(2);
+    let q = a.trace() / 3.0;
+    let d = [a[(0, 0)] - q, a[(1, 1)] - q, a[(2, 2)] - q];
+    let p = ((d[0] * d[0] + d[1] * d[1] + d[2] * d[2] + 2.0 * off) / 6.0).sqrt();
+    if p.is_nan() || p <= 0.0 {
+        return None;
+    }
+    let b = (a - Matrix3::identity() * q) / p;
+    let r = (b.determinant() / 2.0).clamp(-1.0, 1.0);
+    let phi = r.acos() / 3.0;
+    let largest = q + 2.0 * p * phi.cos();
+    let smallest = q + 2.0 * p * (phi + 2.0 * std::f64::consts::FRAC_PI_3).cos();
+    let middle = 3.0 * q - largest - smallest;
+    if middle - smallest < MIN_RELATIVE_GAP * largest.abs().max(f64::MIN_POSITIVE) {
+        return None;
+    }
+    let m = a - Matrix3::identity() * smallest;
+    let (r0, r1, r2) = (m.row(0).transpose(), m.row(1).transpose(), m.row(2).transpose());
+    let candidates = [r0.cross(&r1), r0.cross(&r2), r1.cross(&r2)];
+    let best = candidates
+        .iter()
+        .max_by(|x, y| x.norm_squared().total_cmp(&y.norm_squared()))?;
+    let n = best.norm();
+    (n > 0.0 && n.is_finite()).then(|| best / n)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The closed form gives the iterative solver's axis (up to sign) on
+    /// surface-like neighbourhoods, and declines where the two smallest
+    /// eigenvalues meet.
+    #[test]
+    fn the_closed_form_axis_is_the_iterative_one() {
+        let mut state = 0x2545_f491_4f6c_dd1du64;
+        let mut u = || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            (state >> 11) as f64 / (1u64 << 53) as f64 - 0.5
+        };
+        let (mut used, mut f32_same) = (0, 0);
+        for _ in 0..2000 {
+            // A noisy patch of a randomly turned plane or bent surface.
+            let normal = Vector3::new(u(), u(), u()).normalize();
+            let e1 = normal.cross(&Vector3::new(u(), u(), u())).normalize();
+            let e2 = normal.cross(&e1);
+            let bend = u() * 40.0;
+            let noise = u().abs() * 0.2;
+            let pts: Vec<[f32; 3]> = (0..30)
+                .map(|_| {
+                    let (x, y) = (u() * 0.01, u() * 0.01);
+                    let p = e1 * x + e2 * y + normal * (bend * x * x + noise * 0.01 * u());
+                    [p.x as f32, p.y as f32, p.z as f32]
+                })
+                .collect();
+            let nb: Vec<(usize, f32)> = (0..pts.len()).map(|j| (j, 0.0)).collect();
+            let mut mean = Vector3::zeros();
+            for q in &pts {
+                mean += Vector3::new(q[0] as f64, q[1] as f64, q[2] as f64);
+            }
+            mean /= pts.len() as f64;
+            let mut cov = Matrix3::zeros();
+            for q in &pts {
+                let d = Vector3::new(q[0] as f64, q[1] as f64, q[2] as f64) - mean;
+                cov += d * d.transpose();
+            }
+            let reference = iterative_axis(&cov);
+            if let Some(fast) = closed_form_axis(&cov) {
+                used += 1;
+                let fast = if fast.dot(&reference) < 0.0 { -fast } else { fast };
+                assert!((fast - reference).norm() < 1e-9, "{fast:?} vs {reference:?}");
+                let f = |v: Vector3<f64>| [v.x as f32, v.y as f32, v.z as f32];
+                f32_same += usize::from(f(fast) == f(reference));
+            }
+            assert!(smallest_axis(&pts, &nb).dot(&reference).abs() > 1.0 - 1e-9);
+        }
+        assert!(
+            used > 1900,
+            "the closed form declined {} of 2000 patches",
+            2000 - used
+        );
+        assert!(f32_same * 10 > used * 9, "{f32_same} of {used} the same f32 bits");
+        // A line: the two smallest eigenvalues are equal.
+        let line = Matrix3::from_diagonal(&Vector3::new(1.0, 1e-12, 1e-12));
+        assert!(closed_form_axis(&line).is_none());
+        // An isotropic ball.
+        assert!(closed_form_axis(&Matrix3::identity()).is_none());
+    }
 
     #[test]
     fn plane_normals_follow_the_orientation_rule() {
