@@ -145,11 +145,12 @@ pub fn compute_fpfh(
     let max_n = config.max_neighbors;
     // Neighbourhoods are needed twice (SPFH, then the weighted sum); keeping
     // them costs ~1 KB per point and halves the k-d tree work.
+    let grid = tree.ball_grid(radius);
     let neigh: Vec<Vec<(usize, f32)>> = (0..points.len())
         .into_par_iter()
         .map(|i| {
             let mut nb = Vec::new();
-            tree.neighbors(&points[i], radius, max_n, &mut nb);
+            tree.neighbors_with(grid.as_ref(), &points[i], radius, max_n, &mut nb);
             nb
         })
         .collect();

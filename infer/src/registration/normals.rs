@@ -11,7 +11,7 @@
 use nalgebra::{Matrix3, SymmetricEigen, Vector3};
 use rayon::prelude::*;
 
-use super::neighbors::KdTree;
+use super::neighbors::{BallGrid, KdTree};
 
 /// Neighbourhood used for normals; defaults from the voxel size.
 #[derive(Clone, Debug, PartialEq)]
@@ -51,25 +51,28 @@ pub fn estimate_normals(
     config: &NormalConfig,
     orientation: Orientation<'_>,
 ) -> Vec<[f32; 3]> {
+    let grid = tree.ball_grid(config.radius as f32);
     (0..points.len())
         .into_par_iter()
         .map_init(Vec::new, |nb, i| {
-            normal_at(points, tree, config, orientation, i, nb)
+            normal_at(points, tree, grid.as_ref(), config, orientation, i, nb)
         })
         .collect()
 }
 
-/// [`estimate_normals`] of point `i` alone; `nb` is scratch space.
+/// [`estimate_normals`] of point `i` alone; `nb` is scratch space, `grid`
+/// the points' [`BallGrid`] at the normal radius where a pass built one.
 pub fn normal_at(
     points: &[[f32; 3]],
     tree: &KdTree,
+    grid: Option<&BallGrid>,
     config: &NormalConfig,
     orientation: Orientation<'_>,
     i: usize,
     nb: &mut Vec<(usize, f32)>,
 ) -> [f32; 3] {
     let p = points[i];
-    tree.neighbors(&p, config.radius as f32, config.max_neighbors, nb);
+    tree.neighbors_with(grid, &p, config.radius as f32, config.max_neighbors, nb);
     let pv = Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64);
     let reference = match orientation {
         Orientation::Hint(h) => Vector3::new(h[i][0] as f64, h[i][1] as f64, h[i][2] as f64),

@@ -17,7 +17,7 @@ use nalgebra::{Matrix3, Point3, Rotation3, SymmetricEigen, Translation3, UnitQua
 use super::RegistrationError;
 use super::fpfh::{Feature, FpfhConfig, compute_fpfh};
 use super::icp::{Gradients, IcpSource, IcpTarget, TargetNormals, intensity};
-use super::neighbors::KdTree;
+use super::neighbors::{BallGrid, KdTree};
 use super::normals::{NormalConfig, Orientation, normal_at};
 
 /// Voxel of each pyramid level, as a multiple of the base voxel.
@@ -40,6 +40,7 @@ pub struct Level {
     /// twelfth of a registration's time. FPFH and the multi-start ask for
     /// all of them ([`Level::normals`]), through the same cells.
     normal_cells: Vec<OnceLock<[f32; 3]>>,
+    normal_grid: OnceLock<Option<BallGrid>>,
     normals: OnceLock<Vec<[f32; 3]>>,
     /// The base level's normal radius, for [`Level::wide_normals`].
     base_radius: f64,
@@ -68,11 +69,23 @@ impl Level {
         }
     }
 
+    /// The ball grid at the normal radius, built on the first normal asked
+    /// for. Every normal of the level comes through it (or through the tree
+    /// where no grid can be built), whichever pass asks first: the
+    /// neighbours' order, and so a normal's last bits, must not depend on
+    /// which registration reached a point first.
+    fn normal_grid(&self) -> Option<&BallGrid> {
+        self.normal_grid
+            .get_or_init(|| self.tree.ball_grid(self.normal_config.radius as f32))
+            .as_ref()
+    }
+
     fn normal_with(&self, i: usize, nb: &mut Vec<(usize, f32)>) -> [f32; 3] {
         *self.normal_cells[i].get_or_init(|| {
             normal_at(
                 self.points(),
                 &self.tree,
+                self.normal_grid(),
                 &self.normal_config,
                 self.orientation(),
                 i,
@@ -304,6 +317,7 @@ impl PreparedCloud {
             Level {
                 voxel: v,
                 normal_cells: (0..cloud.points.len()).map(|_| OnceLock::new()).collect(),
+                normal_grid: OnceLock::new(),
                 cloud,
                 tree,
                 intensity,
