@@ -366,6 +366,25 @@ unsafe fn pair_bins4(
 
 #[inline(never)]
 fn fpfh_of(i: usize, spfh: &[[f64; FPFH_BINS]], nb: &[(usize, f32)]) -> Feature {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: AVX2 was just detected.
+        return unsafe { fpfh_avx2(i, spfh, nb) };
+    }
+    fpfh_body(i, spfh, nb)
+}
+
+/// [`fpfh_body`] compiled for AVX2: four bins per instruction rather than
+/// two. The same multiplies and adds in the same order (Rust never fuses
+/// them), so the same bits.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn fpfh_avx2(i: usize, spfh: &[[f64; FPFH_BINS]], nb: &[(usize, f32)]) -> Feature {
+    fpfh_body(i, spfh, nb)
+}
+
+#[inline(always)]
+fn fpfh_body(i: usize, spfh: &[[f64; FPFH_BINS]], nb: &[(usize, f32)]) -> Feature {
     let mut out = [0.0f64; FPFH_BINS];
     if nb.len() <= 1 {
         return [0.0f32; FPFH_BINS];
@@ -400,6 +419,32 @@ fn fpfh_of(i: usize, spfh: &[[f64; FPFH_BINS]], nb: &[(usize, f32)]) -> Feature 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The AVX2 build of the weighted sum gives the baseline build's bits
+    /// (a fused multiply-add would not).
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn the_avx2_fpfh_is_the_baseline_one_bit_for_bit() {
+        if !std::arch::is_x86_feature_detected!("avx2") {
+            return;
+        }
+        use crate::registration::rigid::SplitMix64;
+        let mut rng = SplitMix64::for_item(12, 0);
+        let mut unit = || (rng.next_u64() >> 11) as f64 / (1u64 << 53) as f64;
+        let spfh: Vec<[f64; FPFH_BINS]> = (0..64)
+            .map(|_| std::array::from_fn(|_| (unit() * 1e3).floor() / 7.0))
+            .collect();
+        for i in 0..64 {
+            let nb: Vec<(usize, f32)> = (0..64)
+                .filter(|j| (i * 7 + j) % 3 != 0)
+                .map(|j| (j, if j == 5 { 0.0 } else { (unit() * 1e-4) as f32 }))
+                .collect();
+            // SAFETY: AVX2 was just detected.
+            let fast = unsafe { fpfh_avx2(i, &spfh, &nb) };
+            let base = fpfh_body(i, &spfh, &nb);
+            assert_eq!(fast.map(f32::to_bits), base.map(f32::to_bits), "point {i}");
+        }
+    }
 
     #[test]
     fn the_vector_spfh_is_the_scalar_one_bit_for_bit() {
