@@ -148,6 +148,9 @@ pub struct BallGrid {
 /// cells than it has points (the tree answers there).
 const BALL_CELLS_PER_POINT: usize = 4;
 
+/// See [`BallGrid::new`]: cube coordinates stay below this.
+const MAX_BALL_CUBES_PER_AXIS: f32 = 4000.0;
+
 impl BallGrid {
     pub fn new(points: &[[f32; 3]], radius: f32) -> Option<Self> {
         if points.is_empty() || points.len() >= u32::MAX as usize || !(radius > 0.0 && radius.is_finite()) {
@@ -162,14 +165,15 @@ impl BallGrid {
             }
         }
         // A cube a thousandth wider than r: a point within r of the query
-        // is then at most one cube away along each axis, whatever the
-        // rounding of the cube coordinates.
+        // is then at most one cube away along each axis, as long as the
+        // cube coordinates' rounding (about one f32 ulp each) stays under
+        // half that thousandth, which holds below 4096 cubes per axis.
         let inv_side = 1.0 / (radius * 1.001);
         let mut dims = [0usize; 3];
         let mut cells = 1usize;
         for a in 0..3 {
             let span = (hi[a] - lo[a]) * inv_side;
-            if !span.is_finite() || span > 1e6 {
+            if !span.is_finite() || span >= MAX_BALL_CUBES_PER_AXIS {
                 return None;
             }
             dims[a] = span as usize + 1;
@@ -374,5 +378,10 @@ mod tests {
                 .ball_grid(0.01)
                 .is_none()
         );
+        // A line of points longer than the cubes' precision allows, though
+        // it would need few cells.
+        let line: Vec<[f32; 3]> = (0..20_000).map(|i| [i as f32 * 0.01, 0.0, 0.0]).collect();
+        assert!(KdTree::new(&line).ball_grid(0.04).is_none());
+        assert!(KdTree::new(&line[..12_000]).ball_grid(0.04).is_some());
     }
 }

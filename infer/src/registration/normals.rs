@@ -234,6 +234,13 @@ mod tests {
         assert!(closed_form_axis(&line).is_none());
         // An isotropic ball.
         assert!(closed_form_axis(&Matrix3::identity()).is_none());
+        // Nothing to decompose, or nothing finite.
+        assert!(closed_form_axis(&Matrix3::zeros()).is_none());
+        assert!(closed_form_axis(&Matrix3::from_element(f64::NAN)).is_none());
+        // A diagonal matrix: the axis of its least entry.
+        let diagonal = Matrix3::from_diagonal(&Vector3::new(3.0, 0.5, 2.0));
+        let axis = closed_form_axis(&diagonal).expect("a wide gap");
+        assert!((axis.y.abs() - 1.0).abs() < 1e-12, "{axis:?}");
     }
 
     #[test]

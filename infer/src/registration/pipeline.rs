@@ -420,6 +420,8 @@ pub fn register_seeds(
     // A large source whose seeds agree is trusted on fitness (see
     // `trust_agreeing_seeds_above`).
     let trusted = seeds_agree && large;
+    // The multi-start's stage time includes deciding whether to run it.
+    let deciding = Instant::now();
     let late = early.is_none().then(|| {
         let weak = choose(&global.found.candidates, cfg, &color_off).is_none_or(|b| {
             (!trusted
@@ -429,6 +431,7 @@ pub fn register_seeds(
         });
         weak.then(|| multistart_search(src, tgt, cfg))
     });
+    let late_ms = ms(deciding);
     let starts = early.or(late.flatten());
     let ran_multistart = starts.is_some();
 
@@ -444,6 +447,9 @@ pub fn register_seeds(
         for (stage, t) in found.timings {
             *timings.entry(stage).or_insert(0.0) += t;
         }
+    }
+    if !always {
+        timings.insert("multistart", late_ms);
     }
     let ransac_iterations = global.ransac_iterations;
 

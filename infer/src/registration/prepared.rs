@@ -20,6 +20,22 @@ use super::icp::{Gradients, IcpSource, IcpTarget, TargetNormals, intensity};
 use super::neighbors::{BallGrid, KdTree};
 use super::normals::{NormalConfig, Orientation, normal_at};
 
+/// `cell`'s value, computed outside the cell while it is empty. A value
+/// whose computation forks (rayon) must not be computed inside
+/// `get_or_init`: while it waits for its forks, its worker may take up
+/// another registration's job that waits on this very cell, or on one
+/// that a thread waiting on this cell holds, and neither ever finishes.
+/// Computed outside, two threads may compute one value at once; it is the
+/// same value (every lazy value here is a deterministic function of the
+/// cloud), and the first stored is kept.
+fn race_init<T>(cell: &OnceLock<T>, compute: impl FnOnce() -> T) -> &T {
+    if let Some(v) = cell.get() {
+        return v;
+    }
+    let v = compute();
+    cell.get_or_init(|| v)
+}
+
 /// Voxel of each pyramid level, as a multiple of the base voxel.
 pub const LEVEL_FACTORS: [f64; 3] = [2.0, 1.0, 0.5];
 
@@ -105,7 +121,7 @@ impl Level {
 
     /// Every point's normal.
     pub fn normals(&self) -> &[[f32; 3]] {
-        self.normals.get_or_init(|| {
+        race_init::<Vec<_>>(&self.normals, || {
             (0..self.points().len())
                 .into_par_iter()
                 .map_init(Vec::new, |nb, i| self.normal_with(i, nb))
@@ -122,7 +138,7 @@ impl Level {
         if self.normal_config.radius >= self.base_radius {
             return self.normals();
         }
-        self.wide_normals.get_or_init(|| {
+        race_init::<Vec<_>>(&self.wide_normals, || {
             let cfg = NormalConfig {
                 radius: self.base_radius,
                 ..self.normal_config.clone()
@@ -134,7 +150,7 @@ impl Level {
     /// FPFH features at this level (radius scaled from `base` to this
     /// level's voxel).
     pub fn features(&self, base: &FpfhConfig, base_voxel: f64) -> &[Feature] {
-        self.features.get_or_init(|| {
+        race_init::<Vec<_>>(&self.features, || {
             let s = self.voxel / base_voxel;
             let cfg = FpfhConfig {
                 radius: base.radius * s,
@@ -154,45 +170,44 @@ impl Level {
     /// flat (deviation below 0.04, what shadows and highlights leave on an evenly colored object): an evenly colored object, whose colors
     /// say nothing about its pose.
     pub fn albedo(&self) -> Option<&[f32]> {
-        self.albedo
-            .get_or_init(|| {
-                let colors = self.cloud.colors.as_deref()?;
-                let raw = super::icp::intensity(colors);
-                let normals = self.normals();
-                // Shading as a quadratic function of the normal: a
-                // clamped Lambertian term and a few lights are close to one.
-                let basis = |n: &[f32; 3]| {
-                    let (x, y, z) = (n[0] as f64, n[1] as f64, n[2] as f64);
-                    nalgebra::SVector::<f64, 10>::from_column_slice(&[
-                        1.0,
-                        x,
-                        y,
-                        z,
-                        x * x,
-                        y * y,
-                        x * y,
-                        x * z,
-                        y * z,
-                        z * z - 1.0 / 3.0,
-                    ])
-                };
-                let mut ata = nalgebra::SMatrix::<f64, 10, 10>::identity() * 1e-6;
-                let mut atb = nalgebra::SVector::<f64, 10>::zeros();
-                for (i, n) in raw.iter().zip(normals) {
-                    let a = basis(n);
-                    ata += a * a.transpose();
-                    atb += a * *i as f64;
-                }
-                let x = ata.cholesky()?.solve(&atb);
-                let rest: Vec<f64> = raw
-                    .iter()
-                    .zip(normals)
-                    .map(|(i, n)| *i as f64 - x.dot(&basis(n)))
-                    .collect();
-                let sd = (rest.iter().map(|r| r * r).sum::<f64>() / rest.len().max(1) as f64).sqrt();
-                (sd >= 0.04).then(|| rest.iter().map(|r| (0.5 + 0.15 * r / sd) as f32).collect())
-            })
-            .as_deref()
+        race_init(&self.albedo, || {
+            let colors = self.cloud.colors.as_deref()?;
+            let raw = super::icp::intensity(colors);
+            let normals = self.normals();
+            // Shading as a quadratic function of the normal: a
+            // clamped Lambertian term and a few lights are close to one.
+            let basis = |n: &[f32; 3]| {
+                let (x, y, z) = (n[0] as f64, n[1] as f64, n[2] as f64);
+                nalgebra::SVector::<f64, 10>::from_column_slice(&[
+                    1.0,
+                    x,
+                    y,
+                    z,
+                    x * x,
+                    y * y,
+                    x * y,
+                    x * z,
+                    y * z,
+                    z * z - 1.0 / 3.0,
+                ])
+            };
+            let mut ata = nalgebra::SMatrix::<f64, 10, 10>::identity() * 1e-6;
+            let mut atb = nalgebra::SVector::<f64, 10>::zeros();
+            for (i, n) in raw.iter().zip(normals) {
+                let a = basis(n);
+                ata += a * a.transpose();
+                atb += a * *i as f64;
+            }
+            let x = ata.cholesky()?.solve(&atb);
+            let rest: Vec<f64> = raw
+                .iter()
+                .zip(normals)
+                .map(|(i, n)| *i as f64 - x.dot(&basis(n)))
+                .collect();
+            let sd = (rest.iter().map(|r| r * r).sum::<f64>() / rest.len().max(1) as f64).sqrt();
+            (sd >= 0.04).then(|| rest.iter().map(|r| (0.5 + 0.15 * r / sd) as f32).collect())
+        })
+        .as_deref()
     }
 
     pub fn features_ready(&self) -> bool {
