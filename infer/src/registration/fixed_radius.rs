@@ -16,6 +16,19 @@
 
 use std::ops::Range;
 
+/// The points' least and greatest coordinate along each axis.
+pub(super) fn bounding_box(points: &[[f32; 3]]) -> ([f32; 3], [f32; 3]) {
+    let mut lo = [f32::INFINITY; 3];
+    let mut hi = [f32::NEG_INFINITY; 3];
+    for p in points {
+        for a in 0..3 {
+            lo[a] = lo[a].min(p[a]);
+            hi[a] = hi[a].max(p[a]);
+        }
+    }
+    (lo, hi)
+}
+
 /// Lanes of the distance scan: two SSE registers or one AVX register.
 const LANES: usize = 8;
 
@@ -95,14 +108,7 @@ impl FixedRadiusGrid {
         }
         let r = radius * (1.0 + SLACK);
         let cell = 2.0 * r;
-        let mut lo = [f32::INFINITY; 3];
-        let mut hi = [f32::NEG_INFINITY; 3];
-        for p in points {
-            for a in 0..3 {
-                lo[a] = lo[a].min(p[a]);
-                hi[a] = hi[a].max(p[a]);
-            }
-        }
+        let (lo, hi) = bounding_box(points);
         // One spare cell below the lowest point, so that every cell a point
         // reaches into has a non-negative coordinate.
         let origin = [lo[0] - cell, lo[1] - cell, lo[2] - cell];

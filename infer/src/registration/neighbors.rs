@@ -12,7 +12,7 @@ use std::sync::{Arc, Mutex};
 
 use kiddo::{ImmutableKdTree, SquaredEuclidean};
 
-use super::fixed_radius::FixedRadiusGrid;
+use super::fixed_radius::{FixedRadiusGrid, bounding_box};
 
 pub struct KdTree {
     tree: Option<ImmutableKdTree<f32, 3>>,
@@ -156,14 +156,7 @@ impl BallGrid {
         if points.is_empty() || points.len() >= u32::MAX as usize || !(radius > 0.0 && radius.is_finite()) {
             return None;
         }
-        let mut lo = [f32::INFINITY; 3];
-        let mut hi = [f32::NEG_INFINITY; 3];
-        for p in points {
-            for a in 0..3 {
-                lo[a] = lo[a].min(p[a]);
-                hi[a] = hi[a].max(p[a]);
-            }
-        }
+        let (lo, hi) = bounding_box(points);
         // A cube a thousandth wider than r: a point within r of the query
         // is then at most one cube away along each axis, as long as the
         // cube coordinates' rounding (about one f32 ulp each) stays under
