@@ -123,7 +123,7 @@ impl KdTree {
 /// every point of a cloud (normals, FPFH). Space is cut into cubes of side
 /// a little over r, the points sorted by cube; a query reads the 3×3×3
 /// cubes around its own, as nine contiguous runs. On surface clouds this
-/// answers 1.4-3.7× faster than the k-d tree (a 4 cm box at 2 mm with
+/// answers 1.5-3.6× faster than the k-d tree (a 4 cm box at 2 mm with
 /// FPFH's 1 cm radius, a 20 cm box at 4 mm with the normals' 8 mm), and
 /// the build costs a few queries' worth per point.
 ///

@@ -195,11 +195,10 @@ fn near(a: &Pose, b: &Pose, voxel: f64) -> bool {
     d.translation.vector.norm() < 2.0 * voxel && d.rotation.angle() < 3f64.to_radians()
 }
 
-/// Candidates from one search, and what it cost.
+/// Candidates from one search, and its ICP iterations.
 struct Found {
     candidates: Vec<Candidate>,
     icp_iterations: usize,
-    timings: Vec<(&'static str, f64)>,
 }
 
 /// Refines the best-scoring guess of each distinct pose among `cands` (at
@@ -254,20 +253,22 @@ struct Global {
     ransac_iterations: usize,
     /// The two best guesses put the source in the same place (see `agree`).
     seeds_agree: bool,
+    timings: Vec<(&'static str, f64)>,
 }
 
 /// Features → correspondences → RANSAC per seed → ICP of the distinct
-/// guesses.
+/// guesses. `small`: either cloud has fewer base points than
+/// `fine_features_below`.
 fn global_search(
     src: &PreparedCloud,
     tgt: &PreparedCloud,
     cfg: &RegistrationConfig,
     seeds: &[u64],
+    small: bool,
 ) -> Global {
     let mut timings = Vec::new();
     let t = Instant::now();
     let (sb, tb) = (src.level(1), tgt.level(1));
-    let small = sb.points().len().min(tb.points().len()) < cfg.fine_features_below;
     if small {
         // Both voxel/2 levels are needed (to tell density, then for the
         // features or the last refinement): build them side by side.
@@ -336,16 +337,15 @@ fn global_search(
         found: Found {
             candidates,
             icp_iterations,
-            timings,
         },
         ransac_iterations,
         seeds_agree,
+        timings,
     }
 }
 
 /// The multi-start's poses, scored and the best refined.
 fn multistart_search(src: &PreparedCloud, tgt: &PreparedCloud, cfg: &RegistrationConfig) -> Found {
-    let t = Instant::now();
     let (sj, tj) = (src.level(1), tgt.level(1));
     let max_d = cfg.ransac.max_correspondence_distance;
     let starts: Vec<Candidate> = multistart(src, tgt, &cfg.icp, &cfg.multistart, max_d)
@@ -361,7 +361,6 @@ fn multistart_search(src: &PreparedCloud, tgt: &PreparedCloud, cfg: &Registratio
     Found {
         candidates,
         icp_iterations,
-        timings: vec![("multistart", ms(t))],
     }
 }
 
@@ -385,15 +384,14 @@ pub fn register_seeds(
     // The two clouds are independent until matching: prepare them side by
     // side (each preparation is itself parallel, but not wide enough to
     // fill the cores on small clouds).
-    let (sb, tb) = rayon::join(|| src.level(1), || tgt.level(1));
-    let small = sb.points().len().min(tb.points().len()) < cfg.fine_features_below;
+    let (sj, tj) = rayon::join(|| src.level(1), || tgt.level(1));
+    let small = sj.points().len().min(tj.points().len()) < cfg.fine_features_below;
     let level_ms = ms(t);
 
     // Candidates are judged on the two-way truncated Chamfer distance
     // between the base levels (see `truncated_chamfer`), plus their print's
     // disagreement where both clouds carry one (see `choose`).
     let max_d = cfg.ransac.max_correspondence_distance;
-    let (sj, tj) = (sb, tb);
     let color_off = |p: &Pose| print_off(sj, tj, p, cfg);
     let judge = |p: &Pose| shape_cost(sj, tj, p, cfg);
 
@@ -402,54 +400,54 @@ pub fn register_seeds(
     // a few hundred points, serial within itself) then overlaps the other's
     // parallel work instead of leaving a core idle. The candidates are
     // listed in the same order either way, so the choice is the same.
-    let always = sb.points().len() < cfg.multistart.small_points;
+    let always = sj.points().len() < cfg.multistart.small_points;
+    let timed_multistart = || {
+        let t = Instant::now();
+        let m = multistart_search(src, tgt, cfg);
+        (m, ms(t))
+    };
     let (global, early) = if always {
-        let (g, m) = rayon::join(
-            || global_search(src, tgt, cfg, seeds),
-            || multistart_search(src, tgt, cfg),
-        );
+        let (g, m) = rayon::join(|| global_search(src, tgt, cfg, seeds, small), timed_multistart);
         (g, Some(m))
     } else {
-        (global_search(src, tgt, cfg, seeds), None)
+        (global_search(src, tgt, cfg, seeds, small), None)
     };
     let seeds_agree = global.seeds_agree;
-    let large = sb.points().len() >= cfg.multistart.trust_agreeing_seeds_above;
+    let large = sj.points().len() >= cfg.multistart.trust_agreeing_seeds_above;
     // Weak: the shape does not fit well enough to trust features alone,
     // or it fits and the print does not (a printed, near-symmetric part on
     // its other turn, which RANSAC's seeds may all agree on).
     // A large source whose seeds agree is trusted on fitness (see
     // `trust_agreeing_seeds_above`).
     let trusted = seeds_agree && large;
-    // The multi-start's stage time includes deciding whether to run it.
-    let deciding = Instant::now();
-    let late = early.is_none().then(|| {
-        let weak = choose(&global.found.candidates, cfg, &color_off).is_none_or(|b| {
-            (!trusted
-                && evaluate(sj.points(), &tgt.level(2).tree, &b.pose, max_d).fitness
-                    < cfg.multistart.below_fitness)
-                || color_off(&b.pose).is_some_and(|off| off > cfg.multistart.above_color_disagreement)
-        });
-        weak.then(|| multistart_search(src, tgt, cfg))
-    });
-    let late_ms = ms(deciding);
-    let starts = early.or(late.flatten());
+    let (starts, multistart_ms) = match early {
+        Some((found, t)) => (Some(found), t),
+        None => {
+            // The stage's time includes deciding whether to run it.
+            let t = Instant::now();
+            let weak = choose(&global.found.candidates, cfg, &color_off).is_none_or(|b| {
+                (!trusted
+                    && evaluate(sj.points(), &tgt.level(2).tree, &b.pose, max_d).fitness
+                        < cfg.multistart.below_fitness)
+                    || color_off(&b.pose).is_some_and(|off| off > cfg.multistart.above_color_disagreement)
+            });
+            (weak.then(|| multistart_search(src, tgt, cfg)), ms(t))
+        }
+    };
     let ran_multistart = starts.is_some();
 
+    let mut timings: BTreeMap<&'static str, f64> = global.timings.into_iter().collect();
+    timings.insert(
+        "downsample_normals",
+        level_ms + timings.get("downsample_normals").unwrap_or(&0.0),
+    );
+    timings.insert("multistart", multistart_ms);
     // Every candidate is kept; `choose` takes the best of them.
-    let mut timings = BTreeMap::new();
-    timings.insert("downsample_normals", level_ms);
-    timings.insert("multistart", 0.0);
     let mut candidates: Vec<Candidate> = Vec::new();
     let mut icp_iterations = 0;
     for found in std::iter::once(global.found).chain(starts) {
         candidates.extend(found.candidates);
         icp_iterations += found.icp_iterations;
-        for (stage, t) in found.timings {
-            *timings.entry(stage).or_insert(0.0) += t;
-        }
-    }
-    if !always {
-        timings.insert("multistart", late_ms);
     }
     let ransac_iterations = global.ransac_iterations;
 
