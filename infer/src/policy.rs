@@ -96,7 +96,12 @@ impl Default for PolicyConfig {
             demos_per_round: Some(1),
             sure_fitness: 0.98,
             sure_fitness_large: 0.95,
-            registration: RegistrationConfig::default(),
+            // Recordings follow REP 103: the world frame is z-up, and a
+            // step's parts rest on the table when it is observed.
+            registration: RegistrationConfig {
+                up: Some([0.0, 0.0, 1.0]),
+                ..RegistrationConfig::default()
+            },
         }
     }
 }
@@ -364,15 +369,108 @@ pub fn refusal(step: u32, phase: Phase, key: &str, why: String) -> Prediction {
 struct Observed<'a> {
     a: &'a PreparedCloud,
     b: &'a PreparedCloud,
+    /// The observed object scaled to a demo object's size, by that demo
+    /// cloud's index (see `Scale`); only where the sizes differ.
+    scaled: HashMap<usize, (PreparedCloud, Scale)>,
 }
 
 impl<'a> Observed<'a> {
-    fn source(&self, bank: &'a DemoBank, source: Source) -> &'a PreparedCloud {
+    fn source(&'a self, bank: &'a DemoBank, source: Source) -> &'a PreparedCloud {
         match source {
             Source::ObservedA => self.a,
             Source::ObservedB => self.b,
             Source::Bank(i) => &bank.clouds[i],
         }
+    }
+
+    /// What is registered onto bank cloud `target` for `source`: the
+    /// object scaled to that demo's size where it differs.
+    fn source_for(&'a self, bank: &'a DemoBank, source: Source, target: usize) -> &'a PreparedCloud {
+        match (source, self.scaled.get(&target)) {
+            (Source::ObservedB, Some((c, _))) => c,
+            _ => self.source(bank, source),
+        }
+    }
+
+    /// The scale the observed object was registered at onto `target`.
+    fn scale(&self, target: usize) -> Option<Scale> {
+        self.scaled.get(&target).map(|(_, s)| *s)
+    }
+}
+
+/// The observed object scaled about its foot (the centre of its base on
+/// the table) by `factor`, its height's ratio to a demo object's. Copies
+/// of one object differ in size (the mugs of one task by up to 20 %),
+/// and a rigid fit of a smaller mug onto a larger one lines its body up
+/// at some yaw and leaves its handle, the few percent of points that
+/// decide the grasp, wherever that yaw puts it. Scaled, the handle meets
+/// the handle; the grasp found on the scaled object is then scaled back
+/// about the foot, which a resting object shares with its scaled copy,
+/// so the motion of the object's foot frame (what place needs) is the
+/// registration's own.
+#[derive(Clone, Copy, Debug)]
+struct Scale {
+    factor: f64,
+    foot: nalgebra::Vector3<f64>,
+}
+
+/// An object is scaled only where both copies stand at least this tall
+/// (metres): its height is measured to about a voxel, which on a smaller
+/// part is more than the sizes differ by.
+const SCALE_MIN_HEIGHT: f64 = 0.05;
+/// ... and where their heights differ by more than this share, and by
+/// less than `SCALE_MAX`: the same object in another rest is no copy.
+const SCALE_MIN: f64 = 0.03;
+const SCALE_MAX: f64 = 0.3;
+
+/// Height above its lowest point along `up` (world), and the foot.
+fn height_and_foot(points: &[[f32; 3]], frame: &Pose) -> (f64, nalgebra::Vector3<f64>) {
+    let world: Vec<nalgebra::Vector3<f64>> = points
+        .iter()
+        .map(|p| frame * nalgebra::Point3::new(p[0] as f64, p[1] as f64, p[2] as f64))
+        .map(|p| p.coords)
+        .collect();
+    let lo = world.iter().map(|p| p.z).fold(f64::INFINITY, f64::min);
+    let hi = world.iter().map(|p| p.z).fold(f64::NEG_INFINITY, f64::max);
+    let n = world.len().max(1) as f64;
+    let c = world.iter().sum::<nalgebra::Vector3<f64>>() / n;
+    (hi - lo, nalgebra::Vector3::new(c.x, c.y, lo))
+}
+
+/// The scale that takes the observed object (world frame) to the size of
+/// demo cloud `target`, where one applies (see `Scale`).
+fn scale_to(observed: &PointCloud, target: &PreparedCloud) -> Option<Scale> {
+    let (h_o, foot) = height_and_foot(&observed.points, &Pose::identity());
+    let (h_d, _) = height_and_foot(&target.raw().points, target.frame());
+    let factor = h_d / h_o;
+    (h_o.min(h_d) >= SCALE_MIN_HEIGHT && (factor - 1.0).abs() > SCALE_MIN && (factor - 1.0).abs() < SCALE_MAX)
+        .then_some(Scale { factor, foot })
+}
+
+impl Scale {
+    fn apply(&self, c: &PointCloud) -> PointCloud {
+        let k = self.factor;
+        let f = self.foot;
+        PointCloud {
+            points: c
+                .points
+                .iter()
+                .map(|p| {
+                    let q = nalgebra::Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64);
+                    let s = f + (q - f) * k;
+                    [s.x as f32, s.y as f32, s.z as f32]
+                })
+                .collect(),
+            normals: None,
+            ..c.clone()
+        }
+    }
+
+    /// A pose found on the scaled object, back on the object itself.
+    fn unapply(&self, p: &Pose) -> Pose {
+        let mut out = *p;
+        out.translation.vector = self.foot + (p.translation.vector - self.foot) / self.factor;
+        out
     }
 }
 
@@ -410,13 +508,23 @@ fn fill(bank: &DemoBank, keys: &[&str], demos: usize, obs: &Observed, cfg: &Poli
         }
     }
     let seeds: Vec<u64> = (0..cfg.seeds.max(1)).collect();
+    // The gripper model (the whole variant's pick) sits in its TCP frame,
+    // not on the table: no vertical is shared there.
+    let floating = RegistrationConfig {
+        up: None,
+        ..cfg.registration.clone()
+    };
     let done: Vec<Registration> = jobs
         .par_iter()
         .map(|&(source, target)| {
+            let rcfg = match source {
+                Source::Bank(_) => &floating,
+                _ => &cfg.registration,
+            };
             register_seeds(
-                obs.source(bank, source),
+                obs.source_for(bank, source, target),
                 &bank.clouds[target],
-                &cfg.registration,
+                rcfg,
                 &seeds,
             )
         })
@@ -496,8 +604,8 @@ fn sure(bank: &DemoBank, key: &str, cache: &Cache, cfg: &PolicyConfig, obs: &Obs
     // voxels a small part fits 0.95-1.0 under right and wrong poses alike.
     let large = |side: Side| match side {
         Side::Known(_) => true,
-        Side::Register { source, .. } => {
-            obs.source(bank, source).level(1).points().len()
+        Side::Register { source, target, .. } => {
+            obs.source_for(bank, source, target).level(1).points().len()
                 >= cfg.registration.multistart.trust_agreeing_seeds_above
         }
     };
@@ -517,12 +625,12 @@ fn sure(bank: &DemoBank, key: &str, cache: &Cache, cfg: &PolicyConfig, obs: &Obs
         });
     // Or a second demo agrees on the action: two demos recorded apart do
     // not share a wrong turn by chance.
-    fits || action(best, cache).is_some_and(|a| {
+    fits || action(best, cache, obs).is_some_and(|a| {
         demos
             .iter()
             .enumerate()
             .filter(|(i, d)| *i != index && usable(d, cfg) && print_agrees(d))
-            .filter_map(|(_, d)| action(d, cache))
+            .filter_map(|(_, d)| action(d, cache, obs))
             .any(|b| same_action(&a, &b, best.sample.phase, obs.b, cfg))
     })
 }
@@ -555,13 +663,27 @@ fn same_action(a: &Pose, b: &Pose, phase: Phase, object: &PreparedCloud, cfg: &P
 /// The action a demo's registrations give: the gripper's pose relative to
 /// the object at pick (`T̂_b⁻¹ T̂_a`), the object's motion otherwise
 /// (`T̂_a⁻¹ T̂_b`); `None` before both sides are registered.
-fn action(d: &Demo, cache: &Cache) -> Option<Pose> {
+fn action(d: &Demo, cache: &Cache, obs: &Observed) -> Option<Pose> {
     let (ta, tb) = (d.a.estimate(cache)?.0, d.b.estimate(cache)?.0);
     Some(if d.sample.phase == Phase::Pick {
-        tb.inverse() * ta
+        grasp(d, &ta, &tb, obs)
     } else {
         ta.inverse() * tb
     })
+}
+
+/// The TCP pose at pick, `T̂_b⁻¹ T̂_a`, on the observed object itself
+/// where it was registered scaled (see `Scale`).
+fn grasp(d: &Demo, ta: &Pose, tb: &Pose, obs: &Observed) -> Pose {
+    let p = tb.inverse() * ta;
+    match d.b {
+        Side::Register {
+            source: Source::ObservedB,
+            target,
+            ..
+        } => obs.scale(target).map_or(p, |s| s.unapply(&p)),
+        _ => p,
+    }
 }
 
 /// The observed parts of one step, as the policy saw them (world frame).
@@ -610,7 +732,28 @@ pub fn predict_step(
                 .collect();
         }
     };
-    let obs = Observed { a: &obs_a, b: &obs_b };
+    let mut scaled = HashMap::new();
+    if cfg.variant == Variant::PartAware {
+        for d in keys.iter().filter_map(|k| bank.by_key.get(k)).flatten() {
+            if let Side::Register {
+                source: Source::ObservedB,
+                target,
+                ..
+            } = d.b
+                && !scaled.contains_key(&target)
+                && let Some(s) = scale_to(observed_object, &bank.clouds[target])
+                && let Ok(c) =
+                    PreparedCloud::canonical(&s.apply(observed_object), r.voxel, &r.normals, "observed part")
+            {
+                scaled.insert(target, (c, s));
+            }
+        }
+    }
+    let obs = Observed {
+        a: &obs_a,
+        b: &obs_b,
+        scaled,
+    };
     let mut cache = Cache::new();
     let started = Instant::now();
     let key_refs: Vec<&str> = keys.iter().map(String::as_str).collect();
@@ -641,7 +784,7 @@ pub fn predict_step(
             continue;
         };
         let tcp = if i == 0 {
-            let p = tb.inverse() * ta;
+            let p = grasp(&bank.by_key[key][index], &ta, &tb, &obs);
             a_pick = Some(p);
             Some(p)
         } else {

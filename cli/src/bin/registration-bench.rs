@@ -53,6 +53,11 @@ struct Args {
     /// Override the cap of the score's target-to-source direction, metres.
     #[arg(long)]
     score_cap_target: Option<f64>,
+    /// Both clouds of every pair rest on a table in a z-up world (as the
+    /// policy assumes, see `RegistrationConfig::up`): add the ring of
+    /// starts about the vertical and prefer upright poses.
+    #[arg(long)]
+    upright: bool,
     /// Override how far the last refinement's scale may move from 1.
     #[arg(long)]
     max_scale_change: Option<f64>,
@@ -211,6 +216,9 @@ fn main() -> anyhow::Result<()> {
     }
     if let Some(c) = args.score_cap_target {
         cfg.score_cap_target = c;
+    }
+    if args.upright {
+        cfg.up = Some([0.0, 0.0, 1.0]);
     }
     cfg.correspondence.matcher = match args.matcher {
         MatcherArg::Brute => Matcher::BruteForce,

@@ -85,6 +85,17 @@ pub struct RegistrationConfig {
     /// registration. Seeds that disagree (a hard pair, a near-symmetric
     /// part) all run. Default true.
     pub stop_when_seeds_agree: bool,
+    /// The vertical both clouds share, in their own (the caller's) frame,
+    /// when both rest on a horizontal surface (a tabletop scene in a
+    /// z-up world frame). Resting parts differ mostly by a turn about it,
+    /// so the search adds a ring of starts about it (see
+    /// `multistart::upright_grid`), and among poses that fit alike the
+    /// one that keeps the part upright wins: a cube's 24 turns fit its
+    /// view equally, but only the upright ones give a grasp from above,
+    /// and a mug's handle, a few percent of its points, decides a yaw that
+    /// the features of its body cannot. Default `None` (no prior: any
+    /// rotation).
+    pub up: Option<[f64; 3]>,
 }
 
 impl RegistrationConfig {
@@ -104,6 +115,7 @@ impl RegistrationConfig {
             score_cap_target: 2.5 * voxel,
             color_weight: 0.01,
             stop_when_seeds_agree: true,
+            up: None,
         }
     }
 }
@@ -148,6 +160,9 @@ pub enum Strategy {
     Multistart,
     /// A start of the rotation grid refined by ICP.
     MultistartIcp,
+    /// A start of the ring about the vertical (`RegistrationConfig::up`)
+    /// refined by ICP.
+    UprightIcp,
     /// Nothing worked (no guess at all): the identity.
     None,
 }
@@ -160,6 +175,7 @@ impl Strategy {
             Strategy::RansacIcp => "ransac+icp",
             Strategy::Multistart => "multistart",
             Strategy::MultistartIcp => "multistart+icp",
+            Strategy::UprightIcp => "upright+icp",
             Strategy::None => "none",
         }
     }

@@ -112,6 +112,41 @@ pub fn multistart(
     cfg: &MultistartConfig,
     max_distance: f64,
 ) -> Vec<(Isometry3<f64>, Fit)> {
+    multistart_from(src, tgt, icp, cfg, max_distance, &rotation_grid(cfg.rotations))
+}
+
+/// `n` rotations that take `up_s` onto `up_t` (unit vectors, the
+/// vertical in the source's and the target's stored frames), evenly
+/// spaced about `up_t`: the starts for parts that rest on the same
+/// surface, which differ by a turn about the vertical.
+pub fn upright_grid(up_s: &Vector3<f64>, up_t: &Vector3<f64>, n: usize) -> Vec<UnitQuaternion<f64>> {
+    let level = UnitQuaternion::rotation_between(up_s, up_t)
+        .unwrap_or_else(|| UnitQuaternion::from_axis_angle(&orthogonal(up_s), std::f64::consts::PI));
+    let axis = nalgebra::Unit::new_normalize(*up_t);
+    (0..n)
+        .map(|k| UnitQuaternion::from_axis_angle(&axis, std::f64::consts::TAU * k as f64 / n as f64) * level)
+        .collect()
+}
+
+/// A unit vector orthogonal to `v` (the axis of a half turn that flips it).
+fn orthogonal(v: &Vector3<f64>) -> nalgebra::Unit<Vector3<f64>> {
+    let other = if v.x.abs() < 0.9 {
+        Vector3::x()
+    } else {
+        Vector3::y()
+    };
+    nalgebra::Unit::new_normalize(v.cross(&other))
+}
+
+/// [`multistart`] from the given starting rotations.
+pub fn multistart_from(
+    src: &PreparedCloud,
+    tgt: &PreparedCloud,
+    icp: &IcpConfig,
+    cfg: &MultistartConfig,
+    max_distance: f64,
+    grid: &[UnitQuaternion<f64>],
+) -> Vec<(Isometry3<f64>, Fit)> {
     let (sc, tc) = (src.level(1), tgt.level(1));
     let cs = src.raw().centroid();
     let ct = tgt.raw().centroid();
@@ -124,7 +159,6 @@ pub fn multistart(
         use_color: false,
         ..icp.clone()
     };
-    let grid = rotation_grid(cfg.rotations);
     let view = mean_normal(sc.normals());
     let target_points = tc.points();
     // Each rotation starts from two translations: centroids aligned (right

@@ -5,12 +5,13 @@ use std::collections::BTreeMap;
 use std::time::Instant;
 
 use mp_library::{PointCloud, Pose};
+use nalgebra::Vector3;
 use rayon::prelude::*;
 
 use super::correspondence::match_features;
 use super::evaluate::{color_disagreement, evaluate, truncated_chamfer};
 use super::icp::{IcpConfig, icp_level_tracked};
-use super::multistart::multistart;
+use super::multistart::{multistart, multistart_from, upright_grid};
 use super::prepared::{Level, PreparedCloud};
 use super::ransac::{RansacConfig, ransac};
 use super::symmetric::{SymmetricConfig, refine_symmetric};
@@ -106,11 +107,16 @@ const COLOR_SLACK: f64 = 0.0;
 /// The candidate with the lowest score plus `color_weight` times its
 /// albedo disagreement (where both clouds carry a print): the turns of a
 /// printed, geometrically symmetric part score alike on shape, and the
-/// print tells them apart. The first of equals wins.
+/// print tells them apart. The first of equals wins. With `tilt` (the
+/// angle a pose tips the vertical by, see `RegistrationConfig::up`), a
+/// pose tipped past `UPRIGHT_TILT` loses to an upright one that scores
+/// within `UPRIGHT_SLACK` of it: a part at rest is seldom tipped over
+/// against its demo, and its symmetric turns (a cube's) fit alike.
 fn choose(
     all: &[Candidate],
     cfg: &RegistrationConfig,
     color_off: &dyn Fn(&Pose) -> Option<f64>,
+    tilt: Option<&dyn Fn(&Pose) -> f64>,
 ) -> Option<Candidate> {
     let total = |c: &Candidate| c.cost + cfg.color_weight * color_off(&c.pose).unwrap_or(0.0);
     let mut best: Option<(Candidate, f64)> = None;
@@ -120,8 +126,31 @@ fn choose(
             best = Some((*c, t));
         }
     }
-    best.map(|b| b.0)
+    let (b, bt) = best?;
+    let Some(tilt) = tilt else {
+        return Some(b);
+    };
+    if tilt(&b.pose) <= UPRIGHT_TILT.to_radians() {
+        return Some(b);
+    }
+    let mut upright: Option<(Candidate, f64)> = None;
+    for c in all {
+        let t = total(c);
+        if t <= bt + UPRIGHT_SLACK * cfg.voxel
+            && tilt(&c.pose) <= UPRIGHT_TILT.to_radians()
+            && upright.as_ref().is_none_or(|u| t < u.1)
+        {
+            upright = Some((*c, t));
+        }
+    }
+    Some(upright.map_or(b, |u| u.0))
 }
+
+/// Degrees a pose may tip the vertical by and still count as upright.
+const UPRIGHT_TILT: f64 = 30.0;
+/// Voxels of score an upright pose may cost more than a tipped one and
+/// still win over it.
+const UPRIGHT_SLACK: f64 = 0.25;
 
 /// The symmetric refinement is kept unless it raises the score by more
 /// than this many voxels.
@@ -346,9 +375,39 @@ fn global_search(
 
 /// The multi-start's poses, scored and the best refined.
 fn multistart_search(src: &PreparedCloud, tgt: &PreparedCloud, cfg: &RegistrationConfig) -> Found {
-    let (sj, tj) = (src.level(1), tgt.level(1));
     let max_d = cfg.ransac.max_correspondence_distance;
-    let starts: Vec<Candidate> = multistart(src, tgt, &cfg.icp, &cfg.multistart, max_d)
+    let poses = multistart(src, tgt, &cfg.icp, &cfg.multistart, max_d);
+    scored_starts(src, tgt, cfg, poses, Strategy::MultistartIcp)
+}
+
+/// Starts of the ring about the vertical (see `RegistrationConfig::up`;
+/// `up` in both stored frames), scored and the best refined.
+fn upright_search(
+    src: &PreparedCloud,
+    tgt: &PreparedCloud,
+    cfg: &RegistrationConfig,
+    up: &(Vector3<f64>, Vector3<f64>),
+) -> Found {
+    let max_d = cfg.ransac.max_correspondence_distance;
+    let grid = upright_grid(&up.0, &up.1, UPRIGHT_STARTS);
+    let poses = multistart_from(src, tgt, &cfg.icp, &cfg.multistart, max_d, &grid);
+    scored_starts(src, tgt, cfg, poses, Strategy::UprightIcp)
+}
+
+/// Turns about the vertical that the upright search starts from (15°
+/// apart: well inside ICP's basin of some 30°).
+const UPRIGHT_STARTS: usize = 24;
+
+/// A multi-start's poses scored on shape, the best refined.
+fn scored_starts(
+    src: &PreparedCloud,
+    tgt: &PreparedCloud,
+    cfg: &RegistrationConfig,
+    poses: Vec<(Pose, crate::registration::Fit)>,
+    refined: Strategy,
+) -> Found {
+    let (sj, tj) = (src.level(1), tgt.level(1));
+    let starts: Vec<Candidate> = poses
         .into_iter()
         .map(|(p, _)| Candidate {
             pose: p,
@@ -356,8 +415,7 @@ fn multistart_search(src: &PreparedCloud, tgt: &PreparedCloud, cfg: &Registratio
             strategy: Strategy::Multistart,
         })
         .collect();
-    let (candidates, icp_iterations) =
-        refine_distinct(src, tgt, cfg, starts, Strategy::MultistartIcp, MULTISTART_REFINED);
+    let (candidates, icp_iterations) = refine_distinct(src, tgt, cfg, starts, refined, MULTISTART_REFINED);
     Found {
         candidates,
         icp_iterations,
@@ -393,6 +451,16 @@ pub fn register_seeds(
     // disagreement where both clouds carry one (see `choose`).
     let max_d = cfg.ransac.max_correspondence_distance;
     let color_off = |p: &Pose| print_off(sj, tj, p, cfg);
+    // The vertical in both stored frames, and how far a pose tips it.
+    let up = cfg.up.map(|u| {
+        let u = Vector3::new(u[0], u[1], u[2]).normalize();
+        (
+            src.frame().rotation.inverse() * u,
+            tgt.frame().rotation.inverse() * u,
+        )
+    });
+    let tilt_of = |p: &Pose| up.as_ref().map_or(0.0, |(us, ut)| (p.rotation * us).angle(ut));
+    let tilt: Option<&dyn Fn(&Pose) -> f64> = up.is_some().then_some(&tilt_of as &dyn Fn(&Pose) -> f64);
     let judge = |p: &Pose| shape_cost(sj, tj, p, cfg);
 
     // A small source always gets the multi-start, which needs no features:
@@ -425,7 +493,7 @@ pub fn register_seeds(
         None => {
             // The stage's time includes deciding whether to run it.
             let t = Instant::now();
-            let weak = choose(&global.found.candidates, cfg, &color_off).is_none_or(|b| {
+            let weak = choose(&global.found.candidates, cfg, &color_off, tilt).is_none_or(|b| {
                 (!trusted
                     && evaluate(sj.points(), &tgt.level(2).tree, &b.pose, max_d).fitness
                         < cfg.multistart.below_fitness)
@@ -435,6 +503,9 @@ pub fn register_seeds(
         }
     };
     let ran_multistart = starts.is_some();
+    let t = Instant::now();
+    let ring = up.as_ref().map(|up| upright_search(src, tgt, cfg, up));
+    let upright_ms = ms(t);
 
     let mut timings: BTreeMap<&'static str, f64> = global.timings.into_iter().collect();
     timings.insert(
@@ -442,10 +513,11 @@ pub fn register_seeds(
         level_ms + timings.get("downsample_normals").unwrap_or(&0.0),
     );
     timings.insert("multistart", multistart_ms);
+    timings.insert("upright", upright_ms);
     // Every candidate is kept; `choose` takes the best of them.
     let mut candidates: Vec<Candidate> = Vec::new();
     let mut icp_iterations = 0;
-    for found in std::iter::once(global.found).chain(starts) {
+    for found in std::iter::once(global.found).chain(starts).chain(ring) {
         candidates.extend(found.candidates);
         icp_iterations += found.icp_iterations;
     }
@@ -455,7 +527,7 @@ pub fn register_seeds(
         pose: mut transform,
         mut cost,
         strategy,
-    } = choose(&candidates, cfg, &color_off).unwrap_or(Candidate {
+    } = choose(&candidates, cfg, &color_off, tilt).unwrap_or(Candidate {
         pose: Pose::identity(),
         cost: judge(&Pose::identity()),
         strategy: Strategy::None,

@@ -1,0 +1,218 @@
+//! The policy on another simulator's whole sessions (`../shared/policy-dev`,
+//! read in place, never copied into the repository): the failure modes its
+//! physics scorer showed, checked against each episode's ground-truth
+//! keyframes (`EPISODE.gt.json`). The scorer itself is not run here; these
+//! are the pose errors that decided its outcomes. Skips, saying so, where
+//! the folder is absent (a user's clone).
+
+use std::path::{Path, PathBuf};
+
+use mp_cli::infer_log;
+use mp_infer::policy::{DemoBank, PolicyConfig, Prediction};
+use mp_ingest::{Profile, Session};
+use mp_library::{DemoSample, Phase, Pose};
+use nalgebra::{Matrix3, Rotation3, Translation3, UnitQuaternion, Vector3};
+
+fn policy_dev() -> Option<PathBuf> {
+    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/policy-dev");
+    if dir.join("episodes.csv").is_file() {
+        Some(dir)
+    } else {
+        eprintln!(
+            "skipped: {} is absent (the shared policy sessions)",
+            dir.display()
+        );
+        None
+    }
+}
+
+fn episode(dir: &Path, task: &str, name: &str) -> PathBuf {
+    dir.join("episodes").join(task).join(format!("{name}.mcap"))
+}
+
+fn demo_samples(logs: &[PathBuf]) -> Vec<DemoSample> {
+    let profile = Profile::default();
+    logs.iter()
+        .flat_map(|p| {
+            let s = Session::open(p, &profile).unwrap();
+            let name = p.display().to_string();
+            mp_ingest::demos::demonstration(&s, &profile, None, &name, &name, 0)
+                .unwrap()
+                .samples
+        })
+        .collect()
+}
+
+fn pose_of(v: &serde_json::Value) -> Pose {
+    let m = |i: usize, j: usize| v[i][j].as_f64().unwrap();
+    let r = Matrix3::new(
+        m(0, 0),
+        m(0, 1),
+        m(0, 2),
+        m(1, 0),
+        m(1, 1),
+        m(1, 2),
+        m(2, 0),
+        m(2, 1),
+        m(2, 2),
+    );
+    let q = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix(&r));
+    Pose::from_parts(Translation3::new(m(0, 3), m(1, 3), m(2, 3)), q)
+}
+
+/// One test episode's predictions beside the expert's keyframes.
+struct Run {
+    name: String,
+    predictions: Vec<Prediction>,
+    expert: Vec<[Pose; 3]>,
+}
+
+impl Run {
+    fn predicted(&self, step: u32, phase: Phase) -> Option<Pose> {
+        self.predictions
+            .iter()
+            .find(|p| p.step == step && p.phase == phase)
+            .and_then(|p| p.tcp)
+    }
+
+    fn expert(&self, step: u32, phase: Phase) -> Pose {
+        let i = Phase::ALL.iter().position(|p| *p == phase).unwrap();
+        self.expert[step as usize - 1][i]
+    }
+}
+
+/// The policy on a task's eight test episodes with its first `demos` train
+/// episodes as the library.
+fn run(dir: &Path, task: &str, demos: usize) -> Vec<Run> {
+    let train: Vec<PathBuf> = (600..600 + demos as u32)
+        .map(|s| episode(dir, task, &format!("train-{s:04}")))
+        .collect();
+    let cfg = PolicyConfig::default();
+    let bank = DemoBank::new(demo_samples(&train), &cfg);
+    (700..708)
+        .map(|s| {
+            let name = format!("test-{s:04}");
+            let log = episode(dir, task, &name);
+            let ep = infer_log(&log, &Profile::default(), &bank, &cfg, None).unwrap();
+            let gt: serde_json::Value =
+                serde_json::from_str(&std::fs::read_to_string(log.with_extension("gt.json")).unwrap())
+                    .unwrap();
+            let expert = gt["steps"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|s| {
+                    let k = &s["keyframes"];
+                    [pose_of(&k["pick"]), pose_of(&k["preplace"]), pose_of(&k["place"])]
+                })
+                .collect();
+            Run {
+                name,
+                predictions: ep.predictions,
+                expert,
+            }
+        })
+        .collect()
+}
+
+/// Degrees between two poses' approach axes (TCP z): what a turn of a
+/// symmetric part about the vertical leaves alone and a tipped grasp does not.
+fn approach_deg(a: &Pose, b: &Pose) -> f64 {
+    let z = Vector3::z();
+    (a.rotation * z).angle(&(b.rotation * z)).to_degrees()
+}
+
+fn distance(a: &Pose, b: &Pose) -> f64 {
+    (a.translation.vector - b.translation.vector).norm()
+}
+
+/// A cube's 24 turns fit its view alike, and main took tipped ones: 3 of
+/// 16 block picks came from the side (88-91° off the expert's approach,
+/// 5 mm off), and the stack's second step, picking a block put down
+/// tipped, missed it. With the vertical as a prior every block pick comes
+/// from above, on the block's centre, in both tasks, from one demo.
+#[test]
+fn policy_dev_blocks_are_grasped_from_above_on_centre() {
+    let Some(dir) = policy_dev() else { return };
+    let mut bad = Vec::new();
+    let mut n = 0;
+    for task in ["block-on-block", "stack-two"] {
+        for r in run(&dir, task, 1) {
+            for step in 1..=r.expert.len() as u32 {
+                n += 1;
+                let e = r.expert(step, Phase::Pick);
+                match r.predicted(step, Phase::Pick) {
+                    Some(p) if approach_deg(&p, &e) < 10.0 && distance(&p, &e) < 0.003 => {}
+                    Some(p) => bad.push(format!(
+                        "{task}/{} step {step}: {:.1}° off the approach, {:.1} mm off",
+                        r.name,
+                        approach_deg(&p, &e),
+                        distance(&p, &e) * 1e3
+                    )),
+                    None => bad.push(format!("{task}/{} step {step}: no pick", r.name)),
+                }
+            }
+        }
+    }
+    assert_eq!(n, 24);
+    assert!(bad.is_empty(), "{bad:#?}");
+}
+
+/// The mugs of one task differ in size by up to 20 %, and a rigid fit of
+/// a smaller mug onto a demo's larger one lines the bodies up at a yaw
+/// that leaves the handle, and so the grasp, 8-15 cm off: main grasped 1
+/// of 8 handles from one demo and 4 of 8 from three. Scaled to each
+/// demo's size, and with the best of three demos, every grasp is within
+/// 1 cm of the expert's; from one demo at least three are.
+#[test]
+fn policy_dev_mug_grasps_find_the_handle() {
+    let Some(dir) = policy_dev() else { return };
+    let near = |runs: &[Run]| {
+        runs.iter()
+            .filter(|r| {
+                r.predicted(1, Phase::Pick)
+                    .is_some_and(|p| distance(&p, &r.expert(1, Phase::Pick)) < 0.01)
+            })
+            .count()
+    };
+    let one = near(&run(&dir, "mug-on-plate", 1));
+    let three = near(&run(&dir, "mug-on-plate", 3));
+    eprintln!("mug grasps within 1 cm: {one}/8 from one demo, {three}/8 from three");
+    assert_eq!(three, 8, "{three}/8 from three demos");
+    assert!(one >= 3, "{one}/8 from one demo");
+}
+
+/// More demos are never worse: on the tasks with a 1 cm placement (the
+/// blocks), the object lands where the expert put it (place TCP within
+/// 5 mm, approach within 10°) at least as often with three demos as with
+/// one, and every time with three (main: block-on-block's choice among
+/// three demos put the block 4-12 cm off in one of 8).
+#[test]
+fn policy_dev_more_demos_place_blocks_no_worse() {
+    let Some(dir) = policy_dev() else { return };
+    let placed = |runs: &[Run]| {
+        let mut ok = 0;
+        let mut n = 0;
+        for r in runs {
+            for step in 1..=r.expert.len() as u32 {
+                n += 1;
+                let e = r.expert(step, Phase::Place);
+                ok += r
+                    .predicted(step, Phase::Place)
+                    .is_some_and(|p| distance(&p, &e) < 0.005 && approach_deg(&p, &e) < 10.0)
+                    as usize;
+            }
+        }
+        (ok, n)
+    };
+    for task in ["block-on-block", "stack-two"] {
+        let (one, n) = placed(&run(&dir, task, 1));
+        let (three, _) = placed(&run(&dir, task, 3));
+        eprintln!("{task}: places within 5 mm / 10°: {one}/{n} from one demo, {three}/{n} from three");
+        assert!(
+            three >= one,
+            "{task}: {three}/{n} from three demos < {one}/{n} from one"
+        );
+        assert_eq!(three, n, "{task}: {three}/{n} from three demos");
+    }
+}
