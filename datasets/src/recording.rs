@@ -198,3 +198,42 @@ impl Recording {
         Ok(())
     }
 }
+
+/// Copies the recording at `src` to `dst` message by message, each payload
+/// through `edit(topic, log time, payload)`; channels, schemas, encodings and times
+/// are kept. What tests use to damage one stream of a sound session (a
+/// colour topic's jpeg cut short, a depth topic's png replaced) while the
+/// rest stays as recorded.
+pub fn rewrite(
+    src: &Path,
+    dst: &Path,
+    mut edit: impl FnMut(&str, Stamp, &[u8]) -> Vec<u8>,
+) -> Result<(), RecordingError> {
+    let bytes = std::fs::read(src).map_err(|source| {
+        RecordingError::Io(mp_library::IoError {
+            path: src.to_owned(),
+            source,
+        })
+    })?;
+    let read_err = |source| RecordingError::Mcap {
+        path: src.to_owned(),
+        source,
+    };
+    let mut out = Recording::create(dst, true)?;
+    for msg in mcap::MessageStream::new(&bytes).map_err(read_err)? {
+        let msg = msg.map_err(read_err)?;
+        let topic = msg.channel.topic.as_str();
+        if !out.topics.contains_key(topic) {
+            let (name, encoding, data) = msg
+                .channel
+                .schema
+                .as_ref()
+                .map(|s| (s.name.as_str(), s.encoding.as_str(), &s.data[..]))
+                .unwrap_or(("", "", &[]));
+            out.add_topic(topic, name, encoding, data, &msg.channel.message_encoding)?;
+        }
+        let payload = edit(topic, Stamp(msg.log_time), &msg.data);
+        out.write_message(topic, Stamp(msg.log_time), &payload)?;
+    }
+    out.finish(false)
+}

@@ -1,5 +1,5 @@
 """Open3D's FPFH + RANSAC + multi-scale colored ICP on a pairs.json set,
-with the same parameters as matchpolicy's defaults (see README, "The
+with the same parameters as matchpolicy's defaults (see docs/registration.md, "The
 registration engine"), timed per pair from loaded clouds to final pose.
 
 usage: python open3d_registration.py PAIRS_DIR [--voxel 0.004]

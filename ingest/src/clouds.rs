@@ -192,7 +192,11 @@ pub fn views(
         // The first pass warned about where the scan stopped.
         let _ = linear_messages(&map, &mut take);
     }
-    times
+    // Colour that did not decode: per camera and topic, how many frame
+    // sets lost it and the first reason, told once below.
+    let mut no_color: BTreeMap<(String, String), (usize, String)> = BTreeMap::new();
+    let mut frame_sets: BTreeMap<String, usize> = BTreeMap::new();
+    let out = times
         .iter()
         .enumerate()
         .map(|(k, &t)| {
@@ -215,7 +219,18 @@ pub fn views(
                     &mask.1,
                     shot.color.as_ref().map(|c| &c.1),
                 ) {
-                    Ok(view) => views.push(view),
+                    Ok(view) => {
+                        if shot.color.is_some() {
+                            *frame_sets.entry(cam.name.clone()).or_default() += 1;
+                        }
+                        if let Some((topic, why)) = &view.color_error {
+                            let e = no_color
+                                .entry((cam.name.clone(), topic.clone()))
+                                .or_insert((0, why.split_whitespace().collect::<Vec<_>>().join(" ")));
+                            e.0 += 1;
+                        }
+                        views.push(view)
+                    }
                     Err(w) => warnings.push(format!(
                         "camera '{}' at t = {:.3} s: {w}",
                         cam.name,
@@ -225,7 +240,15 @@ pub fn views(
             }
             views
         })
-        .collect()
+        .collect();
+    for ((camera, topic), (n, why)) in no_color {
+        let of = frame_sets.get(&camera).copied().unwrap_or(n);
+        warnings.push(format!(
+            "camera '{camera}': {topic}: colour did not decode in {n} of {of} frame sets ({why}); \
+             those points carry no colour"
+        ));
+    }
+    out
 }
 
 /// Every camera's trusted labelled points, by instance id, with colors and

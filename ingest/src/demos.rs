@@ -19,6 +19,8 @@ pub enum DemoError {
     NoLabels { topic: String },
     #[error("step {step}: no labelled object in view at t = {at:.3} s")]
     NoObject { step: usize, at: f64 },
+    #[error("step {step}: every camera's images failed at t = {at:.3} s: {causes}")]
+    NoImages { step: usize, at: f64, causes: String },
     #[error("step {step}: no labelled placement near the {object} at the place keyframe")]
     NoPlacement { step: usize, object: String },
     #[error("step {step}: the profile names '{name}', which is not among the labels ({known})")]
@@ -110,6 +112,24 @@ pub fn demonstration(
     for (k, step) in steps.iter().enumerate() {
         let n = k + 1;
         let view = &views[k];
+        if view.is_empty() {
+            // Nothing seen because nothing decoded: say why, not that the
+            // scene is empty.
+            let at = session.rel(times[k]);
+            let when = format!("t = {at:.3} s");
+            let failed: Vec<&str> = warnings
+                .iter()
+                .filter(|w| w.starts_with("camera '") && w.contains(&when))
+                .map(String::as_str)
+                .collect();
+            if !session.cameras.is_empty() && failed.len() >= session.cameras.len() {
+                return Err(DemoError::NoImages {
+                    step: n,
+                    at,
+                    causes: failed.join("; "),
+                });
+            }
+        }
         let labelled = |id: &u32| session.labels.get(id).is_some_and(|l| !is_gripper(l));
         let tcp_pick = PointCloud::from_points(vec![{
             let t = step.pick.tcp.translation.vector;

@@ -80,6 +80,10 @@ pub struct View {
     /// Instance id per pixel; 0 = background.
     pub ids: Vec<u32>,
     pub rgb: Option<Vec<[u8; 3]>>,
+    /// Why a colour image that was there was left out (its topic and the
+    /// decoder's reason, or its size): the points then carry no colour,
+    /// which a user must hear of (`clouds::views` warns once per camera).
+    pub color_error: Option<(String, String)>,
 }
 
 /// Same-surface tolerance along a ray, metres: depth noise (a few mm at a
@@ -131,11 +135,24 @@ impl View {
             .tf
             .lookup(profile.world(), &frame, stamp)
             .map_err(|e| e.to_string())?;
-        let rgb = color_msg
-            .and_then(|c| c.parse().ok())
-            .and_then(|c| images::rgb(&c).ok())
-            .filter(|c| c.width == w && c.height == h)
-            .map(|c| c.pixels);
+        let color = color_msg.map(|c| {
+            c.parse().and_then(|m| images::rgb(&m)).and_then(|c| {
+                if c.width == w && c.height == h {
+                    Ok(c.pixels)
+                } else {
+                    Err(format!(
+                        "colour {}x{} does not match depth {w}x{h}",
+                        c.width, c.height
+                    ))
+                }
+            })
+        });
+        let color_topic = cam.topics.color.clone();
+        let (rgb, color_error) = match color {
+            Some(Ok(px)) => (Some(px), None),
+            Some(Err(e)) => (None, Some((color_topic, e))),
+            None => (None, None),
+        };
         let (z, ids) = (depth.pixels, mask.pixels);
         Ok(View {
             camera: cam.name.clone(),
@@ -146,6 +163,7 @@ impl View {
             depth: z,
             ids,
             rgb,
+            color_error,
         })
     }
 
@@ -312,6 +330,7 @@ pub(crate) mod fixtures {
             depth,
             ids,
             rgb: None,
+            color_error: None,
         }
     }
 

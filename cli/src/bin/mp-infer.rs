@@ -87,10 +87,16 @@ struct Args {
     #[cfg(feature = "rerun")]
     #[arg(long, conflicts_with_all = ["rerun", "spawn"])]
     connect: Option<String>,
-    /// Success tolerance: metres.
+    /// Also print a per-task success table against the expert's exact
+    /// keyframe poses, where the logs hold them. It is not symmetry-aware
+    /// (a roll turned about its own axis counts as a miss), so it is off by
+    /// default: `mp-datasets score` judges synthetic sessions symmetry-aware.
+    #[arg(long)]
+    plain_table: bool,
+    /// Success tolerance of --plain-table: metres.
     #[arg(long, default_value_t = 0.01)]
     tol_translation: f64,
-    /// Success tolerance: degrees.
+    /// Success tolerance of --plain-table: degrees.
     #[arg(long, default_value_t = 10.0)]
     tol_rotation: f64,
     /// Run only shard I of N (0 <= I < N): the logs whose content hash
@@ -105,7 +111,7 @@ struct Args {
     jobs: Option<usize>,
 }
 
-const EXIT_STATUS: &str = "Exit status: 0 when every log was inferred; 2 when some logs failed \
+const EXIT_STATUS: &str = "Exit status: 0 when every log was inferred; 2 when some logs failed or gave no action at all \
 (each named on its own line and again in a summary at the end; the rest were inferred and written); \
 1 when the run could not start or write (no library, a bad profile, an unwritable output).";
 
@@ -284,7 +290,20 @@ fn run(args: &Args) -> anyhow::Result<bool> {
             }
             Ok(ep) => ep,
         };
-        ok_logs += 1;
+        // A log with no action at all (every part out of view, say) was
+        // not inferred, whatever was read: its refusals are still written.
+        let acted = ep.predictions.iter().any(|p| p.tcp.is_some());
+        if acted {
+            ok_logs += 1;
+        } else {
+            let why = ep
+                .predictions
+                .iter()
+                .find_map(|p| p.error.clone())
+                .unwrap_or_else(|| "no step to predict".into());
+            println!("{log}: error: no action predicted ({why})");
+            failures.push(format!("{log}: no action predicted ({why})"));
+        }
         times.entry(ep.task.clone()).or_default().push(*secs);
         for p in &ep.predictions {
             let err = match (&p.tcp, p.expert) {
@@ -303,7 +322,7 @@ fn run(args: &Args) -> anyhow::Result<bool> {
                         t.z,
                         p.fitness,
                         err.map_or(String::new(), |(te, re)| format!(
-                            "  error {:.1} mm {:.1}°",
+                            "  plain error {:.1} mm {:.1}°",
                             te * 1e3,
                             re
                         ))
@@ -350,7 +369,7 @@ fn run(args: &Args) -> anyhow::Result<bool> {
     #[cfg(not(feature = "rerun"))]
     let _ = gripper;
 
-    if !table.is_empty() {
+    if args.plain_table && !table.is_empty() {
         println!(
             "\nsuccess at {} cm / {}° against the expert's exact keyframe poses (not symmetry-aware: an object \
              turned about its own symmetry axis counts as a miss here; `mp-datasets score` judges symmetry-aware):",
