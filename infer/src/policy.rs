@@ -97,10 +97,19 @@ impl Default for PolicyConfig {
             sure_fitness: 0.98,
             sure_fitness_large: 0.95,
             // Recordings follow REP 103: the world frame is z-up, and a
-            // step's parts rest on the table when it is observed.
-            registration: RegistrationConfig {
-                up: Some([0.0, 0.0, 1.0]),
-                ..RegistrationConfig::default()
+            // step's parts rest on the table when it is observed. The
+            // score's backward cap is as wide as its forward one: what
+            // tells a mug's yaw from one demo is the demo's handle, which
+            // a wrong yaw leaves 2-3 cm from any observed point, and at
+            // the engine's 1 cm cap it cost a third of that (policy-dev's
+            // mug from one demo: 3 of 8 at 2.5 voxels, 6 of 8 at 10).
+            registration: {
+                let r = RegistrationConfig::default();
+                RegistrationConfig {
+                    up: Some([0.0, 0.0, 1.0]),
+                    score_cap_target: r.score_cap,
+                    ..r
+                }
             },
         }
     }
