@@ -23,6 +23,10 @@ pub(crate) fn yaw(a: f64) -> Pose {
     )
 }
 
+/// The rig's cameras by position around the table (`Options::cameras`
+/// takes the first N).
+pub const CAMERA_NAMES: [&str; 4] = ["front", "left", "right", "back"];
+
 /// What is on the table and who watches it.
 pub(crate) struct Scene {
     /// Every part's initial pose, world frame, in the task's part order.
@@ -112,9 +116,8 @@ impl Scene {
                 let az =
                     2.0 * std::f64::consts::PI * k as f64 / opts.cameras as f64 + 0.4 + rng.range(-0.1, 0.1);
                 let (r, z) = (0.78, 0.55 + rng.range(-0.05, 0.05));
-                let names = ["front", "left", "right", "back"];
                 Camera::look_at(
-                    names[k],
+                    CAMERA_NAMES[k],
                     [r * az.cos(), r * az.sin(), z],
                     [0.0, 0.0, 0.05],
                     opts.width,
@@ -123,6 +126,11 @@ impl Scene {
                 )
             })
             .collect();
+        // Drawn for the whole rig first, so the scene is the full rig's.
+        let mut cameras = cameras;
+        if let Some(only) = &opts.only_cameras {
+            cameras.retain(|c| only.contains(&c.name));
+        }
 
         Scene {
             poses,

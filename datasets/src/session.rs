@@ -23,6 +23,11 @@ use crate::{compressed, foxglove};
 #[derive(Clone, Debug)]
 pub struct Options {
     pub cameras: usize,
+    /// Record only these of the rig's cameras (by name: front, left, right,
+    /// back), the scene and the rest of the rig drawn as the full rig's,
+    /// so a one-camera session shows the same episode as a three-camera
+    /// one. `None`: all of them.
+    pub only_cameras: Option<Vec<String>>,
     pub width: u32,
     pub height: u32,
     /// "rgb8" or "bgr8".
@@ -63,6 +68,7 @@ impl Default for Options {
     fn default() -> Self {
         Self {
             cameras: 3,
+            only_cameras: None,
             width: 320,
             height: 240,
             color_encoding: "rgb8".into(),
@@ -166,6 +172,17 @@ pub fn generate(task: &Task, seed: u64, opts: &Options, out: &Path) -> Result<Pa
             "--cameras must be 1 to 4, got {}",
             opts.cameras
         )));
+    }
+    if let Some(names) = &opts.only_cameras {
+        let rig = &crate::scene::CAMERA_NAMES[..opts.cameras];
+        if names.is_empty() || names.iter().any(|n| !rig.contains(&n.as_str())) {
+            return Err(SessionError::Option(format!(
+                "--cameras names must be among the rig's {} ({}), got {}",
+                opts.cameras,
+                rig.join(", "),
+                names.join(",")
+            )));
+        }
     }
     if !(128..=640).contains(&opts.width) || !(128..=480).contains(&opts.height) {
         return Err(SessionError::Option(format!(

@@ -131,3 +131,42 @@ fn noise_free_masks_deproject_onto_the_true_surface() {
         }
     }
 }
+
+/// `only_cameras` records a subset of the rig and nothing else changes:
+/// the same episode (initial poses, expert steps, labels), and the kept
+/// camera where the full rig has it; a name outside the rig is an error.
+#[test]
+fn a_subset_of_the_rig_records_the_same_episode() {
+    use mp_datasets::truth::Truth;
+    let t = task("stack-blocks").unwrap();
+    let rig = Options {
+        width: 128,
+        height: 128,
+        ..Options::default()
+    };
+    let one = Options {
+        only_cameras: Some(vec!["left".into()]),
+        ..rig.clone()
+    };
+    let (a, b) = (tmp("rig"), tmp("one"));
+    generate(&t, 3, &rig, &a).unwrap();
+    generate(&t, 3, &one, &b).unwrap();
+    let read = |d: &std::path::Path| Truth::read(&d.join("stack-blocks-0003.json")).unwrap();
+    let (full, left) = (read(&a), read(&b));
+    assert_eq!(full.cameras.len(), 3);
+    assert_eq!(left.cameras.len(), 1);
+    assert_eq!(left.cameras[0].name, "left");
+    let full_left = full.cameras.iter().find(|c| c.name == "left").unwrap();
+    assert_eq!(left.cameras[0].pose_world, full_left.pose_world);
+    assert_eq!(left.initial_poses_world, full.initial_poses_world);
+    assert_eq!(left.labels, full.labels);
+    assert_eq!(
+        serde_json::to_string(&left.steps).unwrap(),
+        serde_json::to_string(&full.steps).unwrap()
+    );
+    let bad = Options {
+        only_cameras: Some(vec!["back".into()]),
+        ..rig
+    };
+    assert!(generate(&t, 3, &bad, &tmp("bad")).is_err());
+}

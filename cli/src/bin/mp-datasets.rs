@@ -33,9 +33,12 @@ enum Command {
         /// Output directory (created).
         #[arg(long)]
         out: PathBuf,
-        /// RGB-D cameras around the table, 1 to 4.
-        #[arg(long, default_value_t = 3)]
-        cameras: usize,
+        /// RGB-D cameras around the table: a count, 1 to 4 (front, left,
+        /// right, back), or names of the three-camera rig's cameras to keep
+        /// (e.g. `front` or `front,left`: the scene is the full rig's, only
+        /// the other cameras are not recorded).
+        #[arg(long, default_value = "3", value_parser = parse_cameras)]
+        cameras: Cameras,
         #[arg(long, default_value_t = 320)]
         width: u32,
         #[arg(long, default_value_t = 240)]
@@ -192,8 +195,13 @@ fn main() -> anyhow::Result<()> {
             let t = mp_datasets::tasks::task(&task).ok_or_else(|| {
                 anyhow::anyhow!("unknown task '{task}'; `mp-datasets list` shows the tasks")
             })?;
+            let (cameras, only_cameras) = match cameras {
+                Cameras::Count(n) => (n, None),
+                Cameras::Named(names) => (3, Some(names)),
+            };
             let opts = mp_datasets::session::Options {
                 cameras,
+                only_cameras,
                 width,
                 height,
                 color_encoding: color,
@@ -307,4 +315,25 @@ fn main() -> anyhow::Result<()> {
         }
     }
     Ok(())
+}
+
+/// `--cameras`: how many, or which of the three-camera rig.
+#[derive(Clone, Debug)]
+enum Cameras {
+    Count(usize),
+    Named(Vec<String>),
+}
+
+fn parse_cameras(s: &str) -> Result<Cameras, String> {
+    if let Ok(n) = s.parse::<usize>() {
+        return Ok(Cameras::Count(n));
+    }
+    let names: Vec<String> = s.split(',').map(|n| n.trim().to_owned()).collect();
+    let rig = ["front", "left", "right"];
+    match names.iter().find(|n| !rig.contains(&n.as_str())) {
+        Some(bad) => Err(format!(
+            "'{bad}' is not a camera of the rig (front, left, right); give a count 1 to 4 or names such as front,left"
+        )),
+        None => Ok(Cameras::Named(names)),
+    }
 }
