@@ -1,17 +1,20 @@
 //! The Match Policy end to end: synthetic sessions → demo samples →
 //! predictions, judged against the sessions' ground truth.
 
+mod support;
+
 use std::path::{Path, PathBuf};
 
 use mp_cli::infer_log;
 use mp_datasets::score::score;
 use mp_datasets::session::{Options, generate};
 use mp_infer::policy::{DemoBank, Episode, PolicyConfig, predict_step};
-use mp_ingest::{Profile, Session};
+use mp_ingest::Profile;
 use mp_library::pose::pose_error;
 use mp_library::predictions::PredictionRecord;
 use mp_library::{DemoSample, Pose};
 use nalgebra::{Translation3, UnitQuaternion};
+use support::demo_samples;
 
 fn scratch(name: &str) -> PathBuf {
     let d = Path::new(env!("CARGO_TARGET_TMPDIR")).join(format!("policy-{name}"));
@@ -25,20 +28,6 @@ fn record(task: &str, n: u64, seed: u64, dir: &Path) -> Vec<PathBuf> {
     let t = mp_datasets::tasks::task(task).unwrap();
     (seed..seed + n)
         .map(|s| generate(&t, s, &Options::default(), dir).unwrap())
-        .collect()
-}
-
-/// What mp-ingest would add to a library for these recordings.
-fn demo_samples(logs: &[PathBuf]) -> Vec<DemoSample> {
-    let profile = Profile::default();
-    logs.iter()
-        .flat_map(|p| {
-            let s = Session::open(p, &profile).unwrap();
-            let name = p.display().to_string();
-            mp_ingest::demos::demonstration(&s, &profile, None, &name, &name, 0)
-                .unwrap()
-                .samples
-        })
         .collect()
 }
 

@@ -5,13 +5,16 @@
 //! are the pose errors that decided its outcomes. Skips, saying so, where
 //! the folder is absent (a user's clone).
 
+mod support;
+
 use std::path::{Path, PathBuf};
 
 use mp_cli::infer_log;
 use mp_infer::policy::{DemoBank, PolicyConfig, Prediction};
-use mp_ingest::{Profile, Session};
-use mp_library::{DemoSample, Phase, Pose};
+use mp_ingest::Profile;
+use mp_library::{Phase, Pose};
 use nalgebra::{Matrix3, Rotation3, Translation3, UnitQuaternion, Vector3};
+use support::demo_samples;
 
 fn policy_dev() -> Option<PathBuf> {
     let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/policy-dev");
@@ -28,19 +31,6 @@ fn policy_dev() -> Option<PathBuf> {
 
 fn episode(dir: &Path, task: &str, name: &str) -> PathBuf {
     dir.join("episodes").join(task).join(format!("{name}.mcap"))
-}
-
-fn demo_samples(logs: &[PathBuf]) -> Vec<DemoSample> {
-    let profile = Profile::default();
-    logs.iter()
-        .flat_map(|p| {
-            let s = Session::open(p, &profile).unwrap();
-            let name = p.display().to_string();
-            mp_ingest::demos::demonstration(&s, &profile, None, &name, &name, 0)
-                .unwrap()
-                .samples
-        })
-        .collect()
 }
 
 fn pose_of(v: &serde_json::Value) -> Pose {

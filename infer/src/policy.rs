@@ -432,28 +432,34 @@ const SCALE_MIN_HEIGHT: f64 = 0.05;
 const SCALE_MIN: f64 = 0.03;
 const SCALE_MAX: f64 = 0.3;
 
-/// Height above its lowest point along `up` (world), and the foot.
-fn height_and_foot(points: &[[f32; 3]], frame: &Pose) -> (f64, nalgebra::Vector3<f64>) {
-    let world: Vec<nalgebra::Vector3<f64>> = points
+/// A cloud's height (the extent of its points' world z).
+fn height(points: &[[f32; 3]], frame: &Pose) -> f64 {
+    let z = points
         .iter()
-        .map(|p| frame * nalgebra::Point3::new(p[0] as f64, p[1] as f64, p[2] as f64))
-        .map(|p| p.coords)
-        .collect();
-    let lo = world.iter().map(|p| p.z).fold(f64::INFINITY, f64::min);
-    let hi = world.iter().map(|p| p.z).fold(f64::NEG_INFINITY, f64::max);
-    let n = world.len().max(1) as f64;
-    let c = world.iter().sum::<nalgebra::Vector3<f64>>() / n;
-    (hi - lo, nalgebra::Vector3::new(c.x, c.y, lo))
+        .map(|p| (frame * nalgebra::Point3::new(p[0] as f64, p[1] as f64, p[2] as f64)).z);
+    let (lo, hi) = z.fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), z| {
+        (lo.min(z), hi.max(z))
+    });
+    hi - lo
 }
 
 /// The scale that takes the observed object (world frame) to the size of
 /// demo cloud `target`, where one applies (see `Scale`).
 fn scale_to(observed: &PointCloud, target: &PreparedCloud) -> Option<Scale> {
-    let (h_o, foot) = height_and_foot(&observed.points, &Pose::identity());
-    let (h_d, _) = height_and_foot(&target.raw().points, target.frame());
+    let h_o = height(&observed.points, &Pose::identity());
+    let h_d = height(&target.raw().points, target.frame());
     let factor = h_d / h_o;
+    let c = observed.centroid();
+    let lowest = observed
+        .points
+        .iter()
+        .map(|p| p[2] as f64)
+        .fold(f64::INFINITY, f64::min);
     (h_o.min(h_d) >= SCALE_MIN_HEIGHT && (factor - 1.0).abs() > SCALE_MIN && (factor - 1.0).abs() < SCALE_MAX)
-        .then_some(Scale { factor, foot })
+        .then_some(Scale {
+            factor,
+            foot: nalgebra::Vector3::new(c.x, c.y, lowest),
+        })
 }
 
 impl Scale {

@@ -107,8 +107,9 @@ const COLOR_SLACK: f64 = 0.0;
 /// The candidate with the lowest score plus `color_weight` times its
 /// albedo disagreement (where both clouds carry a print): the turns of a
 /// printed, geometrically symmetric part score alike on shape, and the
-/// print tells them apart. The first of equals wins. With `tilt` (the
-/// angle a pose tips the vertical by, see `RegistrationConfig::up`), a
+/// print tells them apart. The first of equals wins. `tilt` is the angle
+/// a pose tips the vertical by (see `RegistrationConfig::up`; zero without
+/// one): a
 /// pose tipped past `UPRIGHT_TILT` loses to an upright one that scores
 /// within `UPRIGHT_SLACK` of it: a part at rest is seldom tipped over
 /// against its demo, and its symmetric turns (a cube's) fit alike.
@@ -116,34 +117,26 @@ fn choose(
     all: &[Candidate],
     cfg: &RegistrationConfig,
     color_off: &dyn Fn(&Pose) -> Option<f64>,
-    tilt: Option<&dyn Fn(&Pose) -> f64>,
+    tilt: &dyn Fn(&Pose) -> f64,
 ) -> Option<Candidate> {
     let total = |c: &Candidate| c.cost + cfg.color_weight * color_off(&c.pose).unwrap_or(0.0);
-    let mut best: Option<(Candidate, f64)> = None;
-    for c in all {
-        let t = total(c);
-        if best.as_ref().is_none_or(|b| t < b.1) {
-            best = Some((*c, t));
+    let best_of = |keep: &dyn Fn(&Candidate, f64) -> bool| {
+        let mut best: Option<(Candidate, f64)> = None;
+        for c in all {
+            let t = total(c);
+            if keep(c, t) && best.as_ref().is_none_or(|b| t < b.1) {
+                best = Some((*c, t));
+            }
         }
-    }
-    let (b, bt) = best?;
-    let Some(tilt) = tilt else {
-        return Some(b);
+        best
     };
-    if tilt(&b.pose) <= UPRIGHT_TILT.to_radians() {
+    let upright = |c: &Candidate| tilt(&c.pose) <= UPRIGHT_TILT.to_radians();
+    let (b, bt) = best_of(&|_, _| true)?;
+    if upright(&b) {
         return Some(b);
     }
-    let mut upright: Option<(Candidate, f64)> = None;
-    for c in all {
-        let t = total(c);
-        if t <= bt + UPRIGHT_SLACK * cfg.voxel
-            && tilt(&c.pose) <= UPRIGHT_TILT.to_radians()
-            && upright.as_ref().is_none_or(|u| t < u.1)
-        {
-            upright = Some((*c, t));
-        }
-    }
-    Some(upright.map_or(b, |u| u.0))
+    let u = best_of(&|c, t| t <= bt + UPRIGHT_SLACK * cfg.voxel && upright(c));
+    Some(u.map_or(b, |u| u.0))
 }
 
 /// Degrees a pose may tip the vertical by and still count as upright.
@@ -459,8 +452,7 @@ pub fn register_seeds(
             tgt.frame().rotation.inverse() * u,
         )
     });
-    let tilt_of = |p: &Pose| up.as_ref().map_or(0.0, |(us, ut)| (p.rotation * us).angle(ut));
-    let tilt: Option<&dyn Fn(&Pose) -> f64> = up.is_some().then_some(&tilt_of as &dyn Fn(&Pose) -> f64);
+    let tilt = |p: &Pose| up.as_ref().map_or(0.0, |(us, ut)| (p.rotation * us).angle(ut));
     let judge = |p: &Pose| shape_cost(sj, tj, p, cfg);
 
     // A small source always gets the multi-start, which needs no features:
@@ -493,7 +485,7 @@ pub fn register_seeds(
         None => {
             // The stage's time includes deciding whether to run it.
             let t = Instant::now();
-            let weak = choose(&global.found.candidates, cfg, &color_off, tilt).is_none_or(|b| {
+            let weak = choose(&global.found.candidates, cfg, &color_off, &tilt).is_none_or(|b| {
                 (!trusted
                     && evaluate(sj.points(), &tgt.level(2).tree, &b.pose, max_d).fitness
                         < cfg.multistart.below_fitness)
@@ -527,7 +519,7 @@ pub fn register_seeds(
         pose: mut transform,
         mut cost,
         strategy,
-    } = choose(&candidates, cfg, &color_off, tilt).unwrap_or(Candidate {
+    } = choose(&candidates, cfg, &color_off, &tilt).unwrap_or(Candidate {
         pose: Pose::identity(),
         cost: judge(&Pose::identity()),
         strategy: Strategy::None,

@@ -1,0 +1,20 @@
+//! Helpers the cross-crate tests share.
+
+use std::path::PathBuf;
+
+use mp_ingest::{Profile, Session};
+use mp_library::DemoSample;
+
+/// What mp-ingest would add to a library for these recordings.
+pub fn demo_samples(logs: &[PathBuf]) -> Vec<DemoSample> {
+    let profile = Profile::default();
+    logs.iter()
+        .flat_map(|p| {
+            let s = Session::open(p, &profile).unwrap();
+            let name = p.display().to_string();
+            mp_ingest::demos::demonstration(&s, &profile, None, &name, &name, 0)
+                .unwrap()
+                .samples
+        })
+        .collect()
+}
