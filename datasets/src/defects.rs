@@ -25,6 +25,8 @@ pub struct Defects {
     pub mask_bleed: f64,
     /// Depth at silhouettes mixes the two surfaces instead of dropping out.
     pub flying_pixels: bool,
+    /// Active stereo depth instead of the time-of-flight noise model.
+    pub stereo: Option<crate::stereo::Stereo>,
 }
 
 impl Defects {

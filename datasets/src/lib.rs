@@ -5,6 +5,8 @@
 //!   area-uniform surface sampling.
 //! - [`defects`]: what real rigs get wrong (calibration, mask bleed,
 //!   flying pixels), recorded on demand over an unchanged ground truth.
+//! - [`stereo`]: depth as an active stereo camera returns it (correlated
+//!   noise, fattened edges, thin structures lost, holes).
 //! - [`views`]: one-sided partial views, noise, random poses.
 //! - [`pairs`]: the fixed registration benchmark set (PLY pairs with truth).
 //! - [`ros`]: ROS 2 CDR payloads and `ros2msg` schemas.
@@ -30,6 +32,7 @@ pub mod ros;
 mod scene;
 pub mod score;
 pub mod session;
+pub mod stereo;
 pub mod tasks;
 pub mod truth;
 pub mod views;

@@ -492,11 +492,27 @@ fn record(
                 let cam = &cameras[c];
                 let mut frng = Rng::new(seed ^ (frame_index.wrapping_mul(0x9E37_79B9) + 17));
                 frame_index += 1;
+                // Stereo depth replaces the time-of-flight model (its
+                // noise, dropouts and flying pixels) rather than adding to it.
+                let stereo = opts.defects.stereo.as_ref();
+                let tof_noise = opts.noise && stereo.is_none();
                 let mut frame = scene.render_with(
                     cam,
-                    if opts.noise { Some(&mut frng) } else { None },
+                    if tof_noise { Some(&mut frng) } else { None },
                     opts.defects.flying_pixels,
                 );
+                if let Some(st) = stereo {
+                    let camera_seed = seed ^ 0x57E2_E000 ^ (c as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15);
+                    let mut srng = Rng::new(frng.next_u64() ^ 0x0057_E2E0);
+                    st.apply(
+                        &mut frame.depth,
+                        cam.width as usize,
+                        cam.height as usize,
+                        cam.fx,
+                        camera_seed,
+                        &mut srng,
+                    );
+                }
                 if opts.defects.mask_bleed > 0.0 {
                     let mut brng = Rng::new(frng.next_u64() ^ 0xB1EE_D000);
                     frame.mask = defects::bleed_mask(

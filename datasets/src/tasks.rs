@@ -87,6 +87,7 @@ pub fn task_names() -> &'static [&'static str] {
         "slide-roll",
         "stack-blocks",
         "open-door",
+        "mug-on-coaster",
     ]
 }
 
@@ -381,6 +382,49 @@ pub fn task(name: &str) -> Option<Task> {
                 symmetry: Symmetry::None,
                 tolerance: (0.01, 10.0),
                 attached: vec![("door", "door frame", closed)],
+            }
+        }
+        "mug-on-coaster" => {
+            // A round body whose only asymmetry is its handle: the grasp
+            // is on the handle's top arm (12 mm across, about 5 px to a
+            // camera at 0.7 m, so a stereo camera loses it from some
+            // angles), and the yaw of everything follows from where the
+            // handle is.
+            let mut mug = mesh(0.03);
+            mug.add_cylinder([0.0, 0.0, 0.0], 0.04, 0.09, 32, [235, 235, 225]);
+            for z in [0.025, 0.07] {
+                mug.add_box([0.052, 0.0, z], [0.014, 0.006, 0.005], [200, 60, 50]);
+            }
+            mug.add_box([0.07, 0.0, 0.0475], [0.005, 0.006, 0.0275], [200, 60, 50]);
+            // A coaster with a back rest, so that the placement has a yaw.
+            let mut coaster = mesh(0.04);
+            coaster.add_box([0.0, 0.0, 0.004], [0.06, 0.06, 0.004], [90, 120, 160]);
+            coaster.add_box([-0.055, 0.0, 0.02], [0.005, 0.06, 0.012], [70, 90, 130]);
+            Task {
+                name: "mug-on-coaster",
+                description: "put the mug on the coaster, handle away from the rest",
+                parts: vec![
+                    Part {
+                        name: "mug",
+                        mesh: mug,
+                    },
+                    Part {
+                        name: "coaster",
+                        mesh: coaster,
+                    },
+                ],
+                steps: vec![Step {
+                    object: "mug",
+                    placement: "coaster",
+                    goal: t(0.005, 0.0, 0.008),
+                    // Fingers straddle the top arm (closing along the
+                    // mug's y), TCP z down onto it.
+                    grasp: t(0.052, 0.0, 0.07) * rot(Vector3::x(), PI),
+                    hinge: None,
+                }],
+                symmetry: Symmetry::None,
+                tolerance: (0.01, 10.0),
+                attached: vec![],
             }
         }
         _ => return None,

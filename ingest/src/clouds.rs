@@ -18,12 +18,48 @@ use crate::messages::Nanos;
 use crate::perception::{Payload, View, cross_check};
 use crate::profile::Profile;
 use crate::session::Session;
+use crate::temporal;
 
-/// The images of one camera nearest to a time.
+/// The images of one camera around a time: the colour nearest to it, and
+/// every depth and mask image from `WINDOW` before it to
+/// [`temporal::SPAN`] after it (the nearest is the reference frame, later
+/// ones are fused into it).
 struct Shot {
     color: Option<(u64, Payload)>,
-    depth: Option<(u64, Payload)>,
-    mask: Option<(u64, Payload)>,
+    depth: Vec<Payload>,
+    mask: Vec<Payload>,
+}
+
+/// One frame's depth and mask messages.
+type Frame<'a> = (&'a Payload, &'a Payload);
+
+impl Shot {
+    /// The reference frame (depth and mask nearest to `t`) and up to
+    /// [`temporal::MAX_FRAMES`]` - 1` later depth frames, each with the mask
+    /// nearest to it in time (within 50 ms).
+    fn frames(&self, t: Nanos) -> Option<(Frame<'_>, Vec<Frame<'_>>)> {
+        fn nearest(list: &[Payload], at: Nanos) -> Option<&Payload> {
+            list.iter().min_by_key(|p| (p.log_time.abs_diff(at), p.log_time))
+        }
+        let depth = nearest(&self.depth, t).filter(|d| d.log_time.abs_diff(t) <= WINDOW)?;
+        let mask = nearest(&self.mask, t).filter(|m| m.log_time.abs_diff(t) <= WINDOW)?;
+        let mut later: Vec<&Payload> = self
+            .depth
+            .iter()
+            .filter(|d| d.log_time > depth.log_time && d.log_time <= t + temporal::SPAN)
+            .collect();
+        later.sort_by_key(|d| d.log_time);
+        let extra = later
+            .into_iter()
+            .filter_map(|d| {
+                nearest(&self.mask, d.log_time)
+                    .filter(|m| m.log_time.abs_diff(d.log_time) <= 50_000_000 && m.log_time != mask.log_time)
+                    .map(|m| (d, m))
+            })
+            .take(temporal::MAX_FRAMES - 1)
+            .collect();
+        Some(((depth, mask), extra))
+    }
 }
 
 /// Half-width of the window searched for each camera's images around a
@@ -33,8 +69,8 @@ const WINDOW: Nanos = 150_000_000;
 /// Per requested time: instance id → fused, voxelised cloud. Warnings
 /// (missing images, size mismatches, unknown encodings) go to `warnings`.
 ///
-/// The front end's stages, in order: the cameras' images decoded
-/// ([`views`]), their relative alignment refined, spilled and flying
+/// The front end's stages, in order: the cameras' images decoded and each
+/// camera's still frames fused ([`views`]), their relative alignment refined, spilled and flying
 /// points removed within and across cameras, the rest fused, cropped,
 /// voxelised and pruned to each object's main cluster.
 pub fn observe(
@@ -50,8 +86,10 @@ pub fn observe(
 /// The front end's stages that run; all by default.
 #[derive(Clone, Debug, PartialEq)]
 pub struct FrontEnd {
+    pub temporal: bool,
     pub align: bool,
     pub depth: bool,
+    pub edges: bool,
     pub cross: bool,
     pub prune: bool,
 }
@@ -59,8 +97,10 @@ pub struct FrontEnd {
 impl Default for FrontEnd {
     fn default() -> Self {
         Self {
+            temporal: true,
             align: true,
             depth: true,
+            edges: true,
             cross: true,
             prune: true,
         }
@@ -69,14 +109,16 @@ impl Default for FrontEnd {
 
 impl FrontEnd {
     pub const NONE: FrontEnd = FrontEnd {
+        temporal: false,
         align: false,
         depth: false,
+        edges: false,
         cross: false,
         prune: false,
     };
 
     /// All stages, unless the environment variable `MP_FRONT` names the
-    /// ones to run ("align,depth,cross,prune", or "none"): a diagnostic
+    /// ones to run ("temporal,align,depth,edges,cross,prune", or "none"): a diagnostic
     /// switch for measuring what each is worth on a rig.
     pub fn from_env() -> Self {
         let Ok(v) = std::env::var("MP_FRONT") else {
@@ -84,8 +126,10 @@ impl FrontEnd {
         };
         let on = |s: &str| v.split(',').any(|c| c.trim() == s);
         Self {
+            temporal: on("temporal"),
             align: on("align"),
             depth: on("depth"),
+            edges: on("edges"),
             cross: on("cross"),
             prune: on("prune"),
         }
@@ -101,11 +145,11 @@ pub fn observe_with(
     front: &FrontEnd,
     warnings: &mut Vec<String>,
 ) -> Vec<BTreeMap<u32, PointCloud>> {
-    views(session, profile, times, warnings)
+    views_with(session, profile, times, front.temporal, warnings)
         .into_iter()
         .map(|mut views| {
             if front.align {
-                crate::alignment::align(&mut views);
+                crate::alignment::align_with(&mut views, front.edges);
             }
             fuse(&views, front)
                 .into_iter()
@@ -120,12 +164,24 @@ pub fn observe_with(
 }
 
 /// Per requested time: every camera's images nearest to it, decoded, with
-/// their poses as recorded. A camera missing an image or with a broken one
-/// is left out, with a warning.
+/// their poses as recorded, and the depth of the frames after it fused in
+/// ([`temporal`]). A camera missing an image or with a broken one is left
+/// out, with a warning.
 pub fn views(
     session: &Session,
     profile: &Profile,
     times: &[Nanos],
+    warnings: &mut Vec<String>,
+) -> Vec<Vec<View>> {
+    views_with(session, profile, times, true, warnings)
+}
+
+/// [`views`], with the temporal fusion on or off.
+pub fn views_with(
+    session: &Session,
+    profile: &Profile,
+    times: &[Nanos],
+    temporal: bool,
     warnings: &mut Vec<String>,
 ) -> Vec<Vec<View>> {
     let mut wanted: BTreeMap<&str, (usize, usize)> = BTreeMap::new();
@@ -142,8 +198,8 @@ pub fn views(
                 .iter()
                 .map(|_| Shot {
                     color: None,
-                    depth: None,
-                    mask: None,
+                    depth: Vec::new(),
+                    mask: Vec::new(),
                 })
                 .collect()
         })
@@ -157,17 +213,20 @@ pub fn views(
                 return;
             };
             for (k, &t) in times.iter().enumerate() {
-                if msg.log_time + WINDOW < t || msg.log_time > t + WINDOW {
+                let span = if kind == 0 { WINDOW } else { temporal::SPAN };
+                if msg.log_time + WINDOW < t || msg.log_time > t + span {
                     continue;
                 }
-                let d = msg.log_time.abs_diff(t);
-                let slot = match kind {
-                    0 => &mut shots[k][c].color,
-                    1 => &mut shots[k][c].depth,
-                    _ => &mut shots[k][c].mask,
-                };
-                if slot.as_ref().is_none_or(|s| d < s.0) {
-                    *slot = Some((d, Payload::of(msg)));
+                let shot = &mut shots[k][c];
+                match kind {
+                    0 => {
+                        let d = msg.log_time.abs_diff(t);
+                        if shot.color.as_ref().is_none_or(|s| d < s.0) {
+                            shot.color = Some((d, Payload::of(msg)));
+                        }
+                    }
+                    1 => shot.depth.push(Payload::of(msg)),
+                    _ => shot.mask.push(Payload::of(msg)),
                 }
             }
         };
@@ -177,9 +236,9 @@ pub fn views(
         let summary = map.summary().filter(|s| !s.chunk_indexes.is_empty());
         if let Some(summary) = summary {
             for ci in &summary.chunk_indexes {
-                let near = times
-                    .iter()
-                    .any(|&t| ci.message_start_time <= t + WINDOW && ci.message_end_time + WINDOW >= t);
+                let near = times.iter().any(|&t| {
+                    ci.message_start_time <= t + temporal::SPAN && ci.message_end_time + WINDOW >= t
+                });
                 if !near {
                     continue;
                 }
@@ -203,7 +262,7 @@ pub fn views(
             let mut views = Vec::new();
             for (c, cam) in session.cameras.iter().enumerate() {
                 let shot = &shots[k][c];
-                let (Some(depth), Some(mask)) = (&shot.depth, &shot.mask) else {
+                let Some(((depth, mask), later)) = shot.frames(t) else {
                     warnings.push(format!(
                         "camera '{}': no depth or mask image within 0.15 s of t = {:.3} s",
                         cam.name,
@@ -215,11 +274,20 @@ pub fn views(
                     session,
                     profile,
                     cam,
-                    &depth.1,
-                    &mask.1,
+                    depth,
+                    mask,
                     shot.color.as_ref().map(|c| &c.1),
                 ) {
-                    Ok(view) => {
+                    Ok(mut view) => {
+                        if temporal {
+                            // A later frame that does not decode only
+                            // leaves the median one frame shorter.
+                            let others: Vec<View> = later
+                                .iter()
+                                .filter_map(|(d, m)| View::decode(session, profile, cam, d, m, None).ok())
+                                .collect();
+                            temporal::fuse(&mut view, &others);
+                        }
                         if shot.color.is_some() {
                             *frame_sets.entry(cam.name.clone()).or_default() += 1;
                         }
@@ -262,6 +330,11 @@ fn fuse(views: &[View], front: &FrontEnd) -> BTreeMap<u32, PointCloud> {
         } else {
             vec![false; n]
         };
+        let edge_bad = if front.edges {
+            view.spread_band()
+        } else {
+            vec![false; n]
+        };
         let cross_bad = if front.cross {
             cross_check(views, a)
         } else {
@@ -270,7 +343,7 @@ fn fuse(views: &[View], front: &FrontEnd) -> BTreeMap<u32, PointCloud> {
         let origin = view.pose.translation.vector;
         for i in 0..n {
             let id = view.ids[i];
-            if id == 0 || depth_bad[i] || cross_bad[i] {
+            if id == 0 || depth_bad[i] || edge_bad[i] || cross_bad[i] {
                 continue;
             }
             let Some(pw) = view.point(i) else { continue };

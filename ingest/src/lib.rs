@@ -17,6 +17,8 @@
 //! - [`grid`]: a hash grid for fixed-radius neighbours.
 //! - [`perception`]: one frame set's images decoded and checked; spilled
 //!   labels and flying points removed, within and across cameras.
+//! - [`temporal`]: a still scene's frames of one camera fused into one
+//!   depth image (per-pixel median within a label).
 //! - [`clouds`]: segmented world-frame clouds fused over cameras.
 //! - [`gripper_mesh`]: the profile's gripper mesh (OBJ, STL, PLY) as a cloud.
 //! - [`demos`]: object and placement, and the demo samples of each step.
@@ -36,6 +38,7 @@ pub mod messages;
 pub mod perception;
 pub mod profile;
 pub mod session;
+pub mod temporal;
 pub mod tf;
 
 pub use keyframes::{Origin, Phase, Step, keyframes};

@@ -239,6 +239,101 @@ impl View {
     }
 }
 
+/// How far a stereo camera's nearer surface spreads over the farther one
+/// at a depth edge, pixels: the band of a part's silhouette that
+/// [`View::silhouette_band`] drops.
+pub const EDGE_SPREAD: i64 = 2;
+
+/// A camera spreads edges when more than this share of the pixels just
+/// outside its masks carries the part's depth ([`View::edge_spread_share`]):
+/// ray-cast and time-of-flight depth measure under a tenth there, stereo
+/// depth more than half, with masks that bleed too.
+pub const SPREADING: f64 = 0.3;
+
+impl View {
+    /// Of the pixels just outside a part's mask (another label there, and
+    /// two pixels further out a reading more than a silhouette jump behind
+    /// the part), the share that carries the part's depth: about none for a
+    /// camera that measures each pixel on its own, most for one that
+    /// spreads the nearer surface over the farther (stereo).
+    pub fn edge_spread_share(&self) -> f64 {
+        let (w, h) = (self.width as i64, self.height as i64);
+        let jump = 2.0 * SURFACE;
+        let (mut spread, mut seen) = (0usize, 0usize);
+        for v in 0..h {
+            for u in 0..w {
+                let i = (v * w + u) as usize;
+                let (zi, idi) = (self.depth[i], self.ids[i]);
+                if zi <= 0.0 {
+                    continue;
+                }
+                for (du, dv) in [(1i64, 0i64), (-1, 0), (0, 1), (0, -1)] {
+                    let (ju, jv, ku, kv) = (u - du, v - dv, u + 2 * du, v + 2 * dv);
+                    if ju < 0 || jv < 0 || ju >= w || jv >= h || ku < 0 || kv < 0 || ku >= w || kv >= h {
+                        continue;
+                    }
+                    let (j, k) = ((jv * w + ju) as usize, (kv * w + ku) as usize);
+                    let (idj, zj, zk) = (self.ids[j], self.depth[j], self.depth[k]);
+                    if idj == 0 || idj == idi || zj <= 0.0 || self.ids[k] != idi || zk <= zj + jump {
+                        continue;
+                    }
+                    seen += 1;
+                    if (zi - zj).abs() <= SURFACE {
+                        spread += 1;
+                    }
+                }
+            }
+        }
+        spread as f64 / seen.max(1) as f64
+    }
+
+    /// [`View::silhouette_band`] if this camera spreads edges
+    /// ([`SPREADING`]), else nothing flagged: a camera that measures each
+    /// pixel on its own keeps its parts' true edges.
+    pub fn spread_band(&self) -> Vec<bool> {
+        if self.edge_spread_share() > SPREADING {
+            self.silhouette_band()
+        } else {
+            vec![false; self.width * self.height]
+        }
+    }
+
+    /// Pixels within [`EDGE_SPREAD`] pixels of a reading more than a
+    /// silhouette jump farther: the band where a stereo camera spreads a
+    /// nearer surface over what lies behind it. A mask from colour that
+    /// bleeds outward meets that depth there, so neither check above can
+    /// tell the band from the part; it is dropped from the parts' clouds
+    /// (what it covers of a part's true edge another camera sees face on)
+    /// and from the cameras' alignment, whose sides it would move outward.
+    /// Holes do not count as farther: a texture-less patch says nothing of
+    /// the depth behind.
+    pub fn silhouette_band(&self) -> Vec<bool> {
+        let (w, h) = (self.width as i64, self.height as i64);
+        let mut out = vec![false; self.width * self.height];
+        let jump = 2.0 * SURFACE;
+        for (i, flag) in out.iter_mut().enumerate() {
+            let z = self.depth[i];
+            if z <= 0.0 {
+                continue;
+            }
+            let (u, v) = ((i % self.width) as i64, (i / self.width) as i64);
+            'window: for dv in -EDGE_SPREAD..=EDGE_SPREAD {
+                for du in -EDGE_SPREAD..=EDGE_SPREAD {
+                    let (uu, vv) = (u + du, v + dv);
+                    if uu < 0 || vv < 0 || uu >= w || vv >= h {
+                        continue;
+                    }
+                    if self.depth[(vv * w + uu) as usize] > z + jump {
+                        *flag = true;
+                        break 'window;
+                    }
+                }
+            }
+        }
+        out
+    }
+}
+
 /// For each labelled pixel of `views[a]`: is it contradicted by the other
 /// cameras? Votes against: another camera sees farther than the point all
 /// around where it projects (free space), or sees the same surface there

@@ -86,6 +86,16 @@ enum Command {
         /// the gap) instead of mostly dropping out.
         #[arg(long)]
         flying_pixels: bool,
+        /// Depth as an active stereo camera (RealSense D455: 95 mm baseline,
+        /// 0.08 px disparity error) records it, in place of the
+        /// time-of-flight noise model: noise correlated over a 5 px matching
+        /// window (σ_z = z²·σ_d/(f·B)), the nearer surface spread 1-2 px over
+        /// the farther at depth edges, structures under 4 px wide given the
+        /// background's depth, and holes (occlusion bands beside near objects,
+        /// texture-less patches on 3 % of the image that persist between
+        /// frames). Combines with --calib-error, --mask-bleed and --cameras.
+        #[arg(long)]
+        stereo_depth: bool,
         /// Record image_transport's compressed topics instead of raw images:
         /// jpeg colour at quality 90 on <cam>/color/image_raw/compressed,
         /// png masks on <cam>/mask/compressed, and compressed_depth's png
@@ -186,6 +196,7 @@ fn main() -> anyhow::Result<()> {
             calib_error,
             mask_bleed,
             flying_pixels,
+            stereo_depth,
             compressed,
             foxglove,
         } => {
@@ -217,6 +228,7 @@ fn main() -> anyhow::Result<()> {
                     calib_error,
                     mask_bleed,
                     flying_pixels,
+                    stereo: stereo_depth.then(mp_datasets::stereo::Stereo::default),
                 },
                 compressed,
                 foxglove,
