@@ -208,3 +208,56 @@ fn policy_dev_more_demos_place_blocks_no_worse() {
         assert_eq!(three, n, "{task}: {three}/{n} from three demos");
     }
 }
+
+/// A 2 × 2 × 7 cm peg in a hole with 3 mm of play is held where the
+/// fingers close, so the pick must be right across the peg (TCP y) and
+/// square to it: turned by a few degrees, the fingers close on an edge
+/// first and the peg moves. From one demo, main's picks were within
+/// 0.4 mm across but 3.0-4.6° off in 4 of 8; with the still frames fused
+/// (a per-pixel median over each camera's frames before the step) every
+/// pick is within 0.5 mm across and 2° in rotation.
+#[test]
+fn policy_dev_peg_picks_are_square_and_centred() {
+    let Some(dir) = policy_dev() else { return };
+    // The peg's section is square and the fingers are alike: a quarter turn
+    // about the approach (the peg's axis) is the same grasp.
+    let turns: Vec<Pose> = (0..4)
+        .map(|k| {
+            Pose::from_parts(
+                nalgebra::Translation3::identity(),
+                nalgebra::UnitQuaternion::from_axis_angle(
+                    &nalgebra::Vector3::z_axis(),
+                    k as f64 * std::f64::consts::FRAC_PI_2,
+                ),
+            )
+        })
+        .collect();
+    let mut bad = Vec::new();
+    let runs = run(&dir, "peg-in-hole", 1);
+    for r in &runs {
+        let e = r.expert(1, Phase::Pick);
+        let Some(p) = r.predicted(1, Phase::Pick) else {
+            bad.push(format!("{}: no pick", r.name));
+            continue;
+        };
+        let (d, turn) = turns
+            .iter()
+            .map(|q| {
+                let e = e * q;
+                let d = e.inverse() * p;
+                (d, d.rotation.angle().to_degrees())
+            })
+            .min_by(|a, b| a.1.total_cmp(&b.1))
+            .unwrap();
+        let across = d.translation.vector.y.abs() * 1e3;
+        eprintln!("{}: {across:.2} mm across, {turn:.2}° turned", r.name);
+        if across > 0.5 || turn > 2.0 {
+            bad.push(format!(
+                "{}: {across:.2} mm across the peg, {turn:.2}° turned",
+                r.name
+            ));
+        }
+    }
+    assert_eq!(runs.len(), 8);
+    assert!(bad.is_empty(), "{bad:#?}");
+}

@@ -48,7 +48,7 @@ pub fn infer_log(
     let views = observe(&session, profile, &times, voxel, &mut warnings);
     let mut out = Vec::new();
     let mut scenes = Vec::new();
-    for (k, (step, object, placement)) in steps.iter().enumerate() {
+    for (step, object, placement) in &steps {
         let phases = Phase::ALL;
         let keys = phases.map(|ph| mp_library::key_for(ph, object, placement));
         let refuse_all = |out: &mut Vec<Prediction>, why: &str| {
@@ -56,7 +56,9 @@ pub fn infer_log(
                 out.push(refusal(*step, *phase, key, why.to_owned()));
             }
         };
-        let Some(view) = views.get(k) else {
+        // The observations are the steps' own, by step number (1-based):
+        // a step the library lacks must not shift the later ones.
+        let Some(view) = (*step as usize).checked_sub(1).and_then(|i| views.get(i)) else {
             refuse_all(
                 &mut out,
                 "needs the scene after the previous step, which this log does not show",
@@ -88,7 +90,7 @@ pub fn infer_log(
         for (i, p) in preds.iter_mut().enumerate() {
             p.expert = expert
                 .as_ref()
-                .and_then(|e| e.get(k))
+                .and_then(|e| e.get((*step as usize).checked_sub(1)?))
                 .map(|s| [&s.pick, &s.preplace, &s.place][i].tcp);
         }
         out.extend(preds);

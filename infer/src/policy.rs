@@ -207,11 +207,19 @@ impl DemoBank {
             Some(clouds.len() - 1)
         };
         let mut by_key: BTreeMap<String, Vec<Demo>> = BTreeMap::new();
+        // `demos` counts per task and key: two tasks may share a key ("pick
+        // up the red_block"), and one task's demos must not crowd out the
+        // other's.
+        let mut taken: BTreeMap<(String, String), usize> = BTreeMap::new();
         for s in samples {
-            let list = by_key.entry(s.key.clone()).or_default();
-            if cfg.demos.is_some_and(|n| list.len() >= n) {
+            let task_key = (s.task.clone(), s.key.clone());
+            if cfg
+                .demos
+                .is_some_and(|n| taken.get(&task_key).is_some_and(|&t| t >= n))
+            {
                 continue;
             }
+            let list = by_key.entry(s.key.clone()).or_default();
             let pick = s.phase == Phase::Pick;
             let sides = match cfg.variant {
                 Variant::PartAware => {
@@ -258,6 +266,7 @@ impl DemoBank {
                     (on(source_a), on(Source::ObservedB))
                 }
             };
+            *taken.entry(task_key).or_default() += 1;
             list.push(Demo {
                 sample: s,
                 a: sides.0,

@@ -17,13 +17,16 @@
 
 use crate::perception::View;
 
-/// Frames fused per camera, the reference included.
-pub const MAX_FRAMES: usize = 5;
+/// Frames fused per camera, the reference included: a 5 Hz camera gives 5
+/// or 6 within [`SPAN`], a 30 Hz one is cut at this many.
+pub const MAX_FRAMES: usize = 8;
 
-/// How far after the requested time frames are taken, nanoseconds: the
-/// parts are at rest for at least this long after each observation time
-/// (half a second after a release, or the start of the recording).
-pub const SPAN: u64 = 600_000_000;
+/// How far after the requested time frames are taken, nanoseconds. The
+/// parts rest for at least this long after each observation time (the
+/// start of the recording, or half a second after a release: an expert
+/// reaches the next part in no less than a second and a half). A gripper
+/// moving in the view meanwhile is left out by its label.
+pub const SPAN: u64 = 1_000_000_000;
 
 /// A frame whose camera moved more than this (metres, or radians) from the
 /// reference's pose is not of the same view (a wrist camera).

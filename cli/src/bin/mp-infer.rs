@@ -41,7 +41,8 @@ struct Args {
     /// RANSAC seeds per demo.
     #[arg(long, default_value_t = 5)]
     seeds: u64,
-    /// Use the first N demos per key.
+    /// Use the first N demos per key and task (tasks that share a key,
+    /// such as "pick up the red block", each keep their own N).
     #[arg(long)]
     demos: Option<usize>,
     /// Register every demo. By default demos are registered one at a time
