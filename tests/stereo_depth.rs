@@ -200,9 +200,10 @@ fn a_flat_face_under_stereo_noise_is_refined_by_the_still_frames() {
             one * 1e3,
             fused * 1e3
         );
-        // The margin: four frames at 5 Hz halve stereo's 2.5 mm at 0.9 m at
-        // best; the bar is the clean cloud's error plus 2 mm.
-        assert!(fused < ideal + 0.002, "fused {:.2} mm", fused * 1e3);
+        // The margin: five or six frames at 5 Hz, of noise that is smooth
+        // over the matching window, take stereo's 2.5 mm per pixel at 0.9 m
+        // down by a quarter; the bar is the clean cloud's error plus 2.5 mm.
+        assert!(fused < ideal + 0.0025, "fused {:.2} mm", fused * 1e3);
         assert!(
             fused < 0.85 * one,
             "fused {:.2} mm against {:.2} mm",
