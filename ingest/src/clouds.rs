@@ -30,6 +30,37 @@ struct Shot {
     mask: Vec<Payload>,
 }
 
+/// How many of a shot's depth (or mask) messages after the requested time
+/// are kept: the reference frame, the later ones [`temporal`] fuses, and
+/// one to spare for pairing masks with depth.
+const AFTER_KEPT: usize = temporal::MAX_FRAMES + 1;
+
+/// Keeps one depth or mask message of a shot (made by `payload` only if
+/// kept): every one up to the requested time `t` (a window's worth), and
+/// of those after it only the earliest [`AFTER_KEPT`], whatever order
+/// they are read in, so a 30 Hz camera does not hold a second of full
+/// frames per step.
+fn admit(list: &mut Vec<Payload>, log_time: Nanos, t: Nanos, payload: impl FnOnce() -> Payload) {
+    if log_time <= t {
+        list.push(payload());
+        return;
+    }
+    let after = list.iter().filter(|p| p.log_time > t).count();
+    if after < AFTER_KEPT {
+        list.push(payload());
+        return;
+    }
+    let latest = list
+        .iter()
+        .enumerate()
+        .filter(|(_, p)| p.log_time > t)
+        .max_by_key(|(_, p)| p.log_time)
+        .map(|(i, _)| i);
+    if let Some(i) = latest.filter(|&i| log_time < list[i].log_time) {
+        list[i] = payload();
+    }
+}
+
 /// One frame's depth and mask messages.
 type Frame<'a> = (&'a Payload, &'a Payload);
 
@@ -225,8 +256,8 @@ pub fn views_with(
                             shot.color = Some((d, Payload::of(msg)));
                         }
                     }
-                    1 => shot.depth.push(Payload::of(msg)),
-                    _ => shot.mask.push(Payload::of(msg)),
+                    1 => admit(&mut shot.depth, msg.log_time, t, || Payload::of(msg)),
+                    _ => admit(&mut shot.mask, msg.log_time, t, || Payload::of(msg)),
                 }
             }
         };
@@ -459,4 +490,33 @@ pub fn cloud_distance(a: &PointCloud, b: &PointCloud) -> f64 {
         }
     }
     best.sqrt()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_fast_camera_keeps_the_earliest_frames_after_the_time() {
+        let at = |ns: Nanos| Payload {
+            log_time: ns,
+            ..Payload::default()
+        };
+        let t = 1_000;
+        let mut list = Vec::new();
+        // Read out of order: 30 frames after t, 3 before it.
+        let mut times: Vec<Nanos> = (1..=30).map(|k| t + 7 * ((k * 13) % 31)).collect();
+        times.extend([t - 20, t - 10, t]);
+        for &ns in &times {
+            admit(&mut list, ns, t, || at(ns));
+        }
+        let mut kept: Vec<Nanos> = list.iter().map(|p| p.log_time).collect();
+        kept.sort_unstable();
+        let mut want: Vec<Nanos> = times.iter().copied().filter(|&x| x > t).collect();
+        want.sort_unstable();
+        want.truncate(AFTER_KEPT);
+        let mut expected = vec![t - 20, t - 10, t];
+        expected.extend(want);
+        assert_eq!(kept, expected);
+    }
 }
