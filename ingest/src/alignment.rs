@@ -58,20 +58,20 @@ struct Surface {
     normals: Vec<Vector3<f64>>,
 }
 
-fn surface(view: &View, drop_spread_edges: bool) -> Surface {
+fn surface(view: &View, skip: Option<&[bool]>) -> Surface {
     let (w, h) = (view.width, view.height);
     let mut s = Surface {
         points: Vec::new(),
         normals: Vec::new(),
     };
-    // A stereo camera's spread edges would move every side outward.
-    let band = if drop_spread_edges {
-        view.spread_band()
-    } else {
-        vec![false; w * h]
-    };
     let cloud: Vec<Option<Point3<f64>>> = (0..w * h)
-        .map(|i| if band[i] { None } else { view.local_point(i) })
+        .map(|i| {
+            if skip.is_some_and(|b| b.get(i) == Some(&true)) {
+                None
+            } else {
+                view.local_point(i)
+            }
+        })
         .collect();
     let local = |u: usize, v: usize| cloud[v * w + u];
     for v in STRIDE..h.saturating_sub(STRIDE) {
@@ -232,16 +232,22 @@ impl Round<'_> {
 /// share. Returns the correction applied to each view (world-side), or
 /// `None` when there is nothing to align or the corrections look wrong.
 pub fn align(views: &mut [View]) -> Option<Vec<Pose>> {
-    align_with(views, true)
+    let bands: Vec<Vec<bool>> = views.iter().map(View::spread_band).collect();
+    align_with(views, &bands)
 }
 
-/// [`align`], with a stereo camera's spread edges left out
-/// ([`View::spread_band`]) or kept.
-pub fn align_with(views: &mut [View], drop_spread_edges: bool) -> Option<Vec<Pose>> {
+/// [`align`], leaving out the pixels `skip[k]` flags in view `k` (none
+/// where `skip` is short): a stereo camera's spread edges
+/// ([`View::spread_band`]), which would move every side outward.
+pub fn align_with(views: &mut [View], skip: &[Vec<bool>]) -> Option<Vec<Pose>> {
     if views.len() < 2 {
         return None;
     }
-    let surfaces: Vec<Surface> = views.par_iter().map(|v| surface(v, drop_spread_edges)).collect();
+    let surfaces: Vec<Surface> = views
+        .par_iter()
+        .enumerate()
+        .map(|(k, v)| surface(v, skip.get(k).map(Vec::as_slice)))
+        .collect();
     // Grids in each camera's own frame, built once: a camera's points do
     // not move in its frame, only its pose does.
     let grids: Vec<[Grid; 2]> = surfaces

@@ -179,10 +179,17 @@ pub fn observe_with(
     views_with(session, profile, times, front.temporal, warnings)
         .into_iter()
         .map(|mut views| {
+            // Depth alone decides the band, so it is found once, before the
+            // alignment moves the poses, and serves both stages.
+            let bands: Vec<Vec<bool>> = if front.edges {
+                views.iter().map(View::spread_band).collect()
+            } else {
+                Vec::new()
+            };
             if front.align {
-                crate::alignment::align_with(&mut views, front.edges);
+                crate::alignment::align_with(&mut views, &bands);
             }
-            fuse(&views, front)
+            fuse(&views, &bands, front)
                 .into_iter()
                 .map(|(id, c)| {
                     let c = voxel_downsample(&crop(c, profile), voxel);
@@ -352,7 +359,8 @@ pub fn views_with(
 
 /// Every camera's trusted labelled points, by instance id, with colors and
 /// a unit vector toward the camera that saw each.
-fn fuse(views: &[View], front: &FrontEnd) -> BTreeMap<u32, PointCloud> {
+/// `bands[k]` flags view `k`'s spread edges (none where it is short).
+fn fuse(views: &[View], bands: &[Vec<bool>], front: &FrontEnd) -> BTreeMap<u32, PointCloud> {
     let mut parts: BTreeMap<u32, PointCloud> = BTreeMap::new();
     for (a, view) in views.iter().enumerate() {
         let n = view.width * view.height;
@@ -361,11 +369,7 @@ fn fuse(views: &[View], front: &FrontEnd) -> BTreeMap<u32, PointCloud> {
         } else {
             vec![false; n]
         };
-        let edge_bad = if front.edges {
-            view.spread_band()
-        } else {
-            vec![false; n]
-        };
+        let edge_bad = |i: usize| bands.get(a).and_then(|b| b.get(i)) == Some(&true);
         let cross_bad = if front.cross {
             cross_check(views, a)
         } else {
@@ -374,7 +378,7 @@ fn fuse(views: &[View], front: &FrontEnd) -> BTreeMap<u32, PointCloud> {
         let origin = view.pose.translation.vector;
         for i in 0..n {
             let id = view.ids[i];
-            if id == 0 || depth_bad[i] || edge_bad[i] || cross_bad[i] {
+            if id == 0 || depth_bad[i] || edge_bad(i) || cross_bad[i] {
                 continue;
             }
             let Some(pw) = view.point(i) else { continue };

@@ -91,7 +91,8 @@ pub struct View {
 /// error, well below the jumps at silhouettes (centimetres).
 const SURFACE: f32 = 0.012;
 /// Half-width of the windows searched, pixels: a bleed of up to two pixels,
-/// and the same slack for another camera's misprojection.
+/// the same slack for another camera's misprojection, and as far as a
+/// stereo camera spreads a nearer surface over the farther.
 const REACH: i64 = 2;
 
 impl View {
@@ -239,11 +240,6 @@ impl View {
     }
 }
 
-/// How far a stereo camera's nearer surface spreads over the farther one
-/// at a depth edge, pixels: the band of a part's silhouette that
-/// [`View::silhouette_band`] drops.
-pub const EDGE_SPREAD: i64 = 2;
-
 /// A camera spreads edges when more than this share of the pixels just
 /// outside its masks carries the part's depth ([`View::edge_spread_share`]):
 /// ray-cast and time-of-flight depth measure under a tenth there, stereo
@@ -298,7 +294,7 @@ impl View {
         }
     }
 
-    /// Pixels within [`EDGE_SPREAD`] pixels of a reading more than a
+    /// Pixels within [`REACH`] (2) pixels of a reading more than a
     /// silhouette jump farther: the band where a stereo camera spreads a
     /// nearer surface over what lies behind it. A mask from colour that
     /// bleeds outward meets that depth there, so neither check above can
@@ -308,7 +304,6 @@ impl View {
     /// Holes do not count as farther: a texture-less patch says nothing of
     /// the depth behind.
     pub fn silhouette_band(&self) -> Vec<bool> {
-        let (w, h) = (self.width as i64, self.height as i64);
         let mut out = vec![false; self.width * self.height];
         let jump = 2.0 * SURFACE;
         for (i, flag) in out.iter_mut().enumerate() {
@@ -317,18 +312,7 @@ impl View {
                 continue;
             }
             let (u, v) = ((i % self.width) as i64, (i / self.width) as i64);
-            'window: for dv in -EDGE_SPREAD..=EDGE_SPREAD {
-                for du in -EDGE_SPREAD..=EDGE_SPREAD {
-                    let (uu, vv) = (u + du, v + dv);
-                    if uu < 0 || vv < 0 || uu >= w || vv >= h {
-                        continue;
-                    }
-                    if self.depth[(vv * w + uu) as usize] > z + jump {
-                        *flag = true;
-                        break 'window;
-                    }
-                }
-            }
+            *flag = self.window(u, v).any(|j| self.depth[j] > z + jump);
         }
         out
     }
