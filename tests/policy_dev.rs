@@ -155,7 +155,9 @@ fn policy_dev_blocks_are_grasped_from_above_on_centre() {
 /// demo's size, with the score's backward cap as wide as its forward one
 /// (the demo's handle, turned away, then costs what it is off), every
 /// grasp is within 1 cm of the expert's with three demos; with one, six
-/// of eight were, and seven with each camera's still frames fused.
+/// of eight were, seven with each camera's still frames fused, and all
+/// eight once the demo's side that the observed cameras did not see no
+/// longer outweighed the handle (`evaluate::Unseen`).
 #[test]
 fn policy_dev_mug_grasps_find_the_handle() {
     let Some(dir) = policy_dev() else { return };
@@ -171,7 +173,7 @@ fn policy_dev_mug_grasps_find_the_handle() {
     let three = near(&run(&dir, "mug-on-plate", 3));
     eprintln!("mug grasps within 1 cm: {one}/8 from one demo, {three}/8 from three");
     assert_eq!(three, 8, "{three}/8 from three demos");
-    assert!(one >= 7, "{one}/8 from one demo");
+    assert_eq!(one, 8, "{one}/8 from one demo");
 }
 
 /// More demos are never worse: on the tasks with a 1 cm placement (the

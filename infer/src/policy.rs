@@ -24,7 +24,7 @@ use mp_library::{DemoSample, Phase, PointCloud, Pose};
 use rayon::prelude::*;
 
 use crate::registration::evaluate::evaluate;
-use crate::registration::{PreparedCloud, Registration, RegistrationConfig, register_seeds};
+use crate::registration::{PreparedCloud, Registration, RegistrationConfig, Unseen, register_seeds};
 
 /// Which cloud each observed part is registered onto.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
@@ -108,6 +108,10 @@ impl Default for PolicyConfig {
                 RegistrationConfig {
                     up: Some([0.0, 0.0, 1.0]),
                     score_cap_target: r.score_cap,
+                    score_unseen: Some(Unseen {
+                        cap: r.voxel,
+                        margin: 0.5 * r.voxel,
+                    }),
                     ..r
                 }
             },
@@ -169,13 +173,6 @@ pub struct DemoBank {
     clouds: Vec<PreparedCloud>,
 }
 
-fn bare(c: &PointCloud) -> PointCloud {
-    PointCloud {
-        normals: None,
-        ..c.clone()
-    }
-}
-
 fn cloud_hash(c: &PointCloud) -> u64 {
     let mut h: u64 = 0xcbf2_9ce4_8422_2325;
     let mut eat = |v: u32| {
@@ -201,7 +198,14 @@ impl DemoBank {
             if let Some(&i) = seen.get(&key) {
                 return Some(i);
             }
-            let p = PreparedCloud::canonical(&bare(c), r.voxel, &r.normals, "demo part").ok()?;
+            // A library stores no view hints: its outward normals turn into
+            // the material inside a hole, so a demo's cloud hides nothing
+            // (see `evaluate::Unseen`).
+            let bare = PointCloud {
+                normals: None,
+                ..c.clone()
+            };
+            let p = PreparedCloud::canonical(&bare, r.voxel, &r.normals, "demo part").ok()?;
             clouds.push(p);
             seen.insert(key, clouds.len() - 1);
             Some(clouds.len() - 1)
@@ -485,7 +489,7 @@ impl Scale {
                     [s.x as f32, s.y as f32, s.z as f32]
                 })
                 .collect(),
-            normals: None,
+            // View hints are directions: a scale about the foot keeps them.
             ..c.clone()
         }
     }
@@ -743,7 +747,8 @@ pub fn predict_step(
     let keys = phases.map(|ph| mp_library::key_for(ph, object, placement));
     let r = &cfg.registration;
     let prep = |c: &PointCloud, name: &str| {
-        PreparedCloud::canonical(&bare(c), r.voxel, &r.normals, "observed part")
+        PreparedCloud::canonical(c, r.voxel, &r.normals, "observed part")
+            .map(PreparedCloud::with_view_hints)
             .map_err(|e| format!("the {name}'s cloud: {e}"))
     };
     let (obs_b, obs_a) = match (prep(observed_object, object), prep(observed_placement, placement)) {
@@ -768,6 +773,7 @@ pub fn predict_step(
                 && let Some(s) = scale_to(observed_object, &bank.clouds[target])
                 && let Ok(c) =
                     PreparedCloud::canonical(&s.apply(observed_object), r.voxel, &r.normals, "observed part")
+                        .map(PreparedCloud::with_view_hints)
             {
                 scaled.insert(target, (c, s));
             }

@@ -116,7 +116,17 @@ pub fn evaluate_serial(
 /// where a grid cell would list most of a small cloud), asking a grid of a
 /// quarter of the cap first: a point found within it is the nearest, and
 /// most points of a candidate worth scoring have one.
-fn mean_capped(points: &[[f32; 3]], tree: &KdTree, pose: &Isometry3<f64>, cap: f64, grid: bool) -> f64 {
+///
+/// `hidden`: the tree's normals and a cap for points behind its surface
+/// (see `Unseen`).
+fn mean_capped(
+    points: &[[f32; 3]],
+    tree: &KdTree,
+    pose: &Isometry3<f64>,
+    cap: f64,
+    grid: bool,
+    hidden: Option<(&[[f32; 3]], Unseen)>,
+) -> f64 {
     if points.is_empty() {
         return cap;
     }
@@ -129,17 +139,67 @@ fn mean_capped(points: &[[f32; 3]], tree: &KdTree, pose: &Isometry3<f64>, cap: f
                     let q = pose * Point3::new(p[0] as f64, p[1] as f64, p[2] as f64);
                     let q = [q.x as f32, q.y as f32, q.z as f32];
                     let found = near.nearest(&q);
-                    if grid {
+                    let found = if grid {
                         found
                     } else {
                         found.or_else(|| tree.nearest(&q))
+                    };
+                    let Some((j, d2)) = found else {
+                        return cap;
+                    };
+                    let d = (d2 as f64).sqrt();
+                    match hidden {
+                        Some((normals, u)) if d > u.cap && u.behind(&q, tree.point(j), normals.get(j)) => {
+                            u.cap
+                        }
+                        _ => d.min(cap),
                     }
-                    .map_or(cap, |(_, d2)| (d2 as f64).sqrt().min(cap))
                 })
                 .sum::<f64>()
         })
         .collect();
     parts.iter().sum::<f64>() / points.len() as f64
+}
+
+/// How far a point that lies behind the other cloud's surface counts.
+///
+/// Two views of one object rarely see the same sides. Where the observed
+/// views missed a side that the demo's saw, the demo's points there lie
+/// *behind* the observed surface (inside the object, seen from its
+/// cameras), and under the right pose they are centimetres from any
+/// observed point; a wrong pose that turns the seen sides onto each other
+/// explains them better. A point *in front of* the other's surface is in
+/// space that cloud's cameras saw empty, which only a wrong pose puts
+/// there (a mug's handle turned into the air). So a point behind counts at
+/// most `cap`, one in front its full distance.
+///
+/// Which side was seen comes from view hints (the direction toward the
+/// camera that saw each point), which the ingest front end attaches to
+/// the observed clouds; a demo library stores none, so the policy tests
+/// only the demo's points against the observed surface. On policy-dev's
+/// mug from one demo, the episode whose grasp went 12 cm off scored the
+/// right yaw 0.24 mm worse than the wrong one; with this, 0.6 mm better.
+/// Outward normals are no substitute: inside a hole they point into the
+/// material, and the test then hid the hole's misfit (the peg's hole
+/// block, turned 90°, won at 4.5 mm off).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Unseen {
+    /// Metres a point behind the surface counts at most.
+    pub cap: f64,
+    /// Metres behind the surface (along the nearest point's normal) a
+    /// point must lie to count as hidden: noise puts seen points on
+    /// either side by a little.
+    pub margin: f64,
+}
+
+impl Unseen {
+    fn behind(&self, q: &[f32; 3], p: Option<[f32; 3]>, n: Option<&[f32; 3]>) -> bool {
+        let (Some(p), Some(n)) = (p, n) else {
+            return false;
+        };
+        let along: f32 = (0..3).map(|a| (q[a] - p[a]) * n[a]).sum();
+        (along as f64) < -self.margin
+    }
 }
 
 /// Two-way truncated Chamfer distance of a pose, metres: the mean of (each
@@ -166,8 +226,58 @@ pub fn truncated_chamfer(
     cap: f64,
     target_cap: f64,
 ) -> f64 {
-    let forward = mean_capped(source, target_tree, pose, cap, false);
-    let backward = mean_capped(target, source_tree, &pose.inverse(), target_cap, true);
+    truncated_chamfer_seen(
+        source,
+        source_tree,
+        target,
+        target_tree,
+        pose,
+        cap,
+        target_cap,
+        None,
+    )
+}
+
+/// Each cloud's normals turned toward the cameras that saw it, where it
+/// carries view hints, and how far a hidden point counts (see `Unseen`).
+/// A cloud without hints hides nothing: outward normals turn into the
+/// material inside a hole.
+#[derive(Clone, Copy)]
+pub struct Sides<'a> {
+    pub source: Option<&'a [[f32; 3]]>,
+    pub target: Option<&'a [[f32; 3]]>,
+    pub unseen: Unseen,
+}
+
+/// `truncated_chamfer`, with each direction's points that lie behind the
+/// other cloud's seen surface counted at most `Unseen::cap`.
+#[allow(clippy::too_many_arguments)]
+pub fn truncated_chamfer_seen(
+    source: &[[f32; 3]],
+    source_tree: &KdTree,
+    target: &[[f32; 3]],
+    target_tree: &KdTree,
+    pose: &Isometry3<f64>,
+    cap: f64,
+    target_cap: f64,
+    sides: Option<Sides<'_>>,
+) -> f64 {
+    let forward = mean_capped(
+        source,
+        target_tree,
+        pose,
+        cap,
+        false,
+        sides.and_then(|s| s.target.zip(Some(s.unseen))),
+    );
+    let backward = mean_capped(
+        target,
+        source_tree,
+        &pose.inverse(),
+        target_cap,
+        true,
+        sides.and_then(|s| s.source.zip(Some(s.unseen))),
+    );
     0.5 * (forward + backward)
 }
 
@@ -247,7 +357,7 @@ mod tests {
                 .iter()
                 .sum::<f64>()
                 / source.len() as f64;
-            let got = mean_capped(&source, &tree, &pose, cap, false);
+            let got = mean_capped(&source, &tree, &pose, cap, false, None);
             assert_eq!(
                 got.to_bits(),
                 by_tree.to_bits(),

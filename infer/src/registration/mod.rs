@@ -35,7 +35,7 @@ use std::collections::BTreeMap;
 use mp_library::{CloudError, Pose};
 
 pub use correspondence::{CorrespondenceConfig, Matcher};
-pub use evaluate::Fit;
+pub use evaluate::{Fit, Unseen};
 pub use fpfh::FpfhConfig;
 pub use icp::IcpConfig;
 pub use multistart::MultistartConfig;
@@ -78,6 +78,11 @@ pub struct RegistrationConfig {
     /// The same cap for the other direction (target points to the moved
     /// source). Default 2.5·voxel.
     pub score_cap_target: f64,
+    /// Where set, the score counts a point that lies behind the other
+    /// cloud's surface (a side the other's cameras did not see) at most
+    /// this much (see `evaluate::Unseen`). Default `None`: every point
+    /// counts its distance, as a pair of full scans wants.
+    pub score_unseen: Option<Unseen>,
     /// Stop drawing RANSAC seeds once the two best guesses so far agree
     /// (within two voxels and 3°, the test that also keeps them from being
     /// refined twice): further seeds on the same correspondences land on
@@ -114,6 +119,7 @@ impl RegistrationConfig {
             score_cap: 10.0 * voxel,
             score_cap_target: 2.5 * voxel,
             color_weight: 0.01,
+            score_unseen: None,
             stop_when_seeds_agree: true,
             up: None,
         }

@@ -37,6 +37,11 @@ impl KdTree {
         }
     }
 
+    /// Point `i` of the cloud the tree was built on.
+    pub fn point(&self, i: usize) -> Option<[f32; 3]> {
+        self.points.get(i).copied()
+    }
+
     /// Nearest-within-`radius` queries, answered by a [`FixedRadiusGrid`]
     /// for that radius (built on first use, then shared), or by the tree
     /// when no grid can be built. Fetch once, query many times.

@@ -9,7 +9,7 @@ use nalgebra::Vector3;
 use rayon::prelude::*;
 
 use super::correspondence::match_features;
-use super::evaluate::{color_disagreement, evaluate, truncated_chamfer};
+use super::evaluate::{Sides, color_disagreement, evaluate, truncated_chamfer_seen};
 use super::icp::{IcpConfig, icp_level_tracked};
 use super::multistart::{multistart, multistart_from, upright_grid};
 use super::prepared::{Level, PreparedCloud};
@@ -164,7 +164,10 @@ fn covers_itself(level: &Level, turn: &Pose, max_d: f64) -> bool {
 
 /// A pose's shape cost between two base levels (see `truncated_chamfer`).
 fn shape_cost(sj: &Level, tj: &Level, pose: &Pose, cfg: &RegistrationConfig) -> f64 {
-    truncated_chamfer(
+    fn seen(l: &Level) -> Option<&[[f32; 3]]> {
+        l.has_view_hints().then(|| l.seen_normals())
+    }
+    truncated_chamfer_seen(
         sj.points(),
         &sj.tree,
         tj.points(),
@@ -172,6 +175,11 @@ fn shape_cost(sj: &Level, tj: &Level, pose: &Pose, cfg: &RegistrationConfig) -> 
         pose,
         cfg.score_cap,
         cfg.score_cap_target,
+        cfg.score_unseen.map(|unseen| Sides {
+            source: seen(sj),
+            target: seen(tj),
+            unseen,
+        }),
     )
 }
 
@@ -616,6 +624,7 @@ pub fn register_seeds(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::registration::NormalConfig;
     use nalgebra::{UnitQuaternion, Vector3};
 
     /// `ranking_cost` gives, for a registration's answer in the caller's
@@ -674,6 +683,96 @@ mod tests {
     /// A 20 cm disc seen face on covers itself under any turn about its
     /// axis, and under no tilt; a shift by half the disc is no symmetry
     /// either.
+    /// A mug (8 cm body, a 3 cm handle) as cameras at the given azimuths (degrees)
+    /// see it: the points whose outward normal faces one of them, each
+    /// with the direction toward that camera as its view hint.
+    fn mug_seen_from(azimuths_deg: &[f64], handle: f64) -> PointCloud {
+        let mut surface: Vec<([f64; 3], [f64; 3])> = Vec::new();
+        for k in 0..34 {
+            let z = 0.003 * k as f64;
+            for i in 0..84 {
+                let a = i as f64 * std::f64::consts::TAU / 84.0;
+                surface.push(([0.04 * a.cos(), 0.04 * a.sin(), z], [a.cos(), a.sin(), 0.0]));
+            }
+        }
+        // The handle: a 1.2 cm bar at azimuth `handle`, 3 cm out, 3-7 cm up.
+        let (c, s) = (handle.to_radians().cos(), handle.to_radians().sin());
+        for k in 0..14 {
+            let z = 0.03 + 0.003 * k as f64;
+            for j in 0..10 {
+                let r = 0.04 + 0.003 * j as f64;
+                for (w, n) in [(-0.006, [s, -c, 0.0]), (0.006, [-s, c, 0.0])] {
+                    surface.push(([r * c - w * s, r * s + w * c, z], n));
+                }
+            }
+        }
+        let cams: Vec<[f64; 3]> = azimuths_deg
+            .iter()
+            .map(|a| [a.to_radians().cos(), a.to_radians().sin(), 0.5])
+            .collect();
+        let mut cloud = PointCloud {
+            normals: Some(Vec::new()),
+            ..PointCloud::default()
+        };
+        for (p, n) in surface {
+            if let Some(v) = cams
+                .iter()
+                .find(|v| n[0] * v[0] + n[1] * v[1] + n[2] * v[2] > 0.1)
+            {
+                let l = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
+                cloud.points.push([p[0] as f32, p[1] as f32, p[2] as f32]);
+                if let Some(ns) = cloud.normals.as_mut() {
+                    ns.push([(v[0] / l) as f32, (v[1] / l) as f32, (v[2] / l) as f32]);
+                }
+            }
+        }
+        cloud
+    }
+
+    /// Two recordings of one mug rarely see the same sides. Where the
+    /// observed cameras missed a side the demo's saw, a wrong yaw that
+    /// turns the seen sides onto each other explains the demo's points
+    /// better than the truth does, and the plain score prefers it (it
+    /// gave policy-dev's mug a grasp 12 cm off). The demo's points behind
+    /// the observed surface are no evidence against a pose; its handle in
+    /// space the observed cameras saw empty is.
+    #[test]
+    fn a_side_the_cameras_did_not_see_does_not_outweigh_the_handle() {
+        let demo = mug_seen_from(&[0.0, 60.0, 120.0], 225.0);
+        let observed = mug_seen_from(&[120.0, 180.0, 240.0], 225.0);
+        let no_hints = PointCloud {
+            normals: None,
+            ..demo
+        };
+        let tgt =
+            PreparedCloud::canonical(&no_hints, 0.004, &NormalConfig::for_voxel(0.004), "demo").unwrap();
+        let src = PreparedCloud::canonical(&observed, 0.004, &NormalConfig::for_voxel(0.004), "observed")
+            .unwrap()
+            .with_view_hints();
+        // The policy's score, and the same without the test of sides.
+        let seen = crate::policy::PolicyConfig::default().registration;
+        let plain = RegistrationConfig {
+            score_unseen: None,
+            ..seen.clone()
+        };
+        // The best turn about the mug's axis under each score, by degrees.
+        let best_yaw = |c: &RegistrationConfig| {
+            (-180i32..180)
+                .map(|deg| {
+                    let turn = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), (deg as f64).to_radians());
+                    let pose = Pose::from_parts(nalgebra::Translation3::identity(), turn);
+                    (ranking_cost(&src, &tgt, &pose, c), deg)
+                })
+                .min_by(|a, b| a.0.total_cmp(&b.0))
+                .map(|(_, deg)| deg)
+                .unwrap()
+        };
+        let (p, s) = (best_yaw(&plain), best_yaw(&seen));
+        eprintln!("best yaw: plain {p}°, seen {s}°");
+        assert!(p.abs() > 30, "the case needs the plain score fooled: {p}°");
+        assert!(s.abs() <= 3, "{s}°");
+    }
+
     #[test]
     fn a_disc_covers_itself_under_turns_about_its_axis_only() {
         let mut points = Vec::new();

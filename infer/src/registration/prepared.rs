@@ -47,6 +47,11 @@ pub struct Level {
     cloud: PointCloud,
     pub tree: KdTree,
     pub intensity: Option<Vec<f32>>,
+    /// Per point, the (averaged) direction toward the camera that saw it,
+    /// where the input carried one as a view hint (see
+    /// [`PreparedCloud::with_view_hints`]); it orients nothing else.
+    seen_from: Option<Vec<[f32; 3]>>,
+    seen_normals: OnceLock<Vec<[f32; 3]>>,
     normal_config: NormalConfig,
     /// Where normals point when the input has none (see [`Orientation`]).
     orient_from: OrientFrom,
@@ -125,6 +130,31 @@ impl Level {
             (0..self.points().len())
                 .into_par_iter()
                 .map_init(Vec::new, |nb, i| self.normal_with(i, nb))
+                .collect()
+        })
+    }
+
+    /// Whether the level's points carry view hints (see `seen_normals`).
+    pub fn has_view_hints(&self) -> bool {
+        self.seen_from.is_some()
+    }
+
+    /// Every point's normal, turned to the side its camera saw it from
+    /// where the cloud carries view hints: the side of the surface that
+    /// camera saw empty (see `evaluate::Unseen`). Without hints, the
+    /// level's normals (outward for a roughly convex part).
+    pub fn seen_normals(&self) -> &[[f32; 3]] {
+        let Some(seen) = &self.seen_from else {
+            return self.normals();
+        };
+        race_init::<Vec<_>>(&self.seen_normals, || {
+            self.normals()
+                .iter()
+                .zip(seen)
+                .map(|(n, v)| {
+                    let d: f32 = (0..3).map(|a| n[a] * v[a]).sum();
+                    if d < 0.0 { [-n[0], -n[1], -n[2]] } else { *n }
+                })
                 .collect()
         })
     }
@@ -246,6 +276,8 @@ pub struct PreparedCloud {
     voxel: f64,
     normals: NormalConfig,
     viewpoint: Option<[f64; 3]>,
+    /// The input's normals are view hints (see `with_view_hints`).
+    view_hints: bool,
     levels: [OnceLock<Level>; 3],
 }
 
@@ -266,8 +298,24 @@ impl PreparedCloud {
             voxel,
             normals: normals.clone(),
             viewpoint,
+            view_hints: false,
             levels: [OnceLock::new(), OnceLock::new(), OnceLock::new()],
         })
+    }
+
+    /// Takes the cloud's normals as view hints (per point, the direction
+    /// toward the camera that saw it, as the ingest front end attaches
+    /// them) for the score's test of which side of the surface was seen
+    /// empty, and for nothing else: the features' normals keep the
+    /// orientation rule that clouds without hints (a demo library's)
+    /// share, so that both sides' features stay comparable.
+    pub fn with_view_hints(mut self) -> Self {
+        self.view_hints = self
+            .raw
+            .normals
+            .as_ref()
+            .is_some_and(|n| n.len() == self.raw.points.len());
+        self
     }
 
     /// Like [`PreparedCloud::new`], but the cloud is stored in its own
@@ -314,7 +362,12 @@ impl PreparedCloud {
     pub fn level(&self, k: usize) -> &Level {
         self.levels[k].get_or_init(|| {
             let v = self.voxel * LEVEL_FACTORS[k];
-            let cloud = voxel_downsample(&self.raw, v);
+            let mut cloud = voxel_downsample(&self.raw, v);
+            let seen_from = if self.view_hints {
+                cloud.normals.take()
+            } else {
+                None
+            };
             let tree = KdTree::new(&cloud.points);
             let s = v / self.voxel;
             let cfg = NormalConfig {
@@ -336,6 +389,8 @@ impl PreparedCloud {
                 cloud,
                 tree,
                 intensity,
+                seen_from,
+                seen_normals: OnceLock::new(),
                 normal_config: cfg,
                 base_radius: self.normals.radius,
                 orient_from,
