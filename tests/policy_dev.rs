@@ -263,3 +263,37 @@ fn policy_dev_peg_picks_are_square_and_centred() {
     assert_eq!(runs.len(), 8);
     assert!(bad.is_empty(), "{bad:#?}");
 }
+
+/// The peg's fixtures differ in footprint by up to 20 % (all 5 cm tall),
+/// and a rigid fit of a smaller fixture onto a demo's larger one lines up
+/// the walls its cameras saw, which put the hole half the difference
+/// off: main's place from one demo was 3.9 mm across in one of 8, on
+/// 3 mm of play. Stretched across the table to the demo's footprint (see
+/// `Footprint` in `policy.rs`), every place is within 2 mm of the
+/// expert's across the table, from one demo and from three.
+#[test]
+fn policy_dev_peg_is_put_over_the_hole() {
+    let Some(dir) = policy_dev() else { return };
+    let mut bad = Vec::new();
+    for demos in [1, 3] {
+        let runs = run(&dir, "peg-in-hole", demos);
+        assert_eq!(runs.len(), 8);
+        for r in &runs {
+            let e = r.expert(1, Phase::Place);
+            let Some(p) = r.predicted(1, Phase::Place) else {
+                bad.push(format!("{} ({demos} demos): no place", r.name));
+                continue;
+            };
+            let d = p.translation.vector - e.translation.vector;
+            let across = d.x.hypot(d.y) * 1e3;
+            eprintln!(
+                "{} ({demos} demos): place {across:.2} mm across the table",
+                r.name
+            );
+            if across > 2.0 {
+                bad.push(format!("{} ({demos} demos): {across:.2} mm across", r.name));
+            }
+        }
+    }
+    assert!(bad.is_empty(), "{bad:#?}");
+}

@@ -24,7 +24,9 @@ use mp_library::{DemoSample, Phase, PointCloud, Pose};
 use rayon::prelude::*;
 
 use crate::registration::evaluate::evaluate;
-use crate::registration::{PreparedCloud, Registration, RegistrationConfig, Unseen, register_seeds};
+use crate::registration::{
+    PreparedCloud, Registration, RegistrationConfig, Unseen, register_seeds, shape_score,
+};
 
 /// Which cloud each observed part is registered onto.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
@@ -394,6 +396,11 @@ struct Observed<'a> {
     /// The observed object scaled to a demo object's size, by that demo
     /// cloud's index (see `Scale`); only where the sizes differ.
     scaled: HashMap<usize, (PreparedCloud, Scale)>,
+    /// The observed placement stretched to a demo placement's footprint,
+    /// likewise (see `Footprint`).
+    footprints: HashMap<usize, (PreparedCloud, Footprint)>,
+    /// The observed object's centroid, world frame.
+    object_centre: nalgebra::Vector3<f64>,
 }
 
 impl<'a> Observed<'a> {
@@ -408,10 +415,12 @@ impl<'a> Observed<'a> {
     /// What is registered onto bank cloud `target` for `source`: the
     /// object scaled to that demo's size where it differs.
     fn source_for(&'a self, bank: &'a DemoBank, source: Source, target: usize) -> &'a PreparedCloud {
-        match (source, self.scaled.get(&target)) {
-            (Source::ObservedB, Some((c, _))) => c,
-            _ => self.source(bank, source),
+        match source {
+            Source::ObservedB => self.scaled.get(&target).map(|(c, _)| c),
+            Source::ObservedA => self.footprints.get(&target).map(|(c, _)| c),
+            Source::Bank(_) => None,
         }
+        .unwrap_or_else(|| self.source(bank, source))
     }
 
     /// The scale the observed object was registered at onto `target`.
@@ -434,6 +443,87 @@ impl<'a> Observed<'a> {
 struct Scale {
     factor: f64,
     foot: nalgebra::Vector3<f64>,
+}
+
+/// The observed placement stretched across the table (x, y about its
+/// centroid; z kept) by `factor`, the ratio of its footprint's RMS radius
+/// to a demo placement's. Placements of one task differ in footprint
+/// more than in height (policy-dev's peg fixtures by up to 20 % across,
+/// all 5 cm tall), and a rigid fit of a smaller fixture onto a larger
+/// one lines up the walls its cameras saw, which puts the hole half the
+/// difference off: 3.8 mm on a 3 mm play. Stretched, the walls meet
+/// around the hole; the place found on the stretched copy is then moved
+/// back by where the stretch had put the placed object's centre. The
+/// RMS radius of a view seen from above is within 2 % of the footprint's
+/// across those recordings; the height (see `Scale`) does not see it.
+#[derive(Clone, Copy, Debug)]
+struct Footprint {
+    factor: f64,
+    centre: nalgebra::Vector3<f64>,
+}
+
+/// A placement is stretched only where the footprints differ by more
+/// than this share (the RMS radius's own spread between views) and by
+/// less than `SCALE_MAX`.
+const FOOTPRINT_MIN: f64 = 0.03;
+
+/// RMS distance of a cloud's points from its centroid across the table
+/// (`frame` maps the stored points to the world).
+fn footprint_radius(points: &[[f32; 3]], frame: &Pose) -> Option<(f64, nalgebra::Vector3<f64>)> {
+    if points.is_empty() {
+        return None;
+    }
+    let world: Vec<nalgebra::Point3<f64>> = points
+        .iter()
+        .map(|p| frame * nalgebra::Point3::new(p[0] as f64, p[1] as f64, p[2] as f64))
+        .collect();
+    let n = world.len() as f64;
+    let c = world.iter().fold(nalgebra::Vector3::zeros(), |a, p| a + p.coords) / n;
+    let r2 = world
+        .iter()
+        .map(|p| (p.x - c.x).powi(2) + (p.y - c.y).powi(2))
+        .sum::<f64>()
+        / n;
+    Some((r2.sqrt(), c))
+}
+
+fn footprint_to(observed: &PointCloud, target: &PreparedCloud) -> Option<Footprint> {
+    let (r_o, centre) = footprint_radius(&observed.points, &Pose::identity())?;
+    let (r_d, _) = footprint_radius(&target.raw().points, target.frame())?;
+    let factor = r_d / r_o;
+    (r_o > 0.0 && (factor - 1.0).abs() > FOOTPRINT_MIN && (factor - 1.0).abs() < SCALE_MAX)
+        .then_some(Footprint { factor, centre })
+}
+
+impl Footprint {
+    fn apply(&self, c: &PointCloud) -> PointCloud {
+        let (k, f) = (self.factor, self.centre);
+        PointCloud {
+            points: c
+                .points
+                .iter()
+                .map(|p| {
+                    let x = f.x + (p[0] as f64 - f.x) * k;
+                    let y = f.y + (p[1] as f64 - f.y) * k;
+                    [x as f32, y as f32, p[2]]
+                })
+                .collect(),
+            ..c.clone()
+        }
+    }
+
+    /// An object motion found onto the stretched placement, onto the
+    /// placement itself: shifted by where the stretch's inverse takes the
+    /// moved object's centre `q`.
+    fn unapply(&self, motion: &Pose, centre: &nalgebra::Vector3<f64>) -> Pose {
+        let q = motion * nalgebra::Point3::from(*centre);
+        let back = nalgebra::Vector3::new(
+            self.centre.x + (q.x - self.centre.x) / self.factor - q.x,
+            self.centre.y + (q.y - self.centre.y) / self.factor - q.y,
+            0.0,
+        );
+        nalgebra::Translation3::from(back) * motion
+    }
 }
 
 /// An object is scaled only where both copies stand at least this tall
@@ -549,12 +639,20 @@ fn fill(bank: &DemoBank, keys: &[&str], demos: usize, obs: &Observed, cfg: &Poli
                 Source::Bank(_) => &floating,
                 _ => &cfg.registration,
             };
-            register_seeds(
+            let mut r = register_seeds(
                 obs.source_for(bank, source, target),
                 &bank.clouds[target],
                 rcfg,
                 &seeds,
-            )
+            );
+            // A stretched placement's pose is the stretched fit's, but it
+            // is ranked as the placement itself fits under it: among demos,
+            // one whose placement is the observed one's size is the better
+            // witness, and a stretch fits any size alike.
+            if source == Source::ObservedA && obs.footprints.contains_key(&target) {
+                r.score = shape_score(obs.a, &bank.clouds[target], &r.transform, rcfg);
+            }
+            r
         })
         .collect();
     cache.extend(jobs.into_iter().zip(done));
@@ -696,7 +794,18 @@ fn action(d: &Demo, cache: &Cache, obs: &Observed) -> Option<Pose> {
     Some(if d.sample.phase == Phase::Pick {
         grasp(d, &ta, &tb, obs)
     } else {
-        ta.inverse() * tb
+        let motion = ta.inverse() * tb;
+        match d.a {
+            Side::Register {
+                source: Source::ObservedA,
+                target,
+                ..
+            } => obs
+                .footprints
+                .get(&target)
+                .map_or(motion, |(_, f)| f.unapply(&motion, &obs.object_centre)),
+            _ => motion,
+        }
     })
 }
 
@@ -779,10 +888,35 @@ pub fn predict_step(
             }
         }
     }
+    let mut footprints = HashMap::new();
+    if cfg.variant == Variant::PartAware {
+        for d in keys.iter().filter_map(|k| bank.by_key.get(k)).flatten() {
+            if let Side::Register {
+                source: Source::ObservedA,
+                target,
+                ..
+            } = d.a
+                && !footprints.contains_key(&target)
+                && let Some(f) = footprint_to(observed_placement, &bank.clouds[target])
+                && let Ok(c) = PreparedCloud::canonical(
+                    &f.apply(observed_placement),
+                    r.voxel,
+                    &r.normals,
+                    "observed part",
+                )
+                .map(PreparedCloud::with_view_hints)
+            {
+                footprints.insert(target, (c, f));
+            }
+        }
+    }
+    let object_centre = observed_object.centroid();
     let obs = Observed {
         a: &obs_a,
         b: &obs_b,
         scaled,
+        footprints,
+        object_centre,
     };
     let mut cache = Cache::new();
     let started = Instant::now();

@@ -40,7 +40,7 @@ pub use fpfh::FpfhConfig;
 pub use icp::IcpConfig;
 pub use multistart::MultistartConfig;
 pub use normals::NormalConfig;
-pub use pipeline::{ranking_cost, register, register_prepared, register_seeds};
+pub use pipeline::{ranking_cost, register, register_prepared, register_seeds, shape_score};
 pub use prepared::PreparedCloud;
 pub use ransac::RansacConfig;
 pub use symmetric::SymmetricConfig;

@@ -202,6 +202,13 @@ pub fn ranking_cost(src: &PreparedCloud, tgt: &PreparedCloud, pose: &Pose, cfg: 
     shape_cost(sj, tj, &local, cfg) + cfg.color_weight * print_off(sj, tj, &local, cfg).unwrap_or(0.0)
 }
 
+/// The shape part of [`ranking_cost`] (what [`Registration::score`]
+/// reports), for any pose in the caller's frames.
+pub fn shape_score(src: &PreparedCloud, tgt: &PreparedCloud, pose: &Pose, cfg: &RegistrationConfig) -> f64 {
+    let local = tgt.frame().inverse() * pose * src.frame();
+    shape_cost(src.level(1), tgt.level(1), &local, cfg)
+}
+
 /// Distinct RANSAC guesses refined per pair in [`register_seeds`].
 const REFINED_PER_PAIR: usize = 2;
 /// Multi-start poses refined (they arrive refined at the base level).
