@@ -52,7 +52,7 @@ fn reference_tasks_meet_their_floors() {
             let ep = infer_log(log, &Profile::default(), &bank, &cfg, None).unwrap();
             rows.extend(records(log, &ep));
         }
-        let scored = score(&rows, (0.01, 10.0)).unwrap();
+        let scored = score(&rows, Some((0.01, 10.0))).unwrap();
         let ok = scored.iter().filter(|s| s.success).count();
         let rate = ok as f64 / scored.len() as f64;
         for s in scored.iter().filter(|s| !s.success) {

@@ -100,7 +100,7 @@ pub fn symmetric_error(
 ) -> (f64, f64) {
     match symmetry {
         Symmetry::None => pose_error(truth, predicted),
-        Symmetry::AxialZ | Symmetry::QuarterTurnZ => {
+        Symmetry::AxialZ | Symmetry::QuarterTurnZ | Symmetry::HalfTurnZ => {
             let axis = Unit::new_normalize(object.rotation * Vector3::z());
             let centre = object.translation.vector;
             let worst = |e: (f64, f64)| (e.0 / tolerance.0).max(e.1 / tolerance.1);
@@ -119,6 +119,9 @@ pub fn symmetric_error(
             };
             if symmetry == Symmetry::QuarterTurnZ {
                 return best(&mut [0.0, 90.0, 180.0, 270.0].into_iter());
+            }
+            if symmetry == Symmetry::HalfTurnZ {
+                return best(&mut [0.0, 180.0].into_iter());
             }
             // A coarse sweep, then a fine one about the best coarse angle.
             let coarse = (0..360)
@@ -146,14 +149,20 @@ pub struct Scored {
 }
 
 /// Scores every truth keyframe of every episode named in `predictions`;
-/// a keyframe without a predicted pose counts as a failure.
-pub fn score(predictions: &[PredictionRecord], tolerance: (f64, f64)) -> Result<Vec<Scored>, ScoreError> {
+/// a keyframe without a predicted pose counts as a failure. `tolerance`
+/// (metres, degrees) is one for all, or `None` for each task's own (see
+/// `Task::tolerance`; 1 cm / 10° for a task this build does not know).
+pub fn score(
+    predictions: &[PredictionRecord],
+    tolerance: Option<(f64, f64)>,
+) -> Result<Vec<Scored>, ScoreError> {
     let mut episodes: Vec<&str> = predictions.iter().map(|p| p.episode.as_str()).collect();
     episodes.sort();
     episodes.dedup();
     let mut out = Vec::new();
     for ep in episodes {
         let truth = read_truth(&sidecar_path(Path::new(ep)))?;
+        let tolerance = tolerance.unwrap_or_else(|| task_tolerance(&truth.task));
         for (i, (_, phases)) in truth.steps.iter().enumerate() {
             let step = i as u32 + 1;
             for (phase, (tcp, object)) in phases {
@@ -174,6 +183,11 @@ pub fn score(predictions: &[PredictionRecord], tolerance: (f64, f64)) -> Result<
         }
     }
     Ok(out)
+}
+
+/// A task's own success tolerance (metres, degrees), from its clearance.
+pub fn task_tolerance(task: &str) -> (f64, f64) {
+    crate::tasks::task(task).map_or((0.01, 10.0), |t| t.tolerance)
 }
 
 /// Reads predictions from `mp-infer --out` Parquet or `--csv` CSV.
@@ -259,6 +273,10 @@ mod tests {
         let (t, r) = symmetric_error(&truth, &object, &turn(90.0), Symmetry::QuarterTurnZ, tol);
         assert!(t < 1e-6 && r < 1e-4, "{t} {r}");
         let (_, r) = symmetric_error(&truth, &object, &turn(45.0), Symmetry::QuarterTurnZ, tol);
+        assert!(r > 10.0, "{r}");
+        let (t, r) = symmetric_error(&truth, &object, &turn(180.0), Symmetry::HalfTurnZ, tol);
+        assert!(t < 1e-6 && r < 1e-4, "{t} {r}");
+        let (_, r) = symmetric_error(&truth, &object, &turn(90.0), Symmetry::HalfTurnZ, tol);
         assert!(r > 40.0, "{r}");
         // A tilt off the axis is wrong either way.
         let tilted = Pose::from_parts(
@@ -267,5 +285,19 @@ mod tests {
         ) * truth;
         let (_, r) = symmetric_error(&truth, &object, &tilted, Symmetry::AxialZ, tol);
         assert!(r > 10.0, "{r}");
+    }
+
+    /// Each task is judged at its clearance: the charger's prongs much
+    /// tighter than a plate in a rack, an unknown task at 1 cm / 10°.
+    #[test]
+    fn per_task_tolerances_follow_the_tasks_clearance() {
+        assert_eq!(task_tolerance("plug-charger"), (0.002, 5.0));
+        assert_eq!(task_tolerance("stack-blocks"), (0.005, 10.0));
+        assert_eq!(task_tolerance("put-plate"), (0.01, 10.0));
+        assert_eq!(task_tolerance("no-such-task"), (0.01, 10.0));
+        for name in crate::tasks::task_names() {
+            let (t, r) = task_tolerance(name);
+            assert!(t > 0.0 && t <= 0.01 && r > 0.0 && r <= 10.0, "{name}");
+        }
     }
 }

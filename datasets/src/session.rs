@@ -55,6 +55,11 @@ pub struct Options {
     pub uncompressed: bool,
     /// Calibration error, mask bleed and flying pixels (default: none).
     pub defects: Defects,
+    /// Each part drawn this share bigger or smaller per episode (uniform in
+    /// 1 ± it, the expert's grasp and goal scaled with their part), as the
+    /// copies of one object differ between a lab's recordings. 0: every
+    /// episode's parts are the task's own.
+    pub size_jitter: f64,
     /// image_transport's compressed topics instead of raw images: jpeg
     /// colour (quality 90), png masks, `compressedDepth png` depth.
     pub compressed: bool,
@@ -83,6 +88,7 @@ impl Default for Options {
             hold: 0.0,
             uncompressed: false,
             defects: Defects::default(),
+            size_jitter: 0.0,
             compressed: false,
             foxglove: false,
         }
@@ -190,6 +196,21 @@ pub fn generate(task: &Task, seed: u64, opts: &Options, out: &Path) -> Result<Pa
             opts.width, opts.height
         )));
     }
+    if !(0.0..=0.3).contains(&opts.size_jitter) {
+        return Err(SessionError::Option(format!(
+            "--size-jitter must be 0 to 0.3, got {}",
+            opts.size_jitter
+        )));
+    }
+    // Drawn from its own stream, so that the scene is the one the same
+    // seed draws without it.
+    let resized;
+    let task = if opts.size_jitter > 0.0 {
+        resized = task.resized(opts.size_jitter, &mut Rng::new(seed ^ 0x5121_E000_0000_0001));
+        &resized
+    } else {
+        task
+    };
     let mut rng = Rng::new(seed.wrapping_mul(0x2545_F491_4F6C_DD1D) ^ task.name.len() as u64);
     let naming = Naming {
         world: if opts.profile {

@@ -16,6 +16,9 @@ pub enum Symmetry {
     AxialZ,
     /// Quarter turns about the object's own z axis (a cube on a table).
     QuarterTurnZ,
+    /// Half turns about the object's own z axis (a charger with two like
+    /// prongs).
+    HalfTurnZ,
 }
 
 /// An object of a task, built in its own frame (z up, origin at the bottom
@@ -44,11 +47,79 @@ pub struct Task {
     pub parts: Vec<Part>,
     pub steps: Vec<Step>,
     pub symmetry: Symmetry,
-    /// Success tolerance: metres and degrees.
+    /// Success tolerance, metres and degrees, from the task's clearance
+    /// (what `mp-datasets score --per-task` judges by): the charger's
+    /// prongs 2 mm, the knife's slot 5 mm, a cube stacked on a cube and a
+    /// mug's 12 mm handle arm 5 mm, the rest 1 cm.
     pub tolerance: (f64, f64),
     /// Parts that start where the placement of an earlier step is (the
     /// articulated door starts in its frame), by name: (part, placement, pose in it).
     pub attached: Vec<(&'static str, &'static str, Pose)>,
+}
+
+impl Task {
+    /// The task with each part scaled about its origin (the bottom centre)
+    /// by a factor drawn uniformly in `1 ± jitter`, the expert's grasp of
+    /// an object and the goals, hinges and attachments on a placement
+    /// scaled with it: another copy of each object, handled as the task's
+    /// own would be.
+    pub fn resized(&self, jitter: f64, rng: &mut crate::rng::Rng) -> Task {
+        let factors: Vec<f64> = self
+            .parts
+            .iter()
+            .map(|_| rng.range(1.0 - jitter, 1.0 + jitter))
+            .collect();
+        let of = |name: &str| {
+            self.parts
+                .iter()
+                .position(|p| p.name == name)
+                .map_or(1.0, |i| factors[i])
+        };
+        let stretch = |p: &Pose, k: f64| {
+            let mut q = *p;
+            q.translation.vector *= k;
+            q
+        };
+        Task {
+            name: self.name,
+            description: self.description,
+            parts: self
+                .parts
+                .iter()
+                .zip(&factors)
+                .map(|(p, k)| Part {
+                    name: p.name,
+                    mesh: Mesh {
+                        vertices: p
+                            .mesh
+                            .vertices
+                            .iter()
+                            .map(|v| [v[0] * *k as f32, v[1] * *k as f32, v[2] * *k as f32])
+                            .collect(),
+                        ..p.mesh.clone()
+                    },
+                })
+                .collect(),
+            steps: self
+                .steps
+                .iter()
+                .map(|s| Step {
+                    object: s.object,
+                    placement: s.placement,
+                    goal: stretch(&s.goal, of(s.placement)),
+                    grasp: stretch(&s.grasp, of(s.object)),
+                    hinge: s.hinge.map(|(p, d)| (p.map(|x| x * of(s.placement)), d)),
+                })
+                .collect(),
+            symmetry: self.symmetry,
+            tolerance: self.tolerance,
+            attached: self
+                .attached
+                .iter()
+                .map(|(part, parent, pose)| (*part, *parent, stretch(pose, of(parent))))
+                .collect(),
+        }
+    }
 }
 
 fn mesh(texture: f64) -> Mesh {
@@ -191,7 +262,7 @@ pub fn task(name: &str) -> Option<Task> {
                     grasp: top_grasp(0.045),
                     hinge: None,
                 }],
-                symmetry: Symmetry::None,
+                symmetry: Symmetry::HalfTurnZ,
                 tolerance: (0.002, 5.0),
                 attached: vec![],
             }
@@ -342,7 +413,7 @@ pub fn task(name: &str) -> Option<Task> {
                 // Plain cubes: a quarter turn about the vertical gives the same
                 // grasp and the same stack.
                 symmetry: Symmetry::QuarterTurnZ,
-                tolerance: (0.01, 10.0),
+                tolerance: (0.005, 10.0),
                 attached: vec![],
             }
         }
@@ -423,7 +494,7 @@ pub fn task(name: &str) -> Option<Task> {
                     hinge: None,
                 }],
                 symmetry: Symmetry::None,
-                tolerance: (0.01, 10.0),
+                tolerance: (0.005, 10.0),
                 attached: vec![],
             }
         }
@@ -453,5 +524,52 @@ mod tests {
             }
         }
         assert!(task("nope").is_none());
+    }
+
+    /// A resized task's parts are each scaled by one factor within the
+    /// jitter, and the expert's grasp and goal with their own part: the
+    /// grasp stays on the object's surface, the goal on the placement's.
+    #[test]
+    fn a_resized_task_scales_each_part_with_what_is_done_to_it() {
+        let extent = |m: &Mesh| {
+            let z = m.vertices.iter().map(|v| v[2] as f64);
+            z.clone().fold(f64::MIN, f64::max) - z.fold(f64::MAX, f64::min)
+        };
+        for name in ["plug-charger", "stack-blocks", "mug-on-coaster"] {
+            let t = task(name).unwrap();
+            let r = t.resized(0.2, &mut crate::rng::Rng::new(7));
+            let factor = |part: &str| {
+                let i = t.parts.iter().position(|p| p.name == part).unwrap();
+                extent(&r.parts[i].mesh) / extent(&t.parts[i].mesh)
+            };
+            let mut distinct = Vec::new();
+            for p in &t.parts {
+                let k = factor(p.name);
+                assert!((0.8..=1.2).contains(&k), "{name}/{}: {k}", p.name);
+                distinct.push(k);
+            }
+            assert!(
+                distinct.windows(2).any(|w| (w[0] - w[1]).abs() > 1e-3),
+                "{name}: {distinct:?}"
+            );
+            for (s, q) in t.steps.iter().zip(&r.steps) {
+                let g = q.grasp.translation.vector.norm() / s.grasp.translation.vector.norm();
+                assert!(
+                    (g - factor(s.object)).abs() < 1e-4,
+                    "{name}: grasp {g} against {}",
+                    factor(s.object)
+                );
+                let h = q.goal.translation.vector.norm() / s.goal.translation.vector.norm();
+                assert!(
+                    (h - factor(s.placement)).abs() < 1e-4,
+                    "{name}: goal {h} against {}",
+                    factor(s.placement)
+                );
+                assert_eq!(q.grasp.rotation, s.grasp.rotation);
+            }
+            // The same seed, the same copies.
+            let again = t.resized(0.2, &mut crate::rng::Rng::new(7));
+            assert_eq!(again.parts[0].mesh.vertices, r.parts[0].mesh.vertices);
+        }
     }
 }

@@ -8,6 +8,9 @@
 # build's (an older commit's, for a before/after) on the same sessions; SPEED=0
 # skips the speed table. DEFECTS="--calib-error 2,0.3 --mask-bleed 1.5
 # --flying-pixels" records demos and tests alike as a real rig would.
+# PER_TASK=1 judges each task at its own tolerance (its clearance) instead
+# of 1 cm / 10° for all. The hard benchmark (docs/benchmarks.md) is
+#   PER_TASK=1 DEFECTS="--size-jitter 0.15" TASKS="... mug-on-coaster" policy.sh
 # BASELINE=/path/to/old/mp-infer adds, per task, the baseline's 10-demo
 # success and both builds' seconds per episode at 10 demos × 5 seeds, the
 # two run alternately ROUNDS times (default 2; best of each) on the same
@@ -27,7 +30,7 @@ ingest="${MP_INGEST:-$bin/mp-ingest}"
 mkdir -p "$out"
 
 rate() {  # per task: successes/keyframes from `mp-datasets score --json`
-    "$bin/mp-datasets" score --json "$1" | python3 -c '
+    "$bin/mp-datasets" score --json ${PER_TASK:+--per-task} "$1" | python3 -c '
 import json, sys
 rows = [json.loads(l) for l in sys.stdin]
 ok = sum(r["success"] for r in rows)

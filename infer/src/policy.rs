@@ -1000,7 +1000,52 @@ fn finite_pose(p: &Pose) -> bool {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::registration::NormalConfig;
     use nalgebra::{Translation3, UnitQuaternion, Vector3};
+
+    /// A fixture 10 % smaller across than a demo's (the same height) is
+    /// stretched by the ratio of the footprints, and a motion found onto
+    /// the stretched copy, moved back, puts the object where the stretch's
+    /// inverse puts it: at the same share of the way from the centroid.
+    #[test]
+    fn a_smaller_placement_is_stretched_to_the_demos_footprint_and_back() {
+        let square = |half: f32| {
+            let mut points = Vec::new();
+            for i in 0..=20 {
+                for j in 0..=20 {
+                    let (x, y) = (-half + half * i as f32 / 10.0, -half + half * j as f32 / 10.0);
+                    points.push([x + 0.2, y - 0.1, 0.05]);
+                    points.push([x + 0.2, y - 0.1, 0.0]);
+                }
+            }
+            PointCloud::from_points(points)
+        };
+        let (observed, demo) = (square(0.036), square(0.04));
+        let target = PreparedCloud::canonical(&demo, 0.004, &NormalConfig::for_voxel(0.004), "demo").unwrap();
+        let f = footprint_to(&observed, &target).expect("a 10 % smaller footprint is stretched");
+        assert!((f.factor - 0.04 / 0.036).abs() < 1e-3, "{}", f.factor);
+        assert!((f.centre.x - 0.2).abs() < 1e-6 && (f.centre.y + 0.1).abs() < 1e-6);
+        let stretched = f.apply(&observed);
+        let (r, _) = footprint_radius(&stretched.points, &Pose::identity()).unwrap();
+        let (r_d, _) = footprint_radius(&demo.points, &Pose::identity()).unwrap();
+        assert!((r - r_d).abs() < 1e-5, "{r} against {r_d}");
+        assert!(
+            stretched
+                .points
+                .iter()
+                .zip(&observed.points)
+                .all(|(a, b)| a[2] == b[2])
+        );
+        // An object at the origin moved to 2 cm beside the stretched copy's
+        // centre lands 2 cm / factor beside the fixture's own.
+        let motion = Pose::translation(0.22, -0.1, 0.05);
+        let back = f.unapply(&motion, &nalgebra::Vector3::zeros());
+        let expected = 0.2 + 0.02 / f.factor;
+        assert!((back.translation.vector.x - expected).abs() < 1e-9, "{back}");
+        assert!((back.translation.vector.y + 0.1).abs() < 1e-9);
+        // The same size is left alone.
+        assert!(footprint_to(&demo, &target).is_none());
+    }
 
     /// A bottle-like cylinder standing at (0.3, 0.1): motions that differ
     /// by a turn about its axis put it in the same place; a shift or a

@@ -96,6 +96,13 @@ enum Command {
         /// frames). Combines with --calib-error, --mask-bleed and --cameras.
         #[arg(long)]
         stereo_depth: bool,
+        /// Draw each part up to this share bigger or smaller per episode
+        /// (uniform in 1 ± F, at most 0.3), the expert's grasp and goal
+        /// scaled with it, as the copies of one object differ between
+        /// recordings (a lab's mugs, a batch of pegs and fixtures). The
+        /// scene is otherwise the one the seed draws without it.
+        #[arg(long, value_name = "F", default_value_t = 0.0)]
+        size_jitter: f64,
         /// Record image_transport's compressed topics instead of raw images:
         /// jpeg colour at quality 90 on <cam>/color/image_raw/compressed,
         /// png masks on <cam>/mask/compressed, and compressed_depth's png
@@ -138,6 +145,12 @@ enum Command {
         /// Success tolerance, degrees.
         #[arg(long, default_value_t = 10.0)]
         tol_rotation: f64,
+        /// Judge each task at its own tolerance, set by its clearance
+        /// (docs/benchmarks.md lists them: the charger's 2 mm / 5°, the
+        /// peg's 1.5 mm / 5°, ...), instead of --tol-translation and
+        /// --tol-rotation for all.
+        #[arg(long, conflicts_with_all = ["tol_translation", "tol_rotation"])]
+        per_task: bool,
         /// Print one JSON object per scored keyframe instead of the table.
         #[arg(long)]
         json: bool,
@@ -197,6 +210,7 @@ fn main() -> anyhow::Result<()> {
             mask_bleed,
             flying_pixels,
             stereo_depth,
+            size_jitter,
             compressed,
             foxglove,
         } => {
@@ -230,6 +244,7 @@ fn main() -> anyhow::Result<()> {
                     flying_pixels,
                     stereo: stereo_depth.then(mp_datasets::stereo::Stereo::default),
                 },
+                size_jitter,
                 compressed,
                 foxglove,
                 ..Default::default()
@@ -263,11 +278,13 @@ fn main() -> anyhow::Result<()> {
             predictions,
             tol_translation,
             tol_rotation,
+            per_task,
             json,
         } => {
             let preds = mp_datasets::score::read_predictions(&predictions)
                 .with_context(|| format!("reading {}", predictions.display()))?;
-            let scored = mp_datasets::score::score(&preds, (tol_translation, tol_rotation))?;
+            let tolerance = (!per_task).then_some((tol_translation, tol_rotation));
+            let scored = mp_datasets::score::score(&preds, tolerance)?;
             if json {
                 for s in &scored {
                     println!(
@@ -294,11 +311,10 @@ fn main() -> anyhow::Result<()> {
                     e.4 += 1;
                 }
             }
-            println!(
-                "symmetry-aware success at {} cm / {}°:",
-                tol_translation * 100.0,
-                tol_rotation
-            );
+            match tolerance {
+                Some((t, r)) => println!("symmetry-aware success at {} cm / {r}°:", t * 100.0),
+                None => println!("symmetry-aware success at each task's tolerance:"),
+            }
             println!(
                 "{:16} {:9} {:>9} {:>9} {:>8}",
                 "task", "phase", "success", "mean mm", "mean °"
