@@ -16,8 +16,9 @@ pub enum Symmetry {
     AxialZ,
     /// Quarter turns about the object's own z axis (a cube on a table).
     QuarterTurnZ,
-    /// Half turns about the object's own z axis (a charger with two like
-    /// prongs).
+    /// Half turns about the object's own z axis: a charger with two like
+    /// prongs, a knife whose blade and handle are centred boxes (it goes
+    /// into its slot either way round).
     HalfTurnZ,
 }
 
@@ -294,7 +295,7 @@ pub fn task(name: &str) -> Option<Task> {
                     grasp: top_grasp(0.19),
                     hinge: None,
                 }],
-                symmetry: Symmetry::None,
+                symmetry: Symmetry::HalfTurnZ,
                 tolerance: (0.005, 8.0),
                 attached: vec![],
             }
