@@ -446,8 +446,11 @@ struct Scale {
 }
 
 /// The observed placement stretched across the table (x, y about its
-/// centroid; z kept) by `factor`, the ratio of its footprint's RMS radius
-/// to a demo placement's. Placements of one task differ in footprint
+/// centroid) by `factor`, the ratio of its footprint's RMS radius to a
+/// demo placement's, and up it by `factor_z`, their heights' ratio, where
+/// that differs as `Scale` tells it (a copy scaled all over: the goal's
+/// height on it scales too; without it, a 10 cm knife block 10 % smaller
+/// put the knife 7 mm off on a 5 mm slot). Placements of one task differ in footprint
 /// more than in height (policy-dev's peg fixtures by up to 20 % across,
 /// all 5 cm tall), and a rigid fit of a smaller fixture onto a larger
 /// one lines up the walls its cameras saw, which puts the hole half the
@@ -460,6 +463,10 @@ struct Scale {
 struct Footprint {
     factor: f64,
     centre: nalgebra::Vector3<f64>,
+    /// The same up the table (1 where the heights match), about the
+    /// placement's lowest point.
+    factor_z: f64,
+    foot_z: f64,
 }
 
 /// A placement is stretched only where the footprints differ by more
@@ -490,14 +497,39 @@ fn footprint_radius(points: &[[f32; 3]], frame: &Pose) -> Option<(f64, nalgebra:
 fn footprint_to(observed: &PointCloud, target: &PreparedCloud) -> Option<Footprint> {
     let (r_o, centre) = footprint_radius(&observed.points, &Pose::identity())?;
     let (r_d, _) = footprint_radius(&target.raw().points, target.frame())?;
-    let factor = r_d / r_o;
-    (r_o > 0.0 && (factor - 1.0).abs() > FOOTPRINT_MIN && (factor - 1.0).abs() < SCALE_MAX)
-        .then_some(Footprint { factor, centre })
+    let differs = |k: f64| (k - 1.0).abs() > FOOTPRINT_MIN && (k - 1.0).abs() < SCALE_MAX;
+    let factor = if r_o > 0.0 && differs(r_d / r_o) {
+        r_d / r_o
+    } else {
+        1.0
+    };
+    // A copy scaled all over differs in height too (the height of a
+    // placement's goal on it with it): measured as `Scale` measures it.
+    let (h_o, h_d) = (
+        height(&observed.points, &Pose::identity()),
+        height(&target.raw().points, target.frame()),
+    );
+    let factor_z = if h_o.min(h_d) >= SCALE_MIN_HEIGHT && differs(h_d / h_o) {
+        h_d / h_o
+    } else {
+        1.0
+    };
+    let foot_z = observed
+        .points
+        .iter()
+        .map(|p| p[2] as f64)
+        .fold(f64::INFINITY, f64::min);
+    (factor != 1.0 || factor_z != 1.0).then_some(Footprint {
+        factor,
+        centre,
+        factor_z,
+        foot_z,
+    })
 }
 
 impl Footprint {
     fn apply(&self, c: &PointCloud) -> PointCloud {
-        let (k, f) = (self.factor, self.centre);
+        let (k, f, kz, z0) = (self.factor, self.centre, self.factor_z, self.foot_z);
         PointCloud {
             points: c
                 .points
@@ -505,7 +537,8 @@ impl Footprint {
                 .map(|p| {
                     let x = f.x + (p[0] as f64 - f.x) * k;
                     let y = f.y + (p[1] as f64 - f.y) * k;
-                    [x as f32, y as f32, p[2]]
+                    let z = z0 + (p[2] as f64 - z0) * kz;
+                    [x as f32, y as f32, z as f32]
                 })
                 .collect(),
             ..c.clone()
@@ -520,7 +553,7 @@ impl Footprint {
         let back = nalgebra::Vector3::new(
             self.centre.x + (q.x - self.centre.x) / self.factor - q.x,
             self.centre.y + (q.y - self.centre.y) / self.factor - q.y,
-            0.0,
+            self.foot_z + (q.z - self.foot_z) / self.factor_z - q.z,
         );
         nalgebra::Translation3::from(back) * motion
     }
@@ -1014,7 +1047,7 @@ mod tests {
             for i in 0..=20 {
                 for j in 0..=20 {
                     let (x, y) = (-half + half * i as f32 / 10.0, -half + half * j as f32 / 10.0);
-                    points.push([x + 0.2, y - 0.1, 0.05]);
+                    points.push([x + 0.2, y - 0.1, 0.08]);
                     points.push([x + 0.2, y - 0.1, 0.0]);
                 }
             }
@@ -1045,6 +1078,14 @@ mod tests {
         assert!((back.translation.vector.y + 0.1).abs() < 1e-9);
         // The same size is left alone.
         assert!(footprint_to(&demo, &target).is_none());
+        assert_eq!(f.factor_z, 1.0, "the heights match");
+        // A copy smaller all over (7.2 cm tall against 8) is stretched up
+        // the table too, about its foot.
+        let low = PointCloud::from_points(observed.points.iter().map(|p| [p[0], p[1], p[2] * 0.9]).collect());
+        let g = footprint_to(&low, &target).expect("stretched");
+        assert!((g.factor_z - 1.0 / 0.9).abs() < 1e-3, "{}", g.factor_z);
+        let up = g.unapply(&Pose::translation(0.2, -0.1, 0.05), &nalgebra::Vector3::zeros());
+        assert!((up.translation.vector.z - 0.045).abs() < 1e-6, "{up}");
     }
 
     /// A bottle-like cylinder standing at (0.3, 0.1): motions that differ
