@@ -450,8 +450,8 @@ struct Scale {
 /// demo placement's, and up it by `factor_z`, their heights' ratio, where
 /// that differs as `Scale` tells it (a copy scaled all over: the goal's
 /// height on it scales too; without it, a 10 cm knife block 10 % smaller
-/// put the knife 7 mm off on a 5 mm slot). Placements of one task differ in footprint
-/// more than in height (policy-dev's peg fixtures by up to 20 % across,
+/// put the knife 7 mm off on a 5 mm slot). Placements of one task differ
+/// in footprint more than in height (policy-dev's peg fixtures by up to 20 % across,
 /// all 5 cm tall), and a rigid fit of a smaller fixture onto a larger
 /// one lines up the walls its cameras saw, which puts the hole half the
 /// difference off: 3.8 mm on a 3 mm play. Stretched, the walls meet
@@ -529,20 +529,8 @@ fn footprint_to(observed: &PointCloud, target: &PreparedCloud) -> Option<Footpri
 
 impl Footprint {
     fn apply(&self, c: &PointCloud) -> PointCloud {
-        let (k, f, kz, z0) = (self.factor, self.centre, self.factor_z, self.foot_z);
-        PointCloud {
-            points: c
-                .points
-                .iter()
-                .map(|p| {
-                    let x = f.x + (p[0] as f64 - f.x) * k;
-                    let y = f.y + (p[1] as f64 - f.y) * k;
-                    let z = z0 + (p[2] as f64 - z0) * kz;
-                    [x as f32, y as f32, z as f32]
-                })
-                .collect(),
-            ..c.clone()
-        }
+        let about = nalgebra::Vector3::new(self.centre.x, self.centre.y, self.foot_z);
+        stretch(c, &about, self.factor, self.factor_z)
     }
 
     /// An object motion found onto the stretched placement, onto the
@@ -598,23 +586,27 @@ fn scale_to(observed: &PointCloud, target: &PreparedCloud) -> Option<Scale> {
         })
 }
 
+/// `c` stretched about `about` by `across` in x and y and by `up` in z.
+/// View hints are directions, and a stretch about a point keeps them.
+fn stretch(c: &PointCloud, about: &nalgebra::Vector3<f64>, across: f64, up: f64) -> PointCloud {
+    let k = nalgebra::Vector3::new(across, across, up);
+    PointCloud {
+        points: c
+            .points
+            .iter()
+            .map(|p| {
+                let q = nalgebra::Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64);
+                let s = about + (q - about).component_mul(&k);
+                [s.x as f32, s.y as f32, s.z as f32]
+            })
+            .collect(),
+        ..c.clone()
+    }
+}
+
 impl Scale {
     fn apply(&self, c: &PointCloud) -> PointCloud {
-        let k = self.factor;
-        let f = self.foot;
-        PointCloud {
-            points: c
-                .points
-                .iter()
-                .map(|p| {
-                    let q = nalgebra::Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64);
-                    let s = f + (q - f) * k;
-                    [s.x as f32, s.y as f32, s.z as f32]
-                })
-                .collect(),
-            // View hints are directions: a scale about the foot keeps them.
-            ..c.clone()
-        }
+        stretch(c, &self.foot, self.factor, self.factor)
     }
 
     /// A pose found on the scaled object, back on the object itself.
@@ -874,6 +866,42 @@ pub struct Episode {
     pub warnings: Vec<String>,
 }
 
+/// The observed part `cloud`, resized (`fit`, `apply`) to each bank cloud
+/// that a demo of `keys` registers `source` onto, where `fit` finds the
+/// sizes differ (see `Scale`, `Footprint`); part-aware only.
+fn resized<R>(
+    bank: &DemoBank,
+    keys: &[String],
+    cfg: &PolicyConfig,
+    source: Source,
+    cloud: &PointCloud,
+    fit: fn(&PointCloud, &PreparedCloud) -> Option<R>,
+    apply: fn(&R, &PointCloud) -> PointCloud,
+) -> HashMap<usize, (PreparedCloud, R)> {
+    let mut out = HashMap::new();
+    if cfg.variant != Variant::PartAware {
+        return out;
+    }
+    let r = &cfg.registration;
+    for d in keys.iter().filter_map(|k| bank.by_key.get(k)).flatten() {
+        for side in [d.a, d.b] {
+            if let Side::Register {
+                source: s, target, ..
+            } = side
+                && s == source
+                && !out.contains_key(&target)
+                && let Some(f) = fit(cloud, &bank.clouds[target])
+                && let Ok(c) =
+                    PreparedCloud::canonical(&apply(&f, cloud), r.voxel, &r.normals, "observed part")
+                        .map(PreparedCloud::with_view_hints)
+            {
+                out.insert(target, (c, f));
+            }
+        }
+    }
+    out
+}
+
 /// The policy on one step's observed object and placement clouds (world
 /// frame): pick, preplace and place predictions, in that order.
 pub fn predict_step(
@@ -903,46 +931,24 @@ pub fn predict_step(
                 .collect();
         }
     };
-    let mut scaled = HashMap::new();
-    if cfg.variant == Variant::PartAware {
-        for d in keys.iter().filter_map(|k| bank.by_key.get(k)).flatten() {
-            if let Side::Register {
-                source: Source::ObservedB,
-                target,
-                ..
-            } = d.b
-                && !scaled.contains_key(&target)
-                && let Some(s) = scale_to(observed_object, &bank.clouds[target])
-                && let Ok(c) =
-                    PreparedCloud::canonical(&s.apply(observed_object), r.voxel, &r.normals, "observed part")
-                        .map(PreparedCloud::with_view_hints)
-            {
-                scaled.insert(target, (c, s));
-            }
-        }
-    }
-    let mut footprints = HashMap::new();
-    if cfg.variant == Variant::PartAware {
-        for d in keys.iter().filter_map(|k| bank.by_key.get(k)).flatten() {
-            if let Side::Register {
-                source: Source::ObservedA,
-                target,
-                ..
-            } = d.a
-                && !footprints.contains_key(&target)
-                && let Some(f) = footprint_to(observed_placement, &bank.clouds[target])
-                && let Ok(c) = PreparedCloud::canonical(
-                    &f.apply(observed_placement),
-                    r.voxel,
-                    &r.normals,
-                    "observed part",
-                )
-                .map(PreparedCloud::with_view_hints)
-            {
-                footprints.insert(target, (c, f));
-            }
-        }
-    }
+    let scaled = resized(
+        bank,
+        &keys,
+        cfg,
+        Source::ObservedB,
+        observed_object,
+        scale_to,
+        Scale::apply,
+    );
+    let footprints = resized(
+        bank,
+        &keys,
+        cfg,
+        Source::ObservedA,
+        observed_placement,
+        footprint_to,
+        Footprint::apply,
+    );
     let object_centre = observed_object.centroid();
     let obs = Observed {
         a: &obs_a,

@@ -202,6 +202,17 @@ impl Unseen {
     }
 }
 
+/// Each cloud's normals turned toward the cameras that saw it, where it
+/// carries view hints, and how far a hidden point counts (see `Unseen`).
+/// A cloud without hints hides nothing: outward normals turn into the
+/// material inside a hole.
+#[derive(Clone, Copy)]
+pub struct Sides<'a> {
+    pub source: Option<&'a [[f32; 3]]>,
+    pub target: Option<&'a [[f32; 3]]>,
+    pub unseen: Unseen,
+}
+
 /// Two-way truncated Chamfer distance of a pose, metres: the mean of (each
 /// moved source point's distance to the target, capped at `cap`) and (each
 /// target point's distance to the moved source, capped at `target_cap`).
@@ -217,42 +228,11 @@ impl Unseen {
 /// explained, which the handle, the bar's length and the cube's far faces
 /// decide; the continuous distance sees sub-voxel differences that a
 /// count at a threshold does not.
-pub fn truncated_chamfer(
-    source: &[[f32; 3]],
-    source_tree: &KdTree,
-    target: &[[f32; 3]],
-    target_tree: &KdTree,
-    pose: &Isometry3<f64>,
-    cap: f64,
-    target_cap: f64,
-) -> f64 {
-    truncated_chamfer_seen(
-        source,
-        source_tree,
-        target,
-        target_tree,
-        pose,
-        cap,
-        target_cap,
-        None,
-    )
-}
-
-/// Each cloud's normals turned toward the cameras that saw it, where it
-/// carries view hints, and how far a hidden point counts (see `Unseen`).
-/// A cloud without hints hides nothing: outward normals turn into the
-/// material inside a hole.
-#[derive(Clone, Copy)]
-pub struct Sides<'a> {
-    pub source: Option<&'a [[f32; 3]]>,
-    pub target: Option<&'a [[f32; 3]]>,
-    pub unseen: Unseen,
-}
-
-/// `truncated_chamfer`, with each direction's points that lie behind the
-/// other cloud's seen surface counted at most `Unseen::cap`.
+///
+/// `sides`, where given: each direction's points that lie behind the
+/// other cloud's seen surface count at most `Unseen::cap`.
 #[allow(clippy::too_many_arguments)]
-pub fn truncated_chamfer_seen(
+pub fn truncated_chamfer(
     source: &[[f32; 3]],
     source_tree: &KdTree,
     target: &[[f32; 3]],

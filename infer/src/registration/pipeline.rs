@@ -9,7 +9,7 @@ use nalgebra::Vector3;
 use rayon::prelude::*;
 
 use super::correspondence::match_features;
-use super::evaluate::{Sides, color_disagreement, evaluate, truncated_chamfer_seen};
+use super::evaluate::{Sides, color_disagreement, evaluate, truncated_chamfer};
 use super::icp::{IcpConfig, icp_level_tracked};
 use super::multistart::{multistart, multistart_from, upright_grid};
 use super::prepared::{Level, PreparedCloud};
@@ -167,7 +167,7 @@ fn shape_cost(sj: &Level, tj: &Level, pose: &Pose, cfg: &RegistrationConfig) -> 
     fn seen(l: &Level) -> Option<&[[f32; 3]]> {
         l.has_view_hints().then(|| l.seen_normals())
     }
-    truncated_chamfer_seen(
+    truncated_chamfer(
         sj.points(),
         &sj.tree,
         tj.points(),
