@@ -22,6 +22,8 @@
 //! - [`clouds`]: segmented world-frame clouds fused over cameras.
 //! - [`gripper_mesh`]: the profile's gripper mesh (OBJ, STL, PLY) as a cloud.
 //! - [`demos`]: object and placement, and the demo samples of each step.
+//! - [`lerobot`]: sessions exported as a LeRobot v3.0 dataset, keyframes
+//!   included.
 
 pub mod alignment;
 pub mod batch;
@@ -33,6 +35,7 @@ pub mod grid;
 pub mod gripper_mesh;
 pub mod images;
 pub mod keyframes;
+pub mod lerobot;
 pub mod mcap_file;
 pub mod messages;
 pub mod perception;

@@ -54,6 +54,10 @@ pub struct Session {
     pub annotations: Vec<(Nanos, String)>,
     pub task: Option<String>,
     pub cameras: Vec<CameraStreams>,
+    /// Every image topic's message times (log time), sorted: a uniform
+    /// clock over the cameras is planned from them before any pixel is
+    /// read (see `crate::lerobot`).
+    pub image_stamps: BTreeMap<String, Vec<Nanos>>,
     /// The warnings that say bytes were lost (a damaged chunk skipped, a
     /// scan stopped at a cut): when ingest then fails, they are its cause.
     pub damage: Vec<String>,
@@ -225,6 +229,7 @@ impl Session {
             annotations: Vec::new(),
             task: None,
             cameras: Vec::new(),
+            image_stamps: BTreeMap::new(),
             warnings: Vec::new(),
             decoder: Default::default(),
             damage: Vec::new(),
@@ -314,6 +319,9 @@ impl Session {
         s.tf.finish();
         s.joints.sort_by_key(|j| j.stamp);
         s.annotations.sort_by_key(|a| a.0);
+        for stamps in s.image_stamps.values_mut() {
+            stamps.sort_unstable();
+        }
         if s.start == u64::MAX {
             s.start = 0;
         }
@@ -409,6 +417,9 @@ impl Session {
         ch.count += 1;
         ch.first = ch.first.min(stamp);
         ch.last = ch.last.max(stamp);
+        if crate::images::is_image_schema(&schema) {
+            self.image_stamps.entry(topic.clone()).or_default().push(stamp);
+        }
         if r.encoding != "cdr" {
             self.take_foreign(file, profile, infos, r);
             return;

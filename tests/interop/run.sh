@@ -7,7 +7,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 py="${PYTHON:-python3}"
-if ! "$py" -c "import mcap, mcap_ros2, rosbags, numpy, pyarrow, duckdb, rerun, PIL, mcap_protobuf, foxglove_schemas_protobuf, maturin, pytest, ray" 2>/dev/null; then
+if ! "$py" -c "import mcap, mcap_ros2, rosbags, numpy, pyarrow, pandas, duckdb, rerun, PIL, mcap_protobuf, foxglove_schemas_protobuf, maturin, pytest, ray" 2>/dev/null; then
     venv="${MP_INTEROP_VENV:-$HOME/.cache/matchpolicy-interop-venv}"
     echo "== the interop packages are missing: installing tests/interop/requirements.txt into $venv"
     [ -x "$venv/bin/python" ] || python3 -m venv "$venv"
@@ -49,6 +49,22 @@ else
     echo "skipped: $samples is absent (the other simulator's recordings sit beside the clone in CI)"
     passed=$((passed - 1))
 fi
+echo "== LeRobot v3.0 export (mp-export lerobot), read back with pyarrow and pandas as LeRobot reads it"
+# A damaged input among them: named, exit status 2, the rest exported.
+# MP_LEROBOT_PYTHON=/path/to/python with lerobot installed (it pulls in
+# torch, too heavy for CI) also opens it with LeRobotDataset.
+lr_sessions=("$out"/default/plug-charger-000[0-2].mcap)
+[ -d "$samples" ] && lr_sessions+=("$samples/mug-on-plate.mcap" "$samples/stack-two-rosbag2")
+printf 'not a recording' > "$out/notes.mcap"
+rc=0
+"$target_dir/release/mp-export" lerobot --out "$out/lerobot" "${lr_sessions[@]}" "$out/notes.mcap" || rc=$?
+[ "$rc" = 2 ] || { echo "mp-export with a damaged input exited $rc, not 2"; exit 1; }
+"$py" tests/interop/check_lerobot.py "$out/lerobot" "$ingest" "${lr_sessions[@]}"
+if [ -n "${MP_LEROBOT_PYTHON:-}" ]; then
+    HF_HOME="$out/hf" "$MP_LEROBOT_PYTHON" tests/interop/check_lerobot.py "$out/lerobot" "$ingest" "${lr_sessions[@]}" --lerobot
+else
+    echo "LeRobotDataset check skipped: set MP_LEROBOT_PYTHON to a Python with lerobot installed"
+fi
 echo "== a session written by the official Python writer ingests like ours"
 "$py" tests/interop/rewrite_with_python.py "$out/default/plug-charger-0000.mcap" "$out/python-writer.mcap"
 "$ingest" --library "$out/lib-ours" "$out/default/plug-charger-0000.mcap"
@@ -79,4 +95,4 @@ echo "== the Python package: its wheel built with maturin (the same target direc
 "$py" -m maturin build --release --quiet -m python/Cargo.toml --out "$out/wheel"
 "$py" -m pip install -q --disable-pip-version-check --force-reinstall --no-deps "$out"/wheel/matchpolicy-*.whl
 (cd "$out" && MP_BIN_DIR="$target_dir/release" "$py" -m pytest -q -p no:cacheprovider "$OLDPWD/python/tests")
-echo "interop: $((passed + 4)) passed, 0 failed"
+echo "interop: $((passed + 5)) passed, 0 failed"
