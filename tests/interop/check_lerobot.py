@@ -1,6 +1,6 @@
 """A LeRobot v3.0 export (mp-export lerobot), checked against the sessions.
 
-usage: check_lerobot.py DATASET MP_INGEST SESSION... [--lerobot]
+usage: check_lerobot.py DATASET MP_INGEST SESSION... [--profile P] [--lerobot]
 
 - Layout and schema, read with pyarrow and pandas as LeRobot reads them:
   info.json totals, the tasks table's pandas index, the episodes table's
@@ -44,8 +44,9 @@ def check(cond, msg):
         fail(msg)
 
 
-def inspect(ingest, session):
-    out = subprocess.run([ingest, "--inspect", session], capture_output=True, text=True, check=True).stdout
+def inspect(ingest, session, profile):
+    extra = ["--profile", profile] if profile else []
+    out = subprocess.run([ingest, "--inspect", *extra, session], capture_output=True, text=True, check=True).stdout
     cams = dict(re.findall(r"^    (\S+)\s+(\d+x\d+) fx", out, re.M))
     dur = float(re.search(r"duration ([\d.]+) s", out).group(1))
     kfs = [
@@ -60,6 +61,11 @@ def inspect(ingest, session):
 def main():
     args = [a for a in sys.argv[1:] if a != "--lerobot"]
     real = "--lerobot" in sys.argv
+    profile = None
+    if "--profile" in args:
+        at = args.index("--profile")
+        profile = args[at + 1]
+        del args[at : at + 2]
     root, ingest, sessions = Path(args[0]), args[1], args[2:]
     info = json.loads((root / "meta/info.json").read_text())
     check(info["codebase_version"] == "v3.0", f"codebase_version {info['codebase_version']}")
@@ -116,7 +122,7 @@ def main():
         task = tasks.index[rows["task_index"][0]]
         check(e["tasks"] == [task], f"episode tasks {e['tasks']} vs {task}")
 
-        cams, dur, kfs = inspect(ingest, session)
+        cams, dur, kfs = inspect(ingest, session, profile)
         check(sorted(f"observation.images.{c}" for c in cams) == images, f"cameras {sorted(cams)} vs {images}")
         for img in images:
             h, w, _ = feats[img]["shape"]

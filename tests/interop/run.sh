@@ -78,6 +78,11 @@ echo "== compressed and Foxglove sessions re-encoded by the official Python pack
 "$ingest" --library "$out/lib-foxglove" --profile "$out/foxglove.profile.toml" "$out/foxglove.mcap"
 "$py" tests/interop/compare_libraries.py "$out/lib-ours" "$out/lib-ros2-compressed" --colour-tolerance 6
 "$py" tests/interop/compare_libraries.py "$out/lib-ours" "$out/lib-foxglove"
+echo "== the same compressed and Foxglove sessions exported to LeRobot"
+"$target_dir/release/mp-export" lerobot --out "$out/lerobot-compressed" "$out/ros2-compressed.mcap"
+"$py" tests/interop/check_lerobot.py "$out/lerobot-compressed" "$ingest" "$out/ros2-compressed.mcap"
+"$target_dir/release/mp-export" lerobot --out "$out/lerobot-foxglove" --profile "$out/foxglove.profile.toml" "$out/foxglove.mcap"
+"$py" tests/interop/check_lerobot.py "$out/lerobot-foxglove" "$ingest" "$out/foxglove.mcap" --profile "$out/foxglove.profile.toml"
 echo "== the damaged-input corpus (tests/fuzz/make_corpus.py) through mp-ingest and mp-infer"
 tests/fuzz/replay.sh "$target_dir/release" "$py"
 echo "== kill -9 during ingest, 50 times: the library stays readable and complete"
