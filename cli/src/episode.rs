@@ -3,10 +3,11 @@
 //! every step. This is the glue between the reader and the engine; it
 //! lives here so that neither library crate depends on the other.
 
+use std::collections::BTreeMap;
 use std::path::Path;
 
 use mp_infer::policy::{DemoBank, Episode, PolicyConfig, Prediction, StepScene, predict_step, refusal};
-use mp_ingest::clouds::observe;
+use mp_ingest::clouds::{CameraFrame, observe, observe_frames};
 use mp_ingest::demos::observation_times;
 use mp_ingest::{Profile, Session, keyframes};
 use mp_library::Phase;
@@ -101,4 +102,19 @@ pub fn infer_log(
         scenes,
         warnings,
     })
+}
+
+/// Per step, every camera's frame; and the recording's instance labels.
+pub type ObservedFrames = (Vec<Vec<CameraFrame>>, BTreeMap<u32, String>);
+
+/// The cameras' frames at each step's observation (the frame sets and
+/// front end that [`infer_log`] and ingest observe), and the recording's
+/// instance labels: what a viewer shows beside a prediction or a demo.
+pub fn observation_frames(path: &Path, profile: &Profile, voxel: f64) -> Result<ObservedFrames, String> {
+    let session = Session::open(path, profile).map_err(|e| e.to_string())?;
+    let expert = keyframes(&session, profile).ok().map(|k| k.0);
+    let times = observation_times(&session, expert.as_deref().unwrap_or(&[]));
+    let mut warnings = Vec::new();
+    let (_, frames) = observe_frames(&session, profile, &times, voxel, &mut warnings);
+    Ok((frames, session.labels.clone()))
 }

@@ -5,6 +5,11 @@
 //! - [`episode`]: one recording through the policy (read, observe,
 //!   predict), shared by `mp-infer` and the Python bindings.
 
-pub mod episode;
+//! - `recording` (with the `rerun` feature): camera frames as the viewer
+//!   crate draws them.
 
-pub use episode::infer_log;
+pub mod episode;
+#[cfg(feature = "rerun")]
+pub mod recording;
+
+pub use episode::{infer_log, observation_frames};

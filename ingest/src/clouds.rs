@@ -176,9 +176,63 @@ pub fn observe_with(
     front: &FrontEnd,
     warnings: &mut Vec<String>,
 ) -> Vec<BTreeMap<u32, PointCloud>> {
-    views_with(session, profile, times, front.temporal, warnings)
+    observed(session, profile, times, voxel, front, warnings, false).0
+}
+
+/// What one camera saw at an observation, as a viewer shows it: the
+/// images the front end used and the labelled points it removed.
+pub struct CameraFrame {
+    pub camera: String,
+    pub width: usize,
+    pub height: usize,
+    /// fx, fy, cx, cy.
+    pub k: [f64; 4],
+    /// World from the camera's optical frame, as recorded.
+    pub pose: mp_library::Pose,
+    /// Metres (still frames fused); 0 = no reading.
+    pub depth: Vec<f32>,
+    pub ids: Vec<u32>,
+    pub rgb: Option<Vec<[u8; 3]>>,
+    /// World points of labelled pixels the front end removed (spilled
+    /// labels, flying points, disagreements between cameras), voxelised.
+    pub removed: Vec<[f32; 3]>,
+}
+
+/// [`observe`], with every camera's frame of each time kept for a viewer.
+pub fn observe_frames(
+    session: &Session,
+    profile: &Profile,
+    times: &[Nanos],
+    voxel: f64,
+    warnings: &mut Vec<String>,
+) -> (Vec<BTreeMap<u32, PointCloud>>, Vec<Vec<CameraFrame>>) {
+    observed(
+        session,
+        profile,
+        times,
+        voxel,
+        &FrontEnd::from_env(),
+        warnings,
+        true,
+    )
+}
+
+/// The front end per time; with `keep`, the cameras' frames too (the
+/// clouds are the same either way).
+fn observed(
+    session: &Session,
+    profile: &Profile,
+    times: &[Nanos],
+    voxel: f64,
+    front: &FrontEnd,
+    warnings: &mut Vec<String>,
+    keep: bool,
+) -> (Vec<BTreeMap<u32, PointCloud>>, Vec<Vec<CameraFrame>>) {
+    let mut frames = Vec::new();
+    let clouds = views_with(session, profile, times, front.temporal, warnings)
         .into_iter()
         .map(|mut views| {
+            let recorded: Vec<mp_library::Pose> = views.iter().map(|v| v.pose).collect();
             // Depth alone decides the band, so it is found once, before the
             // alignment moves the poses, and serves both stages.
             let bands: Vec<Vec<bool>> = if front.edges {
@@ -189,16 +243,39 @@ pub fn observe_with(
             if front.align {
                 crate::alignment::align_with(&mut views, &bands);
             }
-            fuse(&views, &bands, front)
+            let mut removed = keep.then(|| vec![Vec::new(); views.len()]);
+            let clouds = fuse(&views, &bands, front, removed.as_mut())
                 .into_iter()
                 .map(|(id, c)| {
                     let c = voxel_downsample(&crop(c, profile), voxel);
                     (id, if front.prune { prune(c, voxel) } else { c })
                 })
                 .filter(|(_, c)| !c.is_empty())
-                .collect()
+                .collect();
+            if let Some(removed) = removed {
+                frames.push(
+                    views
+                        .into_iter()
+                        .zip(recorded)
+                        .zip(removed)
+                        .map(|((v, pose), r)| CameraFrame {
+                            k: v.intrinsics(),
+                            camera: v.camera,
+                            width: v.width,
+                            height: v.height,
+                            pose,
+                            depth: v.depth,
+                            ids: v.ids,
+                            rgb: v.rgb,
+                            removed: voxel_downsample(&PointCloud::from_points(r), voxel).points,
+                        })
+                        .collect(),
+                );
+            }
+            clouds
         })
-        .collect()
+        .collect();
+    (clouds, frames)
 }
 
 /// Per requested time: every camera's images nearest to it, decoded, with
@@ -360,7 +437,13 @@ pub fn views_with(
 /// Every camera's trusted labelled points, by instance id, with colors and
 /// a unit vector toward the camera that saw each.
 /// `bands[k]` flags view `k`'s spread edges (none where it is short).
-fn fuse(views: &[View], bands: &[Vec<bool>], front: &FrontEnd) -> BTreeMap<u32, PointCloud> {
+/// With `removed`, each view's labelled points that were dropped go there.
+fn fuse(
+    views: &[View],
+    bands: &[Vec<bool>],
+    front: &FrontEnd,
+    mut removed: Option<&mut Vec<Vec<[f32; 3]>>>,
+) -> BTreeMap<u32, PointCloud> {
     let mut parts: BTreeMap<u32, PointCloud> = BTreeMap::new();
     for (a, view) in views.iter().enumerate() {
         let n = view.width * view.height;
@@ -378,7 +461,13 @@ fn fuse(views: &[View], bands: &[Vec<bool>], front: &FrontEnd) -> BTreeMap<u32, 
         let origin = view.pose.translation.vector;
         for i in 0..n {
             let id = view.ids[i];
-            if id == 0 || depth_bad[i] || edge_bad(i) || cross_bad[i] {
+            if id == 0 {
+                continue;
+            }
+            if depth_bad[i] || edge_bad(i) || cross_bad[i] {
+                if let (Some(r), Some(p)) = (removed.as_deref_mut(), view.point(i)) {
+                    r[a].push([p.x as f32, p.y as f32, p.z as f32]);
+                }
                 continue;
             }
             let Some(pw) = view.point(i) else { continue };

@@ -168,6 +168,11 @@ impl View {
         })
     }
 
+    /// fx, fy, cx, cy.
+    pub fn intrinsics(&self) -> [f64; 4] {
+        self.k
+    }
+
     /// The point seen at pixel `i` in the camera's optical frame, if it
     /// has a reading.
     pub fn local_point(&self, i: usize) -> Option<Point3<f64>> {

@@ -3,9 +3,17 @@ real Rerun SDK: `rerun rrd verify` accepts them, and RrdReader finds the
 expected entities with the expected point counts (from the library itself,
 read with pyarrow).
 
+Beyond the points: the blueprint sent from Rust (its views by name), a
+Pinhole, Image, DepthImage and SegmentationImage per camera per step, the
+masks' AnnotationContext, the grippers' labelled outlines, the candidates
+table naming the library's demos with the winner starred; and the library
+recording's camera frames of each demo step.
+
 usage: check_rrd.py LIBRARY_DIR INFERENCE.rrd LIBRARY.rrd
+                    [TWO_STEP_LIBRARY TWO_STEP.rrd MAX_MB [NO_SOURCE.rrd]]
 """
 
+import os
 import re
 import subprocess
 import sys
@@ -34,6 +42,84 @@ def points_per_entity(path):
     return out
 
 
+def logged(path):
+    """{entity path: {archetype:component column: rows with a value}}."""
+    out = {}
+    for chunk in RrdReader(path).stream().to_chunks():
+        batch = chunk.to_record_batch()
+        for name in batch.schema.names:
+            if ":" not in name:
+                continue
+            values = [v for v in batch.column(name).to_pylist() if v is not None and v != []]
+            e = out.setdefault(chunk.entity_path, {})
+            e[name] = e.get(name, []) + values
+    return out
+
+
+def views(path):
+    """{display name: class} of the views in the file's blueprint."""
+    r = RrdReader(path)
+    bps = r.blueprints()
+    assert bps, f"{path}: no blueprint"
+    names, classes = {}, {}
+    for chunk in r.store(store=bps[0]).stream().to_chunks():
+        b = chunk.to_record_batch()
+        for n in b.schema.names:
+            if n.endswith("ViewBlueprint:display_name"):
+                names[chunk.entity_path] = b.column(n).to_pylist()[0][0]
+            if n.endswith("ViewBlueprint:class_identifier"):
+                classes[chunk.entity_path] = b.column(n).to_pylist()[0][0]
+    return {names[k]: classes.get(k) for k in names}
+
+
+def texts(columns, entity, column):
+    return [t for v in columns.get(entity, {}).get(column, []) for t in (v if isinstance(v, list) else [v])]
+
+
+def check_cameras(columns, base, steps, where):
+    """Every camera under `base` has its four archetypes once per step."""
+    cams = sorted({e.split("/")[len(base.split("/"))] for e in columns if e.startswith(base + "/") and e.endswith("/image")})
+    assert cams, f"{where}: no cameras under {base}"
+    for c in cams:
+        img = f"{base}/{c}/image"
+        for entity, column in [
+            (img, "Pinhole:image_from_camera"),
+            (img + "/rgb", "Image:buffer"),
+            (img + "/depth", "DepthImage:buffer"),
+            (img + "/mask", "SegmentationImage:buffer"),
+        ]:
+            n = len(columns.get(entity, {}).get(column, []))
+            assert n == steps, f"{where}: {entity} {column}: {n} rows for {steps} step(s)"
+    return cams
+
+
+def check_inference(path, rows, steps):
+    columns = logged(path)
+    cams = check_cameras(columns, "/world/cameras", steps, path)
+    v = views(path)
+    for name, cls in [("match: observed parts over the demo's P_ab", "3D"), ("candidates", "TextDocument"), ("log", "TextLog")]:
+        assert v.get(name) == cls, (name, v)
+    assert any(n.startswith("scene") and c == "3D" for n, c in v.items()), v
+    for c in cams:
+        assert v.get(c) == "2D" and v.get(f"{c} depth") == "2D", (c, v)
+    # The masks' legend names the recording's parts; background is clear.
+    ctx = str(columns["/world"].get("AnnotationContext:context"))
+    assert "background" in ctx and "gripper" in ctx, ctx[:300]
+    # Predicted and expert grippers: outlines labelled with their phase.
+    labels = texts(columns, "/world/predicted/pick/gripper", "LineStrips3D:labels")
+    assert labels and all(l.startswith("predicted pick") for l in labels), labels
+    assert texts(columns, "/world/expert/place/gripper", "LineStrips3D:labels"), "no expert outline"
+    assert any(e.startswith("/world/scene/removed/") for e in columns), "no removed points"
+    # The candidates: every demo tried, by the library's episode id, one starred per phase.
+    docs = texts(columns, "/candidates", "TextDocument:text")
+    assert len(docs) == steps, (len(docs), steps)
+    demos = {r["episode"] for r in rows}
+    for d in docs:
+        assert d.count("★") == 3, d
+        assert any(e in d for e in demos), (d, demos)
+    return cams
+
+
 def entities(path):
     return {c.entity_path for c in RrdReader(path).stream().to_chunks()}
 
@@ -42,10 +128,14 @@ def slug(s):
     return re.sub(r"[^A-Za-z0-9-]", "_", s)
 
 
-def main(library, inference_rrd, library_rrd):
+def library_rows(library):
+    return ds.dataset(library, format="parquet", partitioning="hive").to_table().to_pylist()
+
+
+def main(library, inference_rrd, library_rrd, *extra):
     verify(inference_rrd)
     verify(library_rrd)
-    rows = ds.dataset(library, format="parquet", partitioning="hive").to_table().to_pylist()
+    rows = library_rows(library)
 
     # The library recording: every sample's parts, point for point.
     got = points_per_entity(library_rrd)
@@ -63,20 +153,41 @@ def main(library, inference_rrd, library_rrd):
         "/world", "/world/scene/object", "/world/scene/placement", "/world/match/demo_a",
         "/world/match/demo_b", "/world/match/observed_a", "/world/match/observed_b",
         "/world/predicted/pick", "/world/predicted/pick/gripper", "/world/predicted/place",
-        "/world/expert/pick", "/fitness/pick", "/candidates/place", "/log",
+        "/world/expert/pick", "/fitness/pick", "/candidates", "/log",
     ]:
         assert e in names, (e, sorted(names))
     pts = points_per_entity(inference_rrd)
-    gripper = {len(r["a_points"]) for r in rows if r["phase"] == "pick"}
-    assert set(pts["/world/predicted/pick/gripper"]) <= gripper, (pts["/world/predicted/pick/gripper"], gripper)
     demo_b = {len(r["b_points"]) for r in rows}
     assert set(pts["/world/match/demo_b"]) - {0} <= demo_b, (pts["/world/match/demo_b"], demo_b)
     assert all(n > 50 for n in pts["/world/scene/object"]), pts["/world/scene/object"]
+    cams = check_inference(inference_rrd, rows, 1)
+
+    # The library: each demo step's frames beside its samples.
+    lib_columns = logged(library_rrd)
+    demo_steps = {(r["source"], r["step"]) for r in rows}
+    tasks = {slug(r["task"]) for r in rows}
+    for t in tasks:
+        for step in {s for _, s in demo_steps}:
+            check_cameras(lib_columns, f"/cameras/{t}/step{step}", len({src for src, s in demo_steps if s == step}), library_rrd)
+    lv = views(library_rrd)
+    assert lv.get("demo sample P_ab") == "3D" and any(n.startswith("step 1 ") for n in lv), lv
     print(
-        f"rrd: both files verified; {len(want)} library entities with exact point counts; "
-        f"{len(names)} inference entities, gripper drawn with {sorted(gripper)} points"
+        f"rrd: both files verified; {len(want)} library entities with exact point counts and the frames of "
+        f"{len(demo_steps)} demo step(s); {len(names)} inference entities: cameras {', '.join(cams)} with "
+        f"pinhole, colour, depth and mask, labelled grippers and candidates, a blueprint of {len(views(inference_rrd))} views"
     )
+    if len(extra) >= 3:
+        two_lib, two, max_mb = extra[0], extra[1], float(extra[2])
+        verify(two)
+        check_inference(two, library_rows(two_lib), 2)
+        mb = os.path.getsize(two) / 1e6
+        assert mb < max_mb, f"{two}: {mb:.2f} MB, over the stated {max_mb} MB"
+        print(f"rrd: a two-step episode's recording (every camera at both steps) is {mb:.2f} MB (limit {max_mb} MB)")
+    if len(extra) >= 4:
+        lines = texts(logged(extra[3]), "/log", "TextLog:text")
+        assert any("not at hand" in l for l in lines), lines[:5]
+        print("rrd: a library whose recordings are gone says so in its log")
 
 
 if __name__ == "__main__":
-    main(*sys.argv[1:4])
+    main(*sys.argv[1:])

@@ -94,7 +94,18 @@ rerun analytics disable >/dev/null 2>&1 || true
 "$ingest" --library "$out/viz/lib" "$out"/viz/demos/*.mcap
 "$infer" --library "$out/viz/lib" --seeds 1 --rerun "$out/viz/run.rrd" "$out"/viz/test/*.mcap
 "$viz" library "$out/viz/lib" --out "$out/viz/lib.rrd"
-"$py" tests/interop/check_rrd.py "$out/viz/lib" "$out/viz/run.rrd" "$out/viz/lib.rrd"
+# A two-step episode, whose recording (three 320x240 cameras at each
+# step) must stay under 3 MB so that a batch of a hundred stays practical.
+"$gen" generate --task stack-blocks --episodes 2 --seed 0 --out "$out/viz/two-demos"
+"$gen" generate --task stack-blocks --episodes 1 --seed 50 --out "$out/viz/two-test"
+"$ingest" --library "$out/viz/two-lib" "$out"/viz/two-demos/*.mcap
+"$infer" --library "$out/viz/two-lib" --seeds 1 --rerun "$out/viz/two.rrd" "$out"/viz/two-test/*.mcap
+# With the demos' recordings gone, the library view says so.
+mv "$out/viz/demos" "$out/viz/demos-gone"
+"$viz" library "$out/viz/lib" --out "$out/viz/lib-gone.rrd"
+mv "$out/viz/demos-gone" "$out/viz/demos"
+"$py" tests/interop/check_rrd.py "$out/viz/lib" "$out/viz/run.rrd" "$out/viz/lib.rrd" \
+    "$out/viz/two-lib" "$out/viz/two.rrd" 3 "$out/viz/lib-gone.rrd"
 echo "== the Python package: its wheel built with maturin (the same target directory), then pytest"
 # One build: maturin reuses what the workspace build compiled.
 "$py" -m maturin build --release --quiet -m python/Cargo.toml --out "$out/wheel"

@@ -3,9 +3,13 @@
 //! the current one, so scrubbing walks through the batch. The `episode`
 //! and `step` timelines jump to an episode or step directly.
 
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+
 use mp_library::{DemoSample, PointCloud, Pose};
 use rerun::RecordingStream;
 
+use crate::camera::{CameraView, log_cameras, log_labels};
 use crate::sink::VizError;
 use crate::{PART_A, PART_B};
 
@@ -18,6 +22,8 @@ pub struct EpisodeView<'a> {
     /// Why the whole log failed, if it did.
     pub error: Option<&'a str>,
     pub warnings: &'a [String],
+    /// The recording's instance ids and names (the masks' legend).
+    pub labels: Option<&'a BTreeMap<u32, String>>,
 }
 
 pub struct StepView<'a> {
@@ -26,6 +32,8 @@ pub struct StepView<'a> {
     pub object: Option<(&'a str, &'a PointCloud)>,
     pub placement: Option<(&'a str, &'a PointCloud)>,
     pub phases: Vec<PhaseView<'a>>,
+    /// What each camera saw at the step's observation.
+    pub cameras: Vec<CameraView<'a>>,
 }
 
 pub struct PhaseView<'a> {
@@ -41,11 +49,25 @@ pub struct PhaseView<'a> {
     pub tcp: Option<Pose>,
     pub expert: Option<Pose>,
     pub fitness: f64,
-    /// (demo id, mean fitness) of every demo tried.
-    pub candidates: Vec<(&'a str, f64)>,
+    /// Every demo tried.
+    pub candidates: Vec<CandidateView<'a>>,
     /// Why there is no pose, if there is none.
     pub message: Option<&'a str>,
 }
+
+/// One demo the policy registered for a key.
+pub struct CandidateView<'a> {
+    pub demo: &'a str,
+    /// Mean fitness of the two parts.
+    pub fitness: f64,
+    /// The ranking cost the demo was chosen on, metres (lower wins).
+    pub cost: f64,
+}
+
+/// The predicted gripper's colour, named so in labels and the log.
+pub const PREDICTED: [u8; 3] = [255, 140, 0];
+/// The expert's gripper's colour.
+pub const EXPERT: [u8; 3] = [40, 190, 90];
 
 /// Radius of drawn points: a third of the 4 mm voxel, so neighbours do not merge.
 const RADIUS: f32 = 0.0015;
@@ -75,24 +97,65 @@ pub(crate) fn transform(p: &Pose) -> rerun::Transform3D {
     )
 }
 
-/// Logs a TCP pose as a transform with axes and, under it, the gripper model.
+/// Logs a TCP pose as a transform with short axes and the gripper's
+/// outline in `color`, labelled.
 fn log_tcp(
     rec: &RecordingStream,
     path: &str,
     pose: Option<&Pose>,
-    gripper: Option<&PointCloud>,
+    outline: &[Vec<[f32; 3]>],
+    color: [u8; 3],
+    label: &str,
 ) -> Result<(), VizError> {
     let Some(pose) = pose else {
         return rec.log(path, &rerun::Clear::recursive()).map_err(rerr(path));
     };
     rec.log(path, &transform(pose)).map_err(rerr(path))?;
-    rec.log(path, &rerun::TransformAxes3D::new(0.05))
+    rec.log(path, &rerun::TransformAxes3D::new(0.02))
         .map_err(rerr(path))?;
-    if let Some(g) = gripper {
-        let child = format!("{path}/gripper");
-        rec.log(child.as_str(), &points(g, None)).map_err(rerr(&child))?;
-    }
+    let child = format!("{path}/gripper");
+    rec.log(
+        child.as_str(),
+        &rerun::LineStrips3D::new(outline.iter().map(|s| s.iter().copied()))
+            .with_colors([rerun::Color::from_rgb(color[0], color[1], color[2])])
+            .with_radii([0.0015])
+            .with_labels([label])
+            .with_show_labels(true),
+    )
+    .map_err(rerr(&child))?;
     Ok(())
+}
+
+/// The step's candidates as a table per phase, best first, the winner
+/// starred: it reads alike at one demo and at ten.
+fn candidates_table(file: &str, step: &StepView) -> String {
+    let mut md = format!("### {file}, step {}\n", step.step);
+    for ph in &step.phases {
+        let chosen = ph.demo.map(|d| d.episode.as_str());
+        let _ = write!(
+            md,
+            "\n**{}** ({}): {} demo(s) tried\n\n| | demo | cost (mm) | fitness |\n|---|---|---|---|\n",
+            ph.phase,
+            ph.key,
+            ph.candidates.len()
+        );
+        let mut order: Vec<&CandidateView> = ph.candidates.iter().collect();
+        order.sort_by(|a, b| a.cost.total_cmp(&b.cost));
+        for c in order {
+            let mark = if Some(c.demo) == chosen { "★" } else { "" };
+            let _ = writeln!(
+                md,
+                "| {mark} | {} | {:.2} | {:.3} |",
+                c.demo,
+                c.cost * 1e3,
+                c.fitness
+            );
+        }
+        if let Some(m) = ph.message {
+            let _ = writeln!(md, "\nno action: {m}");
+        }
+    }
+    md
 }
 
 fn log_cloud(
@@ -109,7 +172,8 @@ fn log_cloud(
 }
 
 /// Logs one episode from `tick` on; returns the next free tick.
-/// `gripper` is the gripper model in its TCP frame, drawn at every pose.
+/// `gripper` is the gripper model in its TCP frame; its outline is drawn
+/// at every pose.
 pub fn log_episode(
     rec: &RecordingStream,
     index: usize,
@@ -118,28 +182,76 @@ pub fn log_episode(
     mut tick: i64,
 ) -> Result<i64, VizError> {
     let text = |level: &str, msg: String| rerun::TextLog::new(msg).with_level(level);
+    // The log names the file, not the whole path: the panel is narrow.
+    let file = std::path::Path::new(ep.name)
+        .file_name()
+        .map_or(ep.name.to_owned(), |f| f.to_string_lossy().into_owned());
     rec.set_time_sequence("tick", tick);
     rec.set_time_sequence("episode", index as i64);
+    // Nothing of the previous episode stays on screen.
+    for path in [
+        "world/cameras",
+        "world/scene",
+        "world/predicted",
+        "world/expert",
+        "world/match",
+    ] {
+        rec.log(path, &rerun::Clear::recursive()).map_err(rerr(path))?;
+    }
     if let Some(e) = ep.error {
         rec.log("log", &text("ERROR", format!("{}: {e}", ep.name)))
             .map_err(rerr("log"))?;
         return Ok(tick + 1);
     }
+    if let Some(labels) = ep.labels {
+        log_labels(rec, "world", labels)?;
+    }
     for w in ep.warnings {
-        rec.log("log", &text("WARN", format!("{}: {w}", ep.name)))
+        rec.log("log", &text("WARN", format!("{file}: {w}")))
             .map_err(rerr("log"))?;
     }
+    let outline = crate::gripper::outline(gripper);
     for s in &ep.steps {
-        for ph in &s.phases {
+        for (k, ph) in s.phases.iter().enumerate() {
             rec.set_time_sequence("tick", tick);
             rec.set_time_sequence("episode", index as i64);
             rec.set_time_sequence("step", s.step as i64);
             tick += 1;
-            log_cloud(rec, "world/scene/object", s.object.map(|o| o.1), None)?;
-            log_cloud(rec, "world/scene/placement", s.placement.map(|o| o.1), None)?;
+            if k == 0 {
+                log_cloud(rec, "world/scene/object", s.object.map(|o| o.1), None)?;
+                log_cloud(rec, "world/scene/placement", s.placement.map(|o| o.1), None)?;
+                log_cameras(rec, "world/cameras", "world/scene/removed", &s.cameras)?;
+                rec.log(
+                    "candidates",
+                    &rerun::TextDocument::from_markdown(candidates_table(&file, s)),
+                )
+                .map_err(rerr("candidates"))?;
+            }
             let phase = ph.phase;
-            log_tcp(rec, &format!("world/predicted/{phase}"), ph.tcp.as_ref(), gripper)?;
-            log_tcp(rec, &format!("world/expert/{phase}"), ph.expert.as_ref(), None)?;
+            let err = match (ph.expert, ph.tcp) {
+                (Some(e), Some(t)) => Some(mp_library::pose::pose_error(&e, &t)),
+                _ => None,
+            };
+            let label = match err {
+                Some((te, re)) => format!("predicted {phase}: {:.1} mm, {re:.1}°", te * 1e3),
+                None => format!("predicted {phase}"),
+            };
+            log_tcp(
+                rec,
+                &format!("world/predicted/{phase}"),
+                ph.tcp.as_ref(),
+                &outline,
+                PREDICTED,
+                &label,
+            )?;
+            log_tcp(
+                rec,
+                &format!("world/expert/{phase}"),
+                ph.expert.as_ref(),
+                &outline,
+                EXPERT,
+                &format!("expert {phase}"),
+            )?;
             // The match: the demo's parts in goal configuration, told apart
             // by tint, and the observed parts moved onto them.
             let (da, db) = match ph.demo {
@@ -165,29 +277,31 @@ pub fn log_episode(
             let fpath = format!("fitness/{phase}");
             rec.log(fpath.as_str(), &rerun::Scalars::new([ph.fitness]))
                 .map_err(rerr(&fpath))?;
-            let cpath = format!("candidates/{phase}");
-            let scores: Vec<f64> = ph.candidates.iter().map(|c| c.1).collect();
-            rec.log(cpath.as_str(), &rerun::BarChart::new(scores.as_slice()))
-                .map_err(rerr(&cpath))?;
-            let head = format!("{} step {} {phase} ({})", ep.name, s.step, ph.key);
+            let head = format!("{file} step {} {phase}", s.step);
             let line = match (ph.tcp, ph.message) {
                 (Some(t), _) => {
                     let v = t.translation.vector;
-                    let err = ph.expert.map(|e| mp_library::pose::pose_error(&e, &t));
                     let demo = ph.demo.map_or("?", |d| d.episode.as_str());
+                    let cost = ph
+                        .candidates
+                        .iter()
+                        .find(|c| Some(c.demo) == ph.demo.map(|d| d.episode.as_str()))
+                        .map_or(String::new(), |c| format!(" (cost {:.2} mm)", c.cost * 1e3));
                     text(
-                        "INFO",
+                        if err.is_some_and(|(te, re)| te > 0.01 || re > 10.0) {
+                            "WARN"
+                        } else {
+                            "INFO"
+                        },
                         format!(
-                            "{head}: demo {demo} of {}, fitness {:.3}, TCP ({:+.3}, {:+.3}, {:+.3}){}",
+                            "{head}: demo {demo}{cost} of {}, TCP ({:+.3}, {:+.3}, {:+.3}){}",
                             ph.candidates.len(),
-                            ph.fitness,
                             v.x,
                             v.y,
                             v.z,
                             err.map_or(String::new(), |(te, re)| format!(
-                                ", error {:.1} mm {:.1}°",
-                                te * 1e3,
-                                re
+                                ", {:.1} mm {re:.1}° from the expert",
+                                te * 1e3
                             ))
                         ),
                     )

@@ -5,19 +5,25 @@
 //! - [`sink`]: where a recording goes (an .rrd file, a spawned viewer, a
 //!   running one) and the blueprint it opens with.
 //! - [`episode`]: one inferred episode: observed parts, the chosen demo's
-//!   `P_ab`, the registered parts over it, predicted and expert TCP poses,
-//!   candidate scores and a log of the choices.
+//!   `P_ab`, the registered parts over it, predicted and expert grippers,
+//!   the candidates table and a log of the choices.
+//! - [`camera`]: what each camera saw (pinhole, colour, depth, mask) and
+//!   what the front end removed.
+//! - [`gripper`]: the gripper as a light outline.
 //! - [`library`]: every demo sample of a library, by task and key.
 //!
 //! The world frame follows ROS: right-handed, z up, metres. This crate
 //! speaks only `mp-library` types, so that the engine does not depend on
 //! the viewer.
 
+pub mod camera;
 pub mod episode;
+pub mod gripper;
 pub mod library;
 pub mod sink;
 
-pub use episode::{EpisodeView, PhaseView, StepView, log_episode};
+pub use camera::CameraView;
+pub use episode::{CandidateView, EpisodeView, PhaseView, StepView, log_episode};
 pub use sink::{Layout, Sink, VizError, finish, open};
 
 /// Colors that tell the two parts of a combined cloud apart.

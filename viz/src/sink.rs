@@ -3,9 +3,10 @@
 use std::path::PathBuf;
 
 use rerun::RecordingStream;
+use rerun::blueprint::components::PanelState;
 use rerun::blueprint::{
-    BarChartView, Blueprint, BlueprintActivation, ContainerLike, Horizontal, Spatial3DView, TextLogView,
-    TimeSeriesView, Vertical,
+    Blueprint, BlueprintActivation, BlueprintPanel, ContainerLike, Grid, Horizontal, SelectionPanel,
+    Spatial2DView, Spatial3DView, Tabs, TextDocumentView, TextLogView, TimePanel, TimeSeriesView, Vertical,
 };
 
 #[derive(Debug, thiserror::Error)]
@@ -32,9 +33,9 @@ pub enum Sink {
     Connect(String),
 }
 
-/// Opens a recording for `application` (shown in the viewer's title) and
-/// sends `layout` as its blueprint.
-pub fn open(application: &'static str, sink: &Sink, layout: Layout) -> Result<RecordingStream, VizError> {
+/// Opens a recording for `application` (shown in the viewer's title).
+/// Its blueprint goes with [`finish`], once the cameras are known.
+pub fn open(application: &'static str, sink: &Sink) -> Result<RecordingStream, VizError> {
     let b = rerun::RecordingStreamBuilder::new(application);
     let (rec, what) = match sink {
         Sink::File(p) => (b.save(p), p.display().to_string()),
@@ -47,17 +48,18 @@ pub fn open(application: &'static str, sink: &Sink, layout: Layout) -> Result<Re
     })?;
     rec.log_static("world", &rerun::ViewCoordinates::RIGHT_HAND_Z_UP())
         .map_err(|source| VizError::Rerun { what, source })?;
+    Ok(rec)
+}
+
+/// Sends `layout` as the recording's blueprint and flushes what was
+/// logged; a file sink is complete afterwards.
+pub fn finish(rec: &RecordingStream, what: &str, layout: &Layout) -> Result<(), VizError> {
     blueprint(layout)
-        .send(&rec, BlueprintActivation::default())
+        .send(rec, BlueprintActivation::default())
         .map_err(|source| VizError::Rerun {
             what: "sending the blueprint".into(),
             source,
         })?;
-    Ok(rec)
-}
-
-/// Flushes what was logged; a file sink is complete afterwards.
-pub fn finish(rec: &RecordingStream, what: &str) -> Result<(), VizError> {
     rec.flush_blocking().map_err(|e| VizError::Flush {
         path: what.to_owned(),
         message: e.to_string(),
@@ -65,50 +67,110 @@ pub fn finish(rec: &RecordingStream, what: &str) -> Result<(), VizError> {
 }
 
 /// The views a recording opens with.
-#[derive(Clone, Copy, Debug)]
+#[derive(Clone, Debug)]
 pub enum Layout {
-    /// The scene and predictions beside the match, with fitness and log.
-    Inference,
-    /// Demo samples of a library.
-    Library,
+    /// The scene and the grippers over the cameras' views; the match, the
+    /// candidates and the log beside them. `cameras` are the camera
+    /// entities' names (under `world/cameras/`).
+    Inference { cameras: Vec<String> },
+    /// Demo samples of a library, and the frames they were cut from:
+    /// (view name, entity of a camera's image).
+    Library { cameras: Vec<(String, String)> },
 }
 
-fn blueprint(layout: Layout) -> Blueprint {
+/// Per camera (name, image entity): its colour under the mask in one tab
+/// and its depth in another (a depth image drawn with the colour tints
+/// it), the cameras in a grid about as wide as it is tall.
+fn camera_grid(views: Vec<(String, String)>) -> Option<ContainerLike> {
+    if views.is_empty() {
+        return None;
+    }
+    // Up to three cameras side by side; more in a square-ish grid.
+    let columns = if views.len() <= 3 {
+        views.len() as u32
+    } else {
+        (views.len() as f64).sqrt().ceil() as u32
+    };
+    let cells: Vec<ContainerLike> = views
+        .into_iter()
+        .map(|(name, origin)| {
+            Tabs::new([
+                Spatial2DView::new(name.clone())
+                    .with_origin(origin.as_str())
+                    .with_contents([format!("{origin}/rgb"), format!("{origin}/mask")])
+                    .into(),
+                Spatial2DView::new(format!("{name} depth"))
+                    .with_origin(origin.as_str())
+                    .with_contents([format!("{origin}/depth")])
+                    .into(),
+            ])
+            .into()
+        })
+        .collect();
+    Some(Grid::new(cells).with_grid_columns(columns).into())
+}
+
+fn blueprint(layout: &Layout) -> Blueprint {
     let root: ContainerLike = match layout {
-        Layout::Inference => Horizontal::new([
-            Spatial3DView::new("scene and predicted TCP poses")
-                .with_origin("world")
-                .with_contents(["world/scene/**", "world/predicted/**", "world/expert/**"])
+        Layout::Inference { cameras } => {
+            // The scene view holds the parts and the grippers only: the
+            // viewer frames a view on its contents, and the cameras a metre
+            // away would shrink the workspace to a corner.
+            let scene: ContainerLike =
+                Spatial3DView::new("scene: observed parts, predicted (orange) and expert (green) grippers")
+                    .with_origin("world")
+                    .with_contents(["world/scene/**", "world/predicted/**", "world/expert/**"])
+                    .into();
+            let grid = camera_grid(
+                cameras
+                    .iter()
+                    .map(|c| (c.clone(), format!("world/cameras/{c}/image")))
+                    .collect(),
+            );
+            let left: ContainerLike = match grid {
+                Some(g) => Vertical::new([scene, g]).with_row_shares([3.0, 2.0]).into(),
+                None => scene,
+            };
+            let right: ContainerLike = Vertical::new([
+                Spatial3DView::new("match: observed parts over the demo's P_ab")
+                    .with_origin("world")
+                    .with_contents(["world/match/**"])
+                    .into(),
+                Tabs::new([
+                    TextDocumentView::new("candidates")
+                        .with_origin("candidates")
+                        .into(),
+                    TimeSeriesView::new("fitness of the chosen demo")
+                        .with_origin("fitness")
+                        .into(),
+                ])
                 .into(),
-            Spatial3DView::new("match: observed parts over the demo's P_ab")
-                .with_origin("world")
-                .with_contents(["world/match/**"])
-                .into(),
-            Vertical::new([
-                TimeSeriesView::new("fitness of the chosen demo")
-                    .with_origin("fitness")
-                    .into(),
-                BarChartView::new("candidates: pick")
-                    .with_origin("candidates/pick")
-                    .into(),
-                BarChartView::new("candidates: place")
-                    .with_origin("candidates/place")
-                    .into(),
                 TextLogView::new("log").with_origin("log").into(),
             ])
-            .into(),
-        ])
-        .with_column_shares([2.0, 2.0, 1.0])
-        .into(),
-        Layout::Library => Horizontal::new([
-            Spatial3DView::new("demo sample P_ab")
+            .with_row_shares([5.0, 4.0, 2.0])
+            .into();
+            Horizontal::new([left, right])
+                .with_column_shares([3.0, 2.0])
+                .into()
+        }
+        Layout::Library { cameras } => {
+            let scene: ContainerLike = Spatial3DView::new("demo sample P_ab")
                 .with_origin("world")
                 .with_contents(["world/**"])
-                .into(),
-            TextLogView::new("samples").with_origin("log").into(),
-        ])
-        .with_column_shares([3.0, 1.0])
-        .into(),
+                .into();
+            let log: ContainerLike = TextLogView::new("samples").with_origin("log").into();
+            match camera_grid(cameras.clone()) {
+                Some(g) => Vertical::new([scene, g, log])
+                    .with_row_shares([4.0, 3.0, 1.5])
+                    .into(),
+                None => Vertical::new([scene, log]).with_row_shares([4.0, 1.0]).into(),
+            }
+        }
     };
+    // The views get the room: the blueprint tree and the selection panel
+    // fold away, the time panel shrinks to its scrubber.
     Blueprint::new(root)
+        .with_blueprint_panel(BlueprintPanel::new().with_state(PanelState::Collapsed))
+        .with_selection_panel(SelectionPanel::new().with_state(PanelState::Collapsed))
+        .with_time_panel(TimePanel::new().with_state(PanelState::Collapsed))
 }

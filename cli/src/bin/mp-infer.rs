@@ -366,7 +366,15 @@ fn run(args: &Args) -> anyhow::Result<bool> {
         mp_library::predictions::write(&path, &rows)?;
     }
     #[cfg(feature = "rerun")]
-    record(args, &jobs, &results, &bank, gripper.as_ref())?;
+    record(
+        args,
+        &jobs,
+        &results,
+        &bank,
+        gripper.as_ref(),
+        &profile,
+        cfg.registration.voxel,
+    )?;
     #[cfg(not(feature = "rerun"))]
     let _ = gripper;
 
@@ -468,17 +476,36 @@ fn record(
     results: &[(Result<Episode, String>, f64)],
     bank: &DemoBank,
     gripper: Option<&mp_library::PointCloud>,
+    profile: &Profile,
+    voxel: f64,
 ) -> anyhow::Result<()> {
-    use mp_viz::{EpisodeView, PhaseView, Sink, StepView};
+    use mp_viz::{CandidateView, EpisodeView, PhaseView, Sink, StepView};
     let sink = match (&args.rerun, args.spawn, &args.connect) {
         (Some(p), _, _) => Sink::File(p.clone()),
         (None, true, _) => Sink::Spawn,
         (None, false, Some(u)) => Sink::Connect(u.clone()),
         (None, false, None) => return Ok(()),
     };
-    let rec = mp_viz::open("matchpolicy inference", &sink, mp_viz::Layout::Inference)?;
+    let rec = mp_viz::open("matchpolicy inference", &sink)?;
     let mut tick = 0;
+    let mut cameras = std::collections::BTreeSet::new();
     for (i, ((log, _), (result, _))) in jobs.iter().zip(results).enumerate() {
+        // The frames are read again, one log at a time, rather than kept
+        // from inference for the whole batch.
+        let given = args.profile.as_ref().map(|_| profile);
+        let frames = match result {
+            Ok(_) => Profile::for_recording(given, log.as_ref())
+                .map_err(|e| e.to_string())
+                .and_then(|(p, _)| mp_cli::observation_frames(log.as_ref(), &p, voxel)),
+            Err(e) => Err(e.clone()),
+        };
+        let (frames, labels) = match frames {
+            Ok((f, l)) => (f, Some(l)),
+            Err(_) => (Vec::new(), None),
+        };
+        for f in frames.iter().flatten() {
+            cameras.insert(mp_viz::library::slug(&f.camera));
+        }
         let view = match result {
             Err(e) => EpisodeView {
                 name: log,
@@ -486,17 +513,24 @@ fn record(
                 steps: Vec::new(),
                 error: Some(e),
                 warnings: &[],
+                labels: None,
             },
             Ok(ep) => {
                 let mut steps: Vec<StepView> = Vec::new();
                 for p in &ep.predictions {
                     if steps.last().is_none_or(|s| s.step != p.step) {
                         let scene = ep.scenes.iter().find(|s| s.step == p.step);
+                        let cams = (p.step as usize)
+                            .checked_sub(1)
+                            .and_then(|k| frames.get(k))
+                            .map(|f| mp_cli::recording::camera_views(f))
+                            .unwrap_or_default();
                         steps.push(StepView {
                             step: p.step,
                             object: scene.map(|s| (s.object.0.as_str(), &s.object.1)),
                             placement: scene.map(|s| (s.placement.0.as_str(), &s.placement.1)),
                             phases: Vec::new(),
+                            cameras: cams,
                         });
                     }
                     let demo = p
@@ -516,7 +550,11 @@ fn record(
                             candidates: p
                                 .candidates
                                 .iter()
-                                .map(|c| (c.demo.as_str(), c.fitness))
+                                .map(|c| CandidateView {
+                                    demo: c.demo.as_str(),
+                                    fitness: c.fitness,
+                                    cost: c.score,
+                                })
                                 .collect(),
                             message: p.error.as_deref(),
                         });
@@ -528,12 +566,16 @@ fn record(
                     steps,
                     error: None,
                     warnings: &ep.warnings,
+                    labels: labels.as_ref(),
                 }
             }
         };
         tick = mp_viz::log_episode(&rec, i, &view, gripper, tick)?;
     }
-    mp_viz::finish(&rec, "the Rerun recording")?;
+    let layout = mp_viz::Layout::Inference {
+        cameras: cameras.into_iter().collect(),
+    };
+    mp_viz::finish(&rec, "the Rerun recording", &layout)?;
     if let Some(p) = &args.rerun {
         println!(
             "recording: {} (open it with `rerun {}`)",

@@ -1,10 +1,14 @@
 //! `mp-viz`: Rerun recordings of matchpolicy data.
 
-use std::path::PathBuf;
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 use anyhow::Context;
 use clap::{Parser, Subcommand};
+use mp_cli::episode::ObservedFrames;
+use mp_ingest::Profile;
+use mp_viz::library::SourceFrames;
 use mp_viz::{Layout, Sink};
 
 /// Writes Rerun recordings (.rrd) of matchpolicy data, or streams them to
@@ -22,7 +26,9 @@ struct Args {
 enum Command {
     /// Every demo sample of a library: P_ab per task and key, parts a
     /// (blue) and b (orange) told apart; step through a key's demos on
-    /// the `sample` timeline.
+    /// the `sample` timeline. Beside them, each demo step's camera frames
+    /// (colour, depth, mask, and what the front end removed), read again
+    /// from the recording the library names when it is at hand.
     ///
     /// Example: mp-viz library mp-library --out library.rrd
     Library {
@@ -82,9 +88,52 @@ fn run(args: Args) -> anyhow::Result<()> {
                     task.map_or(String::new(), |t| format!(" for task '{t}'"))
                 );
             }
-            let rec = mp_viz::open("matchpolicy library", &sink, Layout::Library)?;
-            mp_viz::library::log_library(&rec, &samples)?;
-            mp_viz::finish(&rec, "the recording")?;
+            // The frames each demo step was cut from, where its recording
+            // is at hand (the library names it as it was ingested).
+            let mut steps: Vec<(String, u32, f64)> = samples
+                .iter()
+                .map(|s| (s.source.clone(), s.step, s.voxel))
+                .collect();
+            steps.sort_by(|a, b| (&a.0, a.1).cmp(&(&b.0, b.1)));
+            steps.dedup_by(|a, b| a.0 == b.0 && a.1 == b.1);
+            let mut read: BTreeMap<String, Result<ObservedFrames, String>> = BTreeMap::new();
+            for (source, _, voxel) in &steps {
+                if read.contains_key(source) {
+                    continue;
+                }
+                let path = Path::new(source);
+                let frames = if !path.exists() {
+                    Err(format!("its recording {source} is not at hand"))
+                } else {
+                    Profile::for_recording(None, path)
+                        .map_err(|e| e.to_string())
+                        .and_then(|(p, _)| mp_cli::observation_frames(path, &p, *voxel))
+                        .map_err(|e| format!("{source}: {e}"))
+                };
+                if let Err(e) = &frames {
+                    eprintln!("note: {e}; its demos are shown without camera frames");
+                }
+                read.insert(source.clone(), frames);
+            }
+            let frames: Vec<SourceFrames> = steps
+                .iter()
+                .map(|(source, step, _)| SourceFrames {
+                    source,
+                    step: *step,
+                    labels: read[source].as_ref().ok().map(|f| &f.1),
+                    cameras: match &read[source] {
+                        Ok((f, _)) => (*step as usize)
+                            .checked_sub(1)
+                            .and_then(|k| f.get(k))
+                            .map(|f| mp_cli::recording::camera_views(f))
+                            .ok_or_else(|| format!("{source} has no observation for step {step}")),
+                        Err(e) => Err(e.clone()),
+                    },
+                })
+                .collect();
+            let rec = mp_viz::open("matchpolicy library", &sink)?;
+            let cameras = mp_viz::library::log_library(&rec, &samples, &frames)?;
+            mp_viz::finish(&rec, "the recording", &Layout::Library { cameras })?;
             if let Sink::File(p) = &sink {
                 println!("{}: {} samples", p.display(), samples.len());
             }
