@@ -12,7 +12,7 @@ use mp_ingest::{Profile, Session, keyframes};
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 
 fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("mp-lerobot-{name}-{}", std::process::id()));
+    let d = Path::new(env!("CARGO_TARGET_TMPDIR")).join(format!("lerobot-{name}"));
     let _ = std::fs::remove_dir_all(&d);
     std::fs::create_dir_all(&d).unwrap();
     d

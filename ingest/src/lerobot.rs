@@ -954,3 +954,77 @@ fn encode(raster: &crate::images::Raster<[u8; 3]>) -> Result<Shot, image::ImageE
         pixels,
     })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::{Translation3, Vector3};
+
+    fn plan(marks: &[(usize, Phase, bool)]) -> Plan {
+        Plan {
+            clock: Clock {
+                start: 0,
+                fps: 5,
+                frames: 40,
+                taken: Vec::new(),
+                worst_delay: 0.0,
+            },
+            cameras: Vec::new(),
+            states: Vec::new(),
+            marks: marks
+                .iter()
+                .map(|&(frame, phase, more_steps)| Mark {
+                    frame,
+                    phase,
+                    pose: Pose::from_parts(
+                        Translation3::new(frame as f64, 0.0, 0.0),
+                        UnitQuaternion::from_axis_angle(&Vector3::z_axis(), 3.0),
+                    ),
+                    more_steps,
+                })
+                .collect(),
+            steps: 2,
+            task: String::new(),
+        }
+    }
+
+    #[test]
+    fn a_frame_is_in_the_phase_of_the_last_keyframe_reached_and_points_at_the_next() {
+        let p = plan(&[
+            (5, Phase::Pick, true),
+            (10, Phase::Preplace, true),
+            (15, Phase::Place, true),
+            (25, Phase::Pick, false),
+            (30, Phase::Preplace, false),
+            (35, Phase::Place, false),
+        ]);
+        let phases: Vec<i64> = [0, 4, 5, 9, 10, 15, 20, 25, 30, 35, 39]
+            .iter()
+            .map(|&k| p.phase(k))
+            .collect();
+        // Approach, pick at its frame, preplace, place; then approaching
+        // the second step's pick (another step follows), and place at the end.
+        assert_eq!(phases, vec![0, 0, 1, 1, 2, 0, 0, 1, 2, 3, 3]);
+        // The next keyframe's pose: the pick's before it, the preplace's
+        // from the pick on, the last keyframe's after the end.
+        assert_eq!(p.next_pose(4)[0], 5.0);
+        assert_eq!(p.next_pose(5)[0], 10.0);
+        assert_eq!(p.next_pose(16)[0], 25.0);
+        assert_eq!(p.next_pose(39)[0], 35.0);
+        // Orientation as x, y, z, w with w >= 0.
+        let q = p.next_pose(0);
+        assert!(q[6] >= 0.0 && ((q[3..7].iter().map(|x| x * x).sum::<f64>()) - 1.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn the_quaternion_keeps_its_sign_along_an_episode() {
+        let a = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), 3.1);
+        let b = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), -3.1);
+        let first = continuous(a, None);
+        assert!(first.w >= 0.0);
+        // b is the same turn give or take 0.08 rad, stored with the other sign.
+        let next = continuous(b, Some(first));
+        assert!(next.coords.dot(&first.coords) > 0.99);
+        assert!(next.angle_to(&b) < 1e-12);
+    }
+}
