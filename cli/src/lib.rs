@@ -5,10 +5,12 @@
 //! - [`episode`]: one recording through the policy (read, observe,
 //!   predict), shared by `mp-infer` and the Python bindings.
 
+//! - [`progress`]: the batch binaries' progress bar and the lines above it.
 //! - `recording` (with the `rerun` feature): camera frames as the viewer
 //!   crate draws them.
 
 pub mod episode;
+pub mod progress;
 #[cfg(feature = "rerun")]
 pub mod recording;
 

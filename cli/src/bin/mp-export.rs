@@ -96,17 +96,8 @@ fn main() -> ExitCode {
                 robot_type,
             },
         )?;
-        let bar = indicatif::ProgressBar::new(0).with_style(
-            indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} frames {per_sec} eta {eta} {msg}")
-                .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
-        );
-        let say = |line: String| {
-            if bar.is_hidden() {
-                eprintln!("{line}");
-            } else {
-                bar.println(line);
-            }
-        };
+        let bar = mp_cli::progress::bar(0, "{bar:30} {pos}/{len} frames {per_sec} eta {eta} {msg}");
+        let say = |line: String| mp_cli::progress::say(&bar, line);
         let mut failures = Vec::new();
         let mut read = 0u64;
         for (k, input) in sessions.iter().enumerate() {

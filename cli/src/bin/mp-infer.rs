@@ -8,7 +8,6 @@ use std::time::Instant;
 
 use anyhow::Context;
 use clap::{Parser, ValueEnum};
-use indicatif::{ProgressBar, ProgressStyle};
 use mp_cli::infer_log;
 use mp_infer::policy::{DemoBank, Episode, PolicyConfig, Variant};
 use mp_ingest::Profile;
@@ -249,9 +248,9 @@ fn run(args: &Args) -> anyhow::Result<bool> {
         .map(|s| s.part_a.clone());
     let bank = DemoBank::new(samples, &cfg);
 
-    let bar = ProgressBar::new(jobs.len() as u64).with_style(
-        ProgressStyle::with_template("{bar:30} {pos}/{len} logs {elapsed} (eta {eta}) {msg}")
-            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    let bar = mp_cli::progress::bar(
+        jobs.len() as u64,
+        "{bar:30} {pos}/{len} logs {elapsed} (eta {eta}) {msg}",
     );
     let started = Instant::now();
     // Logs run side by side (reading one is sequential); each log's

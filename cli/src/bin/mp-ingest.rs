@@ -97,23 +97,11 @@ fn ingest(args: &Args, profile: &Profile) -> anyhow::Result<Totals> {
             .sum()
     };
     let total: u64 = args.inputs.iter().map(|p| size(p)).sum();
-    // Per-file lines go above the bar; the bar is hidden when stderr is
-    // not a terminal (CI logs, pipes).
-    let bar = indicatif::ProgressBar::new(total).with_style(
-        indicatif::ProgressStyle::with_template(
-            "{bar:30} {binary_bytes}/{binary_total_bytes} {binary_bytes_per_sec} eta {eta} {msg}",
-        )
-        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    let bar = mp_cli::progress::bar(
+        total,
+        "{bar:30} {binary_bytes}/{binary_total_bytes} {binary_bytes_per_sec} eta {eta} {msg}",
     );
-    // A hidden bar drops what `println` gives it: print those lines
-    // ourselves, or warnings and per-file errors vanish from logs.
-    let say = |line: String| {
-        if bar.is_hidden() {
-            eprintln!("{line}");
-        } else {
-            bar.println(line);
-        }
-    };
+    let say = |line: String| mp_cli::progress::say(&bar, line);
     let mut failures = Vec::new();
     for (k, input) in args.inputs.iter().enumerate() {
         say(format!("[{}/{}] {}", k + 1, args.inputs.len(), input.display()));
