@@ -119,8 +119,15 @@ pub fn observe(
 pub struct FrontEnd {
     pub temporal: bool,
     pub align: bool,
+    /// Labelled pixels without depth found again ([`crate::thin`]).
+    pub thin: bool,
     pub depth: bool,
+    /// The spread band found (stereo cameras) and left out of the cameras'
+    /// alignment.
     pub edges: bool,
+    /// The spread band dropped from the parts' clouds too: off by default,
+    /// since a thin part (a handle) is all band (see `docs/registration.md`).
+    pub trim: bool,
     pub cross: bool,
     pub prune: bool,
 }
@@ -130,8 +137,10 @@ impl Default for FrontEnd {
         Self {
             temporal: true,
             align: true,
+            thin: true,
             depth: true,
             edges: true,
+            trim: false,
             cross: true,
             prune: true,
         }
@@ -142,14 +151,16 @@ impl FrontEnd {
     pub const NONE: FrontEnd = FrontEnd {
         temporal: false,
         align: false,
+        thin: false,
         depth: false,
         edges: false,
+        trim: false,
         cross: false,
         prune: false,
     };
 
     /// All stages, unless the environment variable `MP_FRONT` names the
-    /// ones to run ("temporal,align,depth,edges,cross,prune", or "none"): a diagnostic
+    /// ones to run ("temporal,align,thin,depth,edges,trim,cross,prune", or "none"): a diagnostic
     /// switch for measuring what each is worth on a rig.
     pub fn from_env() -> Self {
         let Ok(v) = std::env::var("MP_FRONT") else {
@@ -159,8 +170,10 @@ impl FrontEnd {
         Self {
             temporal: on("temporal"),
             align: on("align"),
+            thin: on("thin"),
             depth: on("depth"),
             edges: on("edges"),
+            trim: on("trim"),
             cross: on("cross"),
             prune: on("prune"),
         }
@@ -229,22 +242,40 @@ fn observed(
     keep: bool,
 ) -> (Vec<BTreeMap<u32, PointCloud>>, Vec<Vec<CameraFrame>>) {
     let mut frames = Vec::new();
+    let mut dumped = 0usize;
     let clouds = views_with(session, profile, times, front.temporal, warnings)
         .into_iter()
         .map(|mut views| {
             let recorded: Vec<mp_library::Pose> = views.iter().map(|v| v.pose).collect();
             // Depth alone decides the band, so it is found once, before the
             // alignment moves the poses, and serves both stages.
+            let spreading: Vec<bool> = views
+                .iter()
+                .map(|v| v.edge_spread_share() > crate::perception::SPREADING)
+                .collect();
             let bands: Vec<Vec<bool>> = if front.edges {
-                views.iter().map(View::spread_band).collect()
+                views
+                    .iter()
+                    .zip(&spreading)
+                    .map(|(v, &s)| {
+                        if s {
+                            v.spread_band()
+                        } else {
+                            vec![false; v.width * v.height]
+                        }
+                    })
+                    .collect()
             } else {
                 Vec::new()
             };
             if front.align {
                 crate::alignment::align_with(&mut views, &bands);
             }
+            if front.thin {
+                crate::thin::recover(&mut views, &spreading);
+            }
             let mut removed = keep.then(|| vec![Vec::new(); views.len()]);
-            let clouds = fuse(&views, &bands, front, removed.as_mut())
+            let clouds: BTreeMap<u32, PointCloud> = fuse(&views, &bands, front, removed.as_mut(), None)
                 .into_iter()
                 .map(|(id, c)| {
                     let c = voxel_downsample(&crop(c, profile), voxel);
@@ -252,6 +283,20 @@ fn observed(
                 })
                 .filter(|(_, c)| !c.is_empty())
                 .collect();
+            if let Some(dir) = std::env::var_os("MP_DUMP_CLOUDS") {
+                dump(
+                    session,
+                    &views,
+                    &bands,
+                    front,
+                    &clouds,
+                    profile,
+                    voxel,
+                    dumped,
+                    dir.as_ref(),
+                );
+            }
+            dumped += 1;
             if let Some(removed) = removed {
                 frames.push(
                     views
@@ -438,21 +483,26 @@ pub fn views_with(
 /// a unit vector toward the camera that saw each.
 /// `bands[k]` flags view `k`'s spread edges (none where it is short).
 /// With `removed`, each view's labelled points that were dropped go there.
+/// With `only`, just that view's points (checked against all views).
 fn fuse(
     views: &[View],
     bands: &[Vec<bool>],
     front: &FrontEnd,
     mut removed: Option<&mut Vec<Vec<[f32; 3]>>>,
+    only: Option<usize>,
 ) -> BTreeMap<u32, PointCloud> {
     let mut parts: BTreeMap<u32, PointCloud> = BTreeMap::new();
     for (a, view) in views.iter().enumerate() {
+        if only.is_some_and(|o| o != a) {
+            continue;
+        }
         let n = view.width * view.height;
         let depth_bad = if front.depth {
             view.depth_outliers()
         } else {
             vec![false; n]
         };
-        let edge_bad = |i: usize| bands.get(a).and_then(|b| b.get(i)) == Some(&true);
+        let edge_bad = |i: usize| front.trim && bands.get(a).and_then(|b| b.get(i)) == Some(&true);
         let cross_bad = if front.cross {
             cross_check(views, a)
         } else {
@@ -488,6 +538,45 @@ fn fuse(
         }
     }
     parts
+}
+
+/// The diagnostic `MP_DUMP_CLOUDS=DIR`: each observation's fused clouds,
+/// and each camera's share of them, as PLY files named
+/// `<recording>-o<observation>-id<instance>-<camera or all>.ply`, so that
+/// a rig's clouds can be compared with a ground truth outside the project.
+#[allow(clippy::too_many_arguments)]
+fn dump(
+    session: &Session,
+    views: &[View],
+    bands: &[Vec<bool>],
+    front: &FrontEnd,
+    clouds: &BTreeMap<u32, PointCloud>,
+    profile: &Profile,
+    voxel: f64,
+    k: usize,
+    dir: &std::path::Path,
+) {
+    let name = |p: Option<&std::ffi::OsStr>| p.map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+    let parent = session.path.parent().and_then(|p| p.file_name());
+    let stem = format!("{}_{}", name(parent), name(session.path.file_stem()));
+    let _ = std::fs::create_dir_all(dir);
+    let write = |id: u32, who: &str, c: &PointCloud| {
+        let path = dir.join(format!("{stem}-o{k}-id{id}-{who}.ply"));
+        if let Err(e) = mp_library::ply::write_ply_format(&path, c, true) {
+            eprintln!("MP_DUMP_CLOUDS: {}: {e}", path.display());
+        }
+    };
+    for (id, c) in clouds {
+        write(*id, "all", c);
+    }
+    for (a, view) in views.iter().enumerate() {
+        for (id, c) in fuse(views, bands, front, None, Some(a)) {
+            let c = voxel_downsample(&crop(c, profile), voxel);
+            if !c.is_empty() {
+                write(id, &view.camera, &c);
+            }
+        }
+    }
 }
 
 /// Keeps an object's main cluster: the largest set of voxels linked within

@@ -19,6 +19,8 @@
 //!   labels and flying points removed, within and across cameras.
 //! - [`temporal`]: a still scene's frames of one camera fused into one
 //!   depth image (per-pixel median within a label).
+//! - [`thin`]: thin parts the depth lost (labelled pixels without depth)
+//!   found again along their rays, where the other cameras agree.
 //! - [`clouds`]: segmented world-frame clouds fused over cameras.
 //! - [`gripper_mesh`]: the profile's gripper mesh (OBJ, STL, PLY) as a cloud.
 //! - [`demos`]: object and placement, and the demo samples of each step.
@@ -43,6 +45,7 @@ pub mod profile;
 pub mod session;
 pub mod temporal;
 pub mod tf;
+pub mod thin;
 
 pub use keyframes::{Origin, Phase, Step, keyframes};
 pub use profile::Profile;

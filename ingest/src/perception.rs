@@ -191,7 +191,7 @@ impl View {
     }
 
     /// Pixel column, row and depth of a world point, if it is in view.
-    fn project(&self, p: &Point3<f64>) -> Option<(i64, i64, f32)> {
+    pub(crate) fn project(&self, p: &Point3<f64>) -> Option<(i64, i64, f32)> {
         let c = self.pose.inverse_transform_point(p);
         if c.z <= 1e-3 {
             return None;
@@ -251,6 +251,11 @@ impl View {
 /// depth more than half, with masks that bleed too.
 pub const SPREADING: f64 = 0.3;
 
+/// A band pixel is a body's rim when at least this many pixels of its
+/// label outside the band lie within [`BODY_REACH`] pixels of it.
+const BODY: usize = 4;
+const BODY_REACH: i64 = 3;
+
 impl View {
     /// Of the pixels just outside a part's mask (another label there, and
     /// two pixels further out a reading more than a silhouette jump behind
@@ -293,10 +298,39 @@ impl View {
     /// pixel on its own keeps its parts' true edges.
     pub fn spread_band(&self) -> Vec<bool> {
         if self.edge_spread_share() > SPREADING {
-            self.silhouette_band()
+            self.keep_thin(self.silhouette_band())
         } else {
             vec![false; self.width * self.height]
         }
+    }
+
+    /// `band` without its pixels that have under [`BODY`] pixels of their
+    /// label outside the band within [`BODY_REACH`] pixels: a structure
+    /// a few pixels wide (a mug's handle, a hook) is all band, and
+    /// peeling it would remove it, where on a body the band is its rim.
+    fn keep_thin(&self, band: Vec<bool>) -> Vec<bool> {
+        let (w, h) = (self.width as i64, self.height as i64);
+        let mut out = band.clone();
+        for (i, flag) in out.iter_mut().enumerate() {
+            let id = self.ids[i];
+            if !*flag || id == 0 {
+                continue;
+            }
+            let (u, v) = (i as i64 % w, i as i64 / w);
+            let mut body = 0;
+            for dv in -BODY_REACH..=BODY_REACH {
+                for du in -BODY_REACH..=BODY_REACH {
+                    let (uu, vv) = (u + du, v + dv);
+                    if uu < 0 || vv < 0 || uu >= w || vv >= h {
+                        continue;
+                    }
+                    let j = (vv * w + uu) as usize;
+                    body += usize::from(!band[j] && self.ids[j] == id && self.depth[j] > 0.0);
+                }
+            }
+            *flag = body >= BODY;
+        }
+        out
     }
 
     /// Pixels within [`REACH`] (2) pixels of a reading more than a

@@ -1,0 +1,224 @@
+//! Thin parts that a stereo camera's depth loses, found again from the
+//! masks.
+//!
+//! An active stereo matcher cannot resolve a structure a few pixels wide
+//! (a mug's handle, a hook): its pixels come back as holes, while the
+//! segmentation, which works on colour, still labels them. Without those
+//! points a mug is a cylinder, and the grasp on its handle is a guess at
+//! its yaw. Each labelled pixel without depth is a ray on which the part
+//! lies, between the nearest and farthest readings of its label around it.
+//! Along that ray the depth is chosen where the other cameras agree: where
+//! they label the point with the same part (as a surface they measured
+//! there, or as a hole of their own), and not where they see through it.
+//! A pixel no other camera can judge takes the median of its label's
+//! readings around it (a hole on a smooth face); one that every depth on
+//! the ray contradicts stays a hole.
+
+use crate::perception::View;
+
+/// Radius of the neighbourhood whose readings of the label bound a hole's
+/// ray, pixels: a handle 4-8 px wide at 320x240, from its body.
+const RADIUS: i64 = 6;
+/// How far the ray reaches beyond the label's readings around it, metres:
+/// a handle stands up to 3 cm off its body.
+const BEYOND: f32 = 0.03;
+/// Depth step along the ray, metres: half the 4 mm voxel.
+const STEP: f32 = 0.002;
+/// Same-surface tolerance along another camera's ray, metres.
+const SURFACE: f32 = 0.008;
+
+/// Fills, in every view, the depth of labelled pixels that have none, as
+/// the module says. Returns how many pixels were filled per view; only
+/// pixels that had no reading change.
+///
+/// Only views flagged in `lossy` are filled (the cameras that spread
+/// edges, [`View::edge_spread_share`]: stereo): a camera that measures
+/// each pixel on its own loses no thin part, and its holes (a rim seen
+/// edge-on, a dark patch) are better left empty than guessed.
+pub fn recover(views: &mut [View], lossy: &[bool]) -> Vec<usize> {
+    let fills: Vec<Vec<(usize, f32)>> = (0..views.len())
+        .map(|a| {
+            if lossy.get(a) == Some(&true) {
+                fills(views, a)
+            } else {
+                Vec::new()
+            }
+        })
+        .collect();
+    fills
+        .into_iter()
+        .enumerate()
+        .map(|(a, f)| {
+            for &(i, z) in &f {
+                views[a].depth[i] = z;
+            }
+            f.len()
+        })
+        .collect()
+}
+
+/// The (pixel, depth) pairs [`recover`] fills in view `a`.
+fn fills(views: &[View], a: usize) -> Vec<(usize, f32)> {
+    let view = &views[a];
+    let (w, h) = (view.width as i64, view.height as i64);
+    let mut out = Vec::new();
+    let mut around: Vec<f32> = Vec::new();
+    for i in 0..view.depth.len() {
+        let id = view.ids[i];
+        if id == 0 || view.depth[i] > 0.0 {
+            continue;
+        }
+        let (u, v) = ((i as i64) % w, (i as i64) / w);
+        around.clear();
+        for dv in -RADIUS..=RADIUS {
+            for du in -RADIUS..=RADIUS {
+                let (uu, vv) = (u + du, v + dv);
+                if uu < 0 || vv < 0 || uu >= w || vv >= h {
+                    continue;
+                }
+                let j = (vv * w + uu) as usize;
+                if view.ids[j] == id && view.depth[j] > 0.0 {
+                    around.push(view.depth[j]);
+                }
+            }
+        }
+        if around.len() < 3 {
+            continue;
+        }
+        around.sort_by(f32::total_cmp);
+        let median = around[around.len() / 2];
+        let (lo, hi) = ((around[0] - BEYOND).max(0.05), around[around.len() - 1] + BEYOND);
+        // (score, -distance from the median): the most cameras agreeing,
+        // then the depth nearest the label's readings around.
+        let mut best: Option<(i32, f32, f32)> = None;
+        let mut judged = false;
+        let mut z = lo;
+        while z <= hi {
+            let p = view.pose * view.ray_point(u, v, z);
+            let (mut support, mut against) = (0i32, 0i32);
+            for (b, other) in views.iter().enumerate() {
+                if b == a {
+                    continue;
+                }
+                match other.vote(&p, id) {
+                    Vote::Support => support += 1,
+                    Vote::Against => against += 1,
+                    Vote::None => {}
+                }
+            }
+            judged |= support + against > 0;
+            let score = support - 2 * against;
+            let key = (score, -(z - median).abs());
+            if best.is_none_or(|(s, d, _)| key > (s, d)) {
+                best = Some((key.0, key.1, z));
+            }
+            z += STEP;
+        }
+        match best {
+            Some((s, _, z)) if s > 0 => out.push((i, z)),
+            _ if !judged => out.push((i, median)),
+            _ => {}
+        }
+    }
+    out
+}
+
+/// What another camera says of a world point said to be on part `id`.
+enum Vote {
+    /// It labels the point `id`, measured there or lost there too.
+    Support,
+    /// It sees through the point (every reading around is farther).
+    Against,
+    /// Out of its view, or occluded.
+    None,
+}
+
+impl View {
+    /// The point at depth `z` on pixel (u, v)'s ray, in the optical frame.
+    fn ray_point(&self, u: i64, v: i64, z: f32) -> nalgebra::Point3<f64> {
+        let [fx, fy, cx, cy] = self.intrinsics();
+        let z = z as f64;
+        nalgebra::Point3::new((u as f64 - cx) / fx * z, (v as f64 - cy) / fy * z, z)
+    }
+
+    fn vote(&self, p: &nalgebra::Point3<f64>, id: u32) -> Vote {
+        let Some((u, v, zp)) = self.project(p) else {
+            return Vote::None;
+        };
+        let (w, h) = (self.width as i64, self.height as i64);
+        let mut all_farther = true;
+        let mut any = false;
+        for dv in -1..=1 {
+            for du in -1..=1 {
+                let (uu, vv) = (u + du, v + dv);
+                if uu < 0 || vv < 0 || uu >= w || vv >= h {
+                    continue;
+                }
+                let j = (vv * w + uu) as usize;
+                let z = self.depth[j];
+                if self.ids[j] == id && (z <= 0.0 || (z - zp).abs() <= SURFACE) {
+                    return Vote::Support;
+                }
+                if z > 0.0 {
+                    any = true;
+                    all_farther &= z > zp + SURFACE;
+                } else {
+                    all_farther = false;
+                }
+            }
+        }
+        if any && all_farther {
+            Vote::Against
+        } else {
+            Vote::None
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::perception::fixtures::cameras;
+
+    #[test]
+    fn holes_in_a_label_are_filled_where_the_other_cameras_see_the_part() {
+        let mut views = cameras();
+        let truth = views[0].depth.clone();
+        // A 3x3 px patch of the cube lost to camera 0's depth, still labelled.
+        let w = views[0].width;
+        let c = (0..truth.len())
+            .find(|&i| {
+                let (u, v) = (i % w, i / w);
+                u > 4
+                    && v > 4
+                    && (0..9).all(|k| views[0].ids[(v + k / 3 - 1) * w + u + k % 3 - 1] == 5)
+                    && views[0].ids[(v + 3) * w + u] == 5
+            })
+            .expect("an inner cube pixel");
+        let lost: Vec<usize> = (0..9)
+            .map(|k| (c / w + k / 3 - 1) * w + c % w + k % 3 - 1)
+            .collect();
+        for &i in &lost {
+            views[0].depth[i] = 0.0;
+        }
+        let mut untouched = cameras();
+        for &i in &lost {
+            untouched[0].depth[i] = 0.0;
+        }
+        assert_eq!(
+            recover(&mut untouched, &[false, true, true])[0],
+            0,
+            "a camera that loses no thin part is left as it is"
+        );
+        let filled = recover(&mut views, &[true, true, true]);
+        assert_eq!(filled[0], lost.len());
+        for &i in &lost {
+            assert!(
+                (views[0].depth[i] - truth[i]).abs() < 0.004,
+                "pixel {i}: {} against {}",
+                views[0].depth[i],
+                truth[i]
+            );
+        }
+    }
+}
