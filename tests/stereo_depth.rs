@@ -117,9 +117,11 @@ fn single_frame() -> FrontEnd {
 /// bleeds 1.5 px): at a part's silhouette the mask and the depth both
 /// spread outward, so the band carries the part's label at the part's
 /// depth, a few millimetres outside it, and it moves the cameras'
-/// alignment too.
+/// alignment too. Peeling the band (`trim`) is off by default, since a
+/// foreign rig's thin handle is all band (docs/registration.md); asked
+/// for, it keeps the fattened points out.
 #[test]
-fn fattened_edge_points_do_not_reach_the_parts_clouds() {
+fn with_the_trim_fattened_edge_points_do_not_reach_the_parts_clouds() {
     let dir = scratch("edges");
     let rig = Defects {
         calib_error: Some((0.002, 0.3)),
@@ -130,7 +132,13 @@ fn fattened_edge_points_do_not_reach_the_parts_clouds() {
     for seed in 0..2 {
         let log = record("mug-on-coaster", seed, rig.clone(), &dir);
         let old = clouds(&log, &single_frame());
-        let new = clouds(&log, &FrontEnd::default());
+        let new = clouds(
+            &log,
+            &FrontEnd {
+                trim: true,
+                ..FrontEnd::default()
+            },
+        );
         for part in ["mug", "coaster"] {
             let surf = surface(&log, "mug-on-coaster", part);
             before.push(stray(cloud_of(&old, part), &surf, 0.008));
