@@ -212,9 +212,12 @@ mod tests {
         );
         let filled = recover(&mut views, &[true, true, true]);
         assert_eq!(filled[0], lost.len());
+        // Along the ray the other cameras agree within their surface
+        // tolerance, and the pick nearest the label's readings around may
+        // sit anywhere in it: within that tolerance and a step of the face.
         for &i in &lost {
             assert!(
-                (views[0].depth[i] - truth[i]).abs() < 0.004,
+                (views[0].depth[i] - truth[i]).abs() < SURFACE + 2.0 * STEP,
                 "pixel {i}: {} against {}",
                 views[0].depth[i],
                 truth[i]
