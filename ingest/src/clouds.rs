@@ -569,6 +569,22 @@ fn dump(
     for (id, c) in clouds {
         write(*id, "all", c);
     }
+    // The unlabelled scene (the table, mostly), as instance 0.
+    let background: Vec<[f32; 3]> = views
+        .iter()
+        .flat_map(|v| {
+            (0..v.depth.len())
+                .step_by(3)
+                .filter(|&i| v.ids[i] == 0)
+                .filter_map(|i| v.point(i))
+                .map(|p| [p.x as f32, p.y as f32, p.z as f32])
+        })
+        .collect();
+    write(
+        0,
+        "all",
+        &voxel_downsample(&crop(PointCloud::from_points(background), profile), voxel),
+    );
     for (a, view) in views.iter().enumerate() {
         for (id, c) in fuse(views, bands, front, None, Some(a)) {
             let c = voxel_downsample(&crop(c, profile), voxel);

@@ -178,7 +178,70 @@ impl View {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::perception::fixtures::cameras;
+    use crate::perception::fixtures::{cameras, scene, view};
+    use nalgebra::{Point3, Vector3};
+
+    /// A bar 1 cm thick standing 2.5 cm out of the cube's side, as a mug's
+    /// handle stands out of its body (the cube's label).
+    const BAR: ([f64; 3], [f64; 3]) = ([0.03, -0.005, 0.015], [0.055, 0.005, 0.045]);
+
+    fn with_bar(eye: &Point3<f64>, d: &Vector3<f64>) -> (f32, u32) {
+        let (z, id) = scene(eye, d);
+        let (lo, hi) = BAR;
+        let (mut t0, mut t1) = (0.0f64, f64::INFINITY);
+        for k in 0..3 {
+            let (a, b) = ((lo[k] - eye[k]) / d[k], (hi[k] - eye[k]) / d[k]);
+            t0 = t0.max(a.min(b));
+            t1 = t1.min(a.max(b));
+        }
+        if t0 <= t1 && t0 > 0.0 && t0 < z as f64 {
+            (t0 as f32, 5)
+        } else {
+            (z, id)
+        }
+    }
+
+    /// Distance of a world point from the bar, metres.
+    fn off_bar(p: &Point3<f64>) -> f64 {
+        let (lo, hi) = BAR;
+        (0..3)
+            .map(|k| (lo[k] - p[k]).max(p[k] - hi[k]).max(0.0).powi(2))
+            .sum::<f64>()
+            .sqrt()
+    }
+
+    #[test]
+    fn a_handle_one_camera_lost_is_found_where_the_others_measure_it() {
+        let origins = [[0.5, 0.0, 0.4], [-0.3, 0.4, 0.4], [-0.3, -0.4, 0.4]];
+        let mut views: Vec<View> = origins.iter().map(|&o| view(o, with_bar)).collect();
+        let without = view(origins[0], scene);
+        // The bar's pixels in camera 0: labelled, depth lost. It stands
+        // toward camera 0, 2.5 cm in front of the side behind it, so the
+        // label's median around would put it on that side.
+        let mut lost = vec![Vec::new(); views.len()];
+        for i in 0..views[0].depth.len() {
+            if (views[0].depth[i] - without.depth[i]).abs() > 1e-4 {
+                views[0].depth[i] = 0.0;
+                lost[0].push(i);
+            }
+        }
+        let all: usize = lost.iter().map(Vec::len).sum();
+        assert!(all > 30, "the bar is seen: {all} pixels");
+        recover(&mut views, &[true, true, true]);
+        let (mut found, mut near) = (0, 0);
+        for (v, lost) in views.iter().zip(&lost) {
+            for &i in lost {
+                let Some(p) = v.point(i) else { continue };
+                found += 1;
+                near += usize::from(off_bar(&p) < 0.006);
+            }
+        }
+        assert!(5 * found >= 4 * all, "{found} of {all} lost pixels filled");
+        assert!(
+            5 * near >= 4 * found,
+            "{near} of {found} filled points within 6 mm of the bar"
+        );
+    }
 
     #[test]
     fn holes_in_a_label_are_filled_where_the_other_cameras_see_the_part() {
