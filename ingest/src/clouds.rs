@@ -121,6 +121,11 @@ pub struct FrontEnd {
     pub align: bool,
     /// Labelled pixels without depth found again ([`crate::thin`]).
     pub thin: bool,
+    /// The cameras slid along the table to where their silhouettes agree
+    /// ([`crate::silhouette`]). Off by default: on the foreign stereo rig
+    /// it brought the cameras from 4-15 mm of disagreement to 1-6 mm, yet
+    /// the policy's score did not rise (docs/benchmarks.md).
+    pub slide: bool,
     pub depth: bool,
     /// The spread band found (stereo cameras) and left out of the cameras'
     /// alignment.
@@ -138,6 +143,7 @@ impl Default for FrontEnd {
             temporal: true,
             align: true,
             thin: true,
+            slide: false,
             depth: true,
             edges: true,
             trim: false,
@@ -152,6 +158,7 @@ impl FrontEnd {
         temporal: false,
         align: false,
         thin: false,
+        slide: false,
         depth: false,
         edges: false,
         trim: false,
@@ -160,7 +167,7 @@ impl FrontEnd {
     };
 
     /// All stages, unless the environment variable `MP_FRONT` names the
-    /// ones to run ("temporal,align,thin,depth,edges,trim,cross,prune", or "none"): a diagnostic
+    /// ones to run ("temporal,align,slide,thin,depth,edges,trim,cross,prune", or "none"): a diagnostic
     /// switch for measuring what each is worth on a rig.
     pub fn from_env() -> Self {
         let Ok(v) = std::env::var("MP_FRONT") else {
@@ -171,6 +178,7 @@ impl FrontEnd {
             temporal: on("temporal"),
             align: on("align"),
             thin: on("thin"),
+            slide: on("slide"),
             depth: on("depth"),
             edges: on("edges"),
             trim: on("trim"),
@@ -271,6 +279,9 @@ fn observed(
             if front.align {
                 crate::alignment::align_with(&mut views, &bands);
             }
+            if front.slide {
+                crate::silhouette::align(&mut views);
+            }
             if front.thin {
                 crate::thin::recover(&mut views, &spreading);
             }
@@ -287,6 +298,7 @@ fn observed(
                 dump(
                     session,
                     &views,
+                    &recorded,
                     &bands,
                     front,
                     &clouds,
@@ -548,6 +560,7 @@ fn fuse(
 fn dump(
     session: &Session,
     views: &[View],
+    recorded: &[mp_library::Pose],
     bands: &[Vec<bool>],
     front: &FrontEnd,
     clouds: &BTreeMap<u32, PointCloud>,
@@ -569,6 +582,20 @@ fn dump(
     for (id, c) in clouds {
         write(*id, "all", c);
     }
+    // Each camera's pose as recorded and as the front end used it (row-major 4x4s).
+    let matrix = |p: &mp_library::Pose| {
+        let m = p.to_homogeneous();
+        (0..16)
+            .map(|k| format!("{}", m[(k / 4, k % 4)]))
+            .collect::<Vec<_>>()
+            .join(" ")
+    };
+    let poses: String = views
+        .iter()
+        .zip(recorded)
+        .map(|(v, r)| format!("{} {} {}\n", v.camera, matrix(r), matrix(&v.pose)))
+        .collect();
+    let _ = std::fs::write(dir.join(format!("{stem}-o{k}-poses.txt")), poses);
     // The unlabelled scene (the table, mostly), as instance 0.
     let background: Vec<[f32; 3]> = views
         .iter()

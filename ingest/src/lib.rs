@@ -14,6 +14,8 @@
 //! - [`batch`]: a batch of recordings into the library, one input at a time.
 //! - [`alignment`]: the cameras' relative extrinsics refined on the scene
 //!   they share.
+//! - [`silhouette`]: the cameras' slide along the table, from the parts'
+//!   masks.
 //! - [`grid`]: a hash grid for fixed-radius neighbours.
 //! - [`perception`]: one frame set's images decoded and checked; spilled
 //!   labels and flying points removed, within and across cameras.
@@ -43,6 +45,7 @@ pub mod messages;
 pub mod perception;
 pub mod profile;
 pub mod session;
+pub mod silhouette;
 pub mod temporal;
 pub mod tf;
 pub mod thin;
