@@ -36,6 +36,10 @@ pub struct Options {
     pub depth_encoding: String,
     /// 8 or 16-bit instance masks.
     pub mask16: bool,
+    /// No instance masks and no /labels, as a robot's own bag records
+    /// (colour, depth, CameraInfo, TF and joint states only); the sidecar
+    /// still holds the labels, as the ground truth.
+    pub no_masks: bool,
     /// Publish /keyframes annotations.
     pub keyframes: bool,
     /// Non-default topic names and frames, with a session profile written
@@ -79,6 +83,7 @@ impl Default for Options {
             color_encoding: "rgb8".into(),
             depth_encoding: "16UC1".into(),
             mask16: false,
+            no_masks: false,
             keyframes: false,
             profile: false,
             rosbag2: false,
@@ -195,6 +200,14 @@ pub fn generate(task: &Task, seed: u64, opts: &Options, out: &Path) -> Result<Pa
             "resolution must be 128x128 to 640x480, got {}x{}",
             opts.width, opts.height
         )));
+    }
+    if opts.no_masks && opts.profile {
+        // A session profile names each camera's mask topic, and reading
+        // one requires it.
+        return Err(SessionError::Option(
+            "--no-masks and --profile do not go together: a session profile names a mask topic per camera"
+                .into(),
+        ));
     }
     if !(0.0..=0.3).contains(&opts.size_jitter) {
         return Err(SessionError::Option(format!(
@@ -470,6 +483,7 @@ fn record(
                     )?;
                 }
             }
+            Ev::Labels if opts.no_masks => {}
             Ev::Labels => {
                 rec.write(
                     &naming.topic("/labels"),
@@ -693,6 +707,9 @@ fn write_frame(
             stamp,
             &ros::camera_info(stamp, &frame_id, w, h, &cam.k()),
         )?;
+    }
+    if opts.no_masks {
+        return Ok(());
     }
     let m16: &[u16] = &f.mask;
     let m8: Vec<u8> = f.mask.iter().map(|v| (*v).min(255) as u8).collect();

@@ -170,3 +170,59 @@ fn a_subset_of_the_rig_records_the_same_episode() {
     };
     assert!(generate(&t, 3, &bad, &tmp("bad")).is_err());
 }
+
+/// A session recorded as a robot's own bag: no mask topic on any camera
+/// and no labels, everything else as with masks (the same colour and depth
+/// messages), and the sidecar's labels kept as the ground truth.
+#[test]
+fn no_masks_records_no_mask_topics_and_no_labels() {
+    let t = task("stack-blocks").unwrap();
+    let (a, b) = (tmp("masked"), tmp("unmasked"));
+    let three = Options {
+        cameras: 3,
+        ..small()
+    };
+    let masked = generate(&t, 3, &three, &a).unwrap();
+    let bare = generate(
+        &t,
+        3,
+        &Options {
+            no_masks: true,
+            ..three.clone()
+        },
+        &b,
+    )
+    .unwrap();
+    let topics = |p: &std::path::Path| -> std::collections::BTreeMap<String, usize> {
+        let bytes = std::fs::read(p).unwrap();
+        let mut n = std::collections::BTreeMap::new();
+        for m in mcap::MessageStream::new(&bytes).unwrap() {
+            *n.entry(m.unwrap().channel.topic.clone()).or_default() += 1;
+        }
+        n
+    };
+    let (with, without) = (topics(&masked), topics(&bare));
+    assert!(
+        with.keys().filter(|k| k.ends_with("/mask")).count() == 3,
+        "{with:?}"
+    );
+    assert!(with.contains_key("/labels"));
+    assert!(
+        without.keys().all(|k| !k.ends_with("/mask") && k != "/labels"),
+        "{without:?}"
+    );
+    let kept: std::collections::BTreeMap<_, _> = with
+        .iter()
+        .filter(|(k, _)| !k.ends_with("/mask") && *k != "/labels")
+        .map(|(k, v)| (k.clone(), *v))
+        .collect();
+    assert_eq!(kept, without, "everything else is recorded alike");
+    let sidecar = std::fs::read_to_string(b.join("stack-blocks-0003.json")).unwrap();
+    assert!(sidecar.contains("gripper"), "the sidecar keeps the labels");
+    let both = Options {
+        no_masks: true,
+        profile: true,
+        ..small()
+    };
+    assert!(generate(&t, 3, &both, &b).is_err());
+}

@@ -52,6 +52,12 @@ enum Command {
         /// 16-bit instance masks (mono16) instead of mono8.
         #[arg(long)]
         mask16: bool,
+        /// No instance masks and no /labels: colour, depth, CameraInfo, TF
+        /// and joint states only, as a robot's own bag records (the sidecar
+        /// keeps the labels). mp-ingest needs masks today, so these
+        /// sessions are for the segmentation still to come.
+        #[arg(long, conflicts_with = "profile")]
+        no_masks: bool,
         /// Publish /keyframes annotations (pick, preplace, place).
         #[arg(long)]
         keyframes: bool,
@@ -200,6 +206,7 @@ fn main() -> anyhow::Result<()> {
             color,
             depth,
             mask16,
+            no_masks,
             keyframes,
             profile,
             rosbag2,
@@ -232,6 +239,7 @@ fn main() -> anyhow::Result<()> {
                 color_encoding: color,
                 depth_encoding: depth,
                 mask16,
+                no_masks,
                 keyframes,
                 profile,
                 rosbag2,
