@@ -8,9 +8,9 @@ DATA is a policy-dev-style tree (episodes/<task>/<ep>.mcap beside <ep>.gt.json, 
 physics scorer in ../policy-dev/scorer, whose meshes give the true surfaces). For each
 dumped cloud (`<task>_<episode>-o<k>-id<instance>-<camera|all>.ply`, observation k = step
 k + 1's start) it prints the distance of the cloud's points to the true surface (median and
-95th percentile, mm) and the share of the true surface's camera-facing samples within 4 mm of
-the cloud (coverage; a surface no camera of the rig sees counts against it alike for every
-build, so compare builds, not the number with 1).
+95th percentile, mm) and the share of the true surface's samples within 4 mm of the cloud
+(coverage; a side no camera of the rig sees counts against it alike for every build, so
+compare builds, not the number with 1).
 """
 import argparse, collections, glob, json, os, re, sys
 
@@ -67,8 +67,7 @@ def main():
         body = common.spawn(cid, spec)
         pts = common.surface_points_world(cid, body, n=40000)
         p.removeBody(body.id, physicsClientId=cid)
-        cams = [np.asarray(c["T_world_optical"])[:3, 3] for c in gt["cameras"]]
-        truth_cache[key] = (o["name"], pts, cams)
+        truth_cache[key] = (o["name"], pts)
         return truth_cache[key]
 
     rx = re.compile(r"(.+?)_(.+)-o(\d+)-id(\d+)-(.+)\.ply$")
@@ -81,14 +80,12 @@ def main():
         t = truth(task, ep, k, iid)
         if t is None:
             continue
-        name, surf, cams = t
+        name, surf = t
         cloud = read_ply(path)
         if len(cloud) == 0:
             continue
         d, _ = cKDTree(surf).query(cloud)
-        # Coverage: true samples within reach of the cloud, of those the
-        # cloud's side could have seen (nearest to some camera among their
-        # neighbours is not knowable here, so all samples count).
+        # Coverage: true samples within reach of the cloud.
         dc, _ = cKDTree(cloud).query(surf)
         rows.append(dict(task=task, episode=ep, obs=k, part=name, camera=who, points=len(cloud),
                          median_mm=1e3 * float(np.median(d)), p95_mm=1e3 * float(np.percentile(d, 95)),

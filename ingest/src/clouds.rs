@@ -265,13 +265,7 @@ fn observed(
                 views
                     .iter()
                     .zip(&spreading)
-                    .map(|(v, &s)| {
-                        if s {
-                            v.spread_band()
-                        } else {
-                            vec![false; v.width * v.height]
-                        }
-                    })
+                    .map(|(v, &s)| v.spread_band_if(s))
                     .collect()
             } else {
                 Vec::new()

@@ -180,9 +180,14 @@ impl View {
         if z <= 0.0 {
             return None;
         }
-        let (u, v) = ((i % self.width) as f64, (i / self.width) as f64);
+        Some(self.ray_point((i % self.width) as f64, (i / self.width) as f64, z))
+    }
+
+    /// The point at depth `z` on the ray through pixel (u, v), in the
+    /// optical frame.
+    pub(crate) fn ray_point(&self, u: f64, v: f64, z: f64) -> Point3<f64> {
         let [fx, fy, cx, cy] = self.k;
-        Some(Point3::new((u - cx) / fx * z, (v - cy) / fy * z, z))
+        Point3::new((u - cx) / fx * z, (v - cy) / fy * z, z)
     }
 
     /// The world point seen at pixel `i`, if it has a reading.
@@ -192,21 +197,33 @@ impl View {
 
     /// Pixel column, row and depth of a world point, if it is in view.
     pub(crate) fn project(&self, p: &Point3<f64>) -> Option<(i64, i64, f32)> {
+        let (u, v, z) = self.project_subpixel(p)?;
+        let (u, v) = (u.round(), v.round());
+        let inside = u >= 0.0 && v >= 0.0 && u < self.width as f64 && v < self.height as f64;
+        inside.then_some((u as i64, v as i64, z as f32))
+    }
+
+    /// Sub-pixel column, row and depth of a world point in front of the
+    /// camera, in view or not.
+    pub(crate) fn project_subpixel(&self, p: &Point3<f64>) -> Option<(f64, f64, f64)> {
         let c = self.pose.inverse_transform_point(p);
         if c.z <= 1e-3 {
             return None;
         }
         let [fx, fy, cx, cy] = self.k;
-        let (u, v) = ((fx * c.x / c.z + cx).round(), (fy * c.y / c.z + cy).round());
-        let inside = u >= 0.0 && v >= 0.0 && u < self.width as f64 && v < self.height as f64;
-        inside.then_some((u as i64, v as i64, c.z as f32))
+        Some((fx * c.x / c.z + cx, fy * c.y / c.z + cy, c.z))
     }
 
     /// Pixels of the window of half-width `REACH` around (u, v).
     fn window(&self, u: i64, v: i64) -> impl Iterator<Item = usize> + '_ {
+        self.window_of(u, v, REACH)
+    }
+
+    /// Pixels of the window of half-width `r` around (u, v), row by row.
+    pub(crate) fn window_of(&self, u: i64, v: i64, r: i64) -> impl Iterator<Item = usize> + '_ {
         let (w, h) = (self.width as i64, self.height as i64);
-        (-REACH..=REACH).flat_map(move |dv| {
-            (-REACH..=REACH).filter_map(move |du| {
+        (-r..=r).flat_map(move |dv| {
+            (-r..=r).filter_map(move |du| {
                 let (uu, vv) = (u + du, v + dv);
                 (uu >= 0 && vv >= 0 && uu < w && vv < h).then_some((vv * w + uu) as usize)
             })
@@ -297,7 +314,13 @@ impl View {
     /// ([`SPREADING`]), else nothing flagged: a camera that measures each
     /// pixel on its own keeps its parts' true edges.
     pub fn spread_band(&self) -> Vec<bool> {
-        if self.edge_spread_share() > SPREADING {
+        self.spread_band_if(self.edge_spread_share() > SPREADING)
+    }
+
+    /// [`View::spread_band`] for a camera already known to spread edges
+    /// (`spreading`) or not, so the share is measured once.
+    pub fn spread_band_if(&self, spreading: bool) -> Vec<bool> {
+        if spreading {
             self.keep_thin(self.silhouette_band())
         } else {
             vec![false; self.width * self.height]
@@ -309,25 +332,17 @@ impl View {
     /// a few pixels wide (a mug's handle, a hook) is all band, and
     /// peeling it would remove it, where on a body the band is its rim.
     fn keep_thin(&self, band: Vec<bool>) -> Vec<bool> {
-        let (w, h) = (self.width as i64, self.height as i64);
+        let w = self.width as i64;
         let mut out = band.clone();
         for (i, flag) in out.iter_mut().enumerate() {
             let id = self.ids[i];
             if !*flag || id == 0 {
                 continue;
             }
-            let (u, v) = (i as i64 % w, i as i64 / w);
-            let mut body = 0;
-            for dv in -BODY_REACH..=BODY_REACH {
-                for du in -BODY_REACH..=BODY_REACH {
-                    let (uu, vv) = (u + du, v + dv);
-                    if uu < 0 || vv < 0 || uu >= w || vv >= h {
-                        continue;
-                    }
-                    let j = (vv * w + uu) as usize;
-                    body += usize::from(!band[j] && self.ids[j] == id && self.depth[j] > 0.0);
-                }
-            }
+            let body = self
+                .window_of(i as i64 % w, i as i64 / w, BODY_REACH)
+                .filter(|&j| !band[j] && self.ids[j] == id && self.depth[j] > 0.0)
+                .count();
             *flag = body >= BODY;
         }
         out

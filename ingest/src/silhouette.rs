@@ -159,21 +159,18 @@ fn chamfer(w: usize, h: usize, zero: impl Fn(usize) -> bool) -> Vec<f32> {
 /// by `by` land (summed, in pixels, clamped), and over how many points it can
 /// judge: those it does not see something else in front of.
 fn inside(s: &Sample, by: &Vector3<f64>, view: &View, field: &Field) -> (f64, usize) {
-    let [fx, fy, cx, cy] = view.intrinsics();
     let (mut sum, mut judged) = (0.0f64, 0usize);
     for (p, &id) in s.points.iter().zip(&s.ids) {
-        let c = view.pose.inverse_transform_point(&(p + by));
-        if c.z <= 1e-3 {
+        let Some((u, v, depth)) = view.project_subpixel(&(p + by)) else {
             continue;
-        }
-        let (u, v) = (fx * c.x / c.z + cx, fy * c.y / c.z + cy);
+        };
         let (ur, vr) = (u.round(), v.round());
         if ur < 0.0 || vr < 0.0 || ur >= view.width as f64 || vr >= view.height as f64 {
             continue;
         }
         // Hidden there: the camera sees another surface well in front.
         let j = vr as usize * view.width + ur as usize;
-        if view.ids[j] != id && view.depth[j] > 0.0 && (view.depth[j] as f64) < c.z - HIDDEN {
+        if view.ids[j] != id && view.depth[j] > 0.0 && (view.depth[j] as f64) < depth - HIDDEN {
             continue;
         }
         if let Some(d) = field.at(id, u, v) {

@@ -60,7 +60,7 @@ pub fn recover(views: &mut [View], lossy: &[bool]) -> Vec<usize> {
 /// The (pixel, depth) pairs [`recover`] fills in view `a`.
 fn fills(views: &[View], a: usize) -> Vec<(usize, f32)> {
     let view = &views[a];
-    let (w, h) = (view.width as i64, view.height as i64);
+    let w = view.width as i64;
     let mut out = Vec::new();
     let mut around: Vec<f32> = Vec::new();
     for i in 0..view.depth.len() {
@@ -70,18 +70,11 @@ fn fills(views: &[View], a: usize) -> Vec<(usize, f32)> {
         }
         let (u, v) = ((i as i64) % w, (i as i64) / w);
         around.clear();
-        for dv in -RADIUS..=RADIUS {
-            for du in -RADIUS..=RADIUS {
-                let (uu, vv) = (u + du, v + dv);
-                if uu < 0 || vv < 0 || uu >= w || vv >= h {
-                    continue;
-                }
-                let j = (vv * w + uu) as usize;
-                if view.ids[j] == id && view.depth[j] > 0.0 {
-                    around.push(view.depth[j]);
-                }
-            }
-        }
+        around.extend(
+            view.window_of(u, v, RADIUS)
+                .filter(|&j| view.ids[j] == id && view.depth[j] > 0.0)
+                .map(|j| view.depth[j]),
+        );
         if around.len() < 3 {
             continue;
         }
@@ -94,7 +87,7 @@ fn fills(views: &[View], a: usize) -> Vec<(usize, f32)> {
         let mut judged = false;
         let mut z = lo;
         while z <= hi {
-            let p = view.pose * view.ray_point(u, v, z);
+            let p = view.pose * view.ray_point(u as f64, v as f64, z as f64);
             let (mut support, mut against) = (0i32, 0i32);
             for (b, other) in views.iter().enumerate() {
                 if b == a {
@@ -134,37 +127,22 @@ enum Vote {
 }
 
 impl View {
-    /// The point at depth `z` on pixel (u, v)'s ray, in the optical frame.
-    fn ray_point(&self, u: i64, v: i64, z: f32) -> nalgebra::Point3<f64> {
-        let [fx, fy, cx, cy] = self.intrinsics();
-        let z = z as f64;
-        nalgebra::Point3::new((u as f64 - cx) / fx * z, (v as f64 - cy) / fy * z, z)
-    }
-
     fn vote(&self, p: &nalgebra::Point3<f64>, id: u32) -> Vote {
         let Some((u, v, zp)) = self.project(p) else {
             return Vote::None;
         };
-        let (w, h) = (self.width as i64, self.height as i64);
         let mut all_farther = true;
         let mut any = false;
-        for dv in -1..=1 {
-            for du in -1..=1 {
-                let (uu, vv) = (u + du, v + dv);
-                if uu < 0 || vv < 0 || uu >= w || vv >= h {
-                    continue;
-                }
-                let j = (vv * w + uu) as usize;
-                let z = self.depth[j];
-                if self.ids[j] == id && (z <= 0.0 || (z - zp).abs() <= SURFACE) {
-                    return Vote::Support;
-                }
-                if z > 0.0 {
-                    any = true;
-                    all_farther &= z > zp + SURFACE;
-                } else {
-                    all_farther = false;
-                }
+        for j in self.window_of(u, v, 1) {
+            let z = self.depth[j];
+            if self.ids[j] == id && (z <= 0.0 || (z - zp).abs() <= SURFACE) {
+                return Vote::Support;
+            }
+            if z > 0.0 {
+                any = true;
+                all_farther &= z > zp + SURFACE;
+            } else {
+                all_farther = false;
             }
         }
         if any && all_farther {
