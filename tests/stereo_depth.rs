@@ -119,14 +119,21 @@ fn single_frame() -> FrontEnd {
 /// depth, a few millimetres outside it, and it moves the cameras'
 /// alignment too. Peeling the band (`trim`) is off by default, since a
 /// foreign rig's thin handle is all band (docs/registration.md); asked
-/// for, it keeps the fattened points out.
+/// for, it keeps the fattened points out. The spread alone is what the
+/// trim is for: the window's blend (`edge_blend`, points in the gap) is
+/// left out here, as is the harder noise that came with it.
 #[test]
 fn with_the_trim_fattened_edge_points_do_not_reach_the_parts_clouds() {
     let dir = scratch("edges");
     let rig = Defects {
         calib_error: Some((0.002, 0.3)),
         mask_bleed: 1.5,
-        ..stereo()
+        stereo: Some(Stereo {
+            edge_blend: 0.0,
+            sigma_px: 0.08,
+            ..Stereo::default()
+        }),
+        ..Defects::default()
     };
     let (mut before, mut after) = (Vec::new(), Vec::new());
     for seed in 0..2 {

@@ -9,7 +9,10 @@
 //!    says it is there.
 //! 2. **Fattened edges**: at a depth edge the nearer surface dominates the
 //!    window and spreads 1 to [`Stereo::edge_spread`] pixels over the
-//!    farther one.
+//!    farther one; and a window that straddles the edge matches neither
+//!    surface, so the pixels on both sides take a disparity between the two
+//!    ([`Stereo::edge_blend`]): points in the gap, on the near side as
+//!    well as the far, as a real rig's edges have them.
 //! 3. **Holes**: the far surface beside a near one that the second imager
 //!    cannot see (an occlusion band as wide as the disparity jump), and
 //!    texture-less patches, about [`Stereo::holes`] of the image, that
@@ -39,6 +42,10 @@ pub struct Stereo {
     /// How far the nearer surface spreads over the farther (1 to this many
     /// pixels, drawn per pixel).
     pub edge_spread: usize,
+    /// How far toward the other surface's disparity a pixel whose window
+    /// straddles a depth edge moves, at most, as a multiple of the share of
+    /// the window that surface covers (0 = edges stay sharp).
+    pub edge_blend: f64,
     /// Structures narrower than this (pixels) take the background's depth.
     pub min_width: usize,
     /// Fraction of the image in texture-less patches without a reading.
@@ -49,9 +56,10 @@ impl Default for Stereo {
     fn default() -> Self {
         Self {
             baseline: 0.095,
-            sigma_px: 0.08,
+            sigma_px: 0.11,
             window: 5,
             edge_spread: 2,
+            edge_blend: 1.0,
             min_width: 4,
             holes: 0.03,
         }
@@ -71,7 +79,9 @@ impl Stereo {
         }
         let frame_seed = rng.next_u64();
         self.lose_thin(depth, w, h);
+        let sharp = depth.to_vec();
         self.fatten(depth, w, h, frame_seed);
+        self.blend(depth, &sharp, w, h, fx, frame_seed);
         self.occlusion_holes(depth, w, h, fx);
         self.patch_holes(depth, w, h, camera_seed, frame_seed);
         self.noise(depth, w, h, fx, frame_seed);
@@ -130,6 +140,58 @@ impl Stereo {
                 }
                 if near.is_finite() && (z <= 0.0 || near < z - JUMP) {
                     *out = near;
+                }
+            }
+        });
+    }
+
+    /// Effect 2b: each pixel's disparity moves toward the mean disparity of
+    /// the window's pixels on another surface (more than [`JUMP`] away) by
+    /// `edge_blend` × that surface's share of the window × a uniform draw.
+    /// The window is read in `sharp`, the depth before the spread: the
+    /// matcher sees the true edge, so a near pixel at it is pulled outward
+    /// whatever the spread did beside it.
+    fn blend(&self, depth: &mut [f32], sharp: &[f32], w: usize, h: usize, fx: f64, frame_seed: u64) {
+        if self.edge_blend <= 0.0 || sharp.len() != depth.len() {
+            return;
+        }
+        let fb = fx * self.baseline;
+        let r = (self.window / 2).max(1) as i64;
+        let src = depth.to_vec();
+        depth.par_chunks_mut(w).enumerate().for_each(|(v, row)| {
+            let mut rng = Rng::new(frame_seed ^ 0xB1E7_0000 ^ (v as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15));
+            for (u, out) in row.iter_mut().enumerate() {
+                let z = src[v * w + u];
+                let draw = rng.uniform();
+                if z <= 0.0 {
+                    continue;
+                }
+                let (mut valid, mut other, mut sum) = (0usize, 0usize, 0.0f64);
+                for dv in -r..=r {
+                    for du in -r..=r {
+                        let (uu, vv) = (u as i64 + du, v as i64 + dv);
+                        if uu < 0 || vv < 0 || uu >= w as i64 || vv >= h as i64 {
+                            continue;
+                        }
+                        let d = sharp[vv as usize * w + uu as usize];
+                        if d <= 0.0 {
+                            continue;
+                        }
+                        valid += 1;
+                        if (d - z).abs() > JUMP {
+                            other += 1;
+                            sum += fb / d as f64;
+                        }
+                    }
+                }
+                if other == 0 {
+                    continue;
+                }
+                let t = self.edge_blend * other as f64 / valid as f64 * draw;
+                let own = fb / z as f64;
+                let disparity = own + t.min(1.0) * (sum / other as f64 - own);
+                if disparity > 0.0 {
+                    *out = (fb / disparity) as f32;
                 }
             }
         });
@@ -283,6 +345,7 @@ mod tests {
         Stereo {
             sigma_px: 0.0,
             holes: 0.0,
+            edge_blend: 0.0,
             ..Default::default()
         }
     }
@@ -306,6 +369,37 @@ mod tests {
         assert_eq!(d[30 * w + 62], 0.6, "three pixels over never is");
         let spread = (0..h).filter(|&v| d[v * w + 61] == 0.5).count();
         assert!(spread > 0 && spread < 60, "two pixels over sometimes: {spread}");
+    }
+
+    #[test]
+    fn a_window_across_an_edge_puts_points_in_the_gap_on_both_sides() {
+        let (w, h) = (80, 60);
+        let mut d = scene(w, h);
+        let sharp = d.clone();
+        Stereo {
+            edge_blend: 1.0,
+            ..quiet()
+        }
+        .blend(&mut d, &sharp, w, h, 300.0, 7);
+        let between = |u: usize| {
+            (15..45)
+                .filter(|&v| d[v * w + u] > 0.5 && d[v * w + u] < 0.6)
+                .count()
+        };
+        // The square's last column (59, near) and the table beside it (60,
+        // far) both move into the gap in most rows; three columns away
+        // from the edge the window does not reach it.
+        assert!(
+            between(59) > 15 && between(60) > 15,
+            "{} {}",
+            between(59),
+            between(60)
+        );
+        assert_eq!(between(50), 0);
+        assert_eq!(between(63), 0);
+        // At most by the other surface's share of the window (2 of 5 columns).
+        let far = d[30 * w + 60] as f64;
+        assert!(300.0 * 0.095 / far < 300.0 * 0.095 / 0.6 + 0.4 * (57.0 - 47.5) + 1e-6);
     }
 
     #[test]
@@ -343,7 +437,7 @@ mod tests {
         s.noise(&mut d, w, h, fx, 3);
         let err: Vec<f64> = d.iter().map(|&x| (x - z) as f64).collect();
         let sd = (err.iter().map(|e| e * e).sum::<f64>() / err.len() as f64).sqrt();
-        let want = 0.36 * 0.08 / (fx * 0.095);
+        let want = 0.36 * s.sigma_px / (fx * s.baseline);
         assert!((sd / want - 1.0).abs() < 0.15, "σ {sd} against {want}");
         // Neighbours agree far more than independent pixels would.
         let mut c = 0.0;
@@ -363,6 +457,7 @@ mod tests {
             sigma_px: 0.0,
             min_width: 0,
             edge_spread: 0,
+            edge_blend: 0.0,
             ..Default::default()
         };
         let holes = |frame: u64| {
