@@ -7,7 +7,7 @@ use std::collections::BTreeMap;
 use std::path::Path;
 
 use mp_infer::policy::{DemoBank, Episode, PolicyConfig, Prediction, StepScene, predict_step, refusal};
-use mp_ingest::clouds::{CameraFrame, observe, observe_frames};
+use mp_ingest::clouds::{CameraFrame, observe_frames, observe_split};
 use mp_ingest::demos::observation_times;
 use mp_ingest::{Profile, Session, keyframes};
 use mp_library::Phase;
@@ -46,7 +46,8 @@ pub fn infer_log(
     // The session's own warnings first (a cut-off file read up to the
     // cut, damaged chunks): they say why a prediction may be missing.
     let mut warnings = session.warnings.clone();
-    let views = observe(&session, profile, &times, voxel, &mut warnings);
+    let geometric = profile.geometric(&session.cameras)?;
+    let (views, splits) = observe_split(&session, profile, &times, voxel, &mut warnings);
     let mut out = Vec::new();
     let mut scenes = Vec::new();
     for (step, object, placement) in &steps {
@@ -74,7 +75,43 @@ pub fn infer_log(
                 .and_then(|(id, _)| view.get(id))
                 .filter(|c| c.len() >= 3)
         };
-        let (ob, pl) = (find(object), find(placement));
+        // Without labels, or where the library's parts have no label
+        // names (demos recorded without masks), the instances that look
+        // like the demos' parts. A labelled scene without the named part
+        // says it is not in view.
+        let roles = mp_ingest::demos::role_names(&task, *step as usize);
+        let unnamed = (object, placement) == (&roles.0, &roles.1);
+        let mut choice = None;
+        let (ob, pl) = if geometric || unnamed {
+            if let Some(Some(Err(e))) = splits.get(*step as usize - 1) {
+                refuse_all(&mut out, &e.to_string());
+                continue;
+            }
+            let parts: BTreeMap<u32, mp_library::PointCloud> = view
+                .iter()
+                .filter(|(id, _)| {
+                    geometric
+                        || !session
+                            .labels
+                            .get(id)
+                            .is_some_and(|l| mp_ingest::demos::is_gripper(l))
+                })
+                .map(|(id, c)| (*id, c.clone()))
+                .collect();
+            match mp_infer::identity::choose(bank, &task, *step, object, placement, &parts) {
+                Ok(c) => {
+                    let got = (view.get(&c.object), view.get(&c.placement));
+                    choice = Some(c);
+                    got
+                }
+                Err(why) => {
+                    refuse_all(&mut out, &why);
+                    continue;
+                }
+            }
+        } else {
+            (find(object), find(placement))
+        };
         if let (Some(o), Some(p)) = (ob, pl) {
             scenes.push(StepScene {
                 step: *step,
@@ -89,6 +126,7 @@ pub fn infer_log(
         };
         let mut preds = predict_step(bank, cfg, *step, object, placement, ob, pl);
         for (i, p) in preds.iter_mut().enumerate() {
+            p.choice = choice.clone();
             p.expert = expert
                 .as_ref()
                 .and_then(|e| e.get((*step as usize).checked_sub(1)?))

@@ -13,6 +13,8 @@
 //! - [`compressed`]: image_transport's jpeg, png and compressedDepth.
 //! - [`foxglove`]: Foxglove's protobuf schemas, for sessions outside ROS.
 //! - [`recording`]: MCAP writing, bare or as a rosbag2 directory.
+//! - [`frames`]: colour and depth image files packed as a one-camera
+//!   session (`mp-datasets pack-frames`).
 //! - [`session`]: one simulated episode, written: it draws the scene
 //!   (`scene`), plans the expert (`expert`), records the cameras and
 //!   state as MCAP, and writes the truth sidecar.
@@ -23,6 +25,7 @@ pub mod compressed;
 pub mod defects;
 mod expert;
 pub mod foxglove;
+pub mod frames;
 pub mod mesh;
 pub mod pairs;
 pub mod recording;

@@ -224,6 +224,9 @@ pub fn read_predictions(path: &Path) -> Result<Vec<PredictionRecord>, ScoreError
                 demo: String::new(),
                 expert: None,
                 message: None,
+                object_instance: None,
+                placement_instance: None,
+                choice_margin: None,
             });
         }
         Ok(out)

@@ -8,6 +8,8 @@
 # build's (an older commit's, for a before/after) on the same sessions; SPEED=0
 # skips the speed table. DEFECTS="--calib-error 2,0.3 --mask-bleed 1.5
 # --flying-pixels" records demos and tests alike as a real rig would.
+# MASKS=none records demos and tests without instance masks or labels (as a
+# robot's own bag), so both are segmented from geometry.
 # PER_TASK=1 judges each task at its own tolerance (its clearance) instead
 # of 1 cm / 10° for all. The hard benchmark (docs/benchmarks.md) is
 #   PER_TASK=1 DEFECTS="--size-jitter 0.15" TASKS="... mug-on-coaster" policy.sh
@@ -26,6 +28,8 @@ infer="${MP_INFER:-$bin/mp-infer}"
 ingest="${MP_INGEST:-$bin/mp-ingest}"
 # REUSE=1 keeps the sessions already generated in OUT_DIR (same tasks,
 # same DEFECTS) and redoes only ingest and inference.
+nomasks=""
+case "${MASKS:-}" in none) nomasks=--no-masks ;; "") ;; *) echo "MASKS must be empty or none"; exit 1 ;; esac
 [ "${REUSE:-0}" = 1 ] || rm -rf "$out"
 mkdir -p "$out"
 
@@ -46,8 +50,8 @@ else
 fi
 for task in $tasks; do
     if [ ! -d "$out/$task/test" ]; then
-        "$bin/mp-datasets" generate --task "$task" --episodes 10 --seed 0 ${DEFECTS:-} --out "$out/$task/demos" 2>/dev/null
-        "$bin/mp-datasets" generate --task "$task" --episodes "$tests" --seed 1000 ${DEFECTS:-} --out "$out/$task/test" 2>/dev/null
+        "$bin/mp-datasets" generate --task "$task" --episodes 10 --seed 0 ${DEFECTS:-} ${nomasks} --out "$out/$task/demos" 2>/dev/null
+        "$bin/mp-datasets" generate --task "$task" --episodes "$tests" --seed 1000 ${DEFECTS:-} ${nomasks} --out "$out/$task/test" 2>/dev/null
     fi
     rm -rf "$out/$task/lib"
     "$ingest" --library "$out/$task/lib" "$out/$task"/demos/*.mcap 2>/dev/null

@@ -349,6 +349,9 @@ pub struct Prediction {
     pub expert: Option<Pose>,
     pub error: Option<String>,
     pub ms: f64,
+    /// In a scene without labels, the instances taken for the object and
+    /// the placement, and the margin of that choice.
+    pub choice: Option<crate::identity::Choice>,
 }
 
 impl Prediction {
@@ -365,6 +368,9 @@ impl Prediction {
             demo: self.demo.clone(),
             expert: self.expert,
             message: self.error.clone(),
+            object_instance: self.choice.as_ref().map(|c| c.object),
+            placement_instance: self.choice.as_ref().map(|c| c.placement),
+            choice_margin: self.choice.as_ref().map(|c| c.margin),
         }
     }
 }
@@ -386,6 +392,7 @@ pub fn refusal(step: u32, phase: Phase, key: &str, why: String) -> Prediction {
         expert: None,
         error: Some(why),
         ms: 0.0,
+        choice: None,
     }
 }
 
@@ -1021,6 +1028,7 @@ pub fn predict_step(
                 None
             },
             ms: per_phase_ms,
+            choice: None,
         });
     }
     out

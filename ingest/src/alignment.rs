@@ -77,9 +77,11 @@ fn surface(view: &View, skip: Option<&[bool]>) -> Surface {
     for v in STRIDE..h.saturating_sub(STRIDE) {
         for u in STRIDE..w.saturating_sub(STRIDE) {
             // Objects densely, the table sparsely: the table's plane alone
-            // lets the cameras slide along it.
+            // lets the cameras slide along it. An unmasked scene (not yet
+            // split) is all sampled sparsely, as the table is.
             let on_grid = u % STRIDE == 0 && v % STRIDE == 0;
-            if !on_grid && view.ids[v * w + u] == 0 {
+            let id = view.ids[v * w + u];
+            if !on_grid && (id == 0 || id == crate::segment::SCENE) {
                 continue;
             }
             let Some(p) = local(u, v) else { continue };

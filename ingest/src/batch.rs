@@ -48,6 +48,8 @@ pub struct Options {
     pub force: bool,
     /// Derive everything, write nothing (and take no lock).
     pub dry_run: bool,
+    /// The segmentation asked for, over every profile's.
+    pub segment: Option<crate::segment::Mode>,
 }
 
 /// What became of one input.
@@ -126,6 +128,7 @@ impl Batch {
             return Ok(Outcome::Known { hash });
         }
         let (profile, beside) = Profile::for_recording(self.options.profile.as_ref(), input)?;
+        let profile = profile.segmenting(self.options.segment);
         if let Some(p) = beside {
             say(format!("profile: {} (beside the recording)", p.display()));
         }

@@ -61,18 +61,33 @@ fn admit(list: &mut Vec<Payload>, log_time: Nanos, t: Nanos, payload: impl FnOnc
     }
 }
 
-/// One frame's depth and mask messages.
-type Frame<'a> = (&'a Payload, &'a Payload);
+/// One frame's depth and mask messages (no mask for a camera without one).
+type Frame<'a> = (&'a Payload, Option<&'a Payload>);
 
 impl Shot {
     /// The reference frame (depth and mask nearest to `t`) and up to
     /// [`temporal::MAX_FRAMES`]` - 1` later depth frames, each with the mask
-    /// nearest to it in time (within 50 ms).
-    fn frames(&self, t: Nanos) -> Option<(Frame<'_>, Vec<Frame<'_>>)> {
+    /// nearest to it in time (within 50 ms). With `masked` false (the
+    /// camera records no mask), depth alone.
+    fn frames(&self, t: Nanos, masked: bool) -> Option<(Frame<'_>, Vec<Frame<'_>>)> {
         fn nearest(list: &[Payload], at: Nanos) -> Option<&Payload> {
             list.iter().min_by_key(|p| (p.log_time.abs_diff(at), p.log_time))
         }
         let depth = nearest(&self.depth, t).filter(|d| d.log_time.abs_diff(t) <= WINDOW)?;
+        if !masked {
+            let mut later: Vec<&Payload> = self
+                .depth
+                .iter()
+                .filter(|d| d.log_time > depth.log_time && d.log_time <= t + temporal::SPAN)
+                .collect();
+            later.sort_by_key(|d| d.log_time);
+            let extra = later
+                .into_iter()
+                .map(|d| (d, None))
+                .take(temporal::MAX_FRAMES - 1)
+                .collect();
+            return Some(((depth, None), extra));
+        }
         let mask = nearest(&self.mask, t).filter(|m| m.log_time.abs_diff(t) <= WINDOW)?;
         let mut later: Vec<&Payload> = self
             .depth
@@ -85,11 +100,11 @@ impl Shot {
             .filter_map(|d| {
                 nearest(&self.mask, d.log_time)
                     .filter(|m| m.log_time.abs_diff(d.log_time) <= 50_000_000 && m.log_time != mask.log_time)
-                    .map(|m| (d, m))
+                    .map(|m| (d, Some(m)))
             })
             .take(temporal::MAX_FRAMES - 1)
             .collect();
-        Some(((depth, mask), extra))
+        Some(((depth, Some(mask)), extra))
     }
 }
 
@@ -200,6 +215,31 @@ pub fn observe_with(
     observed(session, profile, times, voxel, front, warnings, false).0
 }
 
+/// How one observation of an unmasked recording was split into instances
+/// (`None` for a masked one): the plane, the gripper's points, the
+/// instances; or why it could not be.
+pub type Split = Option<Result<crate::segment::Segmentation, crate::segment::SegmentError>>;
+
+/// [`observe`], with each observation's [`Split`].
+pub fn observe_split(
+    session: &Session,
+    profile: &Profile,
+    times: &[Nanos],
+    voxel: f64,
+    warnings: &mut Vec<String>,
+) -> (Vec<BTreeMap<u32, PointCloud>>, Vec<Split>) {
+    let (clouds, _, splits) = observed(
+        session,
+        profile,
+        times,
+        voxel,
+        &FrontEnd::from_env(),
+        warnings,
+        false,
+    );
+    (clouds, splits)
+}
+
 /// What one camera saw at an observation, as a viewer shows it: the
 /// images the front end used and the labelled points it removed.
 pub struct CameraFrame {
@@ -227,7 +267,7 @@ pub fn observe_frames(
     voxel: f64,
     warnings: &mut Vec<String>,
 ) -> (Vec<BTreeMap<u32, PointCloud>>, Vec<Vec<CameraFrame>>) {
-    observed(
+    let (clouds, frames, _) = observed(
         session,
         profile,
         times,
@@ -235,8 +275,13 @@ pub fn observe_frames(
         &FrontEnd::from_env(),
         warnings,
         true,
-    )
+    );
+    (clouds, frames)
 }
+
+/// Per time: the clouds by instance, the cameras' frames (when kept) and
+/// the split of an unmasked scene.
+type Observed = (Vec<BTreeMap<u32, PointCloud>>, Vec<Vec<CameraFrame>>, Vec<Split>);
 
 /// The front end per time; with `keep`, the cameras' frames too (the
 /// clouds are the same either way).
@@ -248,12 +293,35 @@ fn observed(
     front: &FrontEnd,
     warnings: &mut Vec<String>,
     keep: bool,
-) -> (Vec<BTreeMap<u32, PointCloud>>, Vec<Vec<CameraFrame>>) {
+) -> Observed {
     let mut frames = Vec::new();
     let mut dumped = 0usize;
+    let geometric = profile.geometric(&session.cameras).unwrap_or(false);
+    let openings = if geometric {
+        crate::keyframes::opening(session, profile).unwrap_or_default()
+    } else {
+        Vec::new()
+    };
+    let mut previous: BTreeMap<u32, PointCloud> = BTreeMap::new();
+    let mut splits = Vec::new();
+    let mut tilt_warning = None;
     let clouds = views_with(session, profile, times, front.temporal, warnings)
         .into_iter()
-        .map(|mut views| {
+        .zip(times)
+        .map(|(mut views, &t)| {
+            let mut table = None;
+            if geometric {
+                // Masks, where there are any, are not used: one scene,
+                // cropped to the table and what stands on it.
+                for v in &mut views {
+                    v.ids = v
+                        .depth
+                        .iter()
+                        .map(|&z| if z > 0.0 { crate::segment::SCENE } else { 0 })
+                        .collect();
+                }
+                table = crate::segment::crop_views(&mut views);
+            }
             let recorded: Vec<mp_library::Pose> = views.iter().map(|v| v.pose).collect();
             // Depth alone decides the band, so it is found once, before the
             // alignment moves the poses, and serves both stages.
@@ -280,14 +348,52 @@ fn observed(
                 crate::thin::recover(&mut views, &spreading);
             }
             let mut removed = keep.then(|| vec![Vec::new(); views.len()]);
-            let clouds: BTreeMap<u32, PointCloud> = fuse(&views, &bands, front, removed.as_mut(), None)
+            let mut clouds: BTreeMap<u32, PointCloud> = fuse(&views, &bands, front, removed.as_mut(), None)
                 .into_iter()
                 .map(|(id, c)| {
                     let c = voxel_downsample(&crop(c, profile), voxel);
-                    (id, if front.prune { prune(c, voxel) } else { c })
+                    let whole = id == crate::segment::SCENE || !front.prune;
+                    (id, if whole { c } else { prune(c, voxel) })
                 })
                 .filter(|(_, c)| !c.is_empty())
                 .collect();
+            if geometric {
+                let scene = clouds.remove(&crate::segment::SCENE).unwrap_or_default();
+                let tcp = session.tf.lookup(profile.world(), profile.gripper(), t).ok();
+                let opening = openings
+                    .iter()
+                    .min_by_key(|(s, _)| s.abs_diff(t))
+                    .map_or(0.08, |o| o.1.clamp(0.0, 0.12));
+                let model = gripper_with_fingers_at(opening / 2.0 + 0.005);
+                let split = crate::segment::segment(
+                    &scene,
+                    tcp.map(|tcp| crate::segment::GripperAt { model: &model, tcp }),
+                    voxel,
+                    table,
+                );
+                if let Ok(s) = &split {
+                    // Said once per recording: a tilted table is usually
+                    // a calibration to check.
+                    let tilt = s.plane.tilt_deg();
+                    if tilt > crate::segment::TILT_WARN_DEG && splits.iter().all(|x: &Split| !matches!(x, Some(Ok(_)))) {
+                        tilt_warning = Some(format!(
+                            "the supporting plane is tilted {tilt:.1}° from the world's up at t = {:.3} s (the camera extrinsics or the world frame may be off)",
+                            session.rel(t)
+                        ));
+                    }
+                    let parts = s
+                        .instances
+                        .iter()
+                        .map(|(id, c)| (*id, if front.prune { prune(c.clone(), voxel) } else { c.clone() }))
+                        .filter(|(_, c)| !c.is_empty())
+                        .collect();
+                    clouds = crate::segment::carry_ids(&previous, parts);
+                    previous = clouds.clone();
+                }
+                splits.push(Some(split));
+            } else {
+                splits.push(None);
+            }
             if let Some(dir) = std::env::var_os("MP_DUMP_CLOUDS") {
                 dump(
                     session,
@@ -326,7 +432,8 @@ fn observed(
             clouds
         })
         .collect();
-    (clouds, frames)
+    warnings.extend(tilt_warning);
+    (clouds, frames, splits)
 }
 
 /// Per requested time: every camera's images nearest to it, decoded, with
@@ -354,7 +461,9 @@ pub fn views_with(
     for (c, cam) in session.cameras.iter().enumerate() {
         wanted.insert(cam.topics.color.as_str(), (c, 0));
         wanted.insert(cam.topics.depth.as_str(), (c, 1));
-        wanted.insert(cam.topics.mask.as_str(), (c, 2));
+        if let Some(mask) = &cam.topics.mask {
+            wanted.insert(mask.as_str(), (c, 2));
+        }
     }
     let mut shots: Vec<Vec<Shot>> = times
         .iter()
@@ -428,7 +537,7 @@ pub fn views_with(
             let mut views = Vec::new();
             for (c, cam) in session.cameras.iter().enumerate() {
                 let shot = &shots[k][c];
-                let Some(((depth, mask), later)) = shot.frames(t) else {
+                let Some(((depth, mask), later)) = shot.frames(t, cam.topics.mask.is_some()) else {
                     warnings.push(format!(
                         "camera '{}': no depth or mask image within 0.15 s of t = {:.3} s",
                         cam.name,
@@ -450,7 +559,7 @@ pub fn views_with(
                             // leaves the median one frame shorter.
                             let others: Vec<View> = later
                                 .iter()
-                                .filter_map(|(d, m)| View::decode(session, profile, cam, d, m, None).ok())
+                                .filter_map(|(d, m)| View::decode(session, profile, cam, d, *m, None).ok())
                                 .collect();
                             temporal::fuse(&mut view, &others);
                         }
@@ -669,10 +778,16 @@ fn crop(c: PointCloud, profile: &Profile) -> PointCloud {
 /// The built-in gripper as a cloud in its TCP frame (z: approach, y: the
 /// fingers' closing direction): a palm and two open fingers, 2 mm apart.
 pub fn gripper_model() -> PointCloud {
+    gripper_with_fingers_at(0.045)
+}
+
+/// The built-in gripper with its fingers' centres `y` from the TCP (the
+/// model's own 0.045 is open 80 mm).
+pub fn gripper_with_fingers_at(y: f64) -> PointCloud {
     let mut pts = Vec::new();
     let mut boxes = vec![([0.0, 0.0, -0.075], [0.012, 0.055, 0.02])];
     for s in [-1.0, 1.0] {
-        boxes.push(([0.0, s * 0.045, -0.03], [0.009, 0.005, 0.027]));
+        boxes.push(([0.0, s * y, -0.03], [0.009, 0.005, 0.027]));
     }
     let step = 0.002;
     for (c, h) in boxes {

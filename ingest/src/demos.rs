@@ -1,11 +1,13 @@
 //! From a session's keyframes and clouds to demo samples, as the contract
 //! defines them: which labelled instance is the object (nearest the TCP at
 //! pick) and which the placement (nearest the moved object at place), and
-//! the three samples of each step.
+//! the three samples of each step. A recording without masks has no
+//! labels: its instances come from [`crate::segment`] and the two roles
+//! from the demo's motion alone, named after the task and step.
 
 use mp_library::{DemoSample, Phase, PointCloud, Pose, key_for};
 
-use crate::clouds::{cloud_distance, gripper_model, observe};
+use crate::clouds::{cloud_distance, gripper_model, observe_split};
 use crate::keyframes::{KeyframeError, Step, keyframes};
 use crate::messages::Nanos;
 use crate::profile::Profile;
@@ -31,6 +33,23 @@ pub enum DemoError {
     },
     #[error("no task name: the recording has none on {topic}; pass --task")]
     NoTask { topic: String },
+    #[error("{0}")]
+    Segmentation(String),
+    #[error("step {step}: {cause} (at t = {at:.3} s)")]
+    NoPlane {
+        step: usize,
+        at: f64,
+        cause: crate::segment::SegmentError,
+    },
+}
+
+/// The names a mask-free demo gives its two roles: unique to the task and
+/// step, so that two tasks' demos never share a key.
+pub fn role_names(task: &str, step: usize) -> (String, String) {
+    (
+        format!("part picked in step {step} of '{task}'"),
+        format!("part it is placed on in step {step} of '{task}'"),
+    )
 }
 
 /// What one session yields.
@@ -78,7 +97,10 @@ pub fn demonstration(
         .ok_or_else(|| DemoError::NoTask {
             topic: profile.task().to_owned(),
         })?;
-    if session.labels.is_empty() {
+    let geometric = profile
+        .geometric(&session.cameras)
+        .map_err(DemoError::Segmentation)?;
+    if session.labels.is_empty() && !geometric {
         return Err(DemoError::NoLabels {
             topic: profile.labels().to_owned(),
         });
@@ -87,7 +109,7 @@ pub fn demonstration(
     let voxel = profile.voxel.unwrap_or(0.004);
     let mut warnings = Vec::new();
     let times = observation_times(session, &steps);
-    let views = observe(session, profile, &times, voxel, &mut warnings);
+    let (views, splits) = observe_split(session, profile, &times, voxel, &mut warnings);
     let gripper = match &profile.gripper_mesh {
         Some(p) => crate::gripper_mesh::load(p).unwrap_or_else(|e| {
             warnings.push(format!("gripper_mesh: {e}; using the built-in gripper"));
@@ -130,14 +152,29 @@ pub fn demonstration(
                 });
             }
         }
-        let labelled = |id: &u32| session.labels.get(id).is_some_and(|l| !is_gripper(l));
+        if let Some(Some(Err(cause))) = splits.get(k) {
+            return Err(DemoError::NoPlane {
+                step: n,
+                at: session.rel(times[k]),
+                cause: cause.clone(),
+            });
+        }
+        let labelled = |id: &u32| geometric || session.labels.get(id).is_some_and(|l| !is_gripper(l));
+        let roles = role_names(&task, n);
+        let name_of = |id: u32, role: &String| -> String {
+            if geometric {
+                role.clone()
+            } else {
+                session.labels.get(&id).cloned().unwrap_or_default()
+            }
+        };
         let tcp_pick = PointCloud::from_points(vec![{
             let t = step.pick.tcp.translation.vector;
             [t.x as f32, t.y as f32, t.z as f32]
         }]);
         let object_id = match &profile.object {
-            Some(name) => id_of(name, n)?,
-            None => view
+            Some(name) if !geometric => id_of(name, n)?,
+            _ => view
                 .iter()
                 .filter(|(id, _)| labelled(id))
                 .map(|(id, c)| (*id, cloud_distance(c, &tcp_pick)))
@@ -148,7 +185,7 @@ pub fn demonstration(
                     at: session.rel(times[k]),
                 })?,
         };
-        let object_name = session.labels[&object_id].clone();
+        let object_name = name_of(object_id, &roles.0);
         let object = view.get(&object_id).cloned().ok_or(DemoError::NoObject {
             step: n,
             at: session.rel(times[k]),
@@ -156,8 +193,8 @@ pub fn demonstration(
         let carry: Pose = step.place.tcp * step.pick.tcp.inverse();
         let moved = object.transformed(&carry);
         let placement_id = match &profile.placement {
-            Some(name) => id_of(name, n)?,
-            None => view
+            Some(name) if !geometric => id_of(name, n)?,
+            _ => view
                 .iter()
                 .filter(|(id, _)| labelled(id) && **id != object_id)
                 .map(|(id, c)| (*id, cloud_distance(c, &moved)))
@@ -168,7 +205,7 @@ pub fn demonstration(
                     object: object_name.clone(),
                 })?,
         };
-        let placement_name = session.labels[&placement_id].clone();
+        let placement_name = name_of(placement_id, &roles.1);
         let placement = view.get(&placement_id).cloned().ok_or(DemoError::NoPlacement {
             step: n,
             object: object_name.clone(),

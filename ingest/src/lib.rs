@@ -24,6 +24,8 @@
 //! - [`thin`]: thin parts the depth lost (labelled pixels without depth)
 //!   found again along their rays, where the other cameras agree.
 //! - [`clouds`]: segmented world-frame clouds fused over cameras.
+//! - [`segment`]: instances from geometry and colour where a recording has
+//!   no masks: the supporting plane, the gripper's points, the parts.
 //! - [`gripper_mesh`]: the profile's gripper mesh (OBJ, STL, PLY) as a cloud.
 //! - [`demos`]: object and placement, and the demo samples of each step.
 //! - [`lerobot`]: sessions exported as a LeRobot v3.0 dataset, keyframes
@@ -44,6 +46,7 @@ pub mod mcap_file;
 pub mod messages;
 pub mod perception;
 pub mod profile;
+pub mod segment;
 pub mod session;
 pub mod silhouette;
 pub mod temporal;

@@ -104,7 +104,7 @@ impl View {
         profile: &Profile,
         cam: &CameraStreams,
         depth_msg: &Payload,
-        mask_msg: &Payload,
+        mask_msg: Option<&Payload>,
         color_msg: Option<&Payload>,
     ) -> Result<View, String> {
         let info = cam.info.as_ref().ok_or("no CameraInfo")?;
@@ -112,16 +112,27 @@ impl View {
             move |e| format!("{topic}: {e}")
         }
         let depth_img = depth_msg.parse().map_err(named(&cam.topics.depth))?;
-        let mask_img = mask_msg.parse().map_err(named(&cam.topics.mask))?;
         let depth = images::depth(&depth_img, profile.depth_scale()).map_err(named(&cam.topics.depth))?;
-        let mask = images::ids(&mask_img).map_err(named(&cam.topics.mask))?;
         let (w, h) = (depth.width, depth.height);
-        if mask.width != w || mask.height != h {
-            return Err(format!(
-                "mask {}x{} does not match depth {w}x{h}; camera skipped",
-                mask.width, mask.height
-            ));
-        }
+        let ids = match (mask_msg, &cam.topics.mask) {
+            (Some(msg), Some(topic)) => {
+                let mask = images::ids(&msg.parse().map_err(named(topic))?).map_err(named(topic))?;
+                if mask.width != w || mask.height != h {
+                    return Err(format!(
+                        "mask {}x{} does not match depth {w}x{h}; camera skipped",
+                        mask.width, mask.height
+                    ));
+                }
+                mask.pixels
+            }
+            // No mask: every reading is one unlabelled scene, split later
+            // from geometry and colour (crate::segment).
+            _ => depth
+                .pixels
+                .iter()
+                .map(|&z| if z > 0.0 { crate::segment::SCENE } else { 0 })
+                .collect(),
+        };
         let frame = if depth_img.frame_id.is_empty() {
             info.frame_id.clone()
         } else {
@@ -154,7 +165,7 @@ impl View {
             Some(Err(e)) => (None, Some((color_topic, e))),
             None => (None, None),
         };
-        let (z, ids) = (depth.pixels, mask.pixels);
+        let z = depth.pixels;
         Ok(View {
             camera: cam.name.clone(),
             width: w,

@@ -12,7 +12,10 @@ pub struct CameraTopics {
     pub color: String,
     pub depth: String,
     pub info: String,
-    pub mask: String,
+    /// The instance mask; without one the camera's points are segmented
+    /// from geometry and colour ([`crate::segment`]).
+    #[serde(default)]
+    pub mask: Option<String>,
 }
 
 #[derive(Clone, Debug, Default, Deserialize, PartialEq)]
@@ -48,6 +51,9 @@ pub struct Profile {
     pub workspace: Option<Workspace>,
     pub object: Option<String>,
     pub placement: Option<String>,
+    /// How instances are found: `auto` (masks where every camera has one),
+    /// `masks` or `geometric`.
+    pub segment: Option<crate::segment::Mode>,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -68,6 +74,14 @@ impl Profile {
 
     /// The profile to read `recording` with: `given` (`--profile`) if
     /// there is one, else the one beside the recording, else the defaults.
+    /// This profile with the segmentation a command line asked for, if any.
+    pub fn segmenting(mut self, mode: Option<crate::segment::Mode>) -> Self {
+        if mode.is_some() {
+            self.segment = mode;
+        }
+        self
+    }
+
     pub fn for_recording(
         given: Option<&Profile>,
         recording: &Path,
@@ -122,6 +136,22 @@ impl Profile {
     }
     pub fn depth_scale(&self) -> f64 {
         self.depth_scale.unwrap_or(0.001)
+    }
+    /// Whether `cameras` are segmented from geometry: asked for, or (by
+    /// default) because one of them records no mask. `Err` names the
+    /// first camera without a mask when masks were required.
+    pub fn geometric(&self, cameras: &[crate::session::CameraStreams]) -> Result<bool, String> {
+        use crate::segment::Mode;
+        let unmasked = cameras.iter().find(|c| c.topics.mask.is_none());
+        match (self.segment.unwrap_or_default(), unmasked) {
+            (Mode::Geometric, _) => Ok(true),
+            (Mode::Auto, u) => Ok(u.is_some()),
+            (Mode::Masks, None) => Ok(false),
+            (Mode::Masks, Some(c)) => Err(format!(
+                "segmentation 'masks': camera '{}' records no instance mask (looked for /{0}/mask and /{0}/segmentation, raw or compressed; name it with the profile's cameras.{}.mask, or use --segment geometric)",
+                c.name, c.name
+            )),
+        }
     }
 }
 

@@ -188,7 +188,9 @@ fn discover_cameras(channels: &BTreeMap<String, Channel>) -> Vec<CameraStreams> 
             format!("{ns}/mask/compressed"),
             format!("{ns}/segmentation/compressed"),
         ]);
-        let (Some(color), Some(depth), Some(mask)) = (color, depth, mask) else {
+        // A camera without a mask is still a camera: its points are
+        // segmented from geometry (a robot's own bag records none).
+        let (Some(color), Some(depth)) = (color, depth) else {
             continue;
         };
         let name = ns.trim_start_matches('/').replace('/', "_");
@@ -339,11 +341,14 @@ impl Session {
         for cam in &mut s.cameras {
             cam.info = infos.get(&cam.topics.info).cloned();
             for t in [
-                &cam.topics.color,
-                &cam.topics.depth,
-                &cam.topics.info,
-                &cam.topics.mask,
-            ] {
+                Some(&cam.topics.color),
+                Some(&cam.topics.depth),
+                Some(&cam.topics.info),
+                cam.topics.mask.as_ref(),
+            ]
+            .into_iter()
+            .flatten()
+            {
                 if !s.channels.contains_key(t) {
                     s.warnings.push(format!(
                         "{}: camera '{}': topic {t} is not in the recording",
@@ -652,7 +657,7 @@ mod tests {
             c[0].topics.depth,
             "/cam/aligned_depth_to_color/image_raw/compressedDepth"
         );
-        assert_eq!(c[0].topics.mask, "/cam/mask/compressed");
+        assert_eq!(c[0].topics.mask.as_deref(), Some("/cam/mask/compressed"));
         let mut both = only_compressed.clone();
         both.extend(channels(&[
             ("/cam/color/image_raw", RAW),
@@ -664,12 +669,12 @@ mod tests {
             (
                 c[0].topics.color.as_str(),
                 c[0].topics.depth.as_str(),
-                c[0].topics.mask.as_str()
+                c[0].topics.mask.as_deref()
             ),
             (
                 "/cam/color/image_raw",
                 "/cam/aligned_depth_to_color/image_raw",
-                "/cam/mask"
+                Some("/cam/mask")
             )
         );
     }

@@ -6,12 +6,15 @@
 //! `phase`, `key`, `tcp` (16 float64, row-major, null when there is no
 //! confident action), `fitness`, `demo` (the chosen demo's episode id),
 //! `expert` (the log's own keyframe pose, when it holds one), `message`
-//! (why there is no pose, null otherwise).
+//! (why there is no pose, null otherwise), and for a scene without labels
+//! `object_instance`, `placement_instance` (the instances taken for the
+//! two parts) and `choice_margin` (how much better that pair matched the
+//! demos than the runner-up); null otherwise, and absent from older files.
 
 use std::path::Path;
 use std::sync::Arc;
 
-use arrow::array::{ArrayRef, AsArray, Float64Builder, RecordBatch, UInt32Builder};
+use arrow::array::{Array, ArrayRef, AsArray, Float64Builder, RecordBatch, UInt32Builder};
 use arrow::datatypes::{Field, Float64Type, Schema, UInt32Type};
 
 use crate::columns::{Columns, poses, read_batches, strings, write_atomic};
@@ -30,6 +33,9 @@ pub struct PredictionRecord {
     pub demo: String,
     pub expert: Option<Pose>,
     pub message: Option<String>,
+    pub object_instance: Option<u32>,
+    pub placement_instance: Option<u32>,
+    pub choice_margin: Option<f64>,
 }
 
 /// The predictions as one Arrow batch, in the file's schema.
@@ -37,9 +43,16 @@ pub fn to_batch(rows: &[PredictionRecord]) -> Result<RecordBatch, arrow::error::
     let some = |f: fn(&PredictionRecord) -> String| strings(rows.iter().map(|r| Some(f(r))));
     let mut step = UInt32Builder::new();
     let mut fitness = Float64Builder::new();
+    let (mut object, mut placement, mut margin) =
+        (UInt32Builder::new(), UInt32Builder::new(), Float64Builder::new());
     for r in rows {
         step.append_value(r.step);
         fitness.append_value(r.fitness);
+        object.append_option(r.object_instance);
+        placement.append_option(r.placement_instance);
+        // An unrivalled choice's margin is infinite: null, not a number
+        // no reader can plot.
+        margin.append_option(r.choice_margin.filter(|m| m.is_finite()));
     }
     let columns: Vec<(&str, ArrayRef, bool)> = vec![
         ("episode", some(|r| r.episode.clone()), false),
@@ -52,6 +65,9 @@ pub fn to_batch(rows: &[PredictionRecord]) -> Result<RecordBatch, arrow::error::
         ("demo", some(|r| r.demo.clone()), false),
         ("expert", poses(rows.iter().map(|r| r.expert))?, true),
         ("message", strings(rows.iter().map(|r| r.message.clone())), true),
+        ("object_instance", Arc::new(object.finish()), true),
+        ("placement_instance", Arc::new(placement.finish()), true),
+        ("choice_margin", Arc::new(margin.finish()), true),
     ];
     let schema = Schema::new(
         columns
@@ -97,6 +113,18 @@ pub fn read(path: &Path) -> Result<Vec<PredictionRecord>, StoreError> {
             .get("fitness")?
             .as_primitive_opt::<Float64Type>()
             .ok_or_else(|| c.missing("fitness"))?;
+        // Files from before mask-free scenes have no choice columns.
+        let id = |name: &str| {
+            batch
+                .column_by_name(name)
+                .and_then(|a| a.as_primitive_opt::<UInt32Type>())
+        };
+        let (object, placement) = (id("object_instance"), id("placement_instance"));
+        let margin = batch
+            .column_by_name("choice_margin")
+            .and_then(|a| a.as_primitive_opt::<Float64Type>());
+        let at_u32 =
+            |a: Option<&arrow::array::UInt32Array>, i: usize| a.filter(|a| !a.is_null(i)).map(|a| a.value(i));
         for i in 0..batch.num_rows() {
             out.push(PredictionRecord {
                 episode: episode[i].clone().unwrap_or_default(),
@@ -115,6 +143,9 @@ pub fn read(path: &Path) -> Result<Vec<PredictionRecord>, StoreError> {
                 demo: demo[i].clone().unwrap_or_default(),
                 expert: expert[i],
                 message: message[i].clone(),
+                object_instance: at_u32(object, i),
+                placement_instance: at_u32(placement, i),
+                choice_margin: margin.filter(|a| !a.is_null(i)).map(|a| a.value(i)),
             });
         }
     }
@@ -144,6 +175,9 @@ mod tests {
                 demo: "d-1".into(),
                 expert: None,
                 message: None,
+                object_instance: Some(3),
+                placement_instance: Some(1),
+                choice_margin: Some(0.5),
             },
             PredictionRecord {
                 episode: "b.mcap".into(),
@@ -156,6 +190,9 @@ mod tests {
                 demo: String::new(),
                 expert: Some(p),
                 message: Some("no confident action".into()),
+                object_instance: None,
+                placement_instance: None,
+                choice_margin: None,
             },
         ];
         let dir = std::env::temp_dir().join(format!("mp-pred-{}", std::process::id()));
@@ -169,6 +206,15 @@ mod tests {
         let e = back[0].tcp.unwrap().inverse() * p;
         assert!(e.translation.vector.norm() < 1e-12 && e.rotation.angle() < 1e-9);
         assert!(back[1].expert.is_some() && back[0].expert.is_none());
+        assert_eq!(
+            (
+                back[0].object_instance,
+                back[0].placement_instance,
+                back[0].choice_margin
+            ),
+            (Some(3), Some(1), Some(0.5))
+        );
+        assert_eq!((back[1].object_instance, back[1].choice_margin), (None, None));
         std::fs::remove_dir_all(&dir).unwrap();
     }
 
@@ -187,6 +233,9 @@ mod tests {
             demo: "d".into(),
             expert: None,
             message: None,
+            object_instance: None,
+            placement_instance: None,
+            choice_margin: None,
         };
         let dir = std::env::temp_dir().join(format!("mp-pred-nan-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();

@@ -205,7 +205,8 @@ fn load_profile(profile: Option<PathBuf>) -> PyResult<Option<Profile>> {
 /// the library; one dict per input. With `strict`, any failed input raises
 /// after the others were ingested.
 #[pyfunction]
-#[pyo3(signature = (paths, library, profile=None, task=None, force=false, strict=true))]
+#[pyo3(signature = (paths, library, profile=None, task=None, force=false, strict=true, segment=None))]
+#[allow(clippy::too_many_arguments)]
 fn ingest<'py>(
     py: Python<'py>,
     paths: Vec<PathBuf>,
@@ -214,12 +215,18 @@ fn ingest<'py>(
     task: Option<String>,
     force: bool,
     strict: bool,
+    segment: Option<String>,
 ) -> PyResult<Vec<Bound<'py, PyDict>>> {
+    let segment = segment
+        .map(|s| s.parse::<mp_ingest::segment::Mode>())
+        .transpose()
+        .map_err(pyo3::exceptions::PyValueError::new_err)?;
     let options = Options {
         profile: load_profile(profile)?,
         task,
         force,
         dry_run: false,
+        segment,
     };
     let inputs = mp_ingest::session::expand_inputs(&paths);
     let results = py.detach(|| -> Result<Vec<_>, mp_library::store::StoreError> {

@@ -93,10 +93,11 @@ enum Command {
         #[arg(long)]
         flying_pixels: bool,
         /// Depth as an active stereo camera (RealSense D455: 95 mm baseline,
-        /// 0.08 px disparity error) records it, in place of the
+        /// 0.11 px disparity error) records it, in place of the
         /// time-of-flight noise model: noise correlated over a 5 px matching
         /// window (σ_z = z²·σ_d/(f·B)), the nearer surface spread 1-2 px over
-        /// the farther at depth edges, structures under 4 px wide given the
+        /// the farther at depth edges and the pixels whose window straddles
+        /// an edge given a depth between the two surfaces, structures under 4 px wide given the
         /// background's depth, and holes (occlusion bands beside near objects,
         /// texture-less patches on 3 % of the image that persist between
         /// frames). Combines with --calib-error, --mask-bleed and --cameras.
@@ -160,6 +161,39 @@ enum Command {
         /// Print one JSON object per scored keyframe instead of the table.
         #[arg(long)]
         json: bool,
+    },
+    /// Pack colour and depth image files into a one-camera ROS 2 MCAP
+    /// session, so that captures made without a robot (TUM, Redwood, your
+    /// own) can be segmented and inspected:
+    /// `mp-ingest --inspect --segment geometric OUT`. Without --pose the
+    /// camera is placed so that the dominant plane in the first frame (the
+    /// table, the floor) is level at z = 0.
+    ///
+    /// Example: mp-datasets pack-frames --intrinsics intrinsics.json
+    /// --color 'rgb/*.png' --depth 'depth/*.png' --out capture.mcap
+    PackFrames {
+        /// JSON with fx, fy, cx, cy and depth_scale (metres per depth
+        /// unit, default 0.001).
+        #[arg(long)]
+        intrinsics: PathBuf,
+        /// Colour images (files or glob patterns), paired with --depth in
+        /// sorted order.
+        #[arg(long, num_args = 1.., required = true)]
+        color: Vec<PathBuf>,
+        /// 16-bit grey depth images, one per colour image.
+        #[arg(long, num_args = 1.., required = true)]
+        depth: Vec<PathBuf>,
+        /// The camera's optical frame in the world: x,y,z,qx,qy,qz,qw.
+        #[arg(long, value_delimiter = ',', num_args = 7, allow_negative_numbers = true)]
+        pose: Option<Vec<f64>>,
+        /// Frames per second the images are stamped at.
+        #[arg(long, default_value_t = 5.0)]
+        fps: f64,
+        /// Task name, written on /task.
+        #[arg(long)]
+        task: Option<String>,
+        #[arg(long)]
+        out: PathBuf,
     },
     RegistrationPairs {
         /// Output directory (created).
@@ -265,6 +299,65 @@ fn main() -> anyhow::Result<()> {
             eprintln!(
                 "{episodes} episode(s) of {task} in {:.1} s",
                 started.elapsed().as_secs_f64()
+            );
+        }
+        Command::PackFrames {
+            intrinsics,
+            color,
+            depth,
+            pose,
+            fps,
+            task,
+            out,
+        } => {
+            use mp_datasets::frames;
+            let k = frames::Intrinsics::read(&intrinsics)?;
+            let (color, depth) = (
+                mp_ingest::session::expand_inputs(&color),
+                mp_ingest::session::expand_inputs(&depth),
+            );
+            if color.len() != depth.len() {
+                anyhow::bail!("{} colour images but {} depth images", color.len(), depth.len());
+            }
+            let packed: Vec<frames::Frame> = color
+                .iter()
+                .zip(&depth)
+                .map(|(c, d)| frames::read_frame(c, d, k.depth_scale))
+                .collect::<Result<_, _>>()?;
+            let first = packed.first().context("no images given")?;
+            let pose = match pose {
+                Some(v) => {
+                    let q = nalgebra::Quaternion::new(v[6], v[3], v[4], v[5]);
+                    if !v.iter().all(|x| x.is_finite()) || q.norm() < 1e-9 {
+                        anyhow::bail!("--pose must be x,y,z,qx,qy,qz,qw with a non-zero quaternion");
+                    }
+                    mp_library::Pose::from_parts(
+                        nalgebra::Translation3::new(v[0], v[1], v[2]),
+                        nalgebra::UnitQuaternion::from_quaternion(q),
+                    )
+                }
+                None => {
+                    let pts: Vec<nalgebra::Point3<f64>> = frames::points(first, &k, 4)
+                        .into_iter()
+                        .map(|p| nalgebra::Point3::new(p[0], p[1], p[2]))
+                        .collect();
+                    mp_ingest::segment::levelling_pose(&pts)
+                        .with_context(|| format!("levelling the camera over {}", color[0].display()))?
+                }
+            };
+            frames::pack(&packed, &k, &pose, fps, task.as_deref(), &out)?;
+            let down = (-(pose.rotation * nalgebra::Vector3::z()).z)
+                .clamp(-1.0, 1.0)
+                .asin()
+                .to_degrees();
+            println!(
+                "{} frame(s) of {}x{} -> {}; camera {:.2} m above the plane, looking {:.0}° below the horizon",
+                packed.len(),
+                first.width,
+                first.height,
+                out.display(),
+                pose.translation.vector.z,
+                down
             );
         }
         Command::RenderBench {

@@ -69,6 +69,15 @@ struct Args {
     /// `X.profile.toml` beside `X.mcap` is used when there is one.
     #[arg(long)]
     profile: Option<PathBuf>,
+    /// How a log's instances are found (a library built from masked demos
+    /// serves mask-free logs alike): masks (the recording's instance masks;
+    /// a camera without one is an error), geometric (the supporting plane,
+    /// the gripper's own points and the parts split where distance or
+    /// colour breaks; masks ignored), or auto (masks where every camera
+    /// has one, geometric otherwise).
+    #[arg(long, value_name = "MODE", value_parser = ["auto", "masks", "geometric"])]
+    segment: Option<String>,
+
     /// Predictions as Parquet (one row per episode, step and phase).
     #[arg(long)]
     out: Option<PathBuf>,
@@ -267,6 +276,7 @@ fn run(args: &Args) -> anyhow::Result<bool> {
             let r = Profile::for_recording(given, log.as_ref())
                 .map_err(|e| e.to_string())
                 .and_then(|(profile, _)| {
+                    let profile = profile.segmenting(args.segment.as_deref().and_then(|s| s.parse().ok()));
                     infer_log(log.as_ref(), &profile, &bank, &cfg, args.task.as_deref())
                 });
             bar.inc(1);
@@ -314,13 +324,17 @@ fn run(args: &Args) -> anyhow::Result<bool> {
                 (Some(tcp), _) => {
                     let t = tcp.translation.vector;
                     println!(
-                        "{log} step {} {:8} tcp ({:+.3}, {:+.3}, {:+.3}) fitness {:.3}{}",
+                        "{log} step {} {:8} tcp ({:+.3}, {:+.3}, {:+.3}) fitness {:.3}{}{}",
                         p.step,
                         p.phase,
                         t.x,
                         t.y,
                         t.z,
                         p.fitness,
+                        p.choice.as_ref().map_or(String::new(), |c| format!(
+                            "  instances {} onto {} (margin {:.2})",
+                            c.object, c.placement, c.margin
+                        )),
                         err.map_or(String::new(), |(te, re)| format!(
                             "  plain error {:.1} mm {:.1}°",
                             te * 1e3,
@@ -495,7 +509,10 @@ fn record(
         let frames = match result {
             Ok(_) => Profile::for_recording(given, log.as_ref())
                 .map_err(|e| e.to_string())
-                .and_then(|(p, _)| mp_cli::observation_frames(log.as_ref(), &p, voxel)),
+                .and_then(|(p, _)| {
+                    let p = p.segmenting(args.segment.as_deref().and_then(|s| s.parse().ok()));
+                    mp_cli::observation_frames(log.as_ref(), &p, voxel)
+                }),
             Err(e) => Err(e.clone()),
         };
         let (frames, labels) = match frames {
@@ -614,6 +631,9 @@ mod tests {
             demo: "d".into(),
             expert: None,
             message: None,
+            object_instance: None,
+            placement_instance: None,
+            choice_margin: None,
         }
     }
 

@@ -48,6 +48,17 @@ struct Args {
     /// Ingest even recordings already in the library.
     #[arg(long)]
     force: bool,
+    /// How instances are found: masks (the recording's instance masks;
+    /// a camera without one is an error), geometric (the supporting plane,
+    /// the gripper's own points and the parts split where distance or
+    /// colour breaks; masks ignored), or auto (masks where every camera
+    /// has one, geometric otherwise).
+    #[arg(long, value_name = "MODE", value_parser = ["auto", "masks", "geometric"])]
+    segment: Option<String>,
+}
+
+fn segment_mode(s: &Option<String>) -> Option<mp_ingest::segment::Mode> {
+    s.as_deref().and_then(|s| s.parse().ok())
 }
 
 const EXIT_STATUS: &str = "Exit status: 0 when every input was ingested (or was in the library \
@@ -72,6 +83,7 @@ fn ingest(args: &Args, profile: &Profile) -> anyhow::Result<Totals> {
         task: args.task.clone(),
         force: args.force,
         dry_run: args.dry_run,
+        segment: segment_mode(&args.segment),
     };
     let mut batch = Batch::open(&args.library, options, std::time::Duration::from_secs(60))?;
     let mut t = Totals {
@@ -201,7 +213,7 @@ fn inspect(path: &Path, profile: &Profile, task: Option<&str>) -> anyhow::Result
                 i.frame_id,
                 cam.topics.color,
                 cam.topics.depth,
-                cam.topics.mask
+                cam.topics.mask.as_deref().unwrap_or("no mask")
             ),
             None => println!("    {:10} no CameraInfo on {}", cam.name, cam.topics.info),
         }
@@ -225,7 +237,8 @@ fn inspect(path: &Path, profile: &Profile, task: Option<&str>) -> anyhow::Result
         "  task: {}",
         task.or(s.task.as_deref()).unwrap_or("(none: pass --task)")
     );
-    let ok = match keyframes(&s, profile) {
+    let found = keyframes(&s, profile);
+    let ok = match &found {
         Ok((steps, origin)) => {
             println!("  keyframes ({:?}):", origin);
             for (k, st) in steps.iter().enumerate() {
@@ -249,7 +262,51 @@ fn inspect(path: &Path, profile: &Profile, task: Option<&str>) -> anyhow::Result
             false
         }
     };
-    for w in &s.warnings {
+    let mut warnings = s.warnings.clone();
+    if profile.geometric(&s.cameras).map_err(anyhow::Error::msg)? {
+        // The first step's observation, or the recording's first frames.
+        let t = match &found {
+            Ok((steps, _)) => mp_ingest::demos::observation_times(&s, steps).first().copied(),
+            Err(_) => None,
+        }
+        .unwrap_or(s.start + 100_000_000);
+        let voxel = profile.voxel.unwrap_or(0.004);
+        let (_, splits) = mp_ingest::clouds::observe_split(&s, profile, &[t], voxel, &mut warnings);
+        match splits.into_iter().next().flatten() {
+            Some(Ok(split)) => {
+                println!(
+                    "  instances (geometric, t = {:.3} s; plane tilted {:.1}°, {} table and {} gripper points):",
+                    s.rel(t),
+                    split.plane.tilt_deg(),
+                    split.table.len(),
+                    split.gripper.len()
+                );
+                for (id, c) in &split.instances {
+                    let Some(look) = mp_infer::identity::Look::of(c) else {
+                        continue;
+                    };
+                    let m = c.centroid();
+                    let e = look.extent;
+                    let colour = look.colour.map_or("no colour".to_owned(), |k| {
+                        format!("colour ({:.0}, {:.0}, {:.0})", k[0], k[1], k[2])
+                    });
+                    println!(
+                        "    #{id:<3} {:6} points  {:.3} x {:.3} x {:.3} m  {colour}  at ({:+.3}, {:+.3}, {:+.3})",
+                        c.len(),
+                        e[0],
+                        e[1],
+                        e[2],
+                        m.x,
+                        m.y,
+                        m.z
+                    );
+                }
+            }
+            Some(Err(e)) => println!("  instances: none ({e})"),
+            None => println!("  instances: none (no frames at t = {:.3} s)", s.rel(t)),
+        }
+    }
+    for w in &warnings {
         println!("  warning: {w}");
     }
     Ok(ok)
@@ -277,7 +334,13 @@ fn main() -> ExitCode {
             let given = args.profile.as_ref().map(|_| &profile);
             let inspected = Profile::for_recording(given, input)
                 .map_err(anyhow::Error::from)
-                .and_then(|(profile, _)| inspect(input, &profile, args.task.as_deref()))
+                .and_then(|(profile, _)| {
+                    inspect(
+                        input,
+                        &profile.segmenting(segment_mode(&args.segment)),
+                        args.task.as_deref(),
+                    )
+                })
                 .with_context(|| format!("inspecting {}", input.display()));
             match inspected {
                 Ok(ok) => all &= ok,

@@ -1,0 +1,217 @@
+//! Which of a new scene's instances are a step's object and placement,
+//! when the scene has no labels (instances from geometry): the candidates
+//! are compared with the library's demo clouds of that step on size and
+//! colour, and the best pair wins unless a second one is nearly as good.
+//!
+//! Size is what a distractor of the object's own shape but another size
+//! differs in, colour what a second mug of another colour does; both are
+//! read in a way a part's turn on the table does not change: the spread
+//! across the table (the two principal extents in the plane) and the
+//! height, and the median colour.
+
+use std::collections::BTreeMap;
+
+use mp_library::{Phase, PointCloud};
+use nalgebra::Matrix2;
+
+use crate::policy::DemoBank;
+
+/// A part's look: extents (two across the table, sorted, then the height;
+/// metres) and median colour.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Look {
+    pub extent: [f64; 3],
+    pub colour: Option<[f64; 3]>,
+}
+
+impl Look {
+    pub fn of(c: &PointCloud) -> Option<Look> {
+        if c.len() < 3 {
+            return None;
+        }
+        let n = c.len() as f64;
+        let (mx, my) = c
+            .points
+            .iter()
+            .fold((0.0, 0.0), |s, p| (s.0 + p[0] as f64, s.1 + p[1] as f64));
+        let (mx, my) = (mx / n, my / n);
+        let mut cov = Matrix2::zeros();
+        for p in &c.points {
+            let d = nalgebra::Vector2::new(p[0] as f64 - mx, p[1] as f64 - my);
+            cov += d * d.transpose();
+        }
+        let eig = (cov / n).symmetric_eigen();
+        // A uniform spread of width w has σ = w / √12.
+        let mut across = [
+            eig.eigenvalues[0].max(0.0).sqrt() * 12f64.sqrt(),
+            eig.eigenvalues[1].max(0.0).sqrt() * 12f64.sqrt(),
+        ];
+        across.sort_by(|a, b| b.total_cmp(a));
+        let mut z: Vec<f64> = c.points.iter().map(|p| p[2] as f64).collect();
+        z.sort_by(f64::total_cmp);
+        let q = |f: f64| z[((z.len() - 1) as f64 * f).round() as usize];
+        let height = q(0.98) - q(0.02);
+        let colour = c.colors.as_ref().filter(|k| !k.is_empty()).map(|k| {
+            let mut out = [0.0; 3];
+            for (ch, o) in out.iter_mut().enumerate() {
+                let mut v: Vec<u8> = k.iter().map(|x| x[ch]).collect();
+                v.sort_unstable();
+                *o = v[v.len() / 2] as f64;
+            }
+            out
+        });
+        Some(Look {
+            extent: [across[0], across[1], height],
+            colour,
+        })
+    }
+
+    /// How unlike `other` this is: the summed log ratios of the extents
+    /// (floored at 1 cm, so a flat part's height does not dominate) plus
+    /// the colour distance as a share of full scale.
+    pub fn cost(&self, other: &Look) -> f64 {
+        let size: f64 = (0..3)
+            .map(|k| (self.extent[k].max(0.01) / other.extent[k].max(0.01)).ln().abs())
+            .sum();
+        let colour = match (self.colour, other.colour) {
+            (Some(a), Some(b)) => {
+                ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt() / 255.0
+            }
+            _ => 0.0,
+        };
+        size + 2.0 * colour
+    }
+}
+
+/// The chosen instances of one step, and how sure the choice is.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Choice {
+    pub object: u32,
+    pub placement: u32,
+    /// The runner-up pair's cost minus the chosen pair's.
+    pub margin: f64,
+}
+
+/// Below this margin the two best pairs cannot be told apart.
+pub const MIN_MARGIN: f64 = 0.08;
+
+/// The demos' looks of a step's object (its pick samples' part b) and
+/// placement (its place samples' part a).
+fn demo_looks(
+    bank: &DemoBank,
+    task: &str,
+    step: u32,
+    object: &str,
+    placement: &str,
+) -> (Vec<Look>, Vec<Look>) {
+    let (mut obj, mut pl) = (Vec::new(), Vec::new());
+    for (phase, out, part_a) in [(Phase::Pick, &mut obj, false), (Phase::Place, &mut pl, true)] {
+        let key = mp_library::key_for(phase, object, placement);
+        for d in bank.by_key.get(&key).into_iter().flatten() {
+            if d.sample.task != task || d.sample.step != step {
+                continue;
+            }
+            let c = if part_a {
+                &d.sample.part_a
+            } else {
+                &d.sample.part_b
+            };
+            out.extend(Look::of(c));
+        }
+    }
+    (obj, pl)
+}
+
+/// Chooses a step's object and placement among `instances`. `Err` says
+/// why not: no demo to compare with, too few instances, or two pairs
+/// alike (naming both).
+pub fn choose(
+    bank: &DemoBank,
+    task: &str,
+    step: u32,
+    object: &str,
+    placement: &str,
+    instances: &BTreeMap<u32, PointCloud>,
+) -> Result<Choice, String> {
+    let (obj, pl) = demo_looks(bank, task, step, object, placement);
+    if obj.is_empty() || pl.is_empty() {
+        return Err(format!(
+            "no demo of step {step} to tell the {object} and the {placement} by"
+        ));
+    }
+    let looks: Vec<(u32, Look)> = instances
+        .iter()
+        .filter_map(|(id, c)| Look::of(c).map(|l| (*id, l)))
+        .collect();
+    if looks.len() < 2 {
+        return Err(format!("{} instance(s) in view; the step needs two", looks.len()));
+    }
+    let best_of = |l: &Look, demos: &[Look]| demos.iter().map(|d| l.cost(d)).fold(f64::INFINITY, f64::min);
+    let mut pairs: Vec<(f64, u32, u32)> = Vec::new();
+    for (o, lo) in &looks {
+        for (p, lp) in &looks {
+            if o != p {
+                pairs.push((best_of(lo, &obj) + best_of(lp, &pl), *o, *p));
+            }
+        }
+    }
+    pairs.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)).then(a.2.cmp(&b.2)));
+    let (cost, o, p) = pairs[0];
+    let runner = pairs.iter().find(|x| x.1 != o || x.2 != p);
+    let margin = runner.map_or(f64::INFINITY, |r| r.0 - cost);
+    if let Some(r) = runner.filter(|_| margin < MIN_MARGIN) {
+        let what = if r.1 != o {
+            format!("the {object}: instances {o} and {}", r.1)
+        } else {
+            format!("the {placement}: instances {p} and {}", r.2)
+        };
+        return Err(format!(
+            "cannot tell which is {what} look alike (margin {margin:.3})"
+        ));
+    }
+    Ok(Choice {
+        object: o,
+        placement: p,
+        margin,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn block(c: [f32; 3], half: [f32; 3], rgb: [u8; 3]) -> PointCloud {
+        let mut pts = Vec::new();
+        let s = 0.004;
+        let n: Vec<i32> = half.iter().map(|h| (2.0 * h / s).round() as i32).collect();
+        for i in 0..=n[0] {
+            for j in 0..=n[1] {
+                for k in 0..=n[2] {
+                    pts.push([
+                        c[0] - half[0] + i as f32 * s,
+                        c[1] - half[1] + j as f32 * s,
+                        c[2] - half[2] + k as f32 * s,
+                    ]);
+                }
+            }
+        }
+        let mut p = PointCloud::from_points(pts);
+        p.colors = Some(vec![rgb; p.len()]);
+        p
+    }
+
+    #[test]
+    fn a_look_ignores_a_turn_on_the_table() {
+        let a = block([0.0, 0.0, 0.02], [0.04, 0.02, 0.02], [200, 20, 20]);
+        let turned = a.transformed(&mp_library::Pose::from_parts(
+            nalgebra::Translation3::new(0.3, -0.1, 0.0),
+            nalgebra::UnitQuaternion::from_euler_angles(0.0, 0.0, 0.7),
+        ));
+        let (la, lt) = (Look::of(&a).expect("look"), Look::of(&turned).expect("look"));
+        assert!(la.cost(&lt) < 0.05, "{la:?} {lt:?}");
+        let bigger = block([0.0, 0.0, 0.03], [0.06, 0.03, 0.03], [200, 20, 20]);
+        assert!(la.cost(&Look::of(&bigger).expect("look")) > 0.5);
+        let blue = block([0.0, 0.0, 0.02], [0.04, 0.02, 0.02], [20, 20, 200]);
+        assert!(la.cost(&Look::of(&blue).expect("look")) > 0.5);
+    }
+}

@@ -1,0 +1,211 @@
+//! Recordings without masks or labels (a robot's own bag): instances from
+//! geometry and colour, roles from the demo's motion, identity in a new
+//! scene by matching the demos' parts.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use mp_cli::infer_log;
+use mp_datasets::session::{Options, generate};
+use mp_infer::identity::choose;
+use mp_infer::policy::{DemoBank, PolicyConfig};
+use mp_ingest::demos::{DemoError, demonstration, role_names};
+use mp_ingest::segment::Mode;
+use mp_ingest::{Profile, Session};
+use mp_library::pose::pose_error;
+use mp_library::{DemoSample, Phase, PointCloud, Pose};
+
+fn scratch(name: &str) -> PathBuf {
+    let d = Path::new(env!("CARGO_TARGET_TMPDIR")).join(format!("mask-free-{name}"));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn record(task: &str, seed: u64, no_masks: bool, dir: &Path) -> PathBuf {
+    let t = mp_datasets::tasks::task(task).unwrap();
+    let opts = Options {
+        no_masks,
+        ..Options::default()
+    };
+    generate(&t, seed, &opts, dir).unwrap()
+}
+
+fn samples(log: &Path, profile: &Profile) -> Result<Vec<DemoSample>, DemoError> {
+    let s = Session::open(log, profile).unwrap();
+    let name = log.display().to_string();
+    demonstration(&s, profile, None, &name, &name, 0).map(|d| d.samples)
+}
+
+fn centroid_gap(a: &PointCloud, b: &PointCloud) -> f64 {
+    (a.centroid() - b.centroid()).norm()
+}
+
+/// The same episode with and without masks: each step's object and
+/// placement are the same parts (their clouds' centres within 1 cm), and
+/// the mask-free demo names them after the task and step.
+#[test]
+fn a_masked_and_a_mask_free_demo_agree_on_the_roles() {
+    let dir = scratch("roles");
+    for task in ["stack-blocks", "mug-on-coaster"] {
+        let masked = samples(&record(task, 3, false, &dir.join("m")), &Profile::default()).unwrap();
+        let bare = samples(&record(task, 3, true, &dir.join("n")), &Profile::default()).unwrap();
+        assert_eq!(masked.len(), bare.len(), "{task}");
+        for (m, b) in masked.iter().zip(&bare) {
+            assert_eq!((m.step, m.phase), (b.step, b.phase));
+            let (object, placement) = role_names(task, b.step as usize);
+            assert_eq!((&b.object, &b.placement), (&object, &placement));
+            assert!(
+                centroid_gap(&m.part_b, &b.part_b) < 0.01,
+                "{task} step {} object",
+                m.step
+            );
+            if m.phase != Phase::Pick {
+                assert!(
+                    centroid_gap(&m.part_a, &b.part_a) < 0.01,
+                    "{task} step {} placement",
+                    m.step
+                );
+            }
+            assert!((m.t_b.translation.vector - b.t_b.translation.vector).norm() < 1e-9);
+        }
+    }
+}
+
+/// A profile may name cameras without a mask; `--segment masks` on such a
+/// recording says which camera lacks one.
+#[test]
+fn a_profile_without_masks_ingests_and_masks_required_fail_clearly() {
+    let dir = scratch("profile");
+    let log = record("phone-on-base", 5, true, &dir);
+    let found = Session::open(&log, &Profile::default()).unwrap();
+    assert!(!found.cameras.is_empty());
+    let mut toml = String::new();
+    for c in &found.cameras {
+        assert!(c.topics.mask.is_none(), "{:?}", c.topics);
+        toml.push_str(&format!(
+            "[cameras.{}]\ncolor = \"{}\"\ndepth = \"{}\"\ninfo = \"{}\"\n",
+            c.name, c.topics.color, c.topics.depth, c.topics.info
+        ));
+    }
+    let path = dir.join("robot.toml");
+    std::fs::write(&path, toml).unwrap();
+    let profile = Profile::load(&path).unwrap();
+    let got = samples(&log, &profile).unwrap();
+    assert_eq!(got.len(), 3);
+    let strict = Profile {
+        segment: Some(Mode::Masks),
+        ..profile
+    };
+    let err = samples(&log, &strict).unwrap_err().to_string();
+    assert!(
+        err.contains("records no instance mask") && err.contains(&found.cameras[0].name),
+        "{err}"
+    );
+}
+
+/// One mask-free demo, one mask-free test episode: the policy finds the
+/// object and placement among the instances (distractors included) and
+/// predicts every keyframe within 1 cm and 10° of the expert's.
+#[test]
+fn a_mask_free_episode_is_predicted_from_a_mask_free_demo() {
+    let dir = scratch("infer");
+    let demo = record("mug-on-coaster", 0, true, &dir.join("demo"));
+    let bank = DemoBank::new(
+        samples(&demo, &Profile::default()).unwrap(),
+        &PolicyConfig::default(),
+    );
+    let test = record("mug-on-coaster", 1000, true, &dir.join("test"));
+    let ep = infer_log(&test, &Profile::default(), &bank, &PolicyConfig::default(), None).unwrap();
+    assert_eq!(ep.predictions.len(), 3);
+    for p in &ep.predictions {
+        let (Some(tcp), Some(expert)) = (p.tcp, p.expert) else {
+            panic!("{:?} {:?}: {:?}", p.step, p.phase, p.error)
+        };
+        let (t, r) = pose_error(&expert, &tcp);
+        // The mug is turned by its handle, so the plain error is the test.
+        assert!(t < 0.01 && r < 10.0, "{:?}: {:.1} mm {r:.1}°", p.phase, t * 1e3);
+        let c = p.choice.as_ref().expect("a choice among instances");
+        assert!(c.margin > mp_infer::identity::MIN_MARGIN);
+        assert_ne!(c.object, c.placement);
+    }
+}
+
+/// A cube of side `side` at `(x, y)` on the table, as a camera above sees
+/// it (top and sides), coloured `rgb`.
+fn cube(x: f32, y: f32, side: f32, rgb: [u8; 3]) -> PointCloud {
+    let s = 0.004;
+    let n = (side / s).round() as i32;
+    let mut pts = Vec::new();
+    for i in 0..=n {
+        for j in 0..=n {
+            for k in 0..=n {
+                if i == 0 || j == 0 || i == n || j == n || k == n {
+                    pts.push([x + i as f32 * s, y + j as f32 * s, k as f32 * s]);
+                }
+            }
+        }
+    }
+    let mut c = PointCloud::from_points(pts);
+    c.colors = Some(vec![rgb; c.len()]);
+    c
+}
+
+fn sample(phase: Phase, a: PointCloud, b: PointCloud) -> DemoSample {
+    let (object, placement) = ("red block".to_owned(), "blue block".to_owned());
+    DemoSample {
+        episode: "demo-1".into(),
+        task: "stack".into(),
+        source: "demo.mcap".into(),
+        source_hash: "demo".into(),
+        step: 1,
+        phase,
+        key: mp_library::key_for(phase, &object, &placement),
+        object,
+        placement,
+        part_a: a,
+        part_b: b,
+        t_a: Pose::identity(),
+        t_b: Pose::identity(),
+        voxel: 0.004,
+        created_at_ms: 0,
+        tool_version: "test".into(),
+    }
+}
+
+/// The object is a 2.5 cm red cube and the placement a 4 cm blue one. In
+/// a new scene a red cube of 4 cm (the object's shape and colour, another
+/// size) is not taken for the object; two cubes alike are refused, both
+/// named.
+#[test]
+fn a_distractor_of_the_objects_shape_at_another_size_is_not_chosen() {
+    let (red, blue) = ([200, 30, 30], [30, 40, 200]);
+    let demo_obj = cube(0.0, 0.0, 0.025, red);
+    let demo_pl = cube(0.1, 0.0, 0.04, blue);
+    let gripper = PointCloud::from_points(vec![[0.0, 0.0, 0.1]; 3]);
+    let bank = DemoBank::new(
+        vec![
+            sample(Phase::Pick, gripper, demo_obj.clone()),
+            sample(Phase::Place, demo_pl.clone(), demo_obj.clone()),
+        ],
+        &PolicyConfig::default(),
+    );
+    let scene: BTreeMap<u32, PointCloud> = [
+        (1, cube(-0.2, 0.1, 0.04, red)),
+        (2, cube(0.15, -0.1, 0.04, blue)),
+        (3, cube(0.0, 0.2, 0.025, red)),
+    ]
+    .into_iter()
+    .collect();
+    let c = choose(&bank, "stack", 1, "red block", "blue block", &scene).unwrap();
+    assert_eq!((c.object, c.placement), (3, 2), "{c:?}");
+    assert!(c.margin > 0.3, "{c:?}");
+    // A second small red cube: which is the object cannot be told.
+    let mut twins = scene.clone();
+    twins.insert(4, cube(0.2, 0.2, 0.025, red));
+    let err = choose(&bank, "stack", 1, "red block", "blue block", &twins).unwrap_err();
+    assert!(
+        err.contains("instances 3 and 4") || err.contains("instances 4 and 3"),
+        "{err}"
+    );
+}
