@@ -134,11 +134,25 @@ pub fn infer_log(
         }
         out.extend(preds);
     }
+    let segmented = steps
+        .iter()
+        .filter_map(|(step, _, _)| {
+            let k = (*step as usize).checked_sub(1)?;
+            let split = splits.get(k)?.as_ref()?.as_ref().ok()?;
+            Some(mp_infer::policy::SegmentedStep {
+                step: *step,
+                instances: views.get(k)?.clone(),
+                table: split.table.clone(),
+                gripper: split.gripper.clone(),
+            })
+        })
+        .collect();
     Ok(Episode {
         task,
         predictions: out,
         scenes,
         warnings,
+        segmented,
     })
 }
 

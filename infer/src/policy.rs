@@ -871,6 +871,19 @@ pub struct Episode {
     pub scenes: Vec<StepScene>,
     /// What was skipped while reading the log.
     pub warnings: Vec<String>,
+    /// For a log without masks, how each step's scene was split.
+    pub segmented: Vec<SegmentedStep>,
+}
+
+/// One step's scene split from geometry: what a viewer shows so that a
+/// wrong split can be told from a wrong choice and a wrong registration.
+#[derive(Clone, Debug)]
+pub struct SegmentedStep {
+    pub step: u32,
+    pub instances: BTreeMap<u32, PointCloud>,
+    /// The supporting plane's points and the gripper's own, removed.
+    pub table: PointCloud,
+    pub gripper: PointCloud,
 }
 
 /// The observed part `cloud`, resized (`fit`, `apply`) to each bank cloud

@@ -40,7 +40,7 @@ fn rerr(what: &str) -> impl FnOnce(rerun::RecordingStreamError) -> VizError + '_
 }
 
 /// A colour per instance id that stays the same across recordings.
-fn label_color(id: u32) -> rerun::Rgba32 {
+pub(crate) fn label_color(id: u32) -> rerun::Rgba32 {
     let h = id.wrapping_mul(2_654_435_761);
     let c = |s: u32| 60 + ((h >> s) & 0xff) as u8 % 180;
     rerun::Rgba32::from_rgb(c(0), c(8), c(16))

@@ -34,6 +34,17 @@ pub struct StepView<'a> {
     pub phases: Vec<PhaseView<'a>>,
     /// What each camera saw at the step's observation.
     pub cameras: Vec<CameraView<'a>>,
+    /// For a scene without masks: its instances, the plane's and the
+    /// gripper's removed points, and which instances were chosen.
+    pub segmented: Option<Segmented<'a>>,
+}
+
+pub struct Segmented<'a> {
+    pub instances: &'a BTreeMap<u32, PointCloud>,
+    pub table: &'a PointCloud,
+    pub gripper: &'a PointCloud,
+    /// Object id, placement id, margin.
+    pub choice: Option<(u32, u32, f64)>,
 }
 
 pub struct PhaseView<'a> {
@@ -158,6 +169,50 @@ fn candidates_table(file: &str, step: &StepView) -> String {
     md
 }
 
+/// A scene without masks: each instance in its own colour under
+/// `world/scene/instances/<id>` (the chosen two named), the plane's and the
+/// gripper's removed points, and the choice in the log.
+fn log_segmented(rec: &RecordingStream, file: &str, seg: Option<&Segmented>) -> Result<(), VizError> {
+    let base = "world/scene/instances";
+    rec.log(base, &rerun::Clear::recursive()).map_err(rerr(base))?;
+    let Some(seg) = seg else {
+        for path in ["world/scene/table", "world/scene/gripper_points"] {
+            rec.log(path, &rerun::Clear::flat()).map_err(rerr(path))?;
+        }
+        return Ok(());
+    };
+    for (id, c) in seg.instances {
+        let role = match seg.choice {
+            Some((o, _, _)) if o == *id => " (object)",
+            Some((_, p, _)) if p == *id => " (placement)",
+            _ => "",
+        };
+        let path = format!("{base}/{id}");
+        let colour = crate::camera::label_color(*id);
+        let pts = rerun::Points3D::new(c.points.iter().copied())
+            .with_radii([RADIUS])
+            .with_colors([colour])
+            .with_labels([format!("instance {id}{role}")]);
+        rec.log(path.as_str(), &pts).map_err(rerr(&path))?;
+    }
+    log_cloud(rec, "world/scene/table", Some(seg.table), Some([90, 90, 90]))?;
+    log_cloud(
+        rec,
+        "world/scene/gripper_points",
+        Some(seg.gripper),
+        Some([255, 0, 255]),
+    )?;
+    let msg = match seg.choice {
+        Some((o, p, m)) => format!(
+            "{file}: {} instances; object = instance {o}, placement = instance {p} (margin {m:.2})",
+            seg.instances.len()
+        ),
+        None => format!("{file}: {} instances; no choice made", seg.instances.len()),
+    };
+    rec.log("log", &rerun::TextLog::new(msg).with_level("INFO"))
+        .map_err(rerr("log"))
+}
+
 fn log_cloud(
     rec: &RecordingStream,
     path: &str,
@@ -221,6 +276,7 @@ pub fn log_episode(
                 log_cloud(rec, "world/scene/object", s.object.map(|o| o.1), None)?;
                 log_cloud(rec, "world/scene/placement", s.placement.map(|o| o.1), None)?;
                 log_cameras(rec, "world/cameras", "world/scene/removed", &s.cameras)?;
+                log_segmented(rec, &file, s.segmented.as_ref())?;
                 rec.log(
                     "candidates",
                     &rerun::TextDocument::from_markdown(candidates_table(&file, s)),

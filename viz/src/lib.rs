@@ -23,7 +23,7 @@ pub mod library;
 pub mod sink;
 
 pub use camera::CameraView;
-pub use episode::{CandidateView, EpisodeView, PhaseView, StepView, log_episode};
+pub use episode::{CandidateView, EpisodeView, PhaseView, Segmented, StepView, log_episode};
 pub use sink::{Layout, Sink, VizError, finish, open};
 
 /// Colors that tell the two parts of a combined cloud apart.

@@ -541,12 +541,23 @@ fn record(
                             .and_then(|k| frames.get(k))
                             .map(|f| mp_cli::recording::camera_views(f))
                             .unwrap_or_default();
+                        let segmented =
+                            ep.segmented
+                                .iter()
+                                .find(|s| s.step == p.step)
+                                .map(|s| mp_viz::Segmented {
+                                    instances: &s.instances,
+                                    table: &s.table,
+                                    gripper: &s.gripper,
+                                    choice: p.choice.as_ref().map(|c| (c.object, c.placement, c.margin)),
+                                });
                         steps.push(StepView {
                             step: p.step,
                             object: scene.map(|s| (s.object.0.as_str(), &s.object.1)),
                             placement: scene.map(|s| (s.placement.0.as_str(), &s.placement.1)),
                             phases: Vec::new(),
                             cameras: cams,
+                            segmented,
                         });
                     }
                     let demo = p
