@@ -203,7 +203,9 @@ fn a_distractor_of_the_objects_shape_at_another_size_is_not_chosen() {
     // A second small red cube: which is the object cannot be told.
     let mut twins = scene.clone();
     twins.insert(4, cube(0.2, 0.2, 0.025, red));
-    let err = choose(&bank, "stack", 1, "red block", "blue block", &twins).unwrap_err();
+    let err = choose(&bank, "stack", 1, "red block", "blue block", &twins)
+        .unwrap_err()
+        .to_string();
     assert!(
         err.contains("instances 3 and 4") || err.contains("instances 4 and 3"),
         "{err}"

@@ -46,7 +46,7 @@ pub fn infer_log(
     // The session's own warnings first (a cut-off file read up to the
     // cut, damaged chunks): they say why a prediction may be missing.
     let mut warnings = session.warnings.clone();
-    let geometric = profile.geometric(&session.cameras)?;
+    let geometric = profile.geometric(&session.cameras).map_err(|e| e.to_string())?;
     let (views, splits) = observe_split(&session, profile, &times, voxel, &mut warnings);
     let mut out = Vec::new();
     let mut scenes = Vec::new();
@@ -105,7 +105,7 @@ pub fn infer_log(
                     got
                 }
                 Err(why) => {
-                    refuse_all(&mut out, &why);
+                    refuse_all(&mut out, &why.to_string());
                     continue;
                 }
             }

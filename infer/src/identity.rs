@@ -92,6 +92,26 @@ pub struct Choice {
     pub margin: f64,
 }
 
+/// Why no pair was chosen.
+#[derive(Clone, Debug, PartialEq, thiserror::Error)]
+pub enum ChoiceError {
+    #[error("no demo of step {step} to tell the {object} and the {placement} by")]
+    NoDemo {
+        step: u32,
+        object: String,
+        placement: String,
+    },
+    #[error("{found} instance(s) in view; the step needs two")]
+    TooFew { found: usize },
+    #[error("cannot tell which is the {role}: instances {a} and {b} look alike (margin {margin:.3})")]
+    Alike {
+        role: String,
+        a: u32,
+        b: u32,
+        margin: f64,
+    },
+}
+
 /// Below this margin the two best pairs cannot be told apart.
 pub const MIN_MARGIN: f64 = 0.08;
 
@@ -132,19 +152,21 @@ pub fn choose(
     object: &str,
     placement: &str,
     instances: &BTreeMap<u32, PointCloud>,
-) -> Result<Choice, String> {
+) -> Result<Choice, ChoiceError> {
     let (obj, pl) = demo_looks(bank, task, step, object, placement);
     if obj.is_empty() || pl.is_empty() {
-        return Err(format!(
-            "no demo of step {step} to tell the {object} and the {placement} by"
-        ));
+        return Err(ChoiceError::NoDemo {
+            step,
+            object: object.to_owned(),
+            placement: placement.to_owned(),
+        });
     }
     let looks: Vec<(u32, Look)> = instances
         .iter()
         .filter_map(|(id, c)| Look::of(c).map(|l| (*id, l)))
         .collect();
     if looks.len() < 2 {
-        return Err(format!("{} instance(s) in view; the step needs two", looks.len()));
+        return Err(ChoiceError::TooFew { found: looks.len() });
     }
     let best_of = |l: &Look, demos: &[Look]| demos.iter().map(|d| l.cost(d)).fold(f64::INFINITY, f64::min);
     let mut pairs: Vec<(f64, u32, u32)> = Vec::new();
@@ -160,14 +182,17 @@ pub fn choose(
     let runner = pairs.iter().find(|x| x.1 != o || x.2 != p);
     let margin = runner.map_or(f64::INFINITY, |r| r.0 - cost);
     if let Some(r) = runner.filter(|_| margin < MIN_MARGIN) {
-        let what = if r.1 != o {
-            format!("the {object}: instances {o} and {}", r.1)
+        let (role, a, b) = if r.1 != o {
+            (object, o, r.1)
         } else {
-            format!("the {placement}: instances {p} and {}", r.2)
+            (placement, p, r.2)
         };
-        return Err(format!(
-            "cannot tell which is {what} look alike (margin {margin:.3})"
-        ));
+        return Err(ChoiceError::Alike {
+            role: role.to_owned(),
+            a,
+            b,
+            margin,
+        });
     }
     Ok(Choice {
         object: o,

@@ -305,6 +305,10 @@ fn observed(
     let mut previous: BTreeMap<u32, PointCloud> = BTreeMap::new();
     let mut splits = Vec::new();
     let mut tilt_warning = None;
+    let own_gripper = match (&profile.gripper_mesh, geometric) {
+        (Some(path), true) => crate::gripper_mesh::load(path).ok(),
+        _ => None,
+    };
     let clouds = views_with(session, profile, times, front.temporal, warnings)
         .into_iter()
         .zip(times)
@@ -362,9 +366,14 @@ fn observed(
                 let tcp = session.tf.lookup(profile.world(), profile.gripper(), t).ok();
                 let opening = openings
                     .iter()
+                    .filter(|o| o.1.is_finite())
                     .min_by_key(|(s, _)| s.abs_diff(t))
                     .map_or(0.08, |o| o.1.clamp(0.0, 0.12));
-                let model = gripper_with_fingers_at(opening / 2.0 + 0.005);
+                // A profile's own gripper mesh (at its modelled opening),
+                // else the built-in one with its fingers where recorded.
+                let model = own_gripper
+                    .clone()
+                    .unwrap_or_else(|| gripper_with_fingers_at(opening / 2.0 + 0.005));
                 let split = crate::segment::segment(
                     &scene,
                     tcp.map(|tcp| crate::segment::GripperAt { model: &model, tcp }),
@@ -375,7 +384,7 @@ fn observed(
                     // Said once per recording: a tilted table is usually
                     // a calibration to check.
                     let tilt = s.plane.tilt_deg();
-                    if tilt > crate::segment::TILT_WARN_DEG && splits.iter().all(|x: &Split| !matches!(x, Some(Ok(_)))) {
+                    if tilt > crate::segment::TILT_WARN_DEG && tilt_warning.is_none() {
                         tilt_warning = Some(format!(
                             "the supporting plane is tilted {tilt:.1}° from the world's up at t = {:.3} s (the camera extrinsics or the world frame may be off)",
                             session.rel(t)
@@ -457,11 +466,13 @@ pub fn views_with(
     temporal: bool,
     warnings: &mut Vec<String>,
 ) -> Vec<Vec<View>> {
+    // Masks a geometric run ignores are not waited for either.
+    let geometric = profile.geometric(&session.cameras).unwrap_or(false);
     let mut wanted: BTreeMap<&str, (usize, usize)> = BTreeMap::new();
     for (c, cam) in session.cameras.iter().enumerate() {
         wanted.insert(cam.topics.color.as_str(), (c, 0));
         wanted.insert(cam.topics.depth.as_str(), (c, 1));
-        if let Some(mask) = &cam.topics.mask {
+        if let Some(mask) = cam.topics.mask.as_ref().filter(|_| !geometric) {
             wanted.insert(mask.as_str(), (c, 2));
         }
     }
@@ -537,7 +548,8 @@ pub fn views_with(
             let mut views = Vec::new();
             for (c, cam) in session.cameras.iter().enumerate() {
                 let shot = &shots[k][c];
-                let Some(((depth, mask), later)) = shot.frames(t, cam.topics.mask.is_some()) else {
+                let Some(((depth, mask), later)) = shot.frames(t, cam.topics.mask.is_some() && !geometric)
+                else {
                     warnings.push(format!(
                         "camera '{}': no depth or mask image within 0.15 s of t = {:.3} s",
                         cam.name,

@@ -33,8 +33,8 @@ pub enum DemoError {
     },
     #[error("no task name: the recording has none on {topic}; pass --task")]
     NoTask { topic: String },
-    #[error("{0}")]
-    Segmentation(String),
+    #[error(transparent)]
+    Segmentation(#[from] crate::segment::SegmentError),
     #[error("step {step}: {cause} (at t = {at:.3} s)")]
     NoPlane {
         step: usize,
@@ -97,9 +97,7 @@ pub fn demonstration(
         .ok_or_else(|| DemoError::NoTask {
             topic: profile.task().to_owned(),
         })?;
-    let geometric = profile
-        .geometric(&session.cameras)
-        .map_err(DemoError::Segmentation)?;
+    let geometric = profile.geometric(&session.cameras)?;
     if session.labels.is_empty() && !geometric {
         return Err(DemoError::NoLabels {
             topic: profile.labels().to_owned(),

@@ -140,17 +140,19 @@ impl Profile {
     /// Whether `cameras` are segmented from geometry: asked for, or (by
     /// default) because one of them records no mask. `Err` names the
     /// first camera without a mask when masks were required.
-    pub fn geometric(&self, cameras: &[crate::session::CameraStreams]) -> Result<bool, String> {
+    pub fn geometric(
+        &self,
+        cameras: &[crate::session::CameraStreams],
+    ) -> Result<bool, crate::segment::SegmentError> {
         use crate::segment::Mode;
         let unmasked = cameras.iter().find(|c| c.topics.mask.is_none());
         match (self.segment.unwrap_or_default(), unmasked) {
             (Mode::Geometric, _) => Ok(true),
             (Mode::Auto, u) => Ok(u.is_some()),
             (Mode::Masks, None) => Ok(false),
-            (Mode::Masks, Some(c)) => Err(format!(
-                "segmentation 'masks': camera '{}' records no instance mask (looked for /{0}/mask and /{0}/segmentation, raw or compressed; name it with the profile's cameras.{}.mask, or use --segment geometric)",
-                c.name, c.name
-            )),
+            (Mode::Masks, Some(c)) => Err(crate::segment::SegmentError::MasksRequired {
+                camera: c.name.clone(),
+            }),
         }
     }
 }

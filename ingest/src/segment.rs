@@ -61,6 +61,10 @@ pub enum SegmentError {
         "no supporting plane in view: the best plane within 45° of up holds {inliers} of {points} points (a table must hold a fifth)"
     )]
     NoPlane { inliers: usize, points: usize },
+    #[error(
+        "segmentation 'masks': camera '{camera}' records no instance mask (looked for /{camera}/mask and /{camera}/segmentation, raw or compressed; name it with the profile's cameras.{camera}.mask, or use --segment geometric)"
+    )]
+    MasksRequired { camera: String },
 }
 
 /// A plane `normal · p = offset`, normal up.
@@ -209,7 +213,7 @@ pub fn segment(
         }
     }
     let above = scene.select(&kept);
-    let mut instances = split(&above, voxel);
+    let mut instances = split(&above, voxel, &plane.normal);
     grow_down(&mut instances, &scene.select(&low), voxel);
     Ok(Segmentation {
         plane,
@@ -360,6 +364,9 @@ pub fn levelling_pose(points: &[Point3<f64>]) -> Result<Pose, SegmentError> {
             .iter()
             .filter(|p| plane.height(p).abs() <= PLANE_TOL)
             .collect();
+        if inl.len() < 3 {
+            break;
+        }
         plane = fit(&inl).map(toward).unwrap_or(plane);
     }
     let inl: Vec<&Point3<f64>> = points
@@ -473,7 +480,7 @@ fn plane_axes(n: &Vector3<f64>) -> (Vector3<f64>, Vector3<f64>) {
 /// Connected components of `cloud` over neighbours within 1.75 voxels
 /// whose colours agree; fragments under [`MIN_POINTS`] join the instance
 /// they touch, else are dropped. Ids from 1, largest first.
-pub fn split(cloud: &PointCloud, voxel: f64) -> BTreeMap<u32, PointCloud> {
+pub fn split(cloud: &PointCloud, voxel: f64, up: &Vector3<f64>) -> BTreeMap<u32, PointCloud> {
     let pts: Vec<Point3<f64>> = cloud
         .points
         .iter()
@@ -506,7 +513,7 @@ pub fn split(cloud: &PointCloud, voxel: f64) -> BTreeMap<u32, PointCloud> {
         }
         sizes.push(size);
     }
-    merge_attached(&pts, &grid, &mut label, &mut sizes, voxel);
+    merge_attached(&pts, &grid, &mut label, &mut sizes, voxel, up);
     // Fragments join the large component most of their neighbours are in
     // (colour ignored: shading and mixed pixels at a part's edges).
     let big = |c: usize| sizes[c] >= MIN_POINTS;
@@ -567,8 +574,9 @@ fn grow_down(instances: &mut BTreeMap<u32, PointCloud>, low: &PointCloud, voxel:
     let lc = low.colors.as_deref().unwrap_or(&[]);
     let agree = alike;
     let mut owner: Vec<Option<u32>> = vec![None; lp.len()];
-    // Breadth first from every instance at once, so a point between two
-    // goes to the nearer.
+    // Breadth first from every instance at once, a voxel's step at a time,
+    // so a point between two goes to the one that reaches it in fewer
+    // steps (ties to the lower id).
     let mut front: Vec<(usize, u32, [u8; 3])> = Vec::new();
     let mut seeds: Vec<(Point3<f64>, u32, [u8; 3])> = Vec::new();
     for (&id, c) in instances.iter() {
@@ -612,14 +620,21 @@ fn grow_down(instances: &mut BTreeMap<u32, PointCloud>, low: &PointCloud, voxel:
 /// is a support when it is flat (a 10-90 % height spread under 2.5 voxels)
 /// and at the upper component's foot (within 2.5 voxels of its lowest
 /// point); any other contact is one part's.
-fn merge_attached(pts: &[Point3<f64>], grid: &Grid, label: &mut [usize], sizes: &mut [usize], voxel: f64) {
+fn merge_attached(
+    pts: &[Point3<f64>],
+    grid: &Grid,
+    label: &mut [usize],
+    sizes: &mut [usize],
+    voxel: f64,
+    up: &Vector3<f64>,
+) {
     let k = sizes.len();
     if k < 2 {
         return;
     }
     let mut lowest = vec![f64::INFINITY; k];
     for (i, p) in pts.iter().enumerate() {
-        lowest[label[i]] = lowest[label[i]].min(p.z);
+        lowest[label[i]] = lowest[label[i]].min(up.dot(&p.coords));
     }
     let mut boundary: BTreeMap<(usize, usize), Vec<f64>> = BTreeMap::new();
     for (i, p) in pts.iter().enumerate() {
@@ -628,7 +643,10 @@ fn merge_attached(pts: &[Point3<f64>], grid: &Grid, label: &mut [usize], sizes: 
         for j in grid.within(pts, p) {
             let b = label[j];
             if b != a && seen.insert(b) {
-                boundary.entry((a.min(b), a.max(b))).or_default().push(p.z);
+                boundary
+                    .entry((a.min(b), a.max(b)))
+                    .or_default()
+                    .push(up.dot(&p.coords));
             }
         }
     }

@@ -311,6 +311,9 @@ fn main() -> anyhow::Result<()> {
             out,
         } => {
             use mp_datasets::frames;
+            if !(fps.is_finite() && fps > 0.0) {
+                anyhow::bail!("--fps must be a positive number of frames per second, got {fps}");
+            }
             let k = frames::Intrinsics::read(&intrinsics)?;
             let (color, depth) = (
                 mp_ingest::session::expand_inputs(&color),

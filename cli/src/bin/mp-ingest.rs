@@ -263,7 +263,7 @@ fn inspect(path: &Path, profile: &Profile, task: Option<&str>) -> anyhow::Result
         }
     };
     let mut warnings = s.warnings.clone();
-    if profile.geometric(&s.cameras).map_err(anyhow::Error::msg)? {
+    if profile.geometric(&s.cameras)? {
         // The first step's observation, or the recording's first frames.
         let t = match &found {
             Ok((steps, _)) => mp_ingest::demos::observation_times(&s, steps).first().copied(),
