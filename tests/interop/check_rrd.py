@@ -187,6 +187,17 @@ def main(library, inference_rrd, library_rrd, *extra):
         lines = texts(logged(extra[3]), "/log", "TextLog:text")
         assert any("not at hand" in l for l in lines), lines[:5]
         print("rrd: a library whose recordings are gone says so in its log")
+    if len(extra) >= 5:
+        nm = extra[4]
+        verify(nm)
+        pts = points_per_entity(nm)
+        parts = {e: c for e, c in pts.items() if e.startswith("/world/scene/instances/")}
+        assert len(parts) >= 2 and all(max(c) > 50 for c in parts.values()), parts
+        assert "/world/scene/table" in pts and "/world/scene/gripper_points" in pts, sorted(pts)
+        lines = texts(logged(nm), "/log", "TextLog:text")
+        chosen = [l for l in lines if "object = instance" in l and "placement = instance" in l]
+        assert chosen, lines[:5]
+        print(f"rrd: a log without masks shows {len(parts)} instances, the plane and gripper points, and its choice ({chosen[0].split(': ', 1)[1]})")
 
 
 if __name__ == "__main__":

@@ -104,8 +104,13 @@ rerun analytics disable >/dev/null 2>&1 || true
 mv "$out/viz/demos" "$out/viz/demos-gone"
 "$viz" library "$out/viz/lib" --out "$out/viz/lib-gone.rrd"
 mv "$out/viz/demos-gone" "$out/viz/demos"
+# Without masks: the instances, the plane's and gripper's points, the choice.
+"$gen" generate --task phone-on-base --episodes 1 --seed 0 --no-masks --out "$out/viz/nm-demos"
+"$gen" generate --task phone-on-base --episodes 1 --seed 50 --no-masks --out "$out/viz/nm-test"
+"$ingest" --library "$out/viz/nm-lib" "$out"/viz/nm-demos/*.mcap
+"$infer" --library "$out/viz/nm-lib" --seeds 1 --rerun "$out/viz/nm.rrd" "$out"/viz/nm-test/*.mcap
 "$py" tests/interop/check_rrd.py "$out/viz/lib" "$out/viz/run.rrd" "$out/viz/lib.rrd" \
-    "$out/viz/two-lib" "$out/viz/two.rrd" 3 "$out/viz/lib-gone.rrd"
+    "$out/viz/two-lib" "$out/viz/two.rrd" 3 "$out/viz/lib-gone.rrd" "$out/viz/nm.rrd"
 echo "== the Python package: its wheel built with maturin (the same target directory), then pytest"
 # One build: maturin reuses what the workspace build compiled.
 "$py" -m maturin build --release --quiet -m python/Cargo.toml --out "$out/wheel"
