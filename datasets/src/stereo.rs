@@ -126,16 +126,10 @@ impl Stereo {
                 let r = 1 + rng.below(self.edge_spread) as i64;
                 let z = src[v * w + u];
                 let mut near = if z > 0.0 { z } else { f32::INFINITY };
-                for dv in -r..=r {
-                    for du in -r..=r {
-                        let (uu, vv) = (u as i64 + du, v as i64 + dv);
-                        if uu < 0 || vv < 0 || uu >= w as i64 || vv >= h as i64 {
-                            continue;
-                        }
-                        let d = src[vv as usize * w + uu as usize];
-                        if d > 0.0 && d < near {
-                            near = d;
-                        }
+                for j in window(u, v, r, w, h) {
+                    let d = src[j];
+                    if d > 0.0 && d < near {
+                        near = d;
                     }
                 }
                 if near.is_finite() && (z <= 0.0 || near < z - JUMP) {
@@ -167,21 +161,15 @@ impl Stereo {
                     continue;
                 }
                 let (mut valid, mut other, mut sum) = (0usize, 0usize, 0.0f64);
-                for dv in -r..=r {
-                    for du in -r..=r {
-                        let (uu, vv) = (u as i64 + du, v as i64 + dv);
-                        if uu < 0 || vv < 0 || uu >= w as i64 || vv >= h as i64 {
-                            continue;
-                        }
-                        let d = sharp[vv as usize * w + uu as usize];
-                        if d <= 0.0 {
-                            continue;
-                        }
-                        valid += 1;
-                        if (d - z).abs() > JUMP {
-                            other += 1;
-                            sum += fb / d as f64;
-                        }
+                for j in window(u, v, r, w, h) {
+                    let d = sharp[j];
+                    if d <= 0.0 {
+                        continue;
+                    }
+                    valid += 1;
+                    if (d - z).abs() > JUMP {
+                        other += 1;
+                        sum += fb / d as f64;
                     }
                 }
                 if other == 0 {
@@ -266,6 +254,17 @@ impl Stereo {
     }
 }
 
+/// The pixels of the `(2r + 1)²` window about `(u, v)` that lie in a
+/// `w` × `h` image, row by row.
+fn window(u: usize, v: usize, r: i64, w: usize, h: usize) -> impl Iterator<Item = usize> {
+    (-r..=r).flat_map(move |dv| {
+        (-r..=r).filter_map(move |du| {
+            let (uu, vv) = (u as i64 + du, v as i64 + dv);
+            (uu >= 0 && vv >= 0 && uu < w as i64 && vv < h as i64).then(|| vv as usize * w + uu as usize)
+        })
+    })
+}
+
 /// Along one line of depths: runs nearer than both neighbours by more than
 /// [`JUMP`] and shorter than `n` take the nearer neighbour's depth.
 fn fill_thin_runs(line: &mut [f32], n: usize) {
@@ -307,15 +306,9 @@ fn smooth_field(w: usize, h: usize, k: usize, seed: u64) -> Vec<f32> {
         for (u, o) in row.iter_mut().enumerate() {
             let mut sum = 0.0f32;
             let mut cnt = 0usize;
-            for dv in -r..=r {
-                for du in -r..=r {
-                    let (uu, vv) = (u as i64 + du, v as i64 + dv);
-                    if uu < 0 || vv < 0 || uu >= w as i64 || vv >= h as i64 {
-                        continue;
-                    }
-                    sum += white[vv as usize * w + uu as usize];
-                    cnt += 1;
-                }
+            for j in window(u, v, r, w, h) {
+                sum += white[j];
+                cnt += 1;
             }
             *o = sum / (cnt as f32).sqrt();
         }

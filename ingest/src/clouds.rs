@@ -10,7 +10,7 @@
 use std::collections::BTreeMap;
 
 use mp_library::{PointCloud, voxel_downsample};
-use nalgebra::{Point3, Vector3};
+use nalgebra::Vector3;
 
 use crate::grid::Grid;
 use crate::mcap_file::{McapFile, chunk_messages, linear_messages};
@@ -74,13 +74,13 @@ impl Shot {
             list.iter().min_by_key(|p| (p.log_time.abs_diff(at), p.log_time))
         }
         let depth = nearest(&self.depth, t).filter(|d| d.log_time.abs_diff(t) <= WINDOW)?;
+        let mut later: Vec<&Payload> = self
+            .depth
+            .iter()
+            .filter(|d| d.log_time > depth.log_time && d.log_time <= t + temporal::SPAN)
+            .collect();
+        later.sort_by_key(|d| d.log_time);
         if !masked {
-            let mut later: Vec<&Payload> = self
-                .depth
-                .iter()
-                .filter(|d| d.log_time > depth.log_time && d.log_time <= t + temporal::SPAN)
-                .collect();
-            later.sort_by_key(|d| d.log_time);
             let extra = later
                 .into_iter()
                 .map(|d| (d, None))
@@ -89,12 +89,6 @@ impl Shot {
             return Some(((depth, None), extra));
         }
         let mask = nearest(&self.mask, t).filter(|m| m.log_time.abs_diff(t) <= WINDOW)?;
-        let mut later: Vec<&Payload> = self
-            .depth
-            .iter()
-            .filter(|d| d.log_time > depth.log_time && d.log_time <= t + temporal::SPAN)
-            .collect();
-        later.sort_by_key(|d| d.log_time);
         let extra = later
             .into_iter()
             .filter_map(|d| {
@@ -744,11 +738,7 @@ fn prune(c: PointCloud, voxel: f64) -> PointCloud {
     if c.len() < 10 {
         return c;
     }
-    let points: Vec<Point3<f64>> = c
-        .points
-        .iter()
-        .map(|p| Point3::new(p[0] as f64, p[1] as f64, p[2] as f64))
-        .collect();
+    let points = crate::grid::points_of(&c);
     let grid = Grid::new(&points, 2.5 * voxel);
     let mut label = vec![usize::MAX; c.len()];
     let mut sizes = Vec::new();

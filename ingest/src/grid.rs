@@ -39,6 +39,14 @@ fn pack(k: [i64; 3]) -> u64 {
         .fold(0u64, |acc, &x| (acc << 21) | (x as u64 & 0x1F_FFFF))
 }
 
+/// A cloud's points as the grid takes them.
+pub fn points_of(c: &mp_library::PointCloud) -> Vec<Point3<f64>> {
+    c.points
+        .iter()
+        .map(|p| Point3::new(p[0] as f64, p[1] as f64, p[2] as f64))
+        .collect()
+}
+
 /// A grid over points for fixed-radius neighbours: the cell is the
 /// radius, so a point's neighbours are in its cell and the 26 around it.
 pub struct Grid {

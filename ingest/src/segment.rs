@@ -143,11 +143,7 @@ pub fn segment(
     voxel: f64,
     table_found: Option<Table>,
 ) -> Result<Segmentation, SegmentError> {
-    let pts: Vec<Point3<f64>> = scene
-        .points
-        .iter()
-        .map(|p| Point3::new(p[0] as f64, p[1] as f64, p[2] as f64))
-        .collect();
+    let pts = crate::grid::points_of(scene);
     let (plane, inlier_tol) = match table_found {
         Some(t) => (t.plane, t.tolerance),
         None => {
@@ -481,11 +477,7 @@ fn plane_axes(n: &Vector3<f64>) -> (Vector3<f64>, Vector3<f64>) {
 /// whose colours agree; fragments under [`MIN_POINTS`] join the instance
 /// they touch, else are dropped. Ids from 1, largest first.
 pub fn split(cloud: &PointCloud, voxel: f64, up: &Vector3<f64>) -> BTreeMap<u32, PointCloud> {
-    let pts: Vec<Point3<f64>> = cloud
-        .points
-        .iter()
-        .map(|p| Point3::new(p[0] as f64, p[1] as f64, p[2] as f64))
-        .collect();
+    let pts = crate::grid::points_of(cloud);
     let n = pts.len();
     let grid = Grid::new(&pts, 1.75 * voxel);
     let same = |i: usize, j: usize| match &cloud.colors {
@@ -565,11 +557,7 @@ fn grow_down(instances: &mut BTreeMap<u32, PointCloud>, low: &PointCloud, voxel:
     if low.is_empty() || instances.is_empty() || low.colors.is_none() {
         return;
     }
-    let lp: Vec<Point3<f64>> = low
-        .points
-        .iter()
-        .map(|p| Point3::new(p[0] as f64, p[1] as f64, p[2] as f64))
-        .collect();
+    let lp = crate::grid::points_of(low);
     let grid = Grid::new(&lp, 1.75 * voxel);
     let lc = low.colors.as_deref().unwrap_or(&[]);
     let agree = alike;
