@@ -1011,7 +1011,10 @@ pub fn predict_step(
             a_pick = Some(p);
             Some(p)
         } else {
-            a_pick.map(|p| ta.inverse() * tb * p)
+            // The object's motion as `action` gives it: onto the placement
+            // itself where it was registered stretched (see `Footprint`).
+            let d = &bank.by_key[key][index];
+            a_pick.and_then(|p| action(d, &cache, &obs).map(|m| m * p))
         };
         let confident = fit >= cfg.min_fitness;
         // A pose that is not finite is never an action, whatever its score.
