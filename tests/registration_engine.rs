@@ -263,3 +263,90 @@ fn a_large_source_whose_seeds_agree_skips_the_multistart() {
         assert_within_2mm_1deg(&truth, &r.transform);
     }
 }
+
+/// A 3 cm cube's visible faces (top and four sides), 1 mm apart.
+fn cube_faces(half: f32) -> PointCloud {
+    let mut points = Vec::new();
+    let n = (2.0 * half / 0.001) as i32;
+    for i in 0..=n {
+        for j in 0..=n {
+            let (u, v) = (-half + i as f32 * 0.001, -half + j as f32 * 0.001);
+            points.push([u, v, 2.0 * half]);
+            let z = half + v;
+            points.push([half, u, z]);
+            points.push([-half, u, z]);
+            points.push([u, half, z]);
+            points.push([u, -half, z]);
+        }
+    }
+    PointCloud::from_points(points)
+}
+
+/// A resting part stays level: a cube whose top face is seen on a 4°
+/// slope (a stereo rig's correlated depth noise) fits tipped when every
+/// rotation is free, and level with the vertical prior, its centre still
+/// where it is. The same registration with levelling off tips by over a
+/// degree, so the test sees the levelling, not the prior's search.
+#[test]
+fn a_resting_part_tilted_by_depth_noise_is_levelled() {
+    let target = cube_faces(0.015);
+    let truth = Pose::from_parts(
+        nalgebra::Translation3::new(0.03, -0.02, 0.0),
+        nalgebra::UnitQuaternion::from_axis_angle(&nalgebra::Vector3::z_axis(), 0.4),
+    );
+    let mut source = PointCloud::from_points(seen_from(&target, &truth));
+    // The top face (the source's highest points) sloped 4° about the
+    // source's own x axis through its centre.
+    let (c, k) = (
+        truth.inverse() * nalgebra::Point3::new(0.0, 0.0, 0.03),
+        4f64.to_radians().tan(),
+    );
+    for p in &mut source.points {
+        if (p[2] as f64 - c.z).abs() < 1e-4 {
+            p[2] += (k * (p[1] as f64 - c.y)) as f32;
+        }
+    }
+    let up = RegistrationConfig {
+        up: Some([0.0, 0.0, 1.0]),
+        level_below: 10.0,
+        ..RegistrationConfig::for_voxel(0.004)
+    };
+    let tilt = |p: &Pose| {
+        (p.rotation * nalgebra::Vector3::z())
+            .angle(&nalgebra::Vector3::z())
+            .to_degrees()
+    };
+    let free = register(
+        &source,
+        &target,
+        &RegistrationConfig {
+            level_below: 0.0,
+            ..up.clone()
+        },
+        0,
+    )
+    .unwrap();
+    let level = register(&source, &target, &up, 0).unwrap();
+    assert!(
+        tilt(&free.transform) > 1.0,
+        "unlevelled: tipped {:.2}°",
+        tilt(&free.transform)
+    );
+    assert!(
+        tilt(&level.transform) < 1e-6,
+        "levelled: tipped {:.2e}°",
+        tilt(&level.transform)
+    );
+    // Yaw (up to the cube's quarter turns) and the centre as the truth
+    // has them.
+    let centre = nalgebra::Point3::new(0.0, 0.0, 0.015);
+    let src_centre = truth.inverse() * centre;
+    let off = (level.transform * src_centre - centre).norm();
+    let turn = (truth.inverse() * level.transform).rotation.angle().to_degrees() % 90.0;
+    let yaw = turn.min(90.0 - turn);
+    assert!(
+        off < 0.0015 && yaw < 1.0,
+        "levelled: centre {:.2} mm off, yaw {yaw:.2}°",
+        off * 1e3
+    );
+}

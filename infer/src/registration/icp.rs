@@ -33,6 +33,9 @@ pub struct IcpConfig {
     pub relative_rmse: f64,
     /// Use colors when both clouds have them. Default true.
     pub use_color: bool,
+    /// Where set, rotations turn about this axis only (the target's
+    /// frame; see `level`). Default `None`.
+    pub axis: Option<[f64; 3]>,
 }
 
 impl IcpConfig {
@@ -44,6 +47,7 @@ impl IcpConfig {
             relative_fitness: 1e-6,
             relative_rmse: 1e-6,
             use_color: true,
+            axis: None,
         }
     }
 }
@@ -394,8 +398,10 @@ pub fn icp_level_tracked(
         }
         prev_fit = fit;
         prev_rmse = rmse;
-        let Some(ch) = sys.h.cholesky() else { break };
-        let mut x = -ch.solve(&sys.g);
+        let axis = cfg.axis.map(|a| Vector3::new(a[0], a[1], a[2]));
+        let Some(mut x) = super::level::step(&sys.h, &sys.g, axis.as_ref()) else {
+            break;
+        };
         if !x.iter().all(|v| v.is_finite()) {
             break;
         }

@@ -11,6 +11,8 @@
 //! 5. [`icp`]: multi-scale colored (or point-to-plane) ICP refinement,
 //!    kept only if it does not make the result worse.
 //! 6. [`multistart`]: rotation-grid ICP for small or featureless clouds.
+//! 7. [`level`]: a resting part's near-level pose levelled, and refined
+//!    about the vertical only.
 //!
 //! [`prepared`] caches each cloud's pyramid so that one side can be reused
 //! across many registrations; [`register`] runs the whole pipeline.
@@ -20,6 +22,7 @@ pub mod evaluate;
 pub mod fixed_radius;
 pub mod fpfh;
 pub mod icp;
+pub mod level;
 pub mod multistart;
 pub mod neighbors;
 pub mod normals;
@@ -101,6 +104,15 @@ pub struct RegistrationConfig {
     /// the features of its body cannot. Default `None` (no prior: any
     /// rotation).
     pub up: Option<[f64; 3]>,
+    /// Where `up` is set, a pose that tips it by at most this many degrees
+    /// is levelled, and refined about the vertical only (see `level`): the
+    /// part rests as its demo does, and the tilt is the depth's noise (a
+    /// stereo rig tilts 2-3 cm parts by up to 11°; a part in another rest
+    /// is tipped by 30° or more). Default 0 (off): on policy-dev-stereo,
+    /// 10° levels every place pose to within 1.1° and sets the blocks
+    /// down right, but loses as many peg insertions as it gains block
+    /// places (docs/benchmarks.md), so it waits for a peg that gains too.
+    pub level_below: f64,
 }
 
 impl RegistrationConfig {
@@ -122,6 +134,7 @@ impl RegistrationConfig {
             score_unseen: None,
             stop_when_seeds_agree: true,
             up: None,
+            level_below: 0.0,
         }
     }
 }

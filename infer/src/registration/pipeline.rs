@@ -48,9 +48,11 @@ fn refine(
     init: &Pose,
     cfg: &RegistrationConfig,
     color: bool,
+    axis: Option<[f64; 3]>,
 ) -> (Pose, usize) {
     let icp = IcpConfig {
         use_color: color && cfg.icp.use_color,
+        axis,
         ..cfg.icp.clone()
     };
     let mut pose = *init;
@@ -266,7 +268,7 @@ fn refine_distinct(
     let refined: Vec<(Pose, usize, f64)> = chosen
         .par_iter()
         .map(|&k| {
-            let (p1, it) = refine(src, tgt, &cands[k].pose, cfg, false);
+            let (p1, it) = refine(src, tgt, &cands[k].pose, cfg, false, None);
             (p1, it, shape_cost(sj, tj, &p1, cfg))
         })
         .collect();
@@ -540,6 +542,18 @@ pub fn register_seeds(
         strategy: Strategy::None,
     });
     let t = Instant::now();
+    // A near-level pose of a resting part is levelled, and stays level
+    // through the refinements (see `level`).
+    let levelled = up
+        .as_ref()
+        .filter(|_| strategy != Strategy::None && tilt(&transform) <= cfg.level_below.to_radians());
+    if let Some((us, ut)) = levelled {
+        let n = sj.points().len().max(1) as f64;
+        let centre = sj.points().iter().map(|p| super::v3(*p)).sum::<Vector3<f64>>() / n;
+        transform = super::level::level(&transform, us, ut, &centre);
+        cost = judge(&transform);
+    }
+    let axis = levelled.map(|(_, ut)| [ut.x, ut.y, ut.z]);
     let mut scale = 1.0;
     // Geometry refines both ways (see `symmetric`).
     if cfg.refine && strategy != Strategy::None {
@@ -553,6 +567,7 @@ pub fn register_seeds(
             } else {
                 cfg.symmetric.max_scale_change
             },
+            axis,
             ..cfg.symmetric.clone()
         };
         // A small part (see `fine_features_below`) is refined on both
@@ -599,7 +614,7 @@ pub fn register_seeds(
         && strategy != Strategy::None
         && let Some(before) = color_off(&transform)
     {
-        let (p1, it) = refine(src, tgt, &transform, cfg, true);
+        let (p1, it) = refine(src, tgt, &transform, cfg, true, axis);
         icp_iterations += it;
         let c1 = judge(&p1);
         if c1 <= cost + COLOR_SLACK * cfg.voxel && color_off(&p1).is_some_and(|after| after < before) {

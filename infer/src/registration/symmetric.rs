@@ -48,6 +48,10 @@ pub struct SymmetricConfig {
     /// Matched points count only where their normals agree to this cosine
     /// (either sign). Default 0.85 (about 32°): see `compatible`.
     pub min_normal_cos: f64,
+    /// Where set, the rotation turns about this axis only (the target's
+    /// frame): a pose levelled onto the shared vertical stays level (see
+    /// `level`). Default `None`.
+    pub axis: Option<[f64; 3]>,
 }
 
 impl SymmetricConfig {
@@ -59,6 +63,7 @@ impl SymmetricConfig {
             max_scale_change_surrounded: 0.05,
             kernel: 0.375 * voxel,
             min_normal_cos: 0.85,
+            axis: None,
         }
     }
 }
@@ -238,8 +243,10 @@ pub fn refine_symmetric(
         for i in 0..7 {
             h[(i, i)] += 1e-9 * k as f64;
         }
-        let Some(ch) = h.cholesky() else { break };
-        let x = -ch.solve(&g);
+        let axis = cfg.axis.map(|a| Vector3::new(a[0], a[1], a[2]));
+        let Some(x) = super::level::step(&h, &g, axis.as_ref()) else {
+            break;
+        };
         if !x.iter().all(|v| v.is_finite()) {
             break;
         }
