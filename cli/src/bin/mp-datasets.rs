@@ -54,8 +54,8 @@ enum Command {
         mask16: bool,
         /// No instance masks and no /labels: colour, depth, CameraInfo, TF
         /// and joint states only, as a robot's own bag records (the sidecar
-        /// keeps the labels). mp-ingest needs masks today, so these
-        /// sessions are for the segmentation still to come.
+        /// keeps the labels). mp-ingest and mp-infer segment them from
+        /// geometry and colour (`--segment auto` picks that by itself).
         #[arg(long, conflicts_with = "profile")]
         no_masks: bool,
         /// Publish /keyframes annotations (pick, preplace, place).
