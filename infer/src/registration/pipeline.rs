@@ -544,9 +544,11 @@ pub fn register_seeds(
     let t = Instant::now();
     // A near-level pose of a resting part is levelled, and stays level
     // through the refinements (see `level`).
-    let levelled = up
-        .as_ref()
-        .filter(|_| strategy != Strategy::None && tilt(&transform) <= cfg.level_below.to_radians());
+    let levelled = up.as_ref().filter(|_| {
+        cfg.level_below > 0.0
+            && strategy != Strategy::None
+            && tilt(&transform) <= cfg.level_below.to_radians()
+    });
     if let Some((us, ut)) = levelled {
         let n = sj.points().len().max(1) as f64;
         let centre = sj.points().iter().map(|p| super::v3(*p)).sum::<Vector3<f64>>() / n;
