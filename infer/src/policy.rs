@@ -84,6 +84,16 @@ pub struct PolicyConfig {
     /// door whose seeds agreed on its flipped turn ended the rounds on a
     /// miscalibrated rig (open-door lost 1 of 12 keyframes).
     pub sure_fitness_large: f64,
+    /// The object's registrations (at pick and place) are levelled where
+    /// they tip the vertical by at most this many degrees (see
+    /// `RegistrationConfig::level_below`); the placement's keep every
+    /// rotation. Default 10°. A part small enough to grasp is a few
+    /// hundred points, and on a stereo rig its fattened edges tip it by
+    /// 2-11°; a placement's broad top pins its tilt, which then carries
+    /// the rig's own (policy-dev-stereo from 1 / 3 demos: 70 / 80 % ->
+    /// 75 / 85 % levelling objects, 70 / 80 % levelling both, 65 / 75 %
+    /// levelling placements only, where the peg's fixture lost its yaw).
+    pub level_object_below: f64,
     pub registration: RegistrationConfig,
 }
 
@@ -98,6 +108,7 @@ impl Default for PolicyConfig {
             demos_per_round: Some(1),
             sure_fitness: 0.98,
             sure_fitness_large: 0.95,
+            level_object_below: 10.0,
             // Recordings follow REP 103: the world frame is z-up, and a
             // step's parts rest on the table when it is observed. The
             // score's backward cap is as wide as its forward one: what
@@ -664,12 +675,17 @@ fn fill(bank: &DemoBank, keys: &[&str], demos: usize, obs: &Observed, cfg: &Poli
         up: None,
         ..cfg.registration.clone()
     };
+    let object = RegistrationConfig {
+        level_below: cfg.level_object_below,
+        ..cfg.registration.clone()
+    };
     let done: Vec<Registration> = jobs
         .par_iter()
         .map(|&(source, target)| {
             let rcfg = match source {
                 Source::Bank(_) => &floating,
-                _ => &cfg.registration,
+                Source::ObservedB => &object,
+                Source::ObservedA => &cfg.registration,
             };
             let mut r = register_seeds(
                 obs.source_for(bank, source, target),

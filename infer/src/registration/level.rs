@@ -6,9 +6,9 @@
 //! depth), and a tilted place pose drops a block off its partner or
 //! tips a peg on the hole's rim. So a near-level pose is levelled, and
 //! the refinements after it turn about the vertical only (four degrees of
-//! freedom: the yaw and the translation). Off by default
-//! (`RegistrationConfig::level_below`): measured, it loses peg insertions
-//! as it gains block places.
+//! freedom: the yaw and the translation). Off by default in the engine
+//! (`RegistrationConfig::level_below`); the policy levels the object's
+//! registrations, not the placement's (`PolicyConfig::level_object_below`).
 
 use nalgebra::{DMatrix, DVector, Isometry3, SMatrix, SVector, Translation3, UnitQuaternion, Vector3};
 

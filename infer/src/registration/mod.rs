@@ -108,10 +108,10 @@ pub struct RegistrationConfig {
     /// is levelled, and refined about the vertical only (see `level`): the
     /// part rests as its demo does, and the tilt is the depth's noise (a
     /// stereo rig tilts 2-3 cm parts by up to 11°; a part in another rest
-    /// is tipped by 30° or more). Default 0 (off): on policy-dev-stereo,
-    /// 10° levels every place pose to within 1.1° and sets the blocks
-    /// down right, but loses as many peg insertions as it gains block
-    /// places (docs/benchmarks.md), so it waits for a peg that gains too.
+    /// is tipped by 30° or more). Default 0 (off): the engine does not
+    /// know which part is small enough for its tilt to be noise; the
+    /// policy sets it for the objects it registers
+    /// (`PolicyConfig::level_object_below`).
     pub level_below: f64,
 }
 
