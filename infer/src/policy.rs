@@ -1015,6 +1015,21 @@ pub fn predict_step(
         }
     }
     let per_phase_ms = started.elapsed().as_secs_f64() * 1e3 / 3.0;
+    // Where the placement was registered stretched, the shift that takes
+    // the place's motion back onto the placement itself (see `Footprint`).
+    // The preplace takes the place's shift: the stretch belongs to the
+    // goal on the placement, and taken at the preplace's own height it
+    // would scale the lift above the goal too (a rack read 6 % tall moved
+    // the own benchmark's wine preplaces 8-9 mm down).
+    let place_shift = phases
+        .iter()
+        .zip(&keys)
+        .find(|(phase, _)| **phase == Phase::Place)
+        .and_then(|(_, key)| {
+            let (index, ta, tb, ..) = best_match(bank, key, &cache, cfg)?;
+            let moved = action(&bank.by_key[key][index], &cache, &obs)?;
+            Some(moved * (ta.inverse() * tb).inverse())
+        });
     let mut out = Vec::new();
     let mut a_pick = None;
     for (i, (phase, key)) in phases.iter().zip(&keys).enumerate() {
@@ -1028,9 +1043,14 @@ pub fn predict_step(
             Some(p)
         } else {
             // The object's motion as `action` gives it: onto the placement
-            // itself where it was registered stretched (see `Footprint`).
+            // itself where it was registered stretched (see `Footprint`),
+            // by the place's shift at the preplace.
             let d = &bank.by_key[key][index];
-            a_pick.and_then(|p| action(d, &cache, &obs).map(|m| m * p))
+            let motion = match (*phase, place_shift) {
+                (Phase::Preplace, Some(shift)) => Some(shift * ta.inverse() * tb),
+                _ => action(d, &cache, &obs),
+            };
+            a_pick.and_then(|p| motion.map(|m| m * p))
         };
         let confident = fit >= cfg.min_fitness;
         // A pose that is not finite is never an action, whatever its score.
