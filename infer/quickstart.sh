@@ -8,7 +8,10 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 out="${1:-quickstart-out}"
-cargo build --release -q -p mp-cli
+# The whole workspace's binaries, with the workspace's own feature set:
+# `-p mp-cli` alone resolves other features and rebuilds most of the graph
+# (9-13 min on 2 cores) after any workspace build.
+cargo build --release -q --workspace --bins
 bin="$(cargo metadata --format-version 1 --no-deps | python3 -c 'import json,sys; print(json.load(sys.stdin)["target_directory"])')/release"
 rm -rf "$out"
 for task in phone-on-base slide-roll; do

@@ -22,7 +22,10 @@ cd "$(dirname "$0")/../.."
 out="${1:-bench-out/policy}"
 tests="${2:-4}"
 tasks="${TASKS:-phone-on-base stack-wine plug-charger insert-knife put-plate slide-roll stack-blocks open-door}"
-cargo build --release -q -p mp-cli
+# The whole workspace's binaries, with the workspace's own feature set:
+# `-p mp-cli` alone resolves other features and rebuilds most of the graph
+# (9-13 min on 2 cores) after any workspace build.
+cargo build --release -q --workspace --bins
 bin="$(cargo metadata --format-version 1 --no-deps | python3 -c 'import json,sys; print(json.load(sys.stdin)["target_directory"])')/release"
 infer="${MP_INFER:-$bin/mp-infer}"
 ingest="${MP_INGEST:-$bin/mp-ingest}"
