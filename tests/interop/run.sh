@@ -7,7 +7,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 py="${PYTHON:-python3}"
-if ! "$py" -c "import mcap, mcap_ros2, rosbags, numpy, pyarrow, pandas, duckdb, rerun, PIL, mcap_protobuf, foxglove_schemas_protobuf, maturin, pytest, ray" 2>/dev/null; then
+if ! "$py" -c "import mcap, mcap_ros2, rosbags, numpy, pyarrow, pandas, duckdb, rerun, PIL, mcap_protobuf, foxglove_schemas_protobuf, maturin, pytest, ray, msgpack, websockets" 2>/dev/null; then
     venv="${MP_INTEROP_VENV:-$HOME/.cache/matchpolicy-interop-venv}"
     echo "== the interop packages are missing: installing tests/interop/requirements.txt into $venv"
     [ -x "$venv/bin/python" ] || python3 -m venv "$venv"

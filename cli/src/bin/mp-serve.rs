@@ -1,0 +1,156 @@
+//! `mp-serve`: the policy served to a live robot over a WebSocket.
+
+use std::net::TcpListener;
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, RwLock};
+use std::time::Duration;
+
+use anyhow::Context;
+use clap::{Parser, Subcommand};
+use mp_cli::serve::{Client, Limits, Served, replay::replay, serve, stamp};
+use mp_infer::policy::PolicyConfig;
+use mp_ingest::Profile;
+
+/// Serves the Match Policy from a library held in memory: a WebSocket in
+/// openpi's convention (msgpack, numpy arrays as openpi's msgpack_numpy
+/// packs them, the server's metadata first), so that
+/// `matchpolicy.serve.Client(url).infer(obs)` or openpi's own
+/// `WebsocketClientPolicy` get a step's pick, preplace and place TCP
+/// poses from the step's segmented object and placement clouds.
+/// `GET /healthz` answers on the same port. Protocol: docs/serving.md.
+///
+/// Examples:
+///   mp-serve --library mp-library                 (ws://127.0.0.1:8000)
+///   mp-serve --library mp-library --watch         (reloads when it changes)
+///   mp-serve replay test/*.mcap --url ws://127.0.0.1:8000 --csv replay.csv
+#[derive(Parser)]
+#[command(version, verbatim_doc_comment, args_conflicts_with_subcommands = true)]
+struct Args {
+    #[command(subcommand)]
+    command: Option<Command>,
+    #[arg(long, env = "MP_LIBRARY", default_value = "mp-library")]
+    library: PathBuf,
+    #[arg(long, default_value = "127.0.0.1:8000")]
+    bind: String,
+    /// Reload the library when its files change (checked every 2 s). The
+    /// new one is swapped in whole; requests in flight finish on the old
+    /// one, and a library that does not read is refused while the old one
+    /// keeps serving.
+    #[arg(long)]
+    watch: bool,
+    /// Connections served at once; more are answered 503.
+    #[arg(long, default_value_t = 64)]
+    max_connections: usize,
+    /// Largest request, MiB; a larger one closes its connection unread.
+    #[arg(long, default_value_t = 64)]
+    max_request_mib: usize,
+    /// Seconds a client may stay silent, mid-request or between requests.
+    #[arg(long, default_value_t = 60)]
+    idle_seconds: u64,
+    /// RANSAC seeds per demo (as mp-infer's).
+    #[arg(long, default_value_t = 5)]
+    seeds: u64,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Streams recorded sessions to a server step by step, at the
+    /// keyframes' observations, as a robot would, and writes the replies
+    /// in `mp-infer --csv`'s columns.
+    Replay {
+        /// Sessions (MCAP files or rosbag2 directories).
+        #[arg(required = true)]
+        sessions: Vec<PathBuf>,
+        #[arg(long, default_value = "ws://127.0.0.1:8000")]
+        url: String,
+        #[arg(long)]
+        csv: PathBuf,
+    },
+}
+
+fn main() -> ExitCode {
+    let args = Args::parse();
+    let result = match &args.command {
+        Some(Command::Replay { sessions, url, csv }) => run_replay(sessions, url, csv),
+        None => run_server(&args),
+    };
+    match result {
+        Ok(true) => ExitCode::SUCCESS,
+        Ok(false) => ExitCode::FAILURE,
+        Err(e) => {
+            eprintln!("mp-serve: error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn run_server(args: &Args) -> anyhow::Result<bool> {
+    let cfg = PolicyConfig {
+        seeds: args.seeds,
+        ..PolicyConfig::default()
+    };
+    let served = Served::load(&args.library, &cfg).map_err(anyhow::Error::msg)?;
+    let keys = served.bank.by_key.len();
+    let state = Arc::new(RwLock::new(Arc::new(served)));
+    let listener = TcpListener::bind(&args.bind).with_context(|| format!("binding {}", args.bind))?;
+    eprintln!(
+        "mp-serve: {} ({keys} keys) on ws://{}",
+        args.library.display(),
+        listener.local_addr().map(|a| a.to_string()).unwrap_or_default()
+    );
+    let stop = Arc::new(AtomicBool::new(false));
+    if args.watch {
+        let (state, library, cfg, stop) = (state.clone(), args.library.clone(), cfg.clone(), stop.clone());
+        std::thread::spawn(move || {
+            // A damaged library is tried again only once its files change.
+            let mut seen = state.read().map(|s| s.stamp.clone()).unwrap_or_default();
+            while !stop.load(Ordering::SeqCst) {
+                std::thread::sleep(Duration::from_secs(2));
+                let now = stamp(&library);
+                if now == seen {
+                    continue;
+                }
+                seen = now;
+                match Served::load(&library, &cfg) {
+                    Ok(new) => {
+                        if let Ok(mut s) = state.write() {
+                            *s = Arc::new(new);
+                            eprintln!("mp-serve: reloaded {}", library.display());
+                        }
+                    }
+                    Err(e) => eprintln!("mp-serve: not reloaded, still serving the previous library: {e}"),
+                }
+            }
+        });
+    }
+    let limits = Limits {
+        max_message: args.max_request_mib << 20,
+        max_connections: args.max_connections,
+        idle: Duration::from_secs(args.idle_seconds),
+    };
+    serve(listener, state, limits, stop)?;
+    Ok(true)
+}
+
+fn run_replay(sessions: &[PathBuf], url: &str, csv: &std::path::Path) -> anyhow::Result<bool> {
+    let mut client = Client::connect(url).map_err(anyhow::Error::msg)?;
+    let voxel = PolicyConfig::default().registration.voxel;
+    let mut rows = Vec::new();
+    let mut ok = true;
+    for path in mp_ingest::session::expand_inputs(sessions) {
+        let r = Profile::for_recording(None, &path)
+            .map_err(|e| e.to_string())
+            .and_then(|(profile, _)| replay(&path, &profile, &mut client, voxel));
+        match r {
+            Ok(r) => rows.extend(r),
+            Err(e) => {
+                eprintln!("{}: error: {e}", path.display());
+                ok = false;
+            }
+        }
+    }
+    mp_cli::write_csv(csv, &rows).with_context(|| format!("writing {}", csv.display()))?;
+    Ok(ok)
+}

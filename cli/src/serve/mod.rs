@@ -1,0 +1,545 @@
+//! `mp-serve`: the policy held in memory and served over a WebSocket, in
+//! openpi's convention (msgpack, numpy arrays as `msgpack_numpy` packs
+//! them, the server's metadata as the first message, errors as text
+//! frames), so that openpi's `WebsocketClientPolicy` and our Python client
+//! can call `infer(obs)` on it. The protocol is `docs/serving.md`.
+//!
+//! - [`msgpack`]: the values and arrays on the wire, read with every
+//!   length checked against the bytes behind it.
+//! - [`Served`]: a loaded library, its metadata, and [`Served::infer`]:
+//!   one request to one reply, through the same `predict_step` as
+//!   `mp-infer`.
+//! - [`serve`]: the listener: a thread per connection up to a limit,
+//!   `GET /healthz` on the same port, bounded messages, read timeouts.
+//! - [`replay`]: a recorded session streamed to a server step by step.
+
+pub mod msgpack;
+pub mod replay;
+
+use std::io::{Read, Write};
+use std::net::{TcpListener, TcpStream};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::{Arc, RwLock};
+use std::time::{Duration, Instant};
+
+use mp_infer::policy::{DemoBank, PolicyConfig, Prediction, predict_step};
+use mp_library::{Phase, PointCloud, Pose};
+
+use msgpack::{NdArray, Value};
+
+/// A loaded library and what a client is told of it.
+pub struct Served {
+    pub bank: DemoBank,
+    pub cfg: PolicyConfig,
+    pub library: PathBuf,
+    /// The library's files and their sizes and times when it was read
+    /// (what `--watch` compares).
+    pub stamp: Vec<(PathBuf, u64, Option<std::time::SystemTime>)>,
+}
+
+/// The library's parquet files, sizes and modification times.
+pub fn stamp(library: &Path) -> Vec<(PathBuf, u64, Option<std::time::SystemTime>)> {
+    let mut out = Vec::new();
+    let mut dirs = vec![library.to_owned()];
+    while let Some(d) = dirs.pop() {
+        for e in std::fs::read_dir(&d).into_iter().flatten().flatten() {
+            let Ok(m) = e.metadata() else { continue };
+            if m.is_dir() {
+                dirs.push(e.path());
+            } else if e.path().extension().is_some_and(|x| x == "parquet") {
+                out.push((e.path(), m.len(), m.modified().ok()));
+            }
+        }
+    }
+    out.sort();
+    out
+}
+
+impl Served {
+    /// Reads the library; a library with unreadable files or no demos is
+    /// refused (a reload then keeps the one that was serving).
+    pub fn load(library: &Path, cfg: &PolicyConfig) -> Result<Served, String> {
+        let stamp = stamp(library);
+        let lib = mp_library::store::Library::new(library);
+        let (samples, unreadable) = lib
+            .readable()
+            .map_err(|e| format!("reading the library {}: {e}", library.display()))?;
+        if let Some(e) = unreadable.first() {
+            return Err(format!("{}: {e}", library.display()));
+        }
+        if samples.is_empty() {
+            return Err(format!(
+                "{}: the library is empty (mp-ingest adds demos)",
+                library.display()
+            ));
+        }
+        Ok(Served {
+            bank: DemoBank::new(samples, cfg),
+            cfg: cfg.clone(),
+            library: library.to_owned(),
+            stamp,
+        })
+    }
+
+    /// The first message of every connection: the tasks with their steps,
+    /// the demos per key, the versions.
+    pub fn metadata(&self) -> Value {
+        let tasks = self
+            .bank
+            .tasks()
+            .into_iter()
+            .map(|t| {
+                let steps = self
+                    .bank
+                    .steps_of(&t)
+                    .into_iter()
+                    .map(|(step, object, placement)| {
+                        Value::Map(vec![
+                            (Value::str("step"), Value::UInt(step as u64)),
+                            (Value::str("object"), Value::str(object)),
+                            (Value::str("placement"), Value::str(placement)),
+                        ])
+                    })
+                    .collect();
+                (Value::str(t), Value::Array(steps))
+            })
+            .collect();
+        let demos = self
+            .bank
+            .by_key
+            .iter()
+            .map(|(k, d)| (Value::str(k.clone()), Value::UInt(d.len() as u64)))
+            .collect();
+        Value::Map(vec![
+            (Value::str("server"), Value::str("matchpolicy")),
+            (Value::str("version"), Value::str(env!("CARGO_PKG_VERSION"))),
+            (Value::str("protocol"), Value::UInt(PROTOCOL)),
+            (Value::str("tasks"), Value::Map(tasks)),
+            (Value::str("demos_per_key"), Value::Map(demos)),
+        ])
+    }
+
+    /// One request (a msgpack map, see `docs/serving.md`) to its reply;
+    /// `Err` is the reason a request is refused, sent as a text frame.
+    pub fn infer(&self, request: &[u8]) -> Result<Value, String> {
+        let t0 = Instant::now();
+        let req = msgpack::decode(request)?;
+        if !matches!(req, Value::Map(_)) {
+            return Err("a request is a msgpack map (see docs/serving.md)".into());
+        }
+        if req.get("cameras").is_some() {
+            return Err(
+                "the camera form of a request is not served yet: send the step's segmented clouds \
+                 (object_points, placement_points; docs/serving.md)"
+                    .into(),
+            );
+        }
+        let task = req
+            .get("task")
+            .or_else(|| req.get("prompt"))
+            .and_then(Value::as_str)
+            .ok_or("the request names no task ('task' or 'prompt')")?;
+        let step = match req.get("step") {
+            None | Some(Value::Nil) => 1,
+            Some(v) => v
+                .as_u64()
+                .and_then(|s| u32::try_from(s).ok())
+                .filter(|&s| s >= 1)
+                .ok_or("'step' is a step number from 1")?,
+        };
+        let steps = self.bank.steps_of(task);
+        if steps.is_empty() {
+            return Err(format!(
+                "task '{task}' is not in the library (it holds: {})",
+                self.bank.tasks().join(", ")
+            ));
+        }
+        let Some((_, object, placement)) = steps.iter().find(|(s, _, _)| *s == step) else {
+            return Err(format!(
+                "task '{task}' has no step {step} (it has {})",
+                steps.len()
+            ));
+        };
+        let ob = cloud(&req, "object")?;
+        let pl = cloud(&req, "placement")?;
+        let decoded = t0.elapsed();
+        let t1 = Instant::now();
+        let preds = predict_step(&self.bank, &self.cfg, step, object, placement, &ob, &pl);
+        let infer_ms = t1.elapsed().as_secs_f64() * 1e3;
+        Ok(reply(
+            task,
+            step,
+            object,
+            placement,
+            &preds,
+            decoded.as_secs_f64() * 1e3,
+            infer_ms,
+        ))
+    }
+}
+
+/// The protocol's version, in the metadata.
+pub const PROTOCOL: u64 = 1;
+
+/// A part's cloud from `<part>_points` ((N, 3) float32 or float64,
+/// metres, world frame), optional `<part>_colors` ((N, 3) uint8) and
+/// `<part>_normals` ((N, 3), unit vectors toward the camera that saw each
+/// point: the view hints `mp-infer`'s front end attaches).
+fn cloud(req: &Value, part: &str) -> Result<PointCloud, String> {
+    let array = |name: &str| -> Result<Option<(NdArray, Vec<f64>)>, String> {
+        let key = format!("{part}_{name}");
+        let Some(v) = req.get(&key) else { return Ok(None) };
+        if *v == Value::Nil {
+            return Ok(None);
+        }
+        let a = NdArray::from_value(v)
+            .ok_or_else(|| format!("'{key}' is not a numpy array"))?
+            .map_err(|e| format!("'{key}': {e}"))?;
+        if a.shape.len() != 2 || a.shape[1] != 3 {
+            return Err(format!("'{key}' has shape {:?}; (N, 3) is wanted", a.shape));
+        }
+        let v = a.to_f64().map_err(|e| format!("'{key}': {e}"))?;
+        if let Some(i) = v.iter().position(|x| !x.is_finite()) {
+            return Err(format!("'{key}' has a non-finite value at row {}", i / 3));
+        }
+        Ok(Some((a, v)))
+    };
+    let (pa, p) = array("points")?.ok_or_else(|| format!("the request has no '{part}_points'"))?;
+    let n = pa.shape[0];
+    if !matches!(pa.dtype.as_str(), "<f4" | "<f8") {
+        return Err(format!(
+            "'{part}_points' is {}; float32 or float64 is wanted",
+            pa.dtype
+        ));
+    }
+    let triples = |v: &[f64]| {
+        v.chunks_exact(3)
+            .map(|c| [c[0] as f32, c[1] as f32, c[2] as f32])
+            .collect::<Vec<_>>()
+    };
+    let colors = match array("colors")? {
+        None => None,
+        Some((a, v)) => {
+            if a.shape[0] != n || !matches!(a.dtype.as_str(), "|u1" | "<u1") {
+                return Err(format!(
+                    "'{part}_colors' must be ({n}, 3) uint8, got {:?} {}",
+                    a.shape, a.dtype
+                ));
+            }
+            Some(
+                v.chunks_exact(3)
+                    .map(|c| [c[0] as u8, c[1] as u8, c[2] as u8])
+                    .collect(),
+            )
+        }
+    };
+    let normals = match array("normals")? {
+        None => None,
+        Some((a, v)) => {
+            if a.shape[0] != n {
+                return Err(format!("'{part}_normals' has {} rows for {n} points", a.shape[0]));
+            }
+            Some(triples(&v))
+        }
+    };
+    Ok(PointCloud {
+        points: triples(&p),
+        colors,
+        normals,
+    })
+}
+
+fn pose_value(p: &Pose) -> Value {
+    NdArray::from_f64(vec![4, 4], &mp_library::pose::to_row_major(p)).to_value()
+}
+
+fn reply(
+    task: &str,
+    step: u32,
+    object: &str,
+    placement: &str,
+    preds: &[Prediction],
+    decode_ms: f64,
+    infer_ms: f64,
+) -> Value {
+    let mut m = vec![
+        (Value::str("task"), Value::str(task)),
+        (Value::str("step"), Value::UInt(step as u64)),
+        (Value::str("object"), Value::str(object)),
+        (Value::str("placement"), Value::str(placement)),
+    ];
+    let mut refusal = None;
+    for phase in Phase::ALL {
+        let p = preds.iter().find(|p| p.phase == phase);
+        let name = phase.to_string();
+        let tcp = p
+            .and_then(|p| p.tcp)
+            .filter(|t| t.to_homogeneous().iter().all(|x| x.is_finite()));
+        if tcp.is_none() && refusal.is_none() {
+            refusal = Some(
+                p.and_then(|p| p.error.clone())
+                    .unwrap_or_else(|| "no confident action".to_owned()),
+            );
+        }
+        m.push((
+            Value::str(name.clone()),
+            tcp.as_ref().map_or(Value::Nil, pose_value),
+        ));
+        // The rotation as the policy holds it (a unit quaternion x, y, z,
+        // w): rebuilt from it, a client's pose is the server's to the bit,
+        // where a rotation matrix read back is a rounding away.
+        m.push((
+            Value::str(format!("{name}_quaternion")),
+            tcp.as_ref().map_or(Value::Nil, |t| {
+                let q = t.rotation.quaternion();
+                NdArray::from_f64(vec![4], &[q.i, q.j, q.k, q.w]).to_value()
+            }),
+        ));
+        m.push((
+            Value::str(format!("{name}_demo")),
+            p.map_or(Value::Nil, |p| Value::str(p.demo.clone())),
+        ));
+        m.push((
+            Value::str(format!("{name}_fitness")),
+            p.map_or(Value::Nil, |p| Value::F64(p.fitness)),
+        ));
+    }
+    m.push((Value::str("refusal"), refusal.map_or(Value::Nil, Value::Str)));
+    m.push((
+        Value::str("server_timing"),
+        Value::Map(vec![
+            (Value::str("decode_ms"), Value::F64(decode_ms)),
+            (Value::str("infer_ms"), Value::F64(infer_ms)),
+        ]),
+    ));
+    Value::Map(m)
+}
+
+/// What a server accepts.
+#[derive(Clone, Debug)]
+pub struct Limits {
+    /// Largest WebSocket message, bytes: larger ones close the
+    /// connection before they are read whole.
+    pub max_message: usize,
+    /// Connections served at once; more are answered 503 and closed.
+    pub max_connections: usize,
+    /// A client silent this long (mid-message or between requests) is
+    /// disconnected.
+    pub idle: Duration,
+}
+
+impl Default for Limits {
+    fn default() -> Self {
+        Limits {
+            max_message: 64 << 20,
+            max_connections: 64,
+            idle: Duration::from_secs(60),
+        }
+    }
+}
+
+/// The library being served; a reload swaps the `Arc`, and requests in
+/// flight finish on the one they started with.
+pub type Shared = Arc<RwLock<Arc<Served>>>;
+
+/// Accepts connections until `stop` is set, each on its own thread.
+pub fn serve(
+    listener: TcpListener,
+    state: Shared,
+    limits: Limits,
+    stop: Arc<AtomicBool>,
+) -> std::io::Result<()> {
+    let open = Arc::new(AtomicUsize::new(0));
+    listener.set_nonblocking(true)?;
+    let mut handles: Vec<std::thread::JoinHandle<()>> = Vec::new();
+    while !stop.load(Ordering::SeqCst) {
+        match listener.accept() {
+            Ok((stream, _)) => {
+                let _ = stream.set_nonblocking(false);
+                if open.fetch_add(1, Ordering::SeqCst) >= limits.max_connections {
+                    open.fetch_sub(1, Ordering::SeqCst);
+                    let mut s = stream;
+                    let _ = s.write_all(b"HTTP/1.1 503 Service Unavailable\r\nContent-Length: 5\r\nConnection: close\r\n\r\nbusy\n");
+                    continue;
+                }
+                let (state, limits, open) = (state.clone(), limits.clone(), open.clone());
+                handles.retain(|h| !h.is_finished());
+                handles.push(std::thread::spawn(move || {
+                    connection(stream, &state, &limits);
+                    open.fetch_sub(1, Ordering::SeqCst);
+                }));
+            }
+            Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => {
+                std::thread::sleep(Duration::from_millis(5))
+            }
+            Err(e) => eprintln!("mp-serve: accept: {e}"),
+        }
+    }
+    // In-flight requests finish before the server returns.
+    for h in handles {
+        let _ = h.join();
+    }
+    Ok(())
+}
+
+/// One connection: `GET /healthz` answered as plain HTTP, anything else a
+/// WebSocket handshake, then the metadata and a reply per request.
+fn connection(stream: TcpStream, state: &Shared, limits: &Limits) {
+    let _ = stream.set_read_timeout(Some(limits.idle));
+    let _ = stream.set_write_timeout(Some(limits.idle));
+    let mut head = [0u8; 16];
+    let seen = stream.peek(&mut head).unwrap_or(0);
+    if head[..seen].starts_with(b"GET /healthz") {
+        let mut s = stream;
+        let mut buf = [0u8; 1024];
+        let _ = s.read(&mut buf);
+        let _ = s.write_all(b"HTTP/1.1 200 OK\r\nContent-Type: text/plain\r\nContent-Length: 3\r\nConnection: close\r\n\r\nok\n");
+        return;
+    }
+    let config = tungstenite::protocol::WebSocketConfig::default()
+        .max_message_size(Some(limits.max_message))
+        .max_frame_size(Some(limits.max_message));
+    let Ok(mut ws) = tungstenite::accept_with_config(stream, Some(config)) else {
+        return;
+    };
+    let metadata = {
+        let Ok(s) = state.read() else { return };
+        msgpack::to_bytes(&s.metadata())
+    };
+    if ws.send(tungstenite::Message::binary(metadata)).is_err() {
+        return;
+    }
+    loop {
+        let msg = match ws.read() {
+            Ok(m) => m,
+            Err(tungstenite::Error::Capacity(e)) => {
+                let _ = ws.send(tungstenite::Message::text(format!(
+                    "refused: {e} (the limit is {} bytes)",
+                    limits.max_message
+                )));
+                let _ = ws.close(None);
+                return;
+            }
+            Err(_) => return,
+        };
+        let reply = match msg {
+            tungstenite::Message::Binary(b) => {
+                // The library as it is now; a reload does not touch it.
+                let served = match state.read() {
+                    Ok(s) => s.clone(),
+                    Err(_) => return,
+                };
+                match served.infer(&b) {
+                    Ok(v) => tungstenite::Message::binary(msgpack::to_bytes(&v)),
+                    Err(e) => tungstenite::Message::text(e),
+                }
+            }
+            tungstenite::Message::Text(_) => {
+                tungstenite::Message::text("a request is a binary msgpack message (see docs/serving.md)")
+            }
+            tungstenite::Message::Close(_) => return,
+            _ => continue,
+        };
+        if ws.send(reply).is_err() {
+            return;
+        }
+    }
+}
+
+/// A WebSocket client of [`serve`]: what `mp-serve replay` and the tests
+/// use.
+pub struct Client {
+    ws: tungstenite::WebSocket<tungstenite::stream::MaybeTlsStream<TcpStream>>,
+    pub metadata: Value,
+}
+
+impl Client {
+    pub fn connect(url: &str) -> Result<Client, String> {
+        let (mut ws, _) = tungstenite::connect(url).map_err(|e| format!("{url}: {e}"))?;
+        let metadata = match ws.read().map_err(|e| format!("{url}: {e}"))? {
+            tungstenite::Message::Binary(b) => msgpack::decode(&b)?,
+            other => {
+                return Err(format!(
+                    "{url}: the server's first message is not its metadata: {other:?}"
+                ));
+            }
+        };
+        Ok(Client { ws, metadata })
+    }
+
+    /// One request; a server's refusal is `Err` with its reason.
+    pub fn infer(&mut self, request: &Value) -> Result<Value, String> {
+        self.send_raw(msgpack::to_bytes(request))
+    }
+
+    pub fn send_raw(&mut self, bytes: Vec<u8>) -> Result<Value, String> {
+        self.ws
+            .send(tungstenite::Message::binary(bytes))
+            .map_err(|e| e.to_string())?;
+        loop {
+            match self.ws.read().map_err(|e| e.to_string())? {
+                tungstenite::Message::Binary(b) => return msgpack::decode(&b),
+                tungstenite::Message::Text(t) => return Err(t.to_string()),
+                tungstenite::Message::Close(_) => return Err("the server closed the connection".into()),
+                _ => continue,
+            }
+        }
+    }
+}
+
+/// A step's request from its observed parts, as [`Served::infer`] reads it.
+pub fn request(task: &str, step: u32, object: &PointCloud, placement: &PointCloud) -> Value {
+    let mut m = vec![
+        (Value::str("task"), Value::str(task)),
+        (Value::str("step"), Value::UInt(step as u64)),
+    ];
+    for (part, c) in [("object", object), ("placement", placement)] {
+        let n = c.points.len();
+        let flat: Vec<f32> = c.points.iter().flatten().copied().collect();
+        m.push((
+            Value::str(format!("{part}_points")),
+            NdArray::from_f32(vec![n, 3], &flat).to_value(),
+        ));
+        if let Some(cols) = &c.colors {
+            let a = NdArray {
+                dtype: "|u1".into(),
+                shape: vec![n, 3],
+                data: cols.iter().flatten().copied().collect(),
+            };
+            m.push((Value::str(format!("{part}_colors")), a.to_value()));
+        }
+        if let Some(nm) = &c.normals {
+            let flat: Vec<f32> = nm.iter().flatten().copied().collect();
+            m.push((
+                Value::str(format!("{part}_normals")),
+                NdArray::from_f32(vec![n, 3], &flat).to_value(),
+            ));
+        }
+    }
+    Value::Map(m)
+}
+
+/// The reply's pose for a phase, if it has one: its translation, and its
+/// rotation from the quaternion where the reply carries one.
+pub fn reply_pose(reply: &Value, phase: Phase) -> Option<Pose> {
+    let name = phase.to_string();
+    let a = NdArray::from_value(reply.get(&name)?)?.ok()?;
+    let m: [f64; 16] = a.to_f64().ok()?.try_into().ok()?;
+    if !mp_library::pose::is_rigid(&m) {
+        return None;
+    }
+    let quaternion = reply
+        .get(&format!("{name}_quaternion"))
+        .and_then(NdArray::from_value)
+        .and_then(Result::ok)
+        .and_then(|q| q.to_f64().ok())
+        .and_then(|q| <[f64; 4]>::try_from(q).ok());
+    Some(match quaternion {
+        Some([x, y, z, w]) => Pose::from_parts(
+            nalgebra::Translation3::new(m[3], m[7], m[11]),
+            nalgebra::UnitQuaternion::new_unchecked(nalgebra::Quaternion::new(w, x, y, z)),
+        ),
+        None => mp_library::pose::from_row_major(&m),
+    })
+}

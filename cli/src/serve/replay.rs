@@ -1,0 +1,115 @@
+//! A recorded session streamed to a server as a robot would: at each
+//! step's observation, the step's object and placement clouds (the same
+//! front end as `mp-infer`), one request per step, and the replies as
+//! prediction rows.
+
+use mp_ingest::clouds::observe_split;
+use mp_ingest::demos::observation_times;
+use mp_ingest::{Profile, Session, keyframes};
+use mp_library::predictions::PredictionRecord;
+use mp_library::{Phase, key_for};
+
+use super::msgpack::Value;
+use super::{Client, reply_pose, request};
+
+/// The steps the server's metadata lists for `task`.
+fn steps(metadata: &Value, task: &str) -> Vec<(u32, String, String)> {
+    let Some(Value::Array(steps)) = metadata.get("tasks").and_then(|t| t.get(task)) else {
+        return Vec::new();
+    };
+    steps
+        .iter()
+        .filter_map(|s| {
+            Some((
+                u32::try_from(s.get("step")?.as_u64()?).ok()?,
+                s.get("object")?.as_str()?.to_owned(),
+                s.get("placement")?.as_str()?.to_owned(),
+            ))
+        })
+        .collect()
+}
+
+/// Replays one session; a step the server refuses becomes a row without
+/// a pose (its reason in `message`), as in `mp-infer`'s output.
+pub fn replay(
+    path: &std::path::Path,
+    profile: &Profile,
+    client: &mut Client,
+    voxel: f64,
+) -> Result<Vec<PredictionRecord>, String> {
+    let session = Session::open(path, profile).map_err(|e| e.to_string())?;
+    let task = session.task.clone().ok_or("no task in the log")?;
+    if profile.geometric(&session.cameras).map_err(|e| e.to_string())? {
+        return Err("the replay of a recording without masks is not supported yet (mp-infer runs it)".into());
+    }
+    let steps = steps(&client.metadata, &task);
+    if steps.is_empty() {
+        return Err(format!("task '{task}' is not served"));
+    }
+    let expert = keyframes(&session, profile).ok().map(|k| k.0);
+    let times = observation_times(&session, expert.as_deref().unwrap_or(&[]));
+    let mut warnings = Vec::new();
+    let (views, _) = observe_split(&session, profile, &times, voxel, &mut warnings);
+    let episode = path.display().to_string();
+    let mut rows = Vec::new();
+    for (step, object, placement) in &steps {
+        let row = |phase: Phase, tcp, demo: String, fitness: f64, message: Option<String>| PredictionRecord {
+            episode: episode.clone(),
+            task: task.clone(),
+            step: *step,
+            phase,
+            key: key_for(phase, object, placement),
+            tcp,
+            fitness,
+            demo,
+            expert: expert
+                .as_ref()
+                .and_then(|e| e.get((*step as usize).checked_sub(1)?))
+                .map(|s| [&s.pick, &s.preplace, &s.place][phase as usize].tcp),
+            message,
+            object_instance: None,
+            placement_instance: None,
+            choice_margin: None,
+        };
+        let find = |name: &str| {
+            let view = (*step as usize).checked_sub(1).and_then(|i| views.get(i))?;
+            session
+                .labels
+                .iter()
+                .find(|(_, n)| *n == name)
+                .and_then(|(id, _)| view.get(id))
+                .filter(|c| c.len() >= 3)
+        };
+        let reply = match (find(object), find(placement)) {
+            (Some(o), Some(p)) => client.infer(&request(&task, *step, o, p)),
+            (None, _) => Err(format!("the {object} is not in view")),
+            (_, None) => Err(format!("the {placement} is not in view")),
+        };
+        for phase in Phase::ALL {
+            rows.push(match &reply {
+                Ok(r) => {
+                    let name = phase.to_string();
+                    let demo = r
+                        .get(&format!("{name}_demo"))
+                        .and_then(Value::as_str)
+                        .unwrap_or("")
+                        .to_owned();
+                    let fitness = r
+                        .get(&format!("{name}_fitness"))
+                        .and_then(Value::as_f64)
+                        .unwrap_or(0.0);
+                    let tcp = reply_pose(r, phase);
+                    let why = tcp.is_none().then(|| {
+                        r.get("refusal")
+                            .and_then(Value::as_str)
+                            .unwrap_or("no confident action")
+                            .to_owned()
+                    });
+                    row(phase, tcp, demo, fitness, why)
+                }
+                Err(e) => row(phase, None, String::new(), 0.0, Some(e.clone())),
+            });
+        }
+    }
+    Ok(rows)
+}

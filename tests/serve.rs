@@ -1,0 +1,167 @@
+//! `mp-serve` on loopback: replayed sessions get exactly `mp-infer`'s
+//! predictions, and the server stays up through malformed, oversized,
+//! slow, vanishing and too many clients.
+
+use std::io::{Read, Write};
+use std::net::{TcpListener, TcpStream};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::AtomicBool;
+use std::sync::{Arc, RwLock};
+use std::time::Duration;
+
+use mp_cli::infer_log;
+use mp_cli::serve::msgpack::{self, NdArray, Value};
+use mp_cli::serve::{Client, Limits, Served, replay::replay, serve};
+use mp_datasets::session::{Options, generate};
+use mp_infer::policy::PolicyConfig;
+use mp_ingest::Profile;
+
+fn scratch(name: &str) -> PathBuf {
+    let d = Path::new(env!("CARGO_TARGET_TMPDIR")).join(format!("serve-{name}"));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn record(task: &str, seeds: std::ops::Range<u64>, dir: &Path) -> Vec<PathBuf> {
+    let t = mp_datasets::tasks::task(task).unwrap();
+    seeds
+        .map(|s| generate(&t, s, &Options::default(), dir).unwrap())
+        .collect()
+}
+
+fn cfg() -> PolicyConfig {
+    PolicyConfig {
+        seeds: 2,
+        ..PolicyConfig::default()
+    }
+}
+
+/// A server on an ephemeral port with `limits`; its URL.
+fn start(library: &Path, limits: Limits) -> (String, Arc<AtomicBool>) {
+    let served = Served::load(library, &cfg()).unwrap();
+    let listener = TcpListener::bind("127.0.0.1:0").unwrap();
+    let addr = listener.local_addr().unwrap();
+    let stop = Arc::new(AtomicBool::new(false));
+    let s = stop.clone();
+    std::thread::spawn(move || serve(listener, Arc::new(RwLock::new(Arc::new(served))), limits, s));
+    (format!("ws://{addr}"), stop)
+}
+
+fn library(name: &str) -> (PathBuf, Vec<PathBuf>) {
+    let dir = scratch(name);
+    let demos = record("phone-on-base", 0..2, &dir.join("demos"));
+    let tests = record("phone-on-base", 100..102, &dir.join("test"));
+    let lib = dir.join("lib");
+    let mut batch = mp_ingest::batch::Batch::open(&lib, Default::default(), Duration::from_secs(30)).unwrap();
+    for d in &demos {
+        batch.ingest(d, &mut |_| {}).unwrap();
+    }
+    (lib, tests)
+}
+
+#[test]
+fn a_replayed_session_gets_exactly_mp_infers_predictions() {
+    let (lib, tests) = library("replay");
+    let (url, _) = start(&lib, Limits::default());
+    let mut client = Client::connect(&url).unwrap();
+    let served = Served::load(&lib, &cfg()).unwrap();
+    for log in &tests {
+        let voxel = cfg().registration.voxel;
+        let rows = replay(log, &Profile::default(), &mut client, voxel).unwrap();
+        let ep = infer_log(log, &Profile::default(), &served.bank, &cfg(), None).unwrap();
+        assert_eq!(rows.len(), ep.predictions.len());
+        for (r, p) in rows.iter().zip(&ep.predictions) {
+            assert_eq!((r.step, r.phase), (p.step, p.phase));
+            let (a, b) = (r.tcp.expect("a pose"), p.tcp.expect("a pose"));
+            assert_eq!(
+                mp_library::pose::to_row_major(&a),
+                mp_library::pose::to_row_major(&b),
+                "{} step {} {}: bit for bit",
+                log.display(),
+                p.step,
+                p.phase
+            );
+            assert_eq!(r.demo, p.demo);
+        }
+    }
+}
+
+/// Raw bytes as a WebSocket binary message; the server's reply, text or
+/// decoded.
+fn raw(client: &mut Client, bytes: Vec<u8>) -> Result<Value, String> {
+    client.send_raw(bytes)
+}
+
+#[test]
+fn the_server_stays_up_through_bad_clients() {
+    let (lib, tests) = library("robust");
+    let limits = Limits {
+        max_message: 1 << 20,
+        max_connections: 8,
+        idle: Duration::from_secs(2),
+    };
+    let (url, _) = start(&lib, limits);
+    let addr = url.trim_start_matches("ws://").to_owned();
+    let mut c = Client::connect(&url).unwrap();
+    // Malformed msgpack, a header larger than the message, a wrong shape,
+    // a NaN, a non-map: each a reason, and the connection goes on.
+    let e = raw(&mut c, vec![0xc1]).unwrap_err();
+    assert!(e.contains("malformed msgpack"), "{e}");
+    let e = raw(&mut c, vec![0xdd, 0xff, 0xff, 0xff, 0xff]).unwrap_err();
+    assert!(e.contains("declares"), "{e}");
+    let pts = |n: usize, w: usize, v: f32| NdArray::from_f32(vec![n, w], &vec![v; n * w]).to_value();
+    let req = |o: Value, p: Value| {
+        Value::Map(vec![
+            (Value::str("task"), Value::str("phone-on-base")),
+            (Value::str("object_points"), o),
+            (Value::str("placement_points"), p),
+        ])
+    };
+    let e = c.infer(&req(pts(10, 2, 0.0), pts(10, 3, 0.0))).unwrap_err();
+    assert!(e.contains("shape [10, 2]"), "{e}");
+    let e = c.infer(&req(pts(10, 3, f32::NAN), pts(10, 3, 0.0))).unwrap_err();
+    assert!(e.contains("non-finite"), "{e}");
+    let e = raw(&mut c, msgpack::to_bytes(&Value::UInt(3))).unwrap_err();
+    assert!(e.contains("msgpack map"), "{e}");
+    // A request above the limit closes that connection, unread.
+    let mut big = Client::connect(&url).unwrap();
+    assert!(raw(&mut big, vec![0u8; 2 << 20]).is_err());
+    // A client that vanishes mid-request, and one that sends slowly and
+    // stops: the idle timeout ends both.
+    {
+        let mut s = TcpStream::connect(&addr).unwrap();
+        s.write_all(b"GET / HTTP/1.1\r\nHost: x\r\nUpgrade: websocket\r\n")
+            .unwrap();
+    }
+    let mut slow = TcpStream::connect(&addr).unwrap();
+    slow.write_all(b"GET / HTTP/1.1\r\n").unwrap();
+    // More connections than the limit: the extra ones are told 503.
+    let held: Vec<TcpStream> = (0..20).filter_map(|_| TcpStream::connect(&addr).ok()).collect();
+    std::thread::sleep(Duration::from_millis(300));
+    let mut busy = TcpStream::connect(&addr).unwrap();
+    busy.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
+    let mut text = String::new();
+    let _ = busy.read_to_string(&mut text);
+    assert!(text.starts_with("HTTP/1.1 503"), "{text:?}");
+    drop(held);
+    drop(slow);
+    // Once the idle ones are gone, a real request is answered.
+    std::thread::sleep(Duration::from_secs(3));
+    let mut good = Client::connect(&url).unwrap();
+    let profile = Profile::default();
+    let rows = replay(&tests[0], &profile, &mut good, cfg().registration.voxel).unwrap();
+    assert!(rows.iter().all(|r| r.tcp.is_some()), "every keyframe predicted");
+    // The first connection, idle past the timeout, was closed; a request
+    // on it is an error, not a hang.
+    assert!(c.infer(&req(pts(10, 2, 0.0), pts(10, 3, 0.0))).is_err());
+    // Health on the same port.
+    let mut h = TcpStream::connect(&addr).unwrap();
+    h.write_all(b"GET /healthz HTTP/1.1\r\nHost: x\r\n\r\n").unwrap();
+    let mut text = String::new();
+    h.read_to_string(&mut text).unwrap();
+    assert!(
+        text.starts_with("HTTP/1.1 200") && text.ends_with("ok\n"),
+        "{text:?}"
+    );
+}
