@@ -100,6 +100,7 @@ fn the_server_stays_up_through_bad_clients() {
         max_message: 1 << 20,
         max_connections: 8,
         idle: Duration::from_secs(2),
+        ..Limits::default()
     };
     let (url, _) = start(&lib, limits);
     let addr = url.trim_start_matches("ws://").to_owned();
@@ -141,9 +142,9 @@ fn the_server_stays_up_through_bad_clients() {
     std::thread::sleep(Duration::from_millis(300));
     let mut busy = TcpStream::connect(&addr).unwrap();
     busy.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
-    let mut text = String::new();
-    let _ = busy.read_to_string(&mut text);
-    assert!(text.starts_with("HTTP/1.1 503"), "{text:?}");
+    let mut text = [0u8; 12];
+    let r = busy.read_exact(&mut text);
+    assert_eq!(&text, b"HTTP/1.1 503", "{r:?}");
     drop(held);
     drop(slow);
     // Once the idle ones are gone, a real request is answered.

@@ -309,6 +309,22 @@ impl DemoBank {
         out.into_iter().map(|(k, (o, p))| (k, o, p)).collect()
     }
 
+    /// Computes now what the registrations would compute on first use:
+    /// every demo cloud's two levels, their normals, features and print. A
+    /// server pays it once at start-up instead of on its first requests
+    /// (a cold first request took 4x a warm one).
+    pub fn prepare(&self, cfg: &PolicyConfig) {
+        let r = &cfg.registration;
+        self.clouds.par_iter().for_each(|c| {
+            for k in [1, 2] {
+                let level = c.level(k);
+                level.normals();
+                level.features(&r.fpfh, r.voxel);
+                level.albedo();
+            }
+        });
+    }
+
     /// The tasks the library holds.
     pub fn tasks(&self) -> Vec<String> {
         let mut t: Vec<String> = self

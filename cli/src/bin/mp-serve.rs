@@ -9,7 +9,8 @@ use std::time::Duration;
 
 use anyhow::Context;
 use clap::{Parser, Subcommand};
-use mp_cli::serve::{Client, Limits, Served, replay::replay, serve, stamp};
+use mp_cli::serve::replay::{replay, step_requests};
+use mp_cli::serve::{Client, Limits, Served, load, serve, stamp};
 use mp_infer::policy::PolicyConfig;
 use mp_ingest::Profile;
 
@@ -46,6 +47,10 @@ struct Args {
     /// Largest request, MiB; a larger one closes its connection unread.
     #[arg(long, default_value_t = 64)]
     max_request_mib: usize,
+    /// Requests waiting for their turn (they run one at a time, each on
+    /// every core); one more is answered "busy".
+    #[arg(long, default_value_t = 32)]
+    max_queue: usize,
     /// Seconds a client may stay silent, mid-request or between requests.
     #[arg(long, default_value_t = 60)]
     idle_seconds: u64,
@@ -68,12 +73,43 @@ enum Command {
         #[arg(long)]
         csv: PathBuf,
     },
+    /// A load generator: the sessions' step requests (the replay's) sent by
+    /// 1, 4 and 16 clients at once (`--clients`), each on its own
+    /// connection, back to back; prints p50, p95 and p99 latency and
+    /// requests per second per concurrency. With `--fault-every N`, every
+    /// Nth request is replaced by a fault (malformed msgpack, a wrong shape,
+    /// a NaN, an oversized message, a client that hangs up mid-request),
+    /// and the faults and their replies are counted: a soak test.
+    Load {
+        #[arg(required = true)]
+        sessions: Vec<PathBuf>,
+        #[arg(long, default_value = "ws://127.0.0.1:8000")]
+        url: String,
+        #[arg(long, value_delimiter = ',', default_value = "1,4,16")]
+        clients: Vec<usize>,
+        /// Requests per concurrency.
+        #[arg(long, default_value_t = 40)]
+        requests: usize,
+        #[arg(long)]
+        fault_every: Option<usize>,
+        /// The server's process id, for its peak resident memory.
+        #[arg(long)]
+        server_pid: Option<u32>,
+    },
 }
 
 fn main() -> ExitCode {
     let args = Args::parse();
     let result = match &args.command {
         Some(Command::Replay { sessions, url, csv }) => run_replay(sessions, url, csv),
+        Some(Command::Load {
+            sessions,
+            url,
+            clients,
+            requests,
+            fault_every,
+            server_pid,
+        }) => run_load(sessions, url, clients, *requests, *fault_every, *server_pid),
         None => run_server(&args),
     };
     match result {
@@ -100,16 +136,38 @@ fn run_server(args: &Args) -> anyhow::Result<bool> {
         args.library.display(),
         listener.local_addr().map(|a| a.to_string()).unwrap_or_default()
     );
+    // SIGTERM or SIGINT: stop accepting, let requests in flight finish,
+    // exit. SIGHUP: reload now (as --watch does when files change).
     let stop = Arc::new(AtomicBool::new(false));
-    if args.watch {
-        let (state, library, cfg, stop) = (state.clone(), args.library.clone(), cfg.clone(), stop.clone());
+    let hup = Arc::new(AtomicBool::new(false));
+    for sig in [signal_hook::consts::SIGTERM, signal_hook::consts::SIGINT] {
+        signal_hook::flag::register(sig, stop.clone()).context("installing the signal handlers")?;
+    }
+    signal_hook::flag::register(signal_hook::consts::SIGHUP, hup.clone())
+        .context("installing the signal handlers")?;
+    {
+        let (state, library, cfg, stop, hup, watch) = (
+            state.clone(),
+            args.library.clone(),
+            cfg.clone(),
+            stop.clone(),
+            hup.clone(),
+            args.watch,
+        );
         std::thread::spawn(move || {
             // A damaged library is tried again only once its files change.
             let mut seen = state.read().map(|s| s.stamp.clone()).unwrap_or_default();
+            let mut since = std::time::Instant::now();
             while !stop.load(Ordering::SeqCst) {
-                std::thread::sleep(Duration::from_secs(2));
+                std::thread::sleep(Duration::from_millis(100));
+                let asked = hup.swap(false, Ordering::SeqCst);
+                let due = watch && since.elapsed() >= Duration::from_secs(2);
+                if !(asked || due) {
+                    continue;
+                }
+                since = std::time::Instant::now();
                 let now = stamp(&library);
-                if now == seen {
+                if now == seen && !asked {
                     continue;
                 }
                 seen = now;
@@ -129,8 +187,10 @@ fn run_server(args: &Args) -> anyhow::Result<bool> {
         max_message: args.max_request_mib << 20,
         max_connections: args.max_connections,
         idle: Duration::from_secs(args.idle_seconds),
+        max_queue: args.max_queue,
     };
     serve(listener, state, limits, stop)?;
+    eprintln!("mp-serve: stopped (requests in flight were answered)");
     Ok(true)
 }
 
@@ -152,5 +212,70 @@ fn run_replay(sessions: &[PathBuf], url: &str, csv: &std::path::Path) -> anyhow:
         }
     }
     mp_cli::write_csv(csv, &rows).with_context(|| format!("writing {}", csv.display()))?;
+    Ok(ok)
+}
+
+fn run_load(
+    sessions: &[PathBuf],
+    url: &str,
+    clients: &[usize],
+    requests: usize,
+    fault_every: Option<usize>,
+    server_pid: Option<u32>,
+) -> anyhow::Result<bool> {
+    let client = Client::connect(url).map_err(anyhow::Error::msg)?;
+    let voxel = PolicyConfig::default().registration.voxel;
+    let mut pool = Vec::new();
+    for path in mp_ingest::session::expand_inputs(sessions) {
+        let r = Profile::for_recording(None, &path)
+            .map_err(|e| e.to_string())
+            .and_then(|(profile, _)| step_requests(&path, &profile, &client.metadata, voxel));
+        match r {
+            Ok(r) => pool.extend(r.steps.into_iter().filter_map(|s| s.3.ok())),
+            Err(e) => eprintln!("{}: error: {e}", path.display()),
+        }
+    }
+    drop(client);
+    println!(
+        "{} requests from {} sessions, {requests} per concurrency",
+        pool.len(),
+        sessions.len()
+    );
+    println!("| clients | served | refused | failed | p50 ms | p95 ms | p99 ms | req/s |");
+    println!("|---|---|---|---|---|---|---|---|");
+    let mut ok = true;
+    let mut faults: Vec<(&str, usize, usize)> = Vec::new();
+    for &c in clients {
+        let r = load::run(url, &pool, c, requests, fault_every).map_err(anyhow::Error::msg)?;
+        println!(
+            "| {c} | {} | {} | {} | {:.0} | {:.0} | {:.0} | {:.2} |",
+            r.served,
+            r.refused,
+            r.failed,
+            r.percentile(0.5) * 1e3,
+            r.percentile(0.95) * 1e3,
+            r.percentile(0.99) * 1e3,
+            r.rps()
+        );
+        ok &= r.failed == 0;
+        for f in r.faults {
+            match faults.iter_mut().find(|g| g.0 == f.0) {
+                Some(g) => {
+                    g.1 += f.1;
+                    g.2 += f.2;
+                }
+                None => faults.push(f),
+            }
+        }
+    }
+    if fault_every.is_some() {
+        for (kind, sent, answered) in &faults {
+            println!("fault {kind}: {sent} sent, {answered} answered as they should be");
+            ok &= sent == answered;
+        }
+    }
+    if let Some(kb) = server_pid.and_then(load::peak_rss_kb) {
+        println!("server peak resident memory: {:.0} MiB", kb as f64 / 1024.0);
+    }
     Ok(ok)
 }

@@ -12,7 +12,9 @@
 //! - [`serve`]: the listener: a thread per connection up to a limit,
 //!   `GET /healthz` on the same port, bounded messages, read timeouts.
 //! - [`replay`]: a recorded session streamed to a server step by step.
+//! - [`load`]: the load generator (latency percentiles, throughput, faults).
 
+pub mod load;
 pub mod msgpack;
 pub mod replay;
 
@@ -74,8 +76,10 @@ impl Served {
                 library.display()
             ));
         }
+        let bank = DemoBank::new(samples, cfg);
+        bank.prepare(cfg);
         Ok(Served {
-            bank: DemoBank::new(samples, cfg),
+            bank,
             cfg: cfg.clone(),
             library: library.to_owned(),
             stamp,
@@ -327,6 +331,9 @@ pub struct Limits {
     /// A client silent this long (mid-message or between requests) is
     /// disconnected.
     pub idle: Duration,
+    /// Requests waiting for their turn; one more is refused ("busy"), so
+    /// memory is bounded by this many decoded requests.
+    pub max_queue: usize,
 }
 
 impl Default for Limits {
@@ -335,9 +342,53 @@ impl Default for Limits {
             max_message: 64 << 20,
             max_connections: 64,
             idle: Duration::from_secs(60),
+            max_queue: 32,
         }
     }
 }
+
+/// Requests run one at a time, in arrival order. One request already
+/// keeps both cores busy (43 ms on two threads against 77 ms on one, on
+/// the 2-core machine), so running several at once adds no throughput,
+/// and rayon's shared pool then served them unfairly: with 4 clients the
+/// p99 was 11x the p50 (1.6 s against 0.1 s). A ticket queue keeps every
+/// request's wait to the requests ahead of it.
+#[derive(Default)]
+pub struct Fifo {
+    next: AtomicUsize,
+    serving: std::sync::Mutex<usize>,
+    turn: std::sync::Condvar,
+}
+
+impl Fifo {
+    /// Runs `f` when every request that arrived before it is done; `None`
+    /// (and `f` not run) when more than `limit` are already waiting.
+    pub fn run<T>(&self, limit: usize, f: impl FnOnce() -> T) -> Option<T> {
+        let ticket = self.next.fetch_add(1, Ordering::SeqCst);
+        let mut serving = self.serving.lock().unwrap_or_else(|e| e.into_inner());
+        if ticket.saturating_sub(*serving) > limit {
+            // Give the ticket back by serving it at once: the queue moves on.
+            while *serving != ticket {
+                serving = self.turn.wait(serving).unwrap_or_else(|e| e.into_inner());
+            }
+            *serving += 1;
+            self.turn.notify_all();
+            return None;
+        }
+        while *serving != ticket {
+            serving = self.turn.wait(serving).unwrap_or_else(|e| e.into_inner());
+        }
+        drop(serving);
+        let out = f();
+        let mut serving = self.serving.lock().unwrap_or_else(|e| e.into_inner());
+        *serving += 1;
+        self.turn.notify_all();
+        Some(out)
+    }
+}
+
+/// How often a waiting connection looks at the stop flag.
+const TICK: Duration = Duration::from_millis(250);
 
 /// The library being served; a reload swaps the `Arc`, and requests in
 /// flight finish on the one they started with.
@@ -351,6 +402,7 @@ pub fn serve(
     stop: Arc<AtomicBool>,
 ) -> std::io::Result<()> {
     let open = Arc::new(AtomicUsize::new(0));
+    let fifo = Arc::new(Fifo::default());
     listener.set_nonblocking(true)?;
     let mut handles: Vec<std::thread::JoinHandle<()>> = Vec::new();
     while !stop.load(Ordering::SeqCst) {
@@ -363,10 +415,16 @@ pub fn serve(
                     let _ = s.write_all(b"HTTP/1.1 503 Service Unavailable\r\nContent-Length: 5\r\nConnection: close\r\n\r\nbusy\n");
                     continue;
                 }
-                let (state, limits, open) = (state.clone(), limits.clone(), open.clone());
+                let (state, limits, open, stop, fifo) = (
+                    state.clone(),
+                    limits.clone(),
+                    open.clone(),
+                    stop.clone(),
+                    fifo.clone(),
+                );
                 handles.retain(|h| !h.is_finished());
                 handles.push(std::thread::spawn(move || {
-                    connection(stream, &state, &limits);
+                    connection(stream, &state, &limits, &stop, &fifo);
                     open.fetch_sub(1, Ordering::SeqCst);
                 }));
             }
@@ -385,7 +443,7 @@ pub fn serve(
 
 /// One connection: `GET /healthz` answered as plain HTTP, anything else a
 /// WebSocket handshake, then the metadata and a reply per request.
-fn connection(stream: TcpStream, state: &Shared, limits: &Limits) {
+fn connection(stream: TcpStream, state: &Shared, limits: &Limits, stop: &AtomicBool, fifo: &Fifo) {
     let _ = stream.set_read_timeout(Some(limits.idle));
     let _ = stream.set_write_timeout(Some(limits.idle));
     let mut head = [0u8; 16];
@@ -410,9 +468,30 @@ fn connection(stream: TcpStream, state: &Shared, limits: &Limits) {
     if ws.send(tungstenite::Message::binary(metadata)).is_err() {
         return;
     }
+    // Reads wake every `TICK` to see whether the server is stopping; a
+    // message half read stays buffered across them.
+    let _ = ws.get_ref().set_read_timeout(Some(TICK.min(limits.idle)));
+    let mut quiet = Duration::ZERO;
     loop {
         let msg = match ws.read() {
-            Ok(m) => m,
+            Ok(m) => {
+                quiet = Duration::ZERO;
+                m
+            }
+            Err(tungstenite::Error::Io(e))
+                if matches!(
+                    e.kind(),
+                    std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
+                ) =>
+            {
+                quiet += TICK;
+                if stop.load(Ordering::SeqCst) || quiet >= limits.idle {
+                    let _ = ws.close(None);
+                    let _ = ws.flush();
+                    return;
+                }
+                continue;
+            }
             Err(tungstenite::Error::Capacity(e)) => {
                 let _ = ws.send(tungstenite::Message::text(format!(
                     "refused: {e} (the limit is {} bytes)",
@@ -430,9 +509,13 @@ fn connection(stream: TcpStream, state: &Shared, limits: &Limits) {
                     Ok(s) => s.clone(),
                     Err(_) => return,
                 };
-                match served.infer(&b) {
-                    Ok(v) => tungstenite::Message::binary(msgpack::to_bytes(&v)),
-                    Err(e) => tungstenite::Message::text(e),
+                match fifo.run(limits.max_queue, || served.infer(&b)) {
+                    Some(Ok(v)) => tungstenite::Message::binary(msgpack::to_bytes(&v)),
+                    Some(Err(e)) => tungstenite::Message::text(e),
+                    None => tungstenite::Message::text(format!(
+                        "busy: {} requests are waiting; try again",
+                        limits.max_queue
+                    )),
                 }
             }
             tungstenite::Message::Text(_) => {
@@ -471,6 +554,24 @@ impl Client {
     /// One request; a server's refusal is `Err` with its reason.
     pub fn infer(&mut self, request: &Value) -> Result<Value, String> {
         self.send_raw(msgpack::to_bytes(request))
+    }
+
+    /// The first part of a message's bytes in one frame that never
+    /// finishes, then the connection dropped: a client gone mid-request.
+    pub fn send_partial(self, bytes: &[u8]) -> std::io::Result<()> {
+        let mut s = match self.ws.into_inner() {
+            tungstenite::stream::MaybeTlsStream::Plain(s) => s,
+            _ => return Ok(()),
+        };
+        // A binary frame header claiming twice what follows (client frames
+        // are masked; the mask is zero).
+        let n = (bytes.len() * 2) as u64;
+        let mut head = vec![0x82u8, 0x80 | 127];
+        head.extend_from_slice(&n.to_be_bytes());
+        head.extend_from_slice(&[0, 0, 0, 0]);
+        s.write_all(&head)?;
+        s.write_all(bytes)?;
+        s.flush()
     }
 
     pub fn send_raw(&mut self, bytes: Vec<u8>) -> Result<Value, String> {

@@ -29,6 +29,57 @@ fn steps(metadata: &Value, task: &str) -> Vec<(u32, String, String)> {
         .collect()
 }
 
+/// A session's requests, one per step the server serves for its task
+/// (at the step's observation, through `mp-infer`'s front end), with the
+/// reason where a step cannot be asked (a part out of view).
+pub struct StepRequests {
+    pub task: String,
+    pub expert: Option<Vec<mp_ingest::Step>>,
+    pub steps: Vec<(u32, String, String, Result<Value, String>)>,
+}
+
+pub fn step_requests(
+    path: &std::path::Path,
+    profile: &Profile,
+    metadata: &Value,
+    voxel: f64,
+) -> Result<StepRequests, String> {
+    let session = Session::open(path, profile).map_err(|e| e.to_string())?;
+    let task = session.task.clone().ok_or("no task in the log")?;
+    if profile.geometric(&session.cameras).map_err(|e| e.to_string())? {
+        return Err("the replay of a recording without masks is not supported yet (mp-infer runs it)".into());
+    }
+    let served = steps(metadata, &task);
+    if served.is_empty() {
+        return Err(format!("task '{task}' is not served"));
+    }
+    let expert = keyframes(&session, profile).ok().map(|k| k.0);
+    let times = observation_times(&session, expert.as_deref().unwrap_or(&[]));
+    let mut warnings = Vec::new();
+    let (views, _) = observe_split(&session, profile, &times, voxel, &mut warnings);
+    let steps = served
+        .into_iter()
+        .map(|(step, object, placement)| {
+            let find = |name: &str| {
+                let view = (step as usize).checked_sub(1).and_then(|i| views.get(i))?;
+                session
+                    .labels
+                    .iter()
+                    .find(|(_, n)| *n == name)
+                    .and_then(|(id, _)| view.get(id))
+                    .filter(|c| c.len() >= 3)
+            };
+            let req = match (find(&object), find(&placement)) {
+                (Some(o), Some(p)) => Ok(request(&task, step, o, p)),
+                (None, _) => Err(format!("the {object} is not in view")),
+                (_, None) => Err(format!("the {placement} is not in view")),
+            };
+            (step, object, placement, req)
+        })
+        .collect();
+    Ok(StepRequests { task, expert, steps })
+}
+
 /// Replays one session; a step the server refuses becomes a row without
 /// a pose (its reason in `message`), as in `mp-infer`'s output.
 pub fn replay(
@@ -37,22 +88,10 @@ pub fn replay(
     client: &mut Client,
     voxel: f64,
 ) -> Result<Vec<PredictionRecord>, String> {
-    let session = Session::open(path, profile).map_err(|e| e.to_string())?;
-    let task = session.task.clone().ok_or("no task in the log")?;
-    if profile.geometric(&session.cameras).map_err(|e| e.to_string())? {
-        return Err("the replay of a recording without masks is not supported yet (mp-infer runs it)".into());
-    }
-    let steps = steps(&client.metadata, &task);
-    if steps.is_empty() {
-        return Err(format!("task '{task}' is not served"));
-    }
-    let expert = keyframes(&session, profile).ok().map(|k| k.0);
-    let times = observation_times(&session, expert.as_deref().unwrap_or(&[]));
-    let mut warnings = Vec::new();
-    let (views, _) = observe_split(&session, profile, &times, voxel, &mut warnings);
+    let StepRequests { task, expert, steps } = step_requests(path, profile, &client.metadata, voxel)?;
     let episode = path.display().to_string();
     let mut rows = Vec::new();
-    for (step, object, placement) in &steps {
+    for (step, object, placement, req) in &steps {
         let row = |phase: Phase, tcp, demo: String, fitness: f64, message: Option<String>| PredictionRecord {
             episode: episode.clone(),
             task: task.clone(),
@@ -71,19 +110,9 @@ pub fn replay(
             placement_instance: None,
             choice_margin: None,
         };
-        let find = |name: &str| {
-            let view = (*step as usize).checked_sub(1).and_then(|i| views.get(i))?;
-            session
-                .labels
-                .iter()
-                .find(|(_, n)| *n == name)
-                .and_then(|(id, _)| view.get(id))
-                .filter(|c| c.len() >= 3)
-        };
-        let reply = match (find(object), find(placement)) {
-            (Some(o), Some(p)) => client.infer(&request(&task, *step, o, p)),
-            (None, _) => Err(format!("the {object} is not in view")),
-            (_, None) => Err(format!("the {placement} is not in view")),
+        let reply = match req {
+            Ok(r) => client.infer(r),
+            Err(e) => Err(e.clone()),
         };
         for phase in Phase::ALL {
             rows.push(match &reply {
