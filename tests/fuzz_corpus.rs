@@ -81,3 +81,11 @@ fn damaged_parquet_files_are_named_and_good_ones_read() {
         assert!(!rows.is_empty(), "{good}");
     }
 }
+
+#[test]
+fn the_serve_request_corpus_replays() {
+    assert!(
+        replay("serve_request", bodies::serve_request) > 0,
+        "an empty corpus tests nothing"
+    );
+}

@@ -128,52 +128,38 @@ impl Served {
     /// `Err` is the reason a request is refused, sent as a text frame.
     pub fn infer(&self, request: &[u8]) -> Result<Value, String> {
         let t0 = Instant::now();
-        let req = msgpack::decode(request)?;
-        if !matches!(req, Value::Map(_)) {
-            return Err("a request is a msgpack map (see docs/serving.md)".into());
-        }
-        if req.get("cameras").is_some() {
-            return Err(
-                "the camera form of a request is not served yet: send the step's segmented clouds \
-                 (object_points, placement_points; docs/serving.md)"
-                    .into(),
-            );
-        }
-        let task = req
-            .get("task")
-            .or_else(|| req.get("prompt"))
-            .and_then(Value::as_str)
-            .ok_or("the request names no task ('task' or 'prompt')")?;
-        let step = match req.get("step") {
-            None | Some(Value::Nil) => 1,
-            Some(v) => v
-                .as_u64()
-                .and_then(|s| u32::try_from(s).ok())
-                .filter(|&s| s >= 1)
-                .ok_or("'step' is a step number from 1")?,
-        };
-        let steps = self.bank.steps_of(task);
+        let req = parse(request)?;
+        let steps = self.bank.steps_of(&req.task);
         if steps.is_empty() {
             return Err(format!(
-                "task '{task}' is not in the library (it holds: {})",
+                "task '{}' is not in the library (it holds: {})",
+                req.task,
                 self.bank.tasks().join(", ")
             ));
         }
-        let Some((_, object, placement)) = steps.iter().find(|(s, _, _)| *s == step) else {
+        let Some((_, object, placement)) = steps.iter().find(|(s, _, _)| *s == req.step) else {
             return Err(format!(
-                "task '{task}' has no step {step} (it has {})",
+                "task '{}' has no step {} (it has {})",
+                req.task,
+                req.step,
                 steps.len()
             ));
         };
-        let ob = cloud(&req, "object")?;
-        let pl = cloud(&req, "placement")?;
         let decoded = t0.elapsed();
         let t1 = Instant::now();
-        let preds = predict_step(&self.bank, &self.cfg, step, object, placement, &ob, &pl);
+        let preds = predict_step(
+            &self.bank,
+            &self.cfg,
+            req.step,
+            object,
+            placement,
+            &req.object,
+            &req.placement,
+        );
         let infer_ms = t1.elapsed().as_secs_f64() * 1e3;
         Ok(reply(
-            task,
-            step,
+            &req.task,
+            req.step,
             object,
             placement,
             &preds,
@@ -181,6 +167,51 @@ impl Served {
             infer_ms,
         ))
     }
+}
+
+/// A request, decoded and checked.
+#[derive(Clone, Debug)]
+pub struct Request {
+    pub task: String,
+    pub step: u32,
+    pub object: PointCloud,
+    pub placement: PointCloud,
+}
+
+/// Decodes and checks a request without a library: what the fuzz target
+/// `serve_request` runs on any bytes.
+pub fn parse(request: &[u8]) -> Result<Request, String> {
+    let req = msgpack::decode(request)?;
+    if !matches!(req, Value::Map(_)) {
+        return Err("a request is a msgpack map (see docs/serving.md)".into());
+    }
+    if req.get("cameras").is_some() {
+        return Err(
+            "the camera form of a request is not served yet: send the step's segmented clouds \
+             (object_points, placement_points; docs/serving.md)"
+                .into(),
+        );
+    }
+    let task = req
+        .get("task")
+        .or_else(|| req.get("prompt"))
+        .and_then(Value::as_str)
+        .ok_or("the request names no task ('task' or 'prompt')")?
+        .to_owned();
+    let step = match req.get("step") {
+        None | Some(Value::Nil) => 1,
+        Some(v) => v
+            .as_u64()
+            .and_then(|s| u32::try_from(s).ok())
+            .filter(|&s| s >= 1)
+            .ok_or("'step' is a step number from 1")?,
+    };
+    Ok(Request {
+        task,
+        step,
+        object: cloud(&req, "object")?,
+        placement: cloud(&req, "placement")?,
+    })
 }
 
 /// The protocol's version, in the metadata.

@@ -75,3 +75,9 @@ pub fn library(data: &[u8]) {
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// `mp-serve`'s request decoder (msgpack, numpy arrays, the request's
+/// fields), which every client's bytes reach before any check of theirs.
+pub fn serve_request(data: &[u8]) {
+    let _ = mp_cli::serve::parse(data);
+}
