@@ -61,14 +61,25 @@ fn library(name: &str) -> (PathBuf, Vec<PathBuf>) {
 }
 
 #[test]
-fn a_replayed_session_gets_exactly_mp_infers_predictions() {
+fn a_replayed_session_gets_exactly_mp_infers_predictions_from_clouds_and_from_cameras() {
     let (lib, tests) = library("replay");
     let (url, _) = start(&lib, Limits::default());
     let mut client = Client::connect(&url).unwrap();
     let served = Served::load(&lib, &cfg()).unwrap();
     for log in &tests {
         let voxel = cfg().registration.voxel;
-        let rows = replay(log, &Profile::default(), &mut client, voxel).unwrap();
+        let rows = replay(log, &Profile::default(), &mut client, voxel, false).unwrap();
+        let from_cameras = replay(log, &Profile::default(), &mut client, voxel, true).unwrap();
+        assert_eq!(rows.len(), from_cameras.len());
+        for (a, b) in rows.iter().zip(&from_cameras) {
+            let (a, b) = (a.tcp.expect("a pose"), b.tcp.expect("a pose from the cameras"));
+            assert_eq!(
+                mp_library::pose::to_row_major(&a),
+                mp_library::pose::to_row_major(&b),
+                "{}: the camera form gives the clouds' poses, bit for bit",
+                log.display()
+            );
+        }
         let ep = infer_log(log, &Profile::default(), &served.bank, &cfg(), None).unwrap();
         assert_eq!(rows.len(), ep.predictions.len());
         for (r, p) in rows.iter().zip(&ep.predictions) {
@@ -99,7 +110,9 @@ fn the_server_stays_up_through_bad_clients() {
     let limits = Limits {
         max_message: 1 << 20,
         max_connections: 8,
-        idle: Duration::from_secs(2),
+        // Long enough that the held connections below still count while
+        // the test, on a loaded machine, opens one more.
+        idle: Duration::from_secs(5),
         ..Limits::default()
     };
     let (url, _) = start(&lib, limits);
@@ -148,10 +161,10 @@ fn the_server_stays_up_through_bad_clients() {
     drop(held);
     drop(slow);
     // Once the idle ones are gone, a real request is answered.
-    std::thread::sleep(Duration::from_secs(3));
+    std::thread::sleep(Duration::from_secs(6));
     let mut good = Client::connect(&url).unwrap();
     let profile = Profile::default();
-    let rows = replay(&tests[0], &profile, &mut good, cfg().registration.voxel).unwrap();
+    let rows = replay(&tests[0], &profile, &mut good, cfg().registration.voxel, false).unwrap();
     assert!(rows.iter().all(|r| r.tcp.is_some()), "every keyframe predicted");
     // The first connection, idle past the timeout, was closed; a request
     // on it is an error, not a hang.

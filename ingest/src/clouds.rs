@@ -321,40 +321,7 @@ fn observed(
                 table = crate::segment::crop_views(&mut views);
             }
             let recorded: Vec<mp_library::Pose> = views.iter().map(|v| v.pose).collect();
-            // Depth alone decides the band, so it is found once, before the
-            // alignment moves the poses, and serves both stages.
-            let spreading: Vec<bool> = views
-                .iter()
-                .map(|v| v.edge_spread_share() > crate::perception::SPREADING)
-                .collect();
-            let bands: Vec<Vec<bool>> = if front.edges {
-                views
-                    .iter()
-                    .zip(&spreading)
-                    .map(|(v, &s)| v.spread_band_if(s))
-                    .collect()
-            } else {
-                Vec::new()
-            };
-            if front.align {
-                crate::alignment::align_with(&mut views, &bands);
-            }
-            if front.slide {
-                crate::silhouette::align(&mut views);
-            }
-            if front.thin {
-                crate::thin::recover(&mut views, &spreading);
-            }
-            let mut removed = keep.then(|| vec![Vec::new(); views.len()]);
-            let mut clouds: BTreeMap<u32, PointCloud> = fuse(&views, &bands, front, removed.as_mut(), None)
-                .into_iter()
-                .map(|(id, c)| {
-                    let c = voxel_downsample(&crop(c, profile), voxel);
-                    let whole = id == crate::segment::SCENE || !front.prune;
-                    (id, if whole { c } else { prune(c, voxel) })
-                })
-                .filter(|(_, c)| !c.is_empty())
-                .collect();
+            let (mut clouds, bands, removed) = fuse_views(&mut views, profile, voxel, front, keep);
             if geometric {
                 let scene = clouds.remove(&crate::segment::SCENE).unwrap_or_default();
                 let tcp = session.tf.lookup(profile.world(), profile.gripper(), t).ok();
@@ -437,6 +404,57 @@ fn observed(
         .collect();
     warnings.extend(tilt_warning);
     (clouds, frames, splits)
+}
+
+/// One observation's decoded views (still frames already fused) through
+/// the front end: the spread band, the cameras' alignment, thin parts
+/// found again, the labelled points fused by instance, cropped,
+/// voxelised and pruned. Returns the clouds by instance, each view's
+/// band, and with `keep` each view's removed labelled points. What
+/// `observe` runs per time, and what `mp-serve` runs on a request's
+/// cameras.
+pub fn fuse_views(
+    views: &mut [View],
+    profile: &Profile,
+    voxel: f64,
+    front: &FrontEnd,
+    keep: bool,
+) -> (BTreeMap<u32, PointCloud>, Vec<Vec<bool>>, Option<Vec<Vec<[f32; 3]>>>) {
+    // Depth alone decides the band, so it is found once, before the
+    // alignment moves the poses, and serves both stages.
+    let spreading: Vec<bool> = views
+        .iter()
+        .map(|v| v.edge_spread_share() > crate::perception::SPREADING)
+        .collect();
+    let bands: Vec<Vec<bool>> = if front.edges {
+        views
+            .iter()
+            .zip(&spreading)
+            .map(|(v, &s)| v.spread_band_if(s))
+            .collect()
+    } else {
+        Vec::new()
+    };
+    if front.align {
+        crate::alignment::align_with(views, &bands);
+    }
+    if front.slide {
+        crate::silhouette::align(views);
+    }
+    if front.thin {
+        crate::thin::recover(views, &spreading);
+    }
+    let mut removed = keep.then(|| vec![Vec::new(); views.len()]);
+    let clouds: BTreeMap<u32, PointCloud> = fuse(views, &bands, front, removed.as_mut(), None)
+        .into_iter()
+        .map(|(id, c)| {
+            let c = voxel_downsample(&crop(c, profile), voxel);
+            let whole = id == crate::segment::SCENE || !front.prune;
+            (id, if whole { c } else { prune(c, voxel) })
+        })
+        .filter(|(_, c)| !c.is_empty())
+        .collect();
+    (clouds, bands, removed)
 }
 
 /// Per requested time: every camera's images nearest to it, decoded, with

@@ -96,6 +96,42 @@ const SURFACE: f32 = 0.012;
 const REACH: i64 = 2;
 
 impl View {
+    /// A view from arrays already decoded (`mp-serve`'s camera requests):
+    /// depth in metres (0 = no reading), instance ids and colours row by
+    /// row, intrinsics fx, fy, cx, cy. Sizes must agree with
+    /// `width × height`, and the intrinsics be finite with positive focal
+    /// lengths.
+    #[allow(clippy::too_many_arguments)]
+    pub fn from_parts(
+        camera: String,
+        width: usize,
+        height: usize,
+        k: [f64; 4],
+        pose: Pose,
+        depth: Vec<f32>,
+        ids: Vec<u32>,
+        rgb: Option<Vec<[u8; 3]>>,
+    ) -> Result<View, String> {
+        let n = width.checked_mul(height).ok_or("the image size overflows")?;
+        if depth.len() != n || ids.len() != n || rgb.as_ref().is_some_and(|c| c.len() != n) {
+            return Err(format!("camera {camera}: depth, mask and colour must all be {width}x{height}"));
+        }
+        if !k.iter().all(|x| x.is_finite()) || k[0] <= 0.0 || k[1] <= 0.0 {
+            return Err(format!("camera {camera}: intrinsics {k:?} are not a camera's"));
+        }
+        Ok(View {
+            camera,
+            width,
+            height,
+            k,
+            pose,
+            depth,
+            ids,
+            rgb,
+            color_error: None,
+        })
+    }
+
     /// Decodes one camera's depth, mask and (optional) colour messages,
     /// raw or compressed, ROS 2 or Foxglove; colour that does not decode
     /// or has another size is left out, a mask of another size is an error.

@@ -72,6 +72,10 @@ enum Command {
         url: String,
         #[arg(long)]
         csv: PathBuf,
+        /// Send each step's camera images (colour, depth, mask, K, pose,
+        /// labels: the camera form) instead of its segmented clouds.
+        #[arg(long)]
+        cameras: bool,
     },
     /// A load generator: the sessions' step requests (the replay's) sent by
     /// 1, 4 and 16 clients at once (`--clients`), each on its own
@@ -95,13 +99,21 @@ enum Command {
         /// The server's process id, for its peak resident memory.
         #[arg(long)]
         server_pid: Option<u32>,
+        /// Send the camera form (as `replay --cameras`).
+        #[arg(long)]
+        cameras: bool,
     },
 }
 
 fn main() -> ExitCode {
     let args = Args::parse();
     let result = match &args.command {
-        Some(Command::Replay { sessions, url, csv }) => run_replay(sessions, url, csv),
+        Some(Command::Replay {
+            sessions,
+            url,
+            csv,
+            cameras,
+        }) => run_replay(sessions, url, csv, *cameras),
         Some(Command::Load {
             sessions,
             url,
@@ -109,7 +121,8 @@ fn main() -> ExitCode {
             requests,
             fault_every,
             server_pid,
-        }) => run_load(sessions, url, clients, *requests, *fault_every, *server_pid),
+            cameras,
+        }) => run_load(sessions, url, clients, *requests, *fault_every, *server_pid, *cameras),
         None => run_server(&args),
     };
     match result {
@@ -194,7 +207,7 @@ fn run_server(args: &Args) -> anyhow::Result<bool> {
     Ok(true)
 }
 
-fn run_replay(sessions: &[PathBuf], url: &str, csv: &std::path::Path) -> anyhow::Result<bool> {
+fn run_replay(sessions: &[PathBuf], url: &str, csv: &std::path::Path, cameras: bool) -> anyhow::Result<bool> {
     let mut client = Client::connect(url).map_err(anyhow::Error::msg)?;
     let voxel = PolicyConfig::default().registration.voxel;
     let mut rows = Vec::new();
@@ -202,7 +215,7 @@ fn run_replay(sessions: &[PathBuf], url: &str, csv: &std::path::Path) -> anyhow:
     for path in mp_ingest::session::expand_inputs(sessions) {
         let r = Profile::for_recording(None, &path)
             .map_err(|e| e.to_string())
-            .and_then(|(profile, _)| replay(&path, &profile, &mut client, voxel));
+            .and_then(|(profile, _)| replay(&path, &profile, &mut client, voxel, cameras));
         match r {
             Ok(r) => rows.extend(r),
             Err(e) => {
@@ -222,6 +235,7 @@ fn run_load(
     requests: usize,
     fault_every: Option<usize>,
     server_pid: Option<u32>,
+    cameras: bool,
 ) -> anyhow::Result<bool> {
     let client = Client::connect(url).map_err(anyhow::Error::msg)?;
     let voxel = PolicyConfig::default().registration.voxel;
@@ -229,7 +243,7 @@ fn run_load(
     for path in mp_ingest::session::expand_inputs(sessions) {
         let r = Profile::for_recording(None, &path)
             .map_err(|e| e.to_string())
-            .and_then(|(profile, _)| step_requests(&path, &profile, &client.metadata, voxel));
+            .and_then(|(profile, _)| step_requests(&path, &profile, &client.metadata, voxel, cameras));
         match r {
             Ok(r) => pool.extend(r.steps.into_iter().filter_map(|s| s.3.ok())),
             Err(e) => eprintln!("{}: error: {e}", path.display()),

@@ -14,6 +14,7 @@
 //! - [`replay`]: a recorded session streamed to a server step by step.
 //! - [`load`]: the load generator (latency percentiles, throughput, faults).
 
+pub mod camera;
 pub mod load;
 pub mod msgpack;
 pub mod replay;
@@ -138,44 +139,48 @@ impl Served {
             ));
         }
         let Some((_, object, placement)) = steps.iter().find(|(s, _, _)| *s == req.step) else {
-            return Err(format!(
-                "task '{}' has no step {} (it has {})",
-                req.task,
-                req.step,
-                steps.len()
-            ));
+            return Err(format!("task '{}' has no step {} (it has {})", req.task, req.step, steps.len()));
         };
-        let decoded = t0.elapsed();
+        let decoded = t0.elapsed().as_secs_f64() * 1e3;
         let t1 = Instant::now();
-        let preds = predict_step(
-            &self.bank,
-            &self.cfg,
-            req.step,
-            object,
-            placement,
-            &req.object,
-            &req.placement,
-        );
-        let infer_ms = t1.elapsed().as_secs_f64() * 1e3;
-        Ok(reply(
-            &req.task,
-            req.step,
-            object,
-            placement,
-            &preds,
-            decoded.as_secs_f64() * 1e3,
-            infer_ms,
-        ))
+        let (ob, pl) = match req.parts {
+            Parts::Clouds(o, p) => (o, p),
+            Parts::Cameras(mut views, labels) => {
+                let voxel = self.cfg.registration.voxel;
+                let front = mp_ingest::clouds::FrontEnd::from_env();
+                let (clouds, _, _) =
+                    mp_ingest::clouds::fuse_views(&mut views, &mp_ingest::Profile::default(), voxel, &front, false);
+                let find = |name: &str| {
+                    labels
+                        .iter()
+                        .find(|(_, n)| n == name)
+                        .and_then(|(id, _)| clouds.get(id))
+                        .filter(|c| c.len() >= 3)
+                        .cloned()
+                        .ok_or_else(|| format!("the {name} is not in view"))
+                };
+                (find(object)?, find(placement)?)
+            }
+        };
+        let perceive_ms = t1.elapsed().as_secs_f64() * 1e3;
+        let t2 = Instant::now();
+        let preds = predict_step(&self.bank, &self.cfg, req.step, object, placement, &ob, &pl);
+        let infer_ms = t2.elapsed().as_secs_f64() * 1e3;
+        Ok(reply(&req.task, req.step, object, placement, &preds, [decoded, perceive_ms, infer_ms]))
     }
 }
 
+/// What a request observed: the step's segmented clouds, or the cameras.
+pub enum Parts {
+    Clouds(PointCloud, PointCloud),
+    Cameras(Vec<mp_ingest::perception::View>, Vec<(u32, String)>),
+}
+
 /// A request, decoded and checked.
-#[derive(Clone, Debug)]
 pub struct Request {
     pub task: String,
     pub step: u32,
-    pub object: PointCloud,
-    pub placement: PointCloud,
+    pub parts: Parts,
 }
 
 /// Decodes and checks a request without a library: what the fuzz target
@@ -184,13 +189,6 @@ pub fn parse(request: &[u8]) -> Result<Request, String> {
     let req = msgpack::decode(request)?;
     if !matches!(req, Value::Map(_)) {
         return Err("a request is a msgpack map (see docs/serving.md)".into());
-    }
-    if req.get("cameras").is_some() {
-        return Err(
-            "the camera form of a request is not served yet: send the step's segmented clouds \
-             (object_points, placement_points; docs/serving.md)"
-                .into(),
-        );
     }
     let task = req
         .get("task")
@@ -206,12 +204,13 @@ pub fn parse(request: &[u8]) -> Result<Request, String> {
             .filter(|&s| s >= 1)
             .ok_or("'step' is a step number from 1")?,
     };
-    Ok(Request {
-        task,
-        step,
-        object: cloud(&req, "object")?,
-        placement: cloud(&req, "placement")?,
-    })
+    let parts = if req.get("cameras").is_some() {
+        let (views, labels) = camera::views(&req)?;
+        Parts::Cameras(views, labels)
+    } else {
+        Parts::Clouds(cloud(&req, "object")?, cloud(&req, "placement")?)
+    };
+    Ok(Request { task, step, parts })
 }
 
 /// The protocol's version, in the metadata.
@@ -295,8 +294,7 @@ fn reply(
     object: &str,
     placement: &str,
     preds: &[Prediction],
-    decode_ms: f64,
-    infer_ms: f64,
+    ms: [f64; 3],
 ) -> Value {
     let mut m = vec![
         (Value::str("task"), Value::str(task)),
@@ -344,8 +342,9 @@ fn reply(
     m.push((
         Value::str("server_timing"),
         Value::Map(vec![
-            (Value::str("decode_ms"), Value::F64(decode_ms)),
-            (Value::str("infer_ms"), Value::F64(infer_ms)),
+            (Value::str("decode_ms"), Value::F64(ms[0])),
+            (Value::str("perceive_ms"), Value::F64(ms[1])),
+            (Value::str("infer_ms"), Value::F64(ms[2])),
         ]),
     ));
     Value::Map(m)

@@ -331,6 +331,7 @@ impl NdArray {
             "<f8" => |b| f64::from_le_bytes([b[0], b[1], b[2], b[3], b[4], b[5], b[6], b[7]]),
             "|u1" | "<u1" => |b| b[0] as f64,
             "<u2" => |b| u16::from_le_bytes([b[0], b[1]]) as f64,
+            "<u4" => |b| u32::from_le_bytes([b[0], b[1], b[2], b[3]]) as f64,
             "<i4" => |b| i32::from_le_bytes([b[0], b[1], b[2], b[3]]) as f64,
             "<i8" => |b| i64::from_le_bytes([b[0], b[1], b[2], b[3], b[4], b[5], b[6], b[7]]) as f64,
             d => return Err(format!("unsupported dtype {d}")),
@@ -359,7 +360,7 @@ fn itemsize(dtype: &str) -> Option<usize> {
     Some(match dtype {
         "|u1" | "<u1" => 1,
         "<u2" => 2,
-        "<f4" | "<i4" => 4,
+        "<f4" | "<i4" | "<u4" => 4,
         "<f8" | "<i8" => 8,
         _ => return None,
     })

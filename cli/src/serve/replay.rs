@@ -56,7 +56,23 @@ pub fn step_requests(
     let expert = keyframes(&session, profile).ok().map(|k| k.0);
     let times = observation_times(&session, expert.as_deref().unwrap_or(&[]));
     let mut warnings = Vec::new();
-    let (views, _) = observe_split(&session, profile, &times, voxel, &mut warnings);
+    let (views, _) = if cameras {
+        (Vec::new(), Vec::new())
+    } else {
+        observe_split(&session, profile, &times, voxel, &mut warnings)
+    };
+    let images = if cameras {
+        mp_ingest::clouds::views(&session, profile, &times, &mut warnings)
+    } else {
+        Vec::new()
+    };
+    let labels = Value::Map(
+        session
+            .labels
+            .iter()
+            .map(|(id, n)| (Value::UInt(*id as u64), Value::str(n.clone())))
+            .collect(),
+    );
     let steps = served
         .into_iter()
         .map(|(step, object, placement)| {
@@ -69,6 +85,24 @@ pub fn step_requests(
                     .and_then(|(id, _)| view.get(id))
                     .filter(|c| c.len() >= 3)
             };
+            if cameras {
+                let req = (step as usize)
+                    .checked_sub(1)
+                    .and_then(|i| images.get(i))
+                    .map(|v| {
+                        Value::Map(vec![
+                            (Value::str("task"), Value::str(task.clone())),
+                            (Value::str("step"), Value::UInt(step as u64)),
+                            (
+                                Value::str("cameras"),
+                                Value::Array(v.iter().map(super::camera::view_value).collect()),
+                            ),
+                            (Value::str("labels"), labels.clone()),
+                        ])
+                    })
+                    .ok_or_else(|| "the log does not show this step's scene".to_owned());
+                return (step, object, placement, req);
+            }
             let req = match (find(&object), find(&placement)) {
                 (Some(o), Some(p)) => Ok(request(&task, step, o, p)),
                 (None, _) => Err(format!("the {object} is not in view")),
