@@ -150,14 +150,27 @@ fn the_server_stays_up_through_bad_clients() {
     }
     let mut slow = TcpStream::connect(&addr).unwrap();
     slow.write_all(b"GET / HTTP/1.1\r\n").unwrap();
-    // More connections than the limit: the extra ones are told 503.
-    let held: Vec<TcpStream> = (0..20).filter_map(|_| TcpStream::connect(&addr).ok()).collect();
-    std::thread::sleep(Duration::from_millis(300));
-    let mut busy = TcpStream::connect(&addr).unwrap();
-    busy.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
-    let mut text = [0u8; 12];
-    let r = busy.read_exact(&mut text);
-    assert_eq!(&text, b"HTTP/1.1 503", "{r:?}");
+    // More connections than the limit: the extra ones are told 503, so at
+    // most the limit's worth go unanswered.
+    let held: Vec<TcpStream> = (0..40).filter_map(|_| TcpStream::connect(&addr).ok()).collect();
+    let mut told = vec![false; held.len()];
+    for _ in 0..10 {
+        std::thread::sleep(Duration::from_millis(200));
+        for (h, t) in held.iter().zip(told.iter_mut()).filter(|(_, t)| !**t) {
+            let mut h = h;
+            h.set_read_timeout(Some(Duration::from_millis(10))).unwrap();
+            let mut b = [0u8; 12];
+            *t = h.read_exact(&mut b).is_ok() && &b == b"HTTP/1.1 503";
+        }
+        if told.iter().filter(|t| !**t).count() <= 8 {
+            break;
+        }
+    }
+    let unanswered = told.iter().filter(|t| !**t).count();
+    assert!(
+        unanswered <= 8,
+        "{unanswered} of 40 connections past a limit of 8 were not told 503"
+    );
     drop(held);
     drop(slow);
     // Once the idle ones are gone, a real request is answered.

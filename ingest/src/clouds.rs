@@ -406,6 +406,14 @@ fn observed(
     (clouds, frames, splits)
 }
 
+/// What [`fuse_views`] returns: the clouds by instance, each view's spread
+/// band, and (when kept) each view's removed labelled points.
+pub type Fused = (
+    BTreeMap<u32, PointCloud>,
+    Vec<Vec<bool>>,
+    Option<Vec<Vec<[f32; 3]>>>,
+);
+
 /// One observation's decoded views (still frames already fused) through
 /// the front end: the spread band, the cameras' alignment, thin parts
 /// found again, the labelled points fused by instance, cropped,
@@ -413,13 +421,7 @@ fn observed(
 /// band, and with `keep` each view's removed labelled points. What
 /// `observe` runs per time, and what `mp-serve` runs on a request's
 /// cameras.
-pub fn fuse_views(
-    views: &mut [View],
-    profile: &Profile,
-    voxel: f64,
-    front: &FrontEnd,
-    keep: bool,
-) -> (BTreeMap<u32, PointCloud>, Vec<Vec<bool>>, Option<Vec<Vec<[f32; 3]>>>) {
+pub fn fuse_views(views: &mut [View], profile: &Profile, voxel: f64, front: &FrontEnd, keep: bool) -> Fused {
     // Depth alone decides the band, so it is found once, before the
     // alignment moves the poses, and serves both stages.
     let spreading: Vec<bool> = views

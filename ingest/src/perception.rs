@@ -114,7 +114,9 @@ impl View {
     ) -> Result<View, String> {
         let n = width.checked_mul(height).ok_or("the image size overflows")?;
         if depth.len() != n || ids.len() != n || rgb.as_ref().is_some_and(|c| c.len() != n) {
-            return Err(format!("camera {camera}: depth, mask and colour must all be {width}x{height}"));
+            return Err(format!(
+                "camera {camera}: depth, mask and colour must all be {width}x{height}"
+            ));
         }
         if !k.iter().all(|x| x.is_finite()) || k[0] <= 0.0 || k[1] <= 0.0 {
             return Err(format!("camera {camera}: intrinsics {k:?} are not a camera's"));

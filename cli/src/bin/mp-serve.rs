@@ -122,7 +122,15 @@ fn main() -> ExitCode {
             fault_every,
             server_pid,
             cameras,
-        }) => run_load(sessions, url, clients, *requests, *fault_every, *server_pid, *cameras),
+        }) => run_load(
+            sessions,
+            url,
+            clients,
+            *requests,
+            *fault_every,
+            *server_pid,
+            *cameras,
+        ),
         None => run_server(&args),
     };
     match result {

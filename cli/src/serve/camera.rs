@@ -28,7 +28,11 @@ fn array(cam: &Value, key: &str, name: &str) -> Result<Option<NdArray>, String> 
 fn pixels(shape: &[usize], name: &str, key: &str) -> Result<(usize, usize), String> {
     let (h, w) = match shape {
         [h, w] | [h, w, _] => (*h, *w),
-        _ => return Err(format!("camera {name}: '{key}' has shape {shape:?}; (H, W) or (H, W, 3) is wanted")),
+        _ => {
+            return Err(format!(
+                "camera {name}: '{key}' has shape {shape:?}; (H, W) or (H, W, 3) is wanted"
+            ));
+        }
     };
     if h == 0 || w == 0 || h.saturating_mul(w) > MAX_PIXELS {
         return Err(format!(
@@ -39,7 +43,13 @@ fn pixels(shape: &[usize], name: &str, key: &str) -> Result<(usize, usize), Stri
 }
 
 /// Colour from an (H, W, 3) uint8 array or JPEG / PNG bytes.
-fn color(cam: &Value, name: &str) -> Result<Option<(usize, usize, Vec<[u8; 3]>)>, String> {
+/// An image's height, width and pixels, row by row.
+type Image = (usize, usize, Vec<[u8; 3]>);
+
+/// Instance id to name, as a mask's labels.
+pub type Labels = Vec<(u32, String)>;
+
+fn color(cam: &Value, name: &str) -> Result<Option<Image>, String> {
     if let Some(Value::Bin(bytes)) = cam.get("color") {
         let reader = image::ImageReader::new(std::io::Cursor::new(bytes))
             .with_guessed_format()
@@ -54,7 +64,9 @@ fn color(cam: &Value, name: &str) -> Result<Option<(usize, usize, Vec<[u8; 3]>)>
         let px = img.pixels().map(|p| p.0).collect();
         return Ok(Some((h as usize, w as usize, px)));
     }
-    let Some(a) = array(cam, "color", name)? else { return Ok(None) };
+    let Some(a) = array(cam, "color", name)? else {
+        return Ok(None);
+    };
     let (h, w) = pixels(&a.shape, name, "color")?;
     if a.shape.len() != 3 || a.shape[2] != 3 || !matches!(a.dtype.as_str(), "|u1" | "<u1") {
         return Err(format!(
@@ -62,12 +74,16 @@ fn color(cam: &Value, name: &str) -> Result<Option<(usize, usize, Vec<[u8; 3]>)>
             a.shape, a.dtype
         ));
     }
-    Ok(Some((h, w, a.data.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect())))
+    Ok(Some((
+        h,
+        w,
+        a.data.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect(),
+    )))
 }
 
 /// The cameras of a request as views, and its labels (instance id to
 /// name).
-pub fn views(req: &Value) -> Result<(Vec<View>, Vec<(u32, String)>), String> {
+pub fn views(req: &Value) -> Result<(Vec<View>, Labels), String> {
     let Some(Value::Array(cams)) = req.get("cameras") else {
         return Err("'cameras' is a list of camera maps (docs/serving.md)".into());
     };
@@ -83,12 +99,19 @@ pub fn views(req: &Value) -> Result<(Vec<View>, Vec<(u32, String)>), String> {
         let depth = array(cam, "depth", &name)?.ok_or_else(|| format!("camera {name}: no 'depth'"))?;
         let (h, w) = pixels(&depth.shape, &name, "depth")?;
         if depth.shape.len() != 2 {
-            return Err(format!("camera {name}: 'depth' has shape {:?}; (H, W) is wanted", depth.shape));
+            return Err(format!(
+                "camera {name}: 'depth' has shape {:?}; (H, W) is wanted",
+                depth.shape
+            ));
         }
         let scale = match depth.dtype.as_str() {
             "<u2" => 1e-3,
             "<f4" => 1.0,
-            d => return Err(format!("camera {name}: 'depth' is {d}; uint16 millimetres or float32 metres")),
+            d => {
+                return Err(format!(
+                    "camera {name}: 'depth' is {d}; uint16 millimetres or float32 metres"
+                ));
+            }
         };
         let depth: Vec<f32> = match depth.dtype.as_str() {
             "<f4" => depth
@@ -134,7 +157,8 @@ pub fn views(req: &Value) -> Result<(Vec<View>, Vec<(u32, String)>), String> {
         if k.len() != 9 {
             return Err(format!("camera {name}: 'K' is 3x3"));
         }
-        let pose = array(cam, "pose", &name)?.ok_or_else(|| format!("camera {name}: no 'pose' (world from the optical frame)"))?;
+        let pose = array(cam, "pose", &name)?
+            .ok_or_else(|| format!("camera {name}: no 'pose' (world from the optical frame)"))?;
         let m: [f64; 16] = pose
             .to_f64()
             .map_err(|e| format!("camera {name}: 'pose': {e}"))?
@@ -148,7 +172,9 @@ pub fn views(req: &Value) -> Result<(Vec<View>, Vec<(u32, String)>), String> {
         let quaternion = array(cam, "pose_quaternion", &name)?
             .and_then(|q| q.to_f64().ok())
             .and_then(|q| <[f64; 4]>::try_from(q).ok())
-            .filter(|q| q.iter().all(|x| x.is_finite()) && (q.iter().map(|x| x * x).sum::<f64>() - 1.0).abs() < 1e-9);
+            .filter(|q| {
+                q.iter().all(|x| x.is_finite()) && (q.iter().map(|x| x * x).sum::<f64>() - 1.0).abs() < 1e-9
+            });
         let pose: Pose = match quaternion {
             Some([x, y, z, w]) => Pose::from_parts(
                 nalgebra::Translation3::new(m[3], m[7], m[11]),
@@ -156,7 +182,16 @@ pub fn views(req: &Value) -> Result<(Vec<View>, Vec<(u32, String)>), String> {
             ),
             None => mp_library::pose::from_row_major(&m),
         };
-        views.push(View::from_parts(name, w, h, [fx, fy, cx, cy], pose, depth, ids, rgb)?);
+        views.push(View::from_parts(
+            name,
+            w,
+            h,
+            [fx, fy, cx, cy],
+            pose,
+            depth,
+            ids,
+            rgb,
+        )?);
     }
     let labels = match req.get("labels") {
         Some(Value::Map(m)) => m
@@ -184,7 +219,10 @@ pub fn view_value(v: &View) -> Value {
     let k = v.intrinsics();
     let mut m = vec![
         (Value::str("name"), Value::str(v.camera.clone())),
-        (Value::str("depth"), NdArray::from_f32(vec![h, w], &v.depth).to_value()),
+        (
+            Value::str("depth"),
+            NdArray::from_f32(vec![h, w], &v.depth).to_value(),
+        ),
         (
             Value::str("mask"),
             NdArray {

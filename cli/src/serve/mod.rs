@@ -139,7 +139,12 @@ impl Served {
             ));
         }
         let Some((_, object, placement)) = steps.iter().find(|(s, _, _)| *s == req.step) else {
-            return Err(format!("task '{}' has no step {} (it has {})", req.task, req.step, steps.len()));
+            return Err(format!(
+                "task '{}' has no step {} (it has {})",
+                req.task,
+                req.step,
+                steps.len()
+            ));
         };
         let decoded = t0.elapsed().as_secs_f64() * 1e3;
         let t1 = Instant::now();
@@ -148,8 +153,13 @@ impl Served {
             Parts::Cameras(mut views, labels) => {
                 let voxel = self.cfg.registration.voxel;
                 let front = mp_ingest::clouds::FrontEnd::from_env();
-                let (clouds, _, _) =
-                    mp_ingest::clouds::fuse_views(&mut views, &mp_ingest::Profile::default(), voxel, &front, false);
+                let (clouds, _, _) = mp_ingest::clouds::fuse_views(
+                    &mut views,
+                    &mp_ingest::Profile::default(),
+                    voxel,
+                    &front,
+                    false,
+                );
                 let find = |name: &str| {
                     labels
                         .iter()
@@ -166,14 +176,21 @@ impl Served {
         let t2 = Instant::now();
         let preds = predict_step(&self.bank, &self.cfg, req.step, object, placement, &ob, &pl);
         let infer_ms = t2.elapsed().as_secs_f64() * 1e3;
-        Ok(reply(&req.task, req.step, object, placement, &preds, [decoded, perceive_ms, infer_ms]))
+        Ok(reply(
+            &req.task,
+            req.step,
+            object,
+            placement,
+            &preds,
+            [decoded, perceive_ms, infer_ms],
+        ))
     }
 }
 
 /// What a request observed: the step's segmented clouds, or the cameras.
 pub enum Parts {
     Clouds(PointCloud, PointCloud),
-    Cameras(Vec<mp_ingest::perception::View>, Vec<(u32, String)>),
+    Cameras(Vec<mp_ingest::perception::View>, camera::Labels),
 }
 
 /// A request, decoded and checked.
@@ -288,14 +305,7 @@ fn pose_value(p: &Pose) -> Value {
     NdArray::from_f64(vec![4, 4], &mp_library::pose::to_row_major(p)).to_value()
 }
 
-fn reply(
-    task: &str,
-    step: u32,
-    object: &str,
-    placement: &str,
-    preds: &[Prediction],
-    ms: [f64; 3],
-) -> Value {
+fn reply(task: &str, step: u32, object: &str, placement: &str, preds: &[Prediction], ms: [f64; 3]) -> Value {
     let mut m = vec![
         (Value::str("task"), Value::str(task)),
         (Value::str("step"), Value::UInt(step as u64)),

@@ -38,11 +38,14 @@ pub struct StepRequests {
     pub steps: Vec<(u32, String, String, Result<Value, String>)>,
 }
 
+/// With `cameras`, each request carries the step's camera images (the
+/// camera form) instead of its segmented clouds.
 pub fn step_requests(
     path: &std::path::Path,
     profile: &Profile,
     metadata: &Value,
     voxel: f64,
+    cameras: bool,
 ) -> Result<StepRequests, String> {
     let session = Session::open(path, profile).map_err(|e| e.to_string())?;
     let task = session.task.clone().ok_or("no task in the log")?;
@@ -121,8 +124,10 @@ pub fn replay(
     profile: &Profile,
     client: &mut Client,
     voxel: f64,
+    cameras: bool,
 ) -> Result<Vec<PredictionRecord>, String> {
-    let StepRequests { task, expert, steps } = step_requests(path, profile, &client.metadata, voxel)?;
+    let StepRequests { task, expert, steps } =
+        step_requests(path, profile, &client.metadata, voxel, cameras)?;
     let episode = path.display().to_string();
     let mut rows = Vec::new();
     for (step, object, placement, req) in &steps {
