@@ -1,0 +1,128 @@
+//! `mp-serve` as a process: SIGHUP reloads a changed library, a damaged
+//! one is refused while the old one keeps serving, and SIGTERM answers the
+//! requests in flight before the process exits 0.
+
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, ChildStderr, Command, Stdio};
+use std::sync::mpsc;
+use std::time::Duration;
+
+use mp_cli::serve::Client;
+use mp_cli::serve::msgpack::Value;
+use mp_cli::serve::replay::step_requests;
+use mp_datasets::session::{Options, generate};
+use mp_ingest::Profile;
+
+fn scratch(name: &str) -> PathBuf {
+    let d = Path::new(env!("CARGO_TARGET_TMPDIR")).join(format!("mp-serve-{name}"));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn ingest(lib: &Path, session: &Path) {
+    let mut b = mp_ingest::batch::Batch::open(lib, Default::default(), Duration::from_secs(30)).unwrap();
+    b.ingest(session, &mut |_| {}).unwrap();
+}
+
+/// The server's stderr lines, as they come.
+fn lines(err: ChildStderr) -> mpsc::Receiver<String> {
+    let (tx, rx) = mpsc::channel();
+    std::thread::spawn(move || {
+        for l in BufReader::new(err).lines().map_while(Result::ok) {
+            let _ = tx.send(l);
+        }
+    });
+    rx
+}
+
+fn wait_for(rx: &mpsc::Receiver<String>, what: &str) -> String {
+    loop {
+        match rx.recv_timeout(Duration::from_secs(60)) {
+            Ok(l) if l.contains(what) => return l,
+            Ok(_) => continue,
+            Err(e) => panic!("no line with '{what}' from mp-serve: {e}"),
+        }
+    }
+}
+
+fn signal(child: &Child, sig: &str) {
+    let ok = Command::new("kill")
+        .args([sig, &child.id().to_string()])
+        .status()
+        .unwrap()
+        .success();
+    assert!(ok, "kill {sig}");
+}
+
+fn demos_per_key(url: &str) -> Vec<u64> {
+    let c = Client::connect(url).unwrap();
+    match c.metadata.get("demos_per_key") {
+        Some(Value::Map(m)) => m.iter().filter_map(|(_, v)| v.as_u64()).collect(),
+        _ => panic!("no demos_per_key in the metadata"),
+    }
+}
+
+#[test]
+fn sighup_reloads_a_damaged_library_is_refused_and_sigterm_drains() {
+    let dir = scratch("signals");
+    let task = mp_datasets::tasks::task("phone-on-base").unwrap();
+    let demos: Vec<PathBuf> = (0..2)
+        .map(|s| generate(&task, s, &Options::default(), &dir.join("demos")).unwrap())
+        .collect();
+    let test = generate(&task, 100, &Options::default(), &dir.join("test")).unwrap();
+    let lib = dir.join("lib");
+    ingest(&lib, &demos[0]);
+    let mut child = Command::new(env!("CARGO_BIN_EXE_mp-serve"))
+        .args([
+            "--library",
+            lib.to_str().unwrap(),
+            "--bind",
+            "127.0.0.1:0",
+            "--seeds",
+            "1",
+        ])
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let rx = lines(child.stderr.take().unwrap());
+    let started = wait_for(&rx, " on ws://");
+    let url = started[started.find("ws://").unwrap()..].trim().to_owned();
+    assert_eq!(demos_per_key(&url), vec![1, 1, 1]);
+
+    // A second demo, then SIGHUP: the new library is served.
+    ingest(&lib, &demos[1]);
+    signal(&child, "-HUP");
+    wait_for(&rx, "reloaded");
+    assert_eq!(demos_per_key(&url), vec![2, 2, 2]);
+
+    // A damaged file: refused, and the library before it keeps serving.
+    let bad = lib.join("task=phone-on-base").join("0000000000000000.parquet");
+    std::fs::write(&bad, b"PAR1 not a parquet file").unwrap();
+    signal(&child, "-HUP");
+    wait_for(&rx, "not reloaded");
+    assert_eq!(demos_per_key(&url), vec![2, 2, 2]);
+    std::fs::remove_file(&bad).unwrap();
+
+    // Four clients' requests queued, then SIGTERM: every one is answered
+    // and the process exits 0.
+    let metadata = Client::connect(&url).unwrap().metadata;
+    let reqs = step_requests(&test, &Profile::default(), &metadata, 0.004, false).unwrap();
+    let req = reqs.steps[0].3.clone().unwrap();
+    let clients: Vec<_> = (0..4)
+        .map(|_| {
+            let (url, req) = (url.clone(), req.clone());
+            std::thread::spawn(move || Client::connect(&url).and_then(|mut c| c.infer(&req)))
+        })
+        .collect();
+    std::thread::sleep(Duration::from_millis(150));
+    signal(&child, "-TERM");
+    for c in clients {
+        let reply = c.join().unwrap().expect("answered before the server exits");
+        assert_eq!(reply.get("refusal"), Some(&Value::Nil));
+    }
+    let status = child.wait().unwrap();
+    assert!(status.success(), "{status}");
+    wait_for(&rx, "stopped");
+}
