@@ -85,3 +85,9 @@ class Policy:
         task: str | None = None,
     ) -> pa.Table:
         """Predictions for one log, in `mp-infer --out`'s schema."""
+
+def replay_requests(
+    path: str | PathLike[str], metadata: bytes, cameras: bool = False
+) -> list[tuple[int, str, str, bytes | None, str | None]]:
+    """A recorded session's requests to an mp-serve with this metadata
+    (msgpack), one per step: (step, object, placement, request, reason)."""

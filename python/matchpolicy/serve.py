@@ -14,6 +14,9 @@ task the library lacks) raises ``RuntimeError`` with the server's reason;
 a step the policy declines comes back with ``reply["refusal"]`` set and
 the poses ``None``. The protocol: docs/serving.md.
 
+``replay(sessions, url, csv=...)`` streams recorded sessions to a server
+step by step, as ``mp-serve replay`` does.
+
 Needs ``msgpack`` and ``websockets`` (``pip install msgpack websockets``).
 """
 
@@ -68,7 +71,10 @@ class Client:
         return self._metadata
 
     def infer(self, obs: dict) -> dict:
-        self._ws.send(packb(obs))
+        return self._infer_bytes(packb(obs))
+
+    def _infer_bytes(self, request: bytes) -> dict:
+        self._ws.send(request)
         reply = self._ws.recv(timeout=self._timeout)
         if isinstance(reply, str):
             raise RuntimeError(f"Error in inference server:\n{reply}")
@@ -84,4 +90,50 @@ class Client:
         self.close()
 
 
-__all__ = ["Client", "packb", "unpackb"]
+PHASES = ("pick", "preplace", "place")
+
+
+def replay(sessions, url: str = "ws://127.0.0.1:8000", csv: str | None = None, cameras: bool = False) -> list[dict]:
+    """Streams recorded sessions to a server as a robot would, step by step
+    at the keyframes' observations (``mp-serve replay``'s requests, from
+    ``mp-infer``'s front end; with ``cameras``, the camera form). One dict
+    per step and phase: ``episode``, ``step``, ``phase``, ``tcp`` ((4, 4) or
+    None), ``demo``, ``fitness``, ``message``. With ``csv``, also writes
+    ``mp-infer --csv``'s columns (the same numbers; floats in Python's
+    repr)."""
+    from . import _native
+
+    rows: list[dict] = []
+    with Client(url) as c:
+        meta = packb(c.get_server_metadata())
+        for path in sessions:
+            for step, _obj, _plc, req, why in _native.replay_requests(str(path), meta, cameras):
+                reply, error = None, why
+                if req is not None:
+                    try:
+                        reply = c._infer_bytes(req)
+                    except RuntimeError as e:
+                        error = str(e)
+                for phase in PHASES:
+                    tcp = None if reply is None else reply.get(phase)
+                    rows.append(
+                        {
+                            "episode": str(path),
+                            "step": step,
+                            "phase": phase,
+                            "tcp": None if tcp is None else np.asarray(tcp),
+                            "demo": None if reply is None else reply.get(f"{phase}_demo"),
+                            "fitness": None if reply is None else reply.get(f"{phase}_fitness"),
+                            "message": error if reply is None else reply.get("refusal"),
+                        }
+                    )
+    if csv is not None:
+        with open(csv, "w") as f:
+            f.write("episode,step,phase," + ",".join(f"m{r}{c}" for r in range(4) for c in range(4)) + "\n")
+            for r in rows:
+                if r["tcp"] is not None:
+                    f.write(f"{r['episode']},{r['step']},{r['phase']}," + ",".join(repr(float(x)) for x in r["tcp"].flatten()) + "\n")
+    return rows
+
+
+__all__ = ["Client", "packb", "replay", "unpackb"]

@@ -534,6 +534,55 @@ fn generate(py: Python<'_>, task: &str, out: PathBuf, episodes: u64, seed: u64) 
     })
 }
 
+/// One row of a session's replay requests: step, object, placement, the
+/// request's msgpack bytes, or why the step cannot be asked.
+type ReplayRow = (
+    u32,
+    String,
+    String,
+    Option<Py<pyo3::types::PyBytes>>,
+    Option<String>,
+);
+
+/// A recorded session's requests to an `mp-serve` whose metadata is
+/// `metadata` (msgpack bytes), one per step, through `mp-infer`'s front
+/// end (`mp-serve replay`'s, for `matchpolicy.serve.replay`); with
+/// `cameras`, the camera form.
+#[pyfunction]
+#[pyo3(signature = (path, metadata, cameras=false))]
+fn replay_requests(
+    py: Python<'_>,
+    path: PathBuf,
+    metadata: &[u8],
+    cameras: bool,
+) -> PyResult<Vec<ReplayRow>> {
+    let meta = mp_cli::serve::msgpack::decode(metadata).map_err(PyValueError::new_err)?;
+    let voxel = PolicyConfig::default().registration.voxel;
+    let reqs = py
+        .detach(|| {
+            let (profile, _) = Profile::for_recording(None, &path).map_err(|e| e.to_string())?;
+            mp_cli::serve::replay::step_requests(&path, &profile, &meta, voxel, cameras)
+        })
+        .map_err(|e| MatchPolicyError::new_err(format!("{}: {e}", path.display())))?;
+    Ok(reqs
+        .steps
+        .into_iter()
+        .map(|(step, object, placement, req)| match req {
+            Ok(r) => {
+                let bytes = mp_cli::serve::msgpack::to_bytes(&r);
+                (
+                    step,
+                    object,
+                    placement,
+                    Some(pyo3::types::PyBytes::new(py, &bytes).unbind()),
+                    None,
+                )
+            }
+            Err(e) => (step, object, placement, None, Some(e)),
+        })
+        .collect())
+}
+
 #[pymodule]
 fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("MatchPolicyError", m.py().get_type::<MatchPolicyError>())?;
@@ -545,5 +594,6 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(ingest, m)?)?;
     m.add_function(wrap_pyfunction!(content_hash, m)?)?;
     m.add_function(wrap_pyfunction!(generate, m)?)?;
+    m.add_function(wrap_pyfunction!(replay_requests, m)?)?;
     Ok(())
 }

@@ -100,3 +100,17 @@ def test_healthz_answers_on_the_same_port(server):
     _, port = server
     with urllib.request.urlopen(f"http://127.0.0.1:{port}/healthz", timeout=5) as r:
         assert r.status == 200 and r.read() == b"ok\n"
+
+
+def test_a_replay_from_python_gives_the_policys_poses(server, library, test_logs):
+    url, _ = server
+    logs = test_logs[:2]
+    rows = serve.replay(logs, url)
+    policy = mp.Policy(library, seeds=2)
+    for log in logs:
+        want = mp.poses(policy.predict(log))
+        got = np.stack([r["tcp"] for r in rows if r["episode"] == log])
+        assert got.shape == want.shape
+        assert np.array_equal(got, want), log
+    cams = serve.replay(logs[:1], url, cameras=True)
+    assert all(np.array_equal(a["tcp"], b["tcp"]) for a, b in zip(cams, rows))
