@@ -192,3 +192,46 @@ fn the_server_stays_up_through_bad_clients() {
         "{text:?}"
     );
 }
+
+/// A recording without masks, in the camera form with the gripper's pose
+/// and opening: the server segments the scene from geometry and chooses
+/// the parts as `mp-infer` does, to the bit.
+#[test]
+fn a_mask_free_recording_in_the_camera_form_gets_mp_infers_predictions() {
+    let dir = scratch("mask-free");
+    let t = mp_datasets::tasks::task("phone-on-base").unwrap();
+    let bare = Options {
+        no_masks: true,
+        ..Options::default()
+    };
+    let demos: Vec<PathBuf> = (0..2)
+        .map(|s| generate(&t, s, &bare, &dir.join("demos")).unwrap())
+        .collect();
+    let test = generate(&t, 100, &bare, &dir.join("test")).unwrap();
+    let lib = dir.join("lib");
+    let mut batch = mp_ingest::batch::Batch::open(&lib, Default::default(), Duration::from_secs(30)).unwrap();
+    for d in &demos {
+        batch.ingest(d, &mut |_| {}).unwrap();
+    }
+    let (url, _) = start(&lib, Limits::default());
+    let mut client = Client::connect(&url).unwrap();
+    let voxel = cfg().registration.voxel;
+    assert!(
+        replay(&test, &Profile::default(), &mut client, voxel, false).is_err(),
+        "a mask-free recording has no labelled clouds to send"
+    );
+    let rows = replay(&test, &Profile::default(), &mut client, voxel, true).unwrap();
+    let served = Served::load(&lib, &cfg()).unwrap();
+    let ep = infer_log(&test, &Profile::default(), &served.bank, &cfg(), None).unwrap();
+    assert_eq!(rows.len(), ep.predictions.len());
+    for (r, p) in rows.iter().zip(&ep.predictions) {
+        let (a, b) = (r.tcp.expect("a pose"), p.tcp.expect("a pose"));
+        assert_eq!(
+            mp_library::pose::to_row_major(&a),
+            mp_library::pose::to_row_major(&b),
+            "step {} {}: bit for bit",
+            p.step,
+            p.phase
+        );
+    }
+}

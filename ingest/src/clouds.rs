@@ -459,6 +459,59 @@ pub fn fuse_views(views: &mut [View], profile: &Profile, voxel: f64, front: &Fro
     (clouds, bands, removed)
 }
 
+/// The mask-free front end on one observation's decoded views (what
+/// `observe` runs per time for a recording without masks, at its first
+/// step): one scene cropped to the table and what stands on it, fused,
+/// the supporting plane and the gripper's own points removed (the
+/// profile's gripper mesh, else the built-in one with its fingers at
+/// `opening` metres, at `tcp`), and the rest split into instances.
+pub fn segment_views(
+    views: &mut [View],
+    profile: &Profile,
+    voxel: f64,
+    front: &FrontEnd,
+    tcp: Option<mp_library::Pose>,
+    opening: f64,
+) -> Result<BTreeMap<u32, PointCloud>, crate::segment::SegmentError> {
+    for v in views.iter_mut() {
+        v.ids = v
+            .depth
+            .iter()
+            .map(|&z| if z > 0.0 { crate::segment::SCENE } else { 0 })
+            .collect();
+    }
+    let table = crate::segment::crop_views(views);
+    let (mut clouds, _, _) = fuse_views(views, profile, voxel, front, false);
+    let scene = clouds.remove(&crate::segment::SCENE).unwrap_or_default();
+    let model = profile
+        .gripper_mesh
+        .as_ref()
+        .and_then(|p| crate::gripper_mesh::load(p).ok())
+        .unwrap_or_else(|| gripper_with_fingers_at(opening.clamp(0.0, 0.12) / 2.0 + 0.005));
+    let split = crate::segment::segment(
+        &scene,
+        tcp.map(|tcp| crate::segment::GripperAt { model: &model, tcp }),
+        voxel,
+        table,
+    )?;
+    let parts = split
+        .instances
+        .iter()
+        .map(|(id, c)| {
+            (
+                *id,
+                if front.prune {
+                    prune(c.clone(), voxel)
+                } else {
+                    c.clone()
+                },
+            )
+        })
+        .filter(|(_, c)| !c.is_empty())
+        .collect();
+    Ok(crate::segment::carry_ids(&BTreeMap::new(), parts))
+}
+
 /// Per requested time: every camera's images nearest to it, decoded, with
 /// their poses as recorded, and the depth of the frames after it fused in
 /// ([`temporal`]). A camera missing an image or with a broken one is left

@@ -83,7 +83,9 @@ fn color(cam: &Value, name: &str) -> Result<Option<Image>, String> {
 
 /// The cameras of a request as views, and its labels (instance id to
 /// name).
-pub fn views(req: &Value) -> Result<(Vec<View>, Labels), String> {
+/// Labels are `None` where the cameras carry no masks (the scene is then
+/// segmented from geometry).
+pub fn views(req: &Value) -> Result<(Vec<View>, Option<Labels>), String> {
     let Some(Value::Array(cams)) = req.get("cameras") else {
         return Err("'cameras' is a list of camera maps (docs/serving.md)".into());
     };
@@ -91,6 +93,7 @@ pub fn views(req: &Value) -> Result<(Vec<View>, Labels), String> {
         return Err(format!("{} cameras; 1 to {MAX_CAMERAS} are accepted", cams.len()));
     }
     let mut views = Vec::new();
+    let mut masked = Vec::new();
     for (c, cam) in cams.iter().enumerate() {
         let name = cam
             .get("name")
@@ -127,21 +130,26 @@ pub fn views(req: &Value) -> Result<(Vec<View>, Labels), String> {
                 .map(|z| (z * scale) as f32)
                 .collect(),
         };
-        let mask = array(cam, "mask", &name)?.ok_or_else(|| {
-            format!("camera {name}: no 'mask': the camera form needs instance masks and 'labels' for now")
-        })?;
-        if mask.shape != [h, w] || !matches!(mask.dtype.as_str(), "|u1" | "<u1" | "<u2" | "<u4") {
-            return Err(format!(
-                "camera {name}: 'mask' must be ({h}, {w}) uint8, uint16 or uint32, got {:?} {}",
-                mask.shape, mask.dtype
-            ));
-        }
-        let ids: Vec<u32> = mask
-            .to_f64()
-            .map_err(|e| format!("camera {name}: 'mask': {e}"))?
-            .into_iter()
-            .map(|v| v as u32)
-            .collect();
+        let ids: Vec<u32> = match array(cam, "mask", &name)? {
+            Some(mask) => {
+                if mask.shape != [h, w] || !matches!(mask.dtype.as_str(), "|u1" | "<u1" | "<u2" | "<u4") {
+                    return Err(format!(
+                        "camera {name}: 'mask' must be ({h}, {w}) uint8, uint16 or uint32, got {:?} {}",
+                        mask.shape, mask.dtype
+                    ));
+                }
+                masked.push(true);
+                mask.to_f64()
+                    .map_err(|e| format!("camera {name}: 'mask': {e}"))?
+                    .into_iter()
+                    .map(|v| v as u32)
+                    .collect()
+            }
+            None => {
+                masked.push(false);
+                vec![0; h * w]
+            }
+        };
         let rgb = match color(cam, &name)? {
             None => None,
             Some((ch, cw, px)) if (ch, cw) == (h, w) => Some(px),
@@ -157,31 +165,8 @@ pub fn views(req: &Value) -> Result<(Vec<View>, Labels), String> {
         if k.len() != 9 {
             return Err(format!("camera {name}: 'K' is 3x3"));
         }
-        let pose = array(cam, "pose", &name)?
+        let pose = pose_of(cam, "pose", &format!("camera {name}"))?
             .ok_or_else(|| format!("camera {name}: no 'pose' (world from the optical frame)"))?;
-        let m: [f64; 16] = pose
-            .to_f64()
-            .map_err(|e| format!("camera {name}: 'pose': {e}"))?
-            .try_into()
-            .map_err(|_| format!("camera {name}: 'pose' is 4x4"))?;
-        if !mp_library::pose::is_rigid(&m) {
-            return Err(format!("camera {name}: 'pose' is not a finite rigid transform"));
-        }
-        // The rotation as the sender holds it, where given: a pose rebuilt
-        // from a matrix is a rounding away from the one that made it.
-        let quaternion = array(cam, "pose_quaternion", &name)?
-            .and_then(|q| q.to_f64().ok())
-            .and_then(|q| <[f64; 4]>::try_from(q).ok())
-            .filter(|q| {
-                q.iter().all(|x| x.is_finite()) && (q.iter().map(|x| x * x).sum::<f64>() - 1.0).abs() < 1e-9
-            });
-        let pose: Pose = match quaternion {
-            Some([x, y, z, w]) => Pose::from_parts(
-                nalgebra::Translation3::new(m[3], m[7], m[11]),
-                nalgebra::UnitQuaternion::new_unchecked(nalgebra::Quaternion::new(w, x, y, z)),
-            ),
-            None => mp_library::pose::from_row_major(&m),
-        };
         views.push(View::from_parts(
             name,
             w,
@@ -192,6 +177,12 @@ pub fn views(req: &Value) -> Result<(Vec<View>, Labels), String> {
             ids,
             rgb,
         )?);
+    }
+    if masked.iter().any(|&m| m) != masked.iter().all(|&m| m) {
+        return Err("either every camera carries a 'mask' or none does".into());
+    }
+    if !masked.first().copied().unwrap_or(false) {
+        return Ok((views, None));
     }
     let labels = match req.get("labels") {
         Some(Value::Map(m)) => m
@@ -207,14 +198,61 @@ pub fn views(req: &Value) -> Result<(Vec<View>, Labels), String> {
                 }
             })
             .collect::<Result<Vec<_>, _>>()?,
-        _ => return Err("the camera form needs 'labels' (instance id to name) for now".into()),
+        _ => return Err("masked cameras need 'labels' (instance id to name)".into()),
     };
-    Ok((views, labels))
+    Ok((views, Some(labels)))
+}
+
+/// A pose from a (4, 4) array under `key`; its rotation from
+/// `<key>_quaternion` (x, y, z, w) where given, as the sender holds it (a
+/// pose rebuilt from a matrix is a rounding away from the one that made
+/// it).
+pub fn pose_of(v: &Value, key: &str, what: &str) -> Result<Option<Pose>, String> {
+    let Some(a) = array(v, key, what)? else {
+        return Ok(None);
+    };
+    let m: [f64; 16] = a
+        .to_f64()
+        .map_err(|e| format!("{what}: '{key}': {e}"))?
+        .try_into()
+        .map_err(|_| format!("{what}: '{key}' is 4x4"))?;
+    if !mp_library::pose::is_rigid(&m) {
+        return Err(format!("{what}: '{key}' is not a finite rigid transform"));
+    }
+    let quaternion = array(v, &format!("{key}_quaternion"), what)?
+        .and_then(|q| q.to_f64().ok())
+        .and_then(|q| <[f64; 4]>::try_from(q).ok())
+        .filter(|q| {
+            q.iter().all(|x| x.is_finite()) && (q.iter().map(|x| x * x).sum::<f64>() - 1.0).abs() < 1e-9
+        });
+    Ok(Some(match quaternion {
+        Some([x, y, z, w]) => Pose::from_parts(
+            nalgebra::Translation3::new(m[3], m[7], m[11]),
+            nalgebra::UnitQuaternion::new_unchecked(nalgebra::Quaternion::new(w, x, y, z)),
+        ),
+        None => mp_library::pose::from_row_major(&m),
+    }))
+}
+
+/// A pose as a request carries it: the (4, 4) matrix, and its quaternion.
+pub fn pose_values(key: &str, p: &Pose) -> [(Value, Value); 2] {
+    let q = p.rotation.quaternion();
+    [
+        (
+            Value::str(key),
+            NdArray::from_f64(vec![4, 4], &mp_library::pose::to_row_major(p)).to_value(),
+        ),
+        (
+            Value::str(format!("{key}_quaternion")),
+            NdArray::from_f64(vec![4], &[q.i, q.j, q.k, q.w]).to_value(),
+        ),
+    ]
 }
 
 /// A camera request's map for one view (what `mp-serve replay --cameras`
-/// sends): depth float32 metres, mask uint32, colour uint8.
-pub fn view_value(v: &View) -> Value {
+/// sends): depth float32 metres, the pose and its quaternion, colour
+/// uint8, and with `masked` the mask as uint32.
+pub fn view_value(v: &View, masked: bool) -> Value {
     let (w, h) = (v.width, v.height);
     let k = v.intrinsics();
     let mut m = vec![
@@ -224,6 +262,13 @@ pub fn view_value(v: &View) -> Value {
             NdArray::from_f32(vec![h, w], &v.depth).to_value(),
         ),
         (
+            Value::str("K"),
+            NdArray::from_f64(vec![3, 3], &[k[0], 0.0, k[2], 0.0, k[1], k[3], 0.0, 0.0, 1.0]).to_value(),
+        ),
+    ];
+    m.extend(pose_values("pose", &v.pose));
+    if masked {
+        m.push((
             Value::str("mask"),
             NdArray {
                 dtype: "<u4".into(),
@@ -231,20 +276,8 @@ pub fn view_value(v: &View) -> Value {
                 data: v.ids.iter().flat_map(|i| i.to_le_bytes()).collect(),
             }
             .to_value(),
-        ),
-        (
-            Value::str("K"),
-            NdArray::from_f64(vec![3, 3], &[k[0], 0.0, k[2], 0.0, k[1], k[3], 0.0, 0.0, 1.0]).to_value(),
-        ),
-        (
-            Value::str("pose"),
-            NdArray::from_f64(vec![4, 4], &mp_library::pose::to_row_major(&v.pose)).to_value(),
-        ),
-        (Value::str("pose_quaternion"), {
-            let q = v.pose.rotation.quaternion();
-            NdArray::from_f64(vec![4], &[q.i, q.j, q.k, q.w]).to_value()
-        }),
-    ];
+        ));
+    }
     if let Some(rgb) = &v.rgb {
         m.push((
             Value::str("color"),

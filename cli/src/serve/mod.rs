@@ -148,9 +148,10 @@ impl Served {
         };
         let decoded = t0.elapsed().as_secs_f64() * 1e3;
         let t1 = Instant::now();
+        let mut choice = None;
         let (ob, pl) = match req.parts {
             Parts::Clouds(o, p) => (o, p),
-            Parts::Cameras(mut views, labels) => {
+            Parts::Cameras(mut views, Some(labels), _) => {
                 let voxel = self.cfg.registration.voxel;
                 let front = mp_ingest::clouds::FrontEnd::from_env();
                 let (clouds, _, _) = mp_ingest::clouds::fuse_views(
@@ -171,26 +172,57 @@ impl Served {
                 };
                 (find(object)?, find(placement)?)
             }
+            Parts::Cameras(mut views, None, gripper) => {
+                // No masks: the scene split from geometry, and the step's
+                // parts chosen among its instances by the demos' looks.
+                let voxel = self.cfg.registration.voxel;
+                let front = mp_ingest::clouds::FrontEnd::from_env();
+                let (tcp, opening) = gripper.map_or((None, 0.08), |(p, o)| (Some(p), o));
+                let profile = mp_ingest::Profile::default();
+                let parts =
+                    mp_ingest::clouds::segment_views(&mut views, &profile, voxel, &front, tcp, opening)
+                        .map_err(|e| e.to_string())?;
+                let c =
+                    mp_infer::identity::choose(&self.bank, &req.task, req.step, object, placement, &parts)
+                        .map_err(|e| e.to_string())?;
+                choice = Some((c.object, c.placement, c.margin));
+                match (parts.get(&c.object), parts.get(&c.placement)) {
+                    (Some(o), Some(p)) => (o.clone(), p.clone()),
+                    _ => return Err("the chosen instances are not in the scene".into()),
+                }
+            }
         };
         let perceive_ms = t1.elapsed().as_secs_f64() * 1e3;
         let t2 = Instant::now();
         let preds = predict_step(&self.bank, &self.cfg, req.step, object, placement, &ob, &pl);
         let infer_ms = t2.elapsed().as_secs_f64() * 1e3;
-        Ok(reply(
+        let mut r = reply(
             &req.task,
             req.step,
             object,
             placement,
             &preds,
             [decoded, perceive_ms, infer_ms],
-        ))
+        );
+        if let (Value::Map(m), Some((o, p, margin))) = (&mut r, choice) {
+            m.push((Value::str("object_instance"), Value::UInt(o as u64)));
+            m.push((Value::str("placement_instance"), Value::UInt(p as u64)));
+            m.push((Value::str("choice_margin"), Value::F64(margin)));
+        }
+        Ok(r)
     }
 }
 
 /// What a request observed: the step's segmented clouds, or the cameras.
 pub enum Parts {
     Clouds(PointCloud, PointCloud),
-    Cameras(Vec<mp_ingest::perception::View>, camera::Labels),
+    /// The views, their masks' labels (`None`: no masks), and the
+    /// gripper's TCP pose and opening (metres) where given.
+    Cameras(
+        Vec<mp_ingest::perception::View>,
+        Option<camera::Labels>,
+        Option<(Pose, f64)>,
+    ),
 }
 
 /// A request, decoded and checked.
@@ -223,7 +255,17 @@ pub fn parse(request: &[u8]) -> Result<Request, String> {
     };
     let parts = if req.get("cameras").is_some() {
         let (views, labels) = camera::views(&req)?;
-        Parts::Cameras(views, labels)
+        let tcp = camera::pose_of(&req, "tcp", "the gripper")?;
+        let opening = match req.get("opening") {
+            None | Some(Value::Nil) => None,
+            Some(v) => Some(
+                v.as_f64()
+                    .filter(|o| o.is_finite() && *o >= 0.0)
+                    .ok_or("'opening' is the gripper's opening in metres")?,
+            ),
+        };
+        let gripper = tcp.map(|t| (t, opening.unwrap_or(0.08)));
+        Parts::Cameras(views, labels, gripper)
     } else {
         Parts::Clouds(cloud(&req, "object")?, cloud(&req, "placement")?)
     };

@@ -49,8 +49,13 @@ pub fn step_requests(
 ) -> Result<StepRequests, String> {
     let session = Session::open(path, profile).map_err(|e| e.to_string())?;
     let task = session.task.clone().ok_or("no task in the log")?;
-    if profile.geometric(&session.cameras).map_err(|e| e.to_string())? {
-        return Err("the replay of a recording without masks is not supported yet (mp-infer runs it)".into());
+    let geometric = profile.geometric(&session.cameras).map_err(|e| e.to_string())?;
+    if geometric && !cameras {
+        return Err(
+            "a recording without masks is replayed in the camera form only (--cameras): its instances are found \
+             by the server"
+                .into(),
+        );
     }
     let served = steps(metadata, &task);
     if served.is_empty() {
@@ -63,6 +68,11 @@ pub fn step_requests(
         (Vec::new(), Vec::new())
     } else {
         observe_split(&session, profile, &times, voxel, &mut warnings)
+    };
+    let openings = if geometric {
+        mp_ingest::keyframes::opening(&session, profile).unwrap_or_default()
+    } else {
+        Vec::new()
     };
     let images = if cameras {
         mp_ingest::clouds::views(&session, profile, &times, &mut warnings)
@@ -89,19 +99,39 @@ pub fn step_requests(
                     .filter(|c| c.len() >= 3)
             };
             if cameras {
-                let req = (step as usize)
-                    .checked_sub(1)
-                    .and_then(|i| images.get(i))
-                    .map(|v| {
-                        Value::Map(vec![
+                let k = (step as usize).checked_sub(1);
+                let req = k
+                    .and_then(|i| images.get(i).zip(times.get(i)))
+                    .map(|(v, &t)| {
+                        let mut m = vec![
                             (Value::str("task"), Value::str(task.clone())),
                             (Value::str("step"), Value::UInt(step as u64)),
                             (
                                 Value::str("cameras"),
-                                Value::Array(v.iter().map(super::camera::view_value).collect()),
+                                Value::Array(
+                                    v.iter()
+                                        .map(|v| super::camera::view_value(v, !geometric))
+                                        .collect(),
+                                ),
                             ),
-                            (Value::str("labels"), labels.clone()),
-                        ])
+                        ];
+                        if geometric {
+                            // The gripper as the front end takes it from the
+                            // recording: its TF pose, and the opening
+                            // nearest the observation.
+                            if let Ok(tcp) = session.tf.lookup(profile.world(), profile.gripper(), t) {
+                                m.extend(super::camera::pose_values("tcp", &tcp));
+                            }
+                            let opening = openings
+                                .iter()
+                                .filter(|o| o.1.is_finite())
+                                .min_by_key(|(s, _)| s.abs_diff(t))
+                                .map_or(0.08, |o| o.1.clamp(0.0, 0.12));
+                            m.push((Value::str("opening"), Value::F64(opening)));
+                        } else {
+                            m.push((Value::str("labels"), labels.clone()));
+                        }
+                        Value::Map(m)
                     })
                     .ok_or_else(|| "the log does not show this step's scene".to_owned());
                 return (step, object, placement, req);
