@@ -446,17 +446,16 @@ impl Fifo {
     /// Runs `f` when every request that arrived before it is done; `None`
     /// (and `f` not run) when more than `limit` are already waiting.
     pub fn run<T>(&self, limit: usize, f: impl FnOnce() -> T) -> Option<T> {
+        // A full queue refuses at once, without a ticket (two arrivals may
+        // both pass and exceed it by one each: it bounds, not counts).
+        {
+            let serving = self.serving.lock().unwrap_or_else(|e| e.into_inner());
+            if self.next.load(Ordering::SeqCst).saturating_sub(*serving) > limit {
+                return None;
+            }
+        }
         let ticket = self.next.fetch_add(1, Ordering::SeqCst);
         let mut serving = self.serving.lock().unwrap_or_else(|e| e.into_inner());
-        if ticket.saturating_sub(*serving) > limit {
-            // Give the ticket back by serving it at once: the queue moves on.
-            while *serving != ticket {
-                serving = self.turn.wait(serving).unwrap_or_else(|e| e.into_inner());
-            }
-            *serving += 1;
-            self.turn.notify_all();
-            return None;
-        }
         while *serving != ticket {
             serving = self.turn.wait(serving).unwrap_or_else(|e| e.into_inner());
         }
@@ -725,4 +724,47 @@ pub fn reply_pose(reply: &Value, phase: Phase) -> Option<Pose> {
         ),
         None => mp_library::pose::from_row_major(&m),
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Requests run one at a time in arrival order, and a full queue
+    /// refuses at once rather than after the requests ahead.
+    #[test]
+    fn the_queue_serves_in_arrival_order_and_refuses_when_full() {
+        let q = Arc::new(Fifo::default());
+        let order = Arc::new(std::sync::Mutex::new(Vec::new()));
+        let (go, wait) = std::sync::mpsc::channel::<()>();
+        let first = {
+            let q = q.clone();
+            std::thread::spawn(move || {
+                q.run(8, || {
+                    let _ = wait.recv();
+                })
+            })
+        };
+        std::thread::sleep(Duration::from_millis(50));
+        let later: Vec<_> = (1..=3)
+            .map(|i| {
+                let (q, order) = (q.clone(), order.clone());
+                let h = std::thread::spawn(move || q.run(8, || order.lock().unwrap().push(i)));
+                std::thread::sleep(Duration::from_millis(30));
+                h
+            })
+            .collect();
+        let t = Instant::now();
+        assert!(q.run(2, || ()).is_none(), "four ahead of a limit of two");
+        assert!(
+            t.elapsed() < Duration::from_millis(100),
+            "refused without waiting"
+        );
+        go.send(()).unwrap();
+        assert!(first.join().unwrap().is_some());
+        for h in later {
+            assert!(h.join().unwrap().is_some());
+        }
+        assert_eq!(*order.lock().unwrap(), vec![1, 2, 3]);
+    }
 }
