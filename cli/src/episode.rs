@@ -10,7 +10,7 @@ use mp_infer::policy::{DemoBank, Episode, PolicyConfig, Prediction, StepScene, p
 use mp_ingest::clouds::{CameraFrame, observe_frames, observe_split};
 use mp_ingest::demos::observation_times;
 use mp_ingest::{Profile, Session, keyframes};
-use mp_library::Phase;
+use mp_library::{Phase, PointCloud};
 
 /// Runs the policy on one log.
 ///
@@ -67,14 +67,7 @@ pub fn infer_log(
             );
             continue;
         };
-        let find = |name: &str| {
-            session
-                .labels
-                .iter()
-                .find(|(_, n)| *n == name)
-                .and_then(|(id, _)| view.get(id))
-                .filter(|c| c.len() >= 3)
-        };
+        let find = |name: &str| labelled(&session, view, name);
         // Without labels, or where the library's parts have no label
         // names (demos recorded without masks), the instances that look
         // like the demos' parts. A labelled scene without the named part
@@ -154,6 +147,22 @@ pub fn infer_log(
         warnings,
         segmented,
     })
+}
+
+/// The cloud of the part labelled `name` in one observation, if it is in
+/// view (three points at least): how a masked recording's step finds its
+/// object and placement.
+pub fn labelled<'a>(
+    session: &Session,
+    view: &'a BTreeMap<u32, PointCloud>,
+    name: &str,
+) -> Option<&'a PointCloud> {
+    session
+        .labels
+        .iter()
+        .find(|(_, n)| *n == name)
+        .and_then(|(id, _)| view.get(id))
+        .filter(|c| c.len() >= 3)
 }
 
 /// Per step, every camera's frame; and the recording's instance labels.

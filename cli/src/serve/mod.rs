@@ -343,10 +343,6 @@ fn cloud(req: &Value, part: &str) -> Result<PointCloud, String> {
     })
 }
 
-fn pose_value(p: &Pose) -> Value {
-    NdArray::from_f64(vec![4, 4], &mp_library::pose::to_row_major(p)).to_value()
-}
-
 fn reply(task: &str, step: u32, object: &str, placement: &str, preds: &[Prediction], ms: [f64; 3]) -> Value {
     let mut m = vec![
         (Value::str("task"), Value::str(task)),
@@ -367,20 +363,15 @@ fn reply(task: &str, step: u32, object: &str, placement: &str, preds: &[Predicti
                     .unwrap_or_else(|| "no confident action".to_owned()),
             );
         }
-        m.push((
-            Value::str(name.clone()),
-            tcp.as_ref().map_or(Value::Nil, pose_value),
-        ));
-        // The rotation as the policy holds it (a unit quaternion x, y, z,
-        // w): rebuilt from it, a client's pose is the server's to the bit,
-        // where a rotation matrix read back is a rounding away.
-        m.push((
-            Value::str(format!("{name}_quaternion")),
-            tcp.as_ref().map_or(Value::Nil, |t| {
-                let q = t.rotation.quaternion();
-                NdArray::from_f64(vec![4], &[q.i, q.j, q.k, q.w]).to_value()
-            }),
-        ));
+        // With the rotation as the policy holds it (a unit quaternion):
+        // rebuilt from it, a client's pose is the server's to the bit.
+        match &tcp {
+            Some(t) => m.extend(camera::pose_values(&name, t)),
+            None => m.extend([
+                (Value::str(name.clone()), Value::Nil),
+                (Value::str(format!("{name}_quaternion")), Value::Nil),
+            ]),
+        }
         m.push((
             Value::str(format!("{name}_demo")),
             p.map_or(Value::Nil, |p| Value::str(p.demo.clone())),
@@ -703,27 +694,11 @@ pub fn request(task: &str, step: u32, object: &PointCloud, placement: &PointClou
 }
 
 /// The reply's pose for a phase, if it has one: its translation, and its
-/// rotation from the quaternion where the reply carries one.
+/// rotation from the quaternion the reply carries.
 pub fn reply_pose(reply: &Value, phase: Phase) -> Option<Pose> {
-    let name = phase.to_string();
-    let a = NdArray::from_value(reply.get(&name)?)?.ok()?;
-    let m: [f64; 16] = a.to_f64().ok()?.try_into().ok()?;
-    if !mp_library::pose::is_rigid(&m) {
-        return None;
-    }
-    let quaternion = reply
-        .get(&format!("{name}_quaternion"))
-        .and_then(NdArray::from_value)
-        .and_then(Result::ok)
-        .and_then(|q| q.to_f64().ok())
-        .and_then(|q| <[f64; 4]>::try_from(q).ok());
-    Some(match quaternion {
-        Some([x, y, z, w]) => Pose::from_parts(
-            nalgebra::Translation3::new(m[3], m[7], m[11]),
-            nalgebra::UnitQuaternion::new_unchecked(nalgebra::Quaternion::new(w, x, y, z)),
-        ),
-        None => mp_library::pose::from_row_major(&m),
-    })
+    camera::pose_of(reply, &phase.to_string(), "the reply")
+        .ok()
+        .flatten()
 }
 
 #[cfg(test)]

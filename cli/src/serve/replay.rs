@@ -91,12 +91,7 @@ pub fn step_requests(
         .map(|(step, object, placement)| {
             let find = |name: &str| {
                 let view = (step as usize).checked_sub(1).and_then(|i| views.get(i))?;
-                session
-                    .labels
-                    .iter()
-                    .find(|(_, n)| *n == name)
-                    .and_then(|(id, _)| view.get(id))
-                    .filter(|c| c.len() >= 3)
+                crate::episode::labelled(&session, view, name)
             };
             if cameras {
                 let k = (step as usize).checked_sub(1);
