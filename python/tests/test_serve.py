@@ -80,6 +80,37 @@ def test_a_demos_own_scene_gets_that_demos_pick(server, library):
     assert reply["pick_demo"] and reply["server_timing"]["infer_ms"] > 0
 
 
+def test_openpis_own_client_talks_to_the_server(server, library):
+    """openpi's WebsocketClientPolicy, unchanged: it reads the metadata
+    first, packs numpy arrays its own way, gets the reply our client gets,
+    and a refusal as its RuntimeError."""
+    wcp = pytest.importorskip("openpi_client.websocket_client_policy")
+    url, _ = server
+    samples = mp.Library(library).samples().to_pylist()
+    pick = next(s for s in samples if s["phase"] == "pick")
+    place = next(s for s in samples if s["phase"] == "place" and s["episode"] == pick["episode"])
+    obs = {
+        "task": "phone-on-base",
+        "step": 1,
+        "object_points": np.asarray(pick["b_points"], dtype=np.float32),
+        "object_colors": np.asarray(pick["b_colors"], dtype=np.uint8),
+        "placement_points": np.asarray(place["a_points"], dtype=np.float32),
+        "placement_colors": np.asarray(place["a_colors"], dtype=np.uint8),
+    }
+    policy = wcp.WebsocketClientPolicy(url)
+    assert policy.get_server_metadata()["server"] == "matchpolicy"
+    got = policy.infer(obs)
+    with serve.Client(url) as c:
+        want = c.infer(obs)
+    assert got["refusal"] is None, got["refusal"]
+    for k in ("pick", "preplace", "place"):
+        assert np.array_equal(np.asarray(got[k]), np.asarray(want[k])), k
+    assert got["pick_demo"] == want["pick_demo"]
+    with pytest.raises(RuntimeError, match="not in the library"):
+        policy.infer({**obs, "task": "fold-laundry"})
+    assert policy.infer(obs)["pick_demo"] == want["pick_demo"]
+
+
 def test_bad_requests_are_refused_and_the_connection_goes_on(server):
     url, _ = server
     with serve.Client(url) as c:
