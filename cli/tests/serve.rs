@@ -1,6 +1,7 @@
-//! `mp-serve` as a process: SIGHUP reloads a changed library, a damaged
-//! one is refused while the old one keeps serving, and SIGTERM answers the
-//! requests in flight before the process exits 0.
+//! `mp-serve` as a process: SIGHUP (or, with `--watch`, a change to its
+//! files) reloads a changed library, a damaged one is refused while the
+//! old one keeps serving, and SIGTERM answers the requests in flight
+//! before the process exits 0.
 
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
@@ -125,4 +126,50 @@ fn sighup_reloads_a_damaged_library_is_refused_and_sigterm_drains() {
     let status = child.wait().unwrap();
     assert!(status.success(), "{status}");
     wait_for(&rx, "stopped");
+}
+
+#[test]
+fn watch_reloads_a_changed_library_without_a_signal() {
+    let dir = scratch("watch");
+    let task = mp_datasets::tasks::task("phone-on-base").unwrap();
+    let demos: Vec<PathBuf> = (0..2)
+        .map(|s| generate(&task, s, &Options::default(), &dir.join("demos")).unwrap())
+        .collect();
+    let lib = dir.join("lib");
+    ingest(&lib, &demos[0]);
+    let mut child = Command::new(env!("CARGO_BIN_EXE_mp-serve"))
+        .args([
+            "--library",
+            lib.to_str().unwrap(),
+            "--bind",
+            "127.0.0.1:0",
+            "--seeds",
+            "1",
+            "--watch",
+        ])
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let rx = lines(child.stderr.take().unwrap());
+    let started = wait_for(&rx, " on ws://");
+    let url = started[started.find("ws://").unwrap()..].trim().to_owned();
+    assert_eq!(demos_per_key(&url), vec![1, 1, 1]);
+
+    // A demo added: seen and served, with no signal sent.
+    ingest(&lib, &demos[1]);
+    wait_for(&rx, "mp-serve: reloaded");
+    assert_eq!(demos_per_key(&url), vec![2, 2, 2]);
+
+    // A damaged file: refused once, the library before it served on; once
+    // it is gone, the library is loaded again.
+    let bad = lib.join("task=phone-on-base").join("0000000000000000.parquet");
+    std::fs::write(&bad, b"PAR1 not a parquet file").unwrap();
+    wait_for(&rx, "not reloaded");
+    assert_eq!(demos_per_key(&url), vec![2, 2, 2]);
+    std::fs::remove_file(&bad).unwrap();
+    wait_for(&rx, "mp-serve: reloaded");
+    assert_eq!(demos_per_key(&url), vec![2, 2, 2]);
+
+    signal(&child, "-TERM");
+    assert!(child.wait().unwrap().success());
 }
