@@ -173,3 +173,59 @@ fn watch_reloads_a_changed_library_without_a_signal() {
     signal(&child, "-TERM");
     assert!(child.wait().unwrap().success());
 }
+
+/// A bounded soak: four clients, every third request a fault (malformed
+/// msgpack, a wrong shape, a NaN, a message over the limit, a client that
+/// hangs up mid-request). Every fault gets its error reply, every valid
+/// request its action, and the server is up after it with its resident
+/// memory within a bound.
+#[test]
+fn a_soak_with_faults_answers_everything_and_the_server_stays_up() {
+    let dir = scratch("soak");
+    let task = mp_datasets::tasks::task("phone-on-base").unwrap();
+    let demo = generate(&task, 0, &Options::default(), &dir.join("demos")).unwrap();
+    let test = generate(&task, 100, &Options::default(), &dir.join("test")).unwrap();
+    let lib = dir.join("lib");
+    ingest(&lib, &demo);
+    let mut child = Command::new(env!("CARGO_BIN_EXE_mp-serve"))
+        .args([
+            "--library",
+            lib.to_str().unwrap(),
+            "--bind",
+            "127.0.0.1:0",
+            "--seeds",
+            "1",
+            "--max-request-mib",
+            "16",
+        ])
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let rx = lines(child.stderr.take().unwrap());
+    let started = wait_for(&rx, " on ws://");
+    let url = started[started.find("ws://").unwrap()..].trim().to_owned();
+    let metadata = Client::connect(&url).unwrap().metadata;
+    let reqs = step_requests(&test, &Profile::default(), &metadata, 0.004, false).unwrap();
+    let pool: Vec<Value> = reqs.steps.iter().filter_map(|s| s.3.clone().ok()).collect();
+    assert!(!pool.is_empty());
+
+    let requests = 45;
+    let run = mp_cli::serve::load::run(&url, &pool, 4, requests, Some(3)).unwrap();
+    let sent: usize = run.faults.iter().map(|f| f.1).sum();
+    assert_eq!(sent, requests / 3);
+    for (kind, n, answered) in &run.faults {
+        assert!(*n > 0, "no {kind} fault sent");
+        assert_eq!(n, answered, "{kind}: {answered} of {n} got the error reply");
+    }
+    assert_eq!(run.failed, 0);
+    assert_eq!(run.served + run.refused, requests - sent);
+    assert_eq!(run.refused, 0, "a valid request was refused");
+
+    // Still up and answering, within its memory.
+    assert!(child.try_wait().unwrap().is_none(), "the server exited");
+    assert_eq!(demos_per_key(&url), vec![1, 1, 1]);
+    let rss_mib = mp_cli::serve::load::peak_rss_kb(child.id()).unwrap() / 1024;
+    assert!(rss_mib < 256, "peak resident memory {rss_mib} MiB");
+    signal(&child, "-TERM");
+    assert!(child.wait().unwrap().success());
+}
