@@ -104,6 +104,29 @@ fn a_profile_without_masks_ingests_and_masks_required_fail_clearly() {
     );
 }
 
+/// The generator's own profile for a mask-free recording (renamed topics,
+/// no mask, no labels topic) ingests the recording it sits beside.
+#[test]
+fn a_generated_profile_without_masks_ingests_its_recording() {
+    let dir = scratch("own-profile");
+    let t = mp_datasets::tasks::task("phone-on-base").unwrap();
+    let opts = Options {
+        no_masks: true,
+        profile: true,
+        ..Options::default()
+    };
+    let log = generate(&t, 6, &opts, &dir).unwrap();
+    let (profile, from) = Profile::for_recording(None, &log).unwrap();
+    assert!(from.is_some(), "the recording's own profile is found");
+    assert!(
+        profile
+            .cameras
+            .as_ref()
+            .is_some_and(|c| c.values().all(|t| t.mask.is_none()))
+    );
+    assert_eq!(samples(&log, &profile).unwrap().len(), 3);
+}
+
 /// One mask-free demo, one mask-free test episode: the policy finds the
 /// object and placement among the instances (distractors included) and
 /// predicts every keyframe within 1 cm and 10° of the expert's.

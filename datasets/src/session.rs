@@ -201,14 +201,6 @@ pub fn generate(task: &Task, seed: u64, opts: &Options, out: &Path) -> Result<Pa
             opts.width, opts.height
         )));
     }
-    if opts.no_masks && opts.profile {
-        // A session profile names each camera's mask topic, and reading
-        // one requires it.
-        return Err(SessionError::Option(
-            "--no-masks and --profile do not go together: a session profile names a mask topic per camera"
-                .into(),
-        ));
-    }
     if !(0.0..=0.3).contains(&opts.size_jitter) {
         return Err(SessionError::Option(format!(
             "--size-jitter must be 0 to 0.3, got {}",
@@ -289,7 +281,7 @@ pub fn generate(task: &Task, seed: u64, opts: &Options, out: &Path) -> Result<Pa
     if opts.profile || opts.foxglove {
         let p = out.join(format!("{stem}.profile.toml"));
         let mut text = if opts.profile {
-            profile_toml(&naming, &scene.cameras, opts.compressed)
+            profile_toml(&naming, &scene.cameras, opts.compressed, opts.no_masks)
         } else {
             String::from("# Session profile for this recording (see recording-conventions.md)\n")
         };
@@ -737,29 +729,35 @@ fn write_frame(
     Ok(())
 }
 
-fn profile_toml(naming: &Naming, cameras: &[Camera], compressed: bool) -> String {
+/// The recording's own profile; without masks it names no mask topic and
+/// no labels topic, as a RealSense rig's profile would.
+fn profile_toml(naming: &Naming, cameras: &[Camera], compressed: bool, no_masks: bool) -> String {
     let mut s = String::from("# Session profile for this recording (see recording-conventions.md)\n");
     s += &format!(
         "world_frame = \"{}\"\ngripper_frame = \"{}\"\n",
         naming.world, naming.tcp
     );
     s += "gripper_joints = [\"left_finger_joint\", \"right_finger_joint\"]\n";
+    s += &format!("joint_states_topic = \"{}\"\n", naming.topic("/joint_states"));
+    if !no_masks {
+        s += &format!("labels_topic = \"{}\"\n", naming.topic("/labels"));
+    }
     s += &format!(
-        "joint_states_topic = \"{}\"\nlabels_topic = \"{}\"\nkeyframes_topic = \"{}\"\ntask_topic = \"{}\"\n",
-        naming.topic("/joint_states"),
-        naming.topic("/labels"),
+        "keyframes_topic = \"{}\"\ntask_topic = \"{}\"\n",
         naming.topic("/keyframes"),
         naming.topic("/task")
     );
     for c in cameras {
         s += &format!(
-            "\n[cameras.{n}]\ncolor = \"{}\"\ndepth = \"{}\"\ninfo = \"{}\"\nmask = \"{}\"\n",
+            "\n[cameras.{n}]\ncolor = \"{}\"\ndepth = \"{}\"\ninfo = \"{}\"\n",
             naming.image_topic(&c.name, "color", compressed),
             naming.image_topic(&c.name, "depth", compressed),
             naming.image_topic(&c.name, "info", compressed),
-            naming.image_topic(&c.name, "mask", compressed),
             n = c.name
         );
+        if !no_masks {
+            s += &format!("mask = \"{}\"\n", naming.image_topic(&c.name, "mask", compressed));
+        }
     }
     s
 }

@@ -224,5 +224,12 @@ fn no_masks_records_no_mask_topics_and_no_labels() {
         profile: true,
         ..small()
     };
-    assert!(generate(&t, 3, &both, &b).is_err());
+    let c = tmp("unmasked-profile");
+    generate(&t, 3, &both, &c).unwrap();
+    let profile = std::fs::read_to_string(c.join("stack-blocks-0003.profile.toml")).unwrap();
+    assert!(profile.contains("[cameras."), "{profile}");
+    assert!(
+        !profile.contains("mask") && !profile.contains("labels_topic"),
+        "{profile}"
+    );
 }

@@ -56,7 +56,8 @@ enum Command {
         /// and joint states only, as a robot's own bag records (the sidecar
         /// keeps the labels). mp-ingest and mp-infer segment them from
         /// geometry and colour (`--segment auto` picks that by itself).
-        #[arg(long, conflicts_with = "profile")]
+        /// With `--profile`, the profile names no mask and no labels topic.
+        #[arg(long)]
         no_masks: bool,
         /// Publish /keyframes annotations (pick, preplace, place).
         #[arg(long)]
