@@ -234,6 +234,27 @@ pub fn observe_split(
     (clouds, splits)
 }
 
+/// [`observe_split`], with every camera's frame of each time kept for a
+/// viewer (`mp-ingest --inspect --rerun`).
+pub fn observe_split_frames(
+    session: &Session,
+    profile: &Profile,
+    times: &[Nanos],
+    voxel: f64,
+    warnings: &mut Vec<String>,
+) -> (Vec<Vec<CameraFrame>>, Vec<Split>) {
+    let (_, frames, splits) = observed(
+        session,
+        profile,
+        times,
+        voxel,
+        &FrontEnd::from_env(),
+        warnings,
+        true,
+    );
+    (frames, splits)
+}
+
 /// What one camera saw at an observation, as a viewer shows it: the
 /// images the front end used and the labelled points it removed.
 pub struct CameraFrame {
@@ -251,6 +272,35 @@ pub struct CameraFrame {
     /// World points of labelled pixels the front end removed (spilled
     /// labels, flying points, disagreements between cameras), voxelised.
     pub removed: Vec<[f32; 3]>,
+}
+
+impl CameraFrame {
+    /// The frame's pixels labelled by the instance they fell into (`reach`
+    /// metres from one of its points), 0 elsewhere: a mask-free scene's
+    /// split drawn back on the images, so that a viewer shows in each
+    /// camera the instances it shows in the world.
+    pub fn label_by(&mut self, instances: &BTreeMap<u32, PointCloud>, reach: f64) {
+        let mut points = Vec::new();
+        let mut owner = Vec::new();
+        for (&id, c) in instances {
+            points.extend(crate::grid::points_of(c));
+            owner.extend(std::iter::repeat_n(id, c.len()));
+        }
+        let grid = Grid::new(&points, reach);
+        let [fx, fy, cx, cy] = self.k;
+        for (i, id) in self.ids.iter_mut().enumerate() {
+            let z = self.depth.get(i).copied().unwrap_or(0.0) as f64;
+            *id = 0;
+            if z <= 0.0 || fx == 0.0 || fy == 0.0 {
+                continue;
+            }
+            let (u, v) = ((i % self.width) as f64, (i / self.width) as f64);
+            let local = nalgebra::Point3::new((u - cx) / fx * z, (v - cy) / fy * z, z);
+            if let Some(j) = grid.nearest(&points, &(self.pose * local)) {
+                *id = owner[j];
+            }
+        }
+    }
 }
 
 /// [`observe`], with every camera's frame of each time kept for a viewer.

@@ -10,7 +10,8 @@ table naming the library's demos with the winner starred; and the library
 recording's camera frames of each demo step.
 
 usage: check_rrd.py LIBRARY_DIR INFERENCE.rrd LIBRARY.rrd
-                    [TWO_STEP_LIBRARY TWO_STEP.rrd MAX_MB [NO_SOURCE.rrd]]
+                    [TWO_STEP_LIBRARY TWO_STEP.rrd MAX_MB [NO_SOURCE.rrd
+                    [NO_MASKS.rrd [INSPECTION.rrd]]]]
 """
 
 import os
@@ -198,6 +199,31 @@ def main(library, inference_rrd, library_rrd, *extra):
         chosen = [l for l in lines if "object = instance" in l and "placement = instance" in l]
         assert chosen, lines[:5]
         print(f"rrd: a log without masks shows {len(parts)} instances, the plane and gripper points, and its choice ({chosen[0].split(': ', 1)[1]})")
+    if len(extra) >= 6:
+        # mp-ingest --inspect --rerun: the instances in the world and the
+        # same ids in every camera's mask, one tick per input.
+        ins = extra[5]
+        verify(ins)
+        pts = points_per_entity(ins)
+        parts = {e.rsplit("/", 1)[1] for e, c in pts.items() if e.startswith("/world/scene/instances/") and max(c) > 50}
+        assert len(parts) >= 2, sorted(pts)
+        columns = logged(ins)
+        cams = check_cameras(columns, "/world/cameras", 1, ins)
+        ids = set()
+        for c in cams:
+            # Each row holds one buffer, a list of its bytes.
+            for row in columns[f"/world/cameras/{c}/image/mask"]["SegmentationImage:buffer"]:
+                raw = bytes(row[0])
+                ids |= {int.from_bytes(raw[i:i + 2], "little") for i in range(0, len(raw), 2)}
+        instances = {int(p) for p in parts}
+        assert instances <= ids and ids - {0} <= {int(e.rsplit("/", 1)[1]) for e in pts if e.startswith("/world/scene/instances/")}, (ids, instances)
+        ctx = str(columns["/world/cameras"].get("AnnotationContext:context"))
+        assert all(f"instance {i}" in ctx for i in instances), ctx[:300]
+        v = views(ins)
+        assert v.get("instances") == "TextLog" and any(n.startswith("scene") and c == "3D" for n, c in v.items()), v
+        lines = texts(columns, "/log", "TextLog:text")
+        assert sum(": #" in l for l in lines) >= len(parts), lines[:5]
+        print(f"rrd: an inspection shows {len(parts)} instances in the world and the same ids in {len(cams)} cameras' masks")
 
 
 if __name__ == "__main__":

@@ -23,7 +23,8 @@ pub mod library;
 pub mod sink;
 
 pub use camera::CameraView;
-pub use episode::{CandidateView, EpisodeView, PhaseView, Segmented, StepView, log_episode};
+pub use episode::{CandidateView, EpisodeView, PhaseView, Segmented, StepView, log_episode, log_scene};
+pub use rerun::RecordingStream;
 pub use sink::{Layout, Sink, VizError, finish, open};
 
 /// Colors that tell the two parts of a combined cloud apart.

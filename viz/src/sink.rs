@@ -76,6 +76,9 @@ pub enum Layout {
     /// Demo samples of a library, and the frames they were cut from:
     /// (view name, entity of a camera's image).
     Library { cameras: Vec<(String, String)> },
+    /// Recordings inspected (`mp-ingest --inspect --rerun`): the segmented
+    /// scene over the cameras' views, the instance list beside them.
+    Inspection { cameras: Vec<String> },
 }
 
 /// Per camera (name, image entity): its colour under the mask in one tab
@@ -152,6 +155,26 @@ fn blueprint(layout: &Layout) -> Blueprint {
             Horizontal::new([left, right])
                 .with_column_shares([3.0, 2.0])
                 .into()
+        }
+        Layout::Inspection { cameras } => {
+            let scene: ContainerLike = Spatial3DView::new(
+                "scene: instances in their own colours, the plane's band (grey), the gripper's points (magenta)",
+            )
+            .with_origin("world")
+            .with_contents(["world/scene/**"])
+            .into();
+            let grid = camera_grid(
+                cameras
+                    .iter()
+                    .map(|c| (c.clone(), format!("world/cameras/{c}/image")))
+                    .collect(),
+            );
+            let left: ContainerLike = match grid {
+                Some(g) => Vertical::new([scene, g]).with_row_shares([3.0, 2.0]).into(),
+                None => scene,
+            };
+            let log: ContainerLike = TextLogView::new("instances").with_origin("log").into();
+            Horizontal::new([left, log]).with_column_shares([3.0, 2.0]).into()
         }
         Layout::Library { cameras } => {
             let scene: ContainerLike = Spatial3DView::new("demo sample P_ab")

@@ -55,6 +55,22 @@ struct Args {
     /// has one, geometric otherwise).
     #[arg(long, value_name = "MODE", value_parser = ["auto", "masks", "geometric"])]
     segment: Option<String>,
+    /// With --inspect: write a Rerun recording of each input's first
+    /// observation (open it with `rerun FILE`): the cameras' images and,
+    /// segmented without masks, each instance in its own colour, the
+    /// plane's band (grey) and the gripper's own points (magenta), one
+    /// input per tick.
+    #[cfg(feature = "rerun")]
+    #[arg(long, value_name = "FILE.rrd", requires = "inspect")]
+    rerun: Option<PathBuf>,
+}
+
+/// What `--inspect --rerun` shows of one input: its first observation's
+/// camera frames and segmentation, and the instance lines printed.
+struct Inspection {
+    frames: Vec<mp_ingest::clouds::CameraFrame>,
+    split: Option<mp_ingest::segment::Segmentation>,
+    lines: Vec<String>,
 }
 
 fn segment_mode(s: &Option<String>) -> Option<mp_ingest::segment::Mode> {
@@ -184,7 +200,14 @@ fn ingest(args: &Args, profile: &Profile) -> anyhow::Result<Totals> {
     Ok(t)
 }
 
-fn inspect(path: &Path, profile: &Profile, task: Option<&str>) -> anyhow::Result<bool> {
+/// Prints what `path` holds; with `keep`, also returns its first
+/// observation for a viewer.
+fn inspect(
+    path: &Path,
+    profile: &Profile,
+    task: Option<&str>,
+    keep: bool,
+) -> anyhow::Result<(bool, Option<Inspection>)> {
     let s = Session::open(path, profile)?;
     println!("{}", path.display());
     println!("  duration {:.2} s, {} file(s)", s.rel(s.end), s.files.len());
@@ -263,24 +286,40 @@ fn inspect(path: &Path, profile: &Profile, task: Option<&str>) -> anyhow::Result
         }
     };
     let mut warnings = s.warnings.clone();
-    if profile.geometric(&s.cameras)? {
-        // The first step's observation, or the recording's first frames.
-        let t = match &found {
-            Ok((steps, _)) => mp_ingest::demos::observation_times(&s, steps).first().copied(),
-            Err(_) => None,
-        }
-        .unwrap_or(s.start + 100_000_000);
-        let voxel = profile.voxel.unwrap_or(0.004);
-        let (_, splits) = mp_ingest::clouds::observe_split(&s, profile, &[t], voxel, &mut warnings);
+    // The first step's observation, or the recording's first frames.
+    let t = match &found {
+        Ok((steps, _)) => mp_ingest::demos::observation_times(&s, steps).first().copied(),
+        Err(_) => None,
+    }
+    .unwrap_or(s.start + 100_000_000);
+    let voxel = profile.voxel.unwrap_or(0.004);
+    let mut kept = keep.then(|| Inspection {
+        frames: Vec::new(),
+        split: None,
+        lines: Vec::new(),
+    });
+    let geometric = profile.geometric(&s.cameras)?;
+    if geometric || keep {
+        let splits = match kept.as_mut() {
+            Some(k) => {
+                let (frames, splits) =
+                    mp_ingest::clouds::observe_split_frames(&s, profile, &[t], voxel, &mut warnings);
+                k.frames = frames.into_iter().next().unwrap_or_default();
+                splits
+            }
+            None => mp_ingest::clouds::observe_split(&s, profile, &[t], voxel, &mut warnings).1,
+        };
         match splits.into_iter().next().flatten() {
             Some(Ok(split)) => {
-                println!(
-                    "  instances (geometric, t = {:.3} s; plane tilted {:.1}°, {} table and {} gripper points):",
+                let head = format!(
+                    "instances (geometric, t = {:.3} s; plane tilted {:.1}°, {} table and {} gripper points):",
                     s.rel(t),
                     split.plane.tilt_deg(),
                     split.table.len(),
                     split.gripper.len()
                 );
+                println!("  {head}");
+                let mut lines = vec![head];
                 for (id, c) in &split.instances {
                     let Some(look) = mp_infer::identity::Look::of(c) else {
                         continue;
@@ -290,8 +329,8 @@ fn inspect(path: &Path, profile: &Profile, task: Option<&str>) -> anyhow::Result
                     let colour = look.colour.map_or("no colour".to_owned(), |k| {
                         format!("colour ({:.0}, {:.0}, {:.0})", k[0], k[1], k[2])
                     });
-                    println!(
-                        "    #{id:<3} {:6} points  {:.3} x {:.3} x {:.3} m  {colour}  at ({:+.3}, {:+.3}, {:+.3})",
+                    let line = format!(
+                        "#{id:<3} {:6} points  {:.3} x {:.3} x {:.3} m  {colour}  at ({:+.3}, {:+.3}, {:+.3})",
                         c.len(),
                         e[0],
                         e[1],
@@ -300,16 +339,44 @@ fn inspect(path: &Path, profile: &Profile, task: Option<&str>) -> anyhow::Result
                         m.y,
                         m.z
                     );
+                    println!("    {line}");
+                    lines.push(line);
+                }
+                if let Some(k) = kept.as_mut() {
+                    for f in &mut k.frames {
+                        f.label_by(&split.instances, 1.5 * voxel);
+                    }
+                    k.lines = lines;
+                    k.split = Some(split);
                 }
             }
             Some(Err(e)) => println!("  instances: none ({e})"),
+            // With masks, the viewer shows the cameras only.
+            None if !geometric => {}
             None => println!("  instances: none (no frames at t = {:.3} s)", s.rel(t)),
         }
     }
     for w in &warnings {
         println!("  warning: {w}");
     }
-    Ok(ok)
+    Ok((ok, kept))
+}
+
+/// Logs one inspected input at `tick` of an `--inspect --rerun` recording.
+#[cfg(feature = "rerun")]
+fn show(rec: &mp_viz::RecordingStream, tick: i64, path: &Path, k: &Inspection) -> anyhow::Result<()> {
+    let file = path
+        .file_name()
+        .map_or(path.display().to_string(), |f| f.to_string_lossy().into_owned());
+    let cams = mp_cli::recording::camera_views(&k.frames);
+    let seg = k.split.as_ref().map(|s| mp_viz::Segmented {
+        instances: &s.instances,
+        table: &s.table,
+        gripper: &s.gripper,
+        choice: None,
+    });
+    mp_viz::log_scene(rec, tick, &file, &cams, seg.as_ref(), &k.lines)?;
+    Ok(())
 }
 
 fn main() -> ExitCode {
@@ -330,7 +397,21 @@ fn main() -> ExitCode {
         // inspected; it, or one with no keyframes (it would not ingest),
         // makes the exit status 2.
         let mut all = true;
-        for input in &args.inputs {
+        #[cfg(feature = "rerun")]
+        let viewer = match &args.rerun {
+            Some(p) => Some(mp_viz::open(
+                "matchpolicy inspection",
+                &mp_viz::Sink::File(p.clone()),
+            )?),
+            None => None,
+        };
+        #[cfg(feature = "rerun")]
+        let keep = viewer.is_some();
+        #[cfg(not(feature = "rerun"))]
+        let keep = false;
+        #[cfg(feature = "rerun")]
+        let mut cameras = std::collections::BTreeSet::new();
+        for (_tick, input) in args.inputs.iter().enumerate() {
             let given = args.profile.as_ref().map(|_| &profile);
             let inspected = Profile::for_recording(given, input)
                 .map_err(anyhow::Error::from)
@@ -339,16 +420,33 @@ fn main() -> ExitCode {
                         input,
                         &profile.segmenting(segment_mode(&args.segment)),
                         args.task.as_deref(),
+                        keep,
                     )
                 })
                 .with_context(|| format!("inspecting {}", input.display()));
-            match inspected {
+            #[cfg(feature = "rerun")]
+            let inspected = inspected.and_then(|(ok, kept)| {
+                if let (Some(rec), Some(k)) = (&viewer, &kept) {
+                    cameras.extend(k.frames.iter().map(|f| mp_viz::library::slug(&f.camera)));
+                    show(rec, _tick as i64, input, k)?;
+                }
+                Ok((ok, kept))
+            });
+            match inspected.map(|(ok, _)| ok) {
                 Ok(ok) => all &= ok,
                 Err(e) => {
                     eprintln!("error: {}", mp_library::report::one_line(e.chain()));
                     all = false;
                 }
             }
+        }
+        #[cfg(feature = "rerun")]
+        if let (Some(rec), Some(p)) = (&viewer, &args.rerun) {
+            let layout = mp_viz::Layout::Inspection {
+                cameras: cameras.into_iter().collect(),
+            };
+            mp_viz::finish(rec, "the Rerun recording", &layout)?;
+            eprintln!("wrote {} (open it with `rerun {}`)", p.display(), p.display());
         }
         Ok(all)
     };
