@@ -198,6 +198,16 @@ def main(library, inference_rrd, library_rrd, *extra):
         lines = texts(logged(nm), "/log", "TextLog:text")
         chosen = [l for l in lines if "object = instance" in l and "placement = instance" in l]
         assert chosen, lines[:5]
+        # Its cameras' masks carry the instances' ids.
+        columns = logged(nm)
+        ids = set()
+        for e, cols in columns.items():
+            if e.startswith("/world/cameras/") and e.endswith("/image/mask"):
+                for row in cols["SegmentationImage:buffer"]:
+                    raw = bytes(row[0])
+                    ids |= {int.from_bytes(raw[i:i + 2], "little") for i in range(0, len(raw), 2)}
+        shown = {int(e.rsplit("/", 1)[1]) for e in parts}
+        assert ids - {0} and ids - {0} <= shown, (ids, shown)
         print(f"rrd: a log without masks shows {len(parts)} instances, the plane and gripper points, and its choice ({chosen[0].split(': ', 1)[1]})")
     if len(extra) >= 6:
         # mp-ingest --inspect --rerun: the instances in the world and the

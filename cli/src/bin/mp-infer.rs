@@ -464,10 +464,27 @@ fn record(
                 }),
             Err(e) => Err(e.clone()),
         };
-        let (frames, labels) = match frames {
+        let (mut frames, labels) = match frames {
             Ok((f, l)) => (f, Some(l)),
             Err(_) => (Vec::new(), None),
         };
+        // Without masks, each step's instances drawn back on its cameras'
+        // images, tinted as their points are.
+        let mut labels = labels;
+        if let Ok(ep) = result {
+            for s in &ep.segmented {
+                let Some(f) = (s.step as usize).checked_sub(1).and_then(|k| frames.get_mut(k)) else {
+                    continue;
+                };
+                for frame in f.iter_mut() {
+                    frame.label_by(&s.instances, 1.5 * voxel);
+                }
+                let names = labels.get_or_insert_with(Default::default);
+                for &id in s.instances.keys() {
+                    names.entry(id).or_insert_with(|| format!("instance {id}"));
+                }
+            }
+        }
         for f in frames.iter().flatten() {
             cameras.insert(mp_viz::library::slug(&f.camera));
         }
