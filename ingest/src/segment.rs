@@ -480,9 +480,13 @@ pub fn split(cloud: &PointCloud, voxel: f64, up: &Vector3<f64>) -> BTreeMap<u32,
     let pts = crate::grid::points_of(cloud);
     let n = pts.len();
     let grid = Grid::new(&pts, 1.75 * voxel);
-    let same = |i: usize, j: usize| match &cloud.colors {
-        Some(c) => alike(c[i], c[j]),
-        None => true,
+    let tilt = surface_tilt(&pts, &grid, up);
+    let same = |i: usize, j: usize| {
+        let colour = match &cloud.colors {
+            Some(c) => alike(c[i], c[j]),
+            None => true,
+        };
+        colour && !support_crease(&pts, &tilt, i, j, up, voxel)
     };
     let mut label = vec![usize::MAX; n];
     let mut sizes: Vec<usize> = Vec::new();
@@ -547,6 +551,57 @@ pub fn split(cloud: &PointCloud, voxel: f64, up: &Vector3<f64>) -> BTreeMap<u32,
         .enumerate()
         .map(|(k, c)| (k as u32 + 1, c))
         .collect()
+}
+
+/// Per point, `|n · up|` of its surface's normal (PCA of its neighbours
+/// in `grid`), `None` where too few neighbours say.
+fn surface_tilt(pts: &[Point3<f64>], grid: &Grid, up: &Vector3<f64>) -> Vec<Option<f64>> {
+    pts.iter()
+        .map(|p| {
+            let near: Vec<&Point3<f64>> = grid.within(pts, p).map(|j| &pts[j]).collect();
+            if near.len() < 6 {
+                return None;
+            }
+            let mean = near.iter().map(|q| q.coords).sum::<Vector3<f64>>() / near.len() as f64;
+            let cov = near
+                .iter()
+                .map(|q| (q.coords - mean) * (q.coords - mean).transpose())
+                .sum::<nalgebra::Matrix3<f64>>();
+            let eig = cov.symmetric_eigen();
+            let k = eig.eigenvalues.imin();
+            Some(eig.eigenvectors.column(k).dot(up).abs())
+        })
+        .collect()
+}
+
+/// `|n · up|` above which a surface faces up (within about 40°), and
+/// below which it is a side (within about 37° of the horizontal).
+const FACING_UP: f64 = 0.75;
+const SIDEWAYS: f64 = 0.6;
+
+/// Whether neighbours `i` and `j` of one colour straddle a support crease:
+/// the lower on a surface facing up, the higher on a side above it, as
+/// where a white mug's wall stands on a white plate. A part's own convex
+/// edge (a cube's top meeting its sides) has the surface facing up above
+/// the side, and is no crease; nor is a part's own floor, whose walls
+/// meet it at its height (a tray's, a mug's inside). Normals at a crease
+/// are its two sides' mixed, hence the loose bounds.
+fn support_crease(
+    pts: &[Point3<f64>],
+    tilt: &[Option<f64>],
+    i: usize,
+    j: usize,
+    up: &Vector3<f64>,
+    voxel: f64,
+) -> bool {
+    let (Some(ti), Some(tj)) = (tilt[i], tilt[j]) else {
+        return false;
+    };
+    let (hi, hj) = (up.dot(&pts[i].coords), up.dot(&pts[j].coords));
+    let under = |t_low: f64, h_low: f64, t_high: f64, h_high: f64| {
+        t_low > FACING_UP && t_high < SIDEWAYS && h_high > h_low + 0.25 * voxel
+    };
+    under(ti, hi, tj, hj) || under(tj, hj, ti, hi)
 }
 
 /// Gives each instance back its foot: the points within the plane's noise
@@ -777,14 +832,76 @@ mod tests {
             );
         }
         assert!(s.plane.tilt_deg() < 0.5);
-        // The same colour: one instance (distance alone cannot split them).
+    }
+
+    #[test]
+    fn a_part_resting_on_one_of_its_colour_is_split_where_the_surfaces_crease() {
+        // A white box standing on a wider white box (a mug on a plate of
+        // its colour): the upper's sides rise from the lower's top.
         let c = scene(&[
-            ([0.0, 0.0], 0.02, 0.004, [200, 30, 30]),
-            ([0.0, 0.0], 0.015, 0.048, [200, 30, 30]),
+            ([0.0, 0.0], 0.03, 0.004, [230, 230, 225]),
+            ([0.0, 0.0], 0.015, 0.068, [230, 230, 225]),
         ]);
+        let s = segment(&c, None, 0.004, None).expect("a plane");
+        let mut sizes: Vec<usize> = s.instances.values().map(|c| c.len()).collect();
+        sizes.sort();
+        assert_eq!(sizes.len(), 2, "{sizes:?}");
+        // Each instance is one box: the upper's points all above the
+        // lower's top (z = 0.164), the lower's all at or below it.
+        for c in s.instances.values() {
+            let above = c.points.iter().filter(|p| p[2] > 0.166).count();
+            assert!(
+                above == 0 || above == c.len(),
+                "{above} of {} above the lower's top",
+                c.len()
+            );
+        }
+        // One box alone: its top's convex edges split nothing.
+        let one = scene(&[([0.0, 0.0], 0.03, 0.004, [230, 230, 225])]);
         assert_eq!(
-            segment(&c, None, 0.004, None).expect("a plane").instances.len(),
+            segment(&one, None, 0.004, None).expect("a plane").instances.len(),
             1
+        );
+    }
+
+    #[test]
+    fn a_floor_inside_a_parts_walls_is_that_parts_own() {
+        // An open white box (four walls and a floor raised inside them, a
+        // mug's body): its floor meets its walls, which rise above it, yet
+        // also the walls' lower ring at its own height: one part.
+        let s = 0.004;
+        let mut pts = Vec::new();
+        for i in 0..100 {
+            for j in 0..100 {
+                pts.push([-0.2 + i as f32 * s as f32, -0.2 + j as f32 * s as f32, 0.1]);
+            }
+        }
+        let mut col = vec![[120u8, 120, 120]; pts.len()];
+        let n = 16; // 6 cm across
+        for i in 0..=n {
+            for j in 0..=n {
+                for k in 1..=20 {
+                    let wall = i == 0 || j == 0 || i == n || j == n;
+                    let floor = k == 3 && !wall;
+                    if wall || floor {
+                        pts.push([
+                            (-0.032 + i as f64 * s) as f32,
+                            (-0.032 + j as f64 * s) as f32,
+                            (0.1 + k as f64 * s) as f32,
+                        ]);
+                        col.push([230, 230, 225]);
+                    }
+                }
+            }
+        }
+        let mut c = PointCloud::from_points(pts);
+        c.colors = Some(col);
+        let seg = segment(&c, None, 0.004, None).expect("a plane");
+        assert_eq!(
+            seg.instances.len(),
+            1,
+            "{:?}",
+            seg.instances.values().map(|c| c.len()).collect::<Vec<_>>()
         );
     }
 
