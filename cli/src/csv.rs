@@ -95,5 +95,6 @@ mod tests {
         let text = std::fs::read_to_string(&path).unwrap();
         assert_eq!(text.lines().count(), 2001);
         assert!(!dir.join(".p.csv.tmp").exists());
+        let _ = std::fs::remove_dir_all(&dir);
     }
 }

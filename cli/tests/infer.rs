@@ -32,7 +32,7 @@ fn help_lists_the_options_of_the_issue() {
 
 #[test]
 fn a_missing_library_is_an_error_naming_it() {
-    let dir = std::env::temp_dir().join(format!("mp-infer-cli-{}", std::process::id()));
+    let dir = std::path::Path::new(env!("CARGO_TARGET_TMPDIR")).join("mp-infer-cli");
     let out = mp_infer()
         .args(["--library", dir.join("nowhere").to_str().unwrap(), "x.mcap"])
         .output()
@@ -50,7 +50,7 @@ fn a_missing_library_is_an_error_naming_it() {
 /// red block's pick 40 cm off on another simulator's stack).
 #[test]
 fn demos_are_counted_per_task_and_steps_keep_their_observations() {
-    let dir = std::env::temp_dir().join(format!("mp-infer-shared-key-{}", std::process::id()));
+    let dir = std::path::Path::new(env!("CARGO_TARGET_TMPDIR")).join("mp-infer-shared-key");
     let _ = std::fs::remove_dir_all(&dir);
     let run = |bin: &str, args: &[&str]| {
         let out = Command::new(bin).args(args).output().unwrap();

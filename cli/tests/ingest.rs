@@ -37,7 +37,7 @@ fn pick_gripper_points(library: &Path) -> usize {
 
 #[test]
 fn the_profiles_gripper_mesh_is_used_and_a_bad_one_is_reported() {
-    let dir = std::env::temp_dir().join(format!("mp-ingest-cli-{}", std::process::id()));
+    let dir = std::path::Path::new(env!("CARGO_TARGET_TMPDIR")).join("mp-ingest-cli");
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).expect("dir");
     let opts = Options {
@@ -90,7 +90,7 @@ fn the_profiles_gripper_mesh_is_used_and_a_bad_one_is_reported() {
 
 /// A fresh directory holding one generated phone-on-base session.
 fn dir_with_session(name: &str, seed: u64) -> (std::path::PathBuf, std::path::PathBuf) {
-    let dir = std::env::temp_dir().join(format!("mp-ingest-{name}-{}", std::process::id()));
+    let dir = std::path::Path::new(env!("CARGO_TARGET_TMPDIR")).join(format!("mp-ingest-{name}"));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).expect("dir");
     let task = mp_datasets::tasks::task("phone-on-base").expect("task");
@@ -240,7 +240,7 @@ fn a_damaged_chunk_is_named_as_the_cause() {
 /// pixels) costs that chunk with a warning, instead of being ingested.
 #[test]
 fn a_flipped_byte_in_an_uncompressed_chunk_is_caught_by_its_crc() {
-    let dir = std::env::temp_dir().join(format!("mp-ingest-crc-{}", std::process::id()));
+    let dir = std::path::Path::new(env!("CARGO_TARGET_TMPDIR")).join("mp-ingest-crc");
     let _ = std::fs::remove_dir_all(&dir);
     let task = mp_datasets::tasks::task("phone-on-base").expect("task");
     let opts = Options {

@@ -4,7 +4,7 @@ use std::process::Command;
 
 #[test]
 fn an_empty_library_is_an_error_and_writes_nothing() {
-    let dir = std::env::temp_dir().join(format!("mp-viz-cli-{}", std::process::id()));
+    let dir = std::path::Path::new(env!("CARGO_TARGET_TMPDIR")).join("mp-viz-cli");
     std::fs::create_dir_all(&dir).unwrap();
     let rrd = dir.join("lib.rrd");
     let out = Command::new(env!("CARGO_BIN_EXE_mp-viz"))

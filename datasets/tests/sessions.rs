@@ -19,7 +19,7 @@ fn small() -> Options {
 }
 
 fn tmp(name: &str) -> std::path::PathBuf {
-    let d = std::env::temp_dir().join(format!("mp-datasets-{}-{name}", std::process::id()));
+    let d = std::path::Path::new(env!("CARGO_TARGET_TMPDIR")).join(format!("mp-datasets-{name}"));
     let _ = std::fs::remove_dir_all(&d);
     d
 }

@@ -9,7 +9,7 @@ use mp_datasets::ros::{self, Stamp, Transform};
 use mp_ingest::{Profile, Session};
 
 fn scratch(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("mp-damaged-{}-{name}", std::process::id()));
+    let d = Path::new(env!("CARGO_TARGET_TMPDIR")).join(format!("mp-damaged-{name}"));
     let _ = std::fs::remove_dir_all(&d);
     std::fs::create_dir_all(&d).unwrap();
     d

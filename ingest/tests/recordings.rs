@@ -121,7 +121,7 @@ fn check_against_sidecar(path: &Path, sidecar: &Path, profile: &Profile, origin:
 
 #[test]
 fn our_sessions_round_trip_in_every_layout() {
-    let out = std::env::temp_dir().join(format!("mp-ingest-{}", std::process::id()));
+    let out = std::path::Path::new(env!("CARGO_TARGET_TMPDIR")).join("mp-recordings");
     let _ = std::fs::remove_dir_all(&out);
     let small = Options {
         cameras: 2,
@@ -163,7 +163,7 @@ fn our_sessions_round_trip_in_every_layout() {
 /// place rather than through the mcap crate: the result must not change.
 #[test]
 fn uncompressed_chunks_read_like_compressed_ones() {
-    let out = std::env::temp_dir().join(format!("mp-ingest-raw-{}", std::process::id()));
+    let out = std::path::Path::new(env!("CARGO_TARGET_TMPDIR")).join("mp-recordings-raw");
     let _ = std::fs::remove_dir_all(&out);
     let t = mp_datasets::tasks::task("plug-charger").unwrap();
     let small = Options {
@@ -203,7 +203,7 @@ fn uncompressed_chunks_read_like_compressed_ones() {
 
 #[test]
 fn bad_input_is_an_error_naming_the_file() {
-    let dir = std::env::temp_dir().join(format!("mp-ingest-bad-{}", std::process::id()));
+    let dir = std::path::Path::new(env!("CARGO_TARGET_TMPDIR")).join("mp-recordings-bad");
     std::fs::create_dir_all(&dir).unwrap();
     let junk = dir.join("junk.mcap");
     std::fs::write(&junk, b"definitely not an mcap file").unwrap();
@@ -258,7 +258,7 @@ fn demo_samples_name_the_right_parts_and_lie_on_the_true_surfaces() {
     use parry3d::query::PointQuery;
     use parry3d::shape::TriMesh;
 
-    let out = std::env::temp_dir().join(format!("mp-ingest-demo-{}", std::process::id()));
+    let out = std::path::Path::new(env!("CARGO_TARGET_TMPDIR")).join("mp-recordings-demo");
     let _ = std::fs::remove_dir_all(&out);
     let opts = Options {
         cameras: 3,
