@@ -11,7 +11,7 @@ recording's camera frames of each demo step.
 
 usage: check_rrd.py LIBRARY_DIR INFERENCE.rrd LIBRARY.rrd
                     [TWO_STEP_LIBRARY TWO_STEP.rrd MAX_MB [NO_SOURCE.rrd
-                    [NO_MASKS.rrd [INSPECTION.rrd]]]]
+                    [NO_MASKS.rrd [INSPECTION.rrd [MASKED_INSPECTION.rrd]]]]]
 """
 
 import os
@@ -234,6 +234,17 @@ def main(library, inference_rrd, library_rrd, *extra):
         lines = texts(columns, "/log", "TextLog:text")
         assert sum(": #" in l for l in lines) >= len(parts), lines[:5]
         print(f"rrd: an inspection shows {len(parts)} instances in the world and the same ids in {len(cams)} cameras' masks")
+    if len(extra) >= 7:
+        # A masked recording inspected: its cameras, its own masks, and the
+        # legend naming them from its /labels.
+        ins = extra[6]
+        verify(ins)
+        columns = logged(ins)
+        cams = check_cameras(columns, "/world/cameras", 1, ins)
+        ctx = str(columns["/world/cameras"].get("AnnotationContext:context"))
+        assert "gripper" in ctx and "background" in ctx, ctx[:300]
+        assert not any(e.startswith("/world/scene/instances/") for e in columns), sorted(columns)
+        print(f"rrd: a masked inspection shows {len(cams)} cameras with their masks named by the recording's labels")
 
 
 if __name__ == "__main__":

@@ -110,8 +110,10 @@ mv "$out/viz/demos-gone" "$out/viz/demos"
 "$ingest" --library "$out/viz/nm-lib" "$out"/viz/nm-demos/*.mcap
 "$infer" --library "$out/viz/nm-lib" --seeds 1 --rerun "$out/viz/nm.rrd" "$out"/viz/nm-test/*.mcap
 "$ingest" --inspect --segment geometric --rerun "$out/viz/inspect.rrd" "$out"/viz/nm-test/*.mcap > /dev/null
+"$ingest" --inspect --rerun "$out/viz/inspect-masked.rrd" "$out"/viz/two-test/*.mcap > /dev/null
 "$py" tests/interop/check_rrd.py "$out/viz/lib" "$out/viz/run.rrd" "$out/viz/lib.rrd" \
-    "$out/viz/two-lib" "$out/viz/two.rrd" 3 "$out/viz/lib-gone.rrd" "$out/viz/nm.rrd" "$out/viz/inspect.rrd"
+    "$out/viz/two-lib" "$out/viz/two.rrd" 3 "$out/viz/lib-gone.rrd" "$out/viz/nm.rrd" "$out/viz/inspect.rrd" \
+    "$out/viz/inspect-masked.rrd"
 echo "== the Python package: its wheel built with maturin (the same target directory), then pytest"
 # One build: maturin reuses what the workspace build compiled.
 "$py" -m maturin build --release --quiet -m python/Cargo.toml --out "$out/wheel"

@@ -216,29 +216,32 @@ fn log_segmented(rec: &RecordingStream, file: &str, seg: Option<&Segmented>) -> 
 /// One recording's scene as `mp-ingest --inspect --rerun` shows it, at
 /// tick `tick`: its cameras and, segmented without masks, the instances
 /// in their own colours, the plane's band and the gripper's points, with
-/// one log line per instance (`lines`).
+/// one log line per instance (`lines`). `labels` names a recording's own
+/// mask ids (its `/labels`), where it has masks.
 pub fn log_scene(
     rec: &RecordingStream,
     tick: i64,
     file: &str,
     cameras: &[CameraView],
     seg: Option<&Segmented>,
+    labels: &BTreeMap<u32, String>,
     lines: &[String],
 ) -> Result<(), VizError> {
     rec.set_time_sequence("tick", tick);
     for path in ["world/cameras", "world/scene"] {
         rec.log(path, &rerun::Clear::recursive()).map_err(rerr(path))?;
     }
-    if let Some(seg) = seg {
-        // The masks' ids are the instances' (see `CameraFrame::label_by`),
-        // tinted as their points are.
-        let names = seg
+    // Without masks the masks' ids are the instances' (see
+    // `CameraFrame::label_by`), tinted as their points are.
+    let names = match seg {
+        Some(seg) => seg
             .instances
             .keys()
             .map(|&id| (id, format!("instance {id}")))
-            .collect();
-        crate::camera::log_labels(rec, "world/cameras", &names)?;
-    }
+            .collect(),
+        None => labels.clone(),
+    };
+    crate::camera::log_labels(rec, "world/cameras", &names)?;
     log_cameras(rec, "world/cameras", "world/scene/removed", cameras)?;
     log_segmented(rec, file, seg)?;
     for l in lines {

@@ -70,6 +70,8 @@ struct Args {
 struct Inspection {
     frames: Vec<mp_ingest::clouds::CameraFrame>,
     split: Option<mp_ingest::segment::Segmentation>,
+    /// The recording's own mask ids by name (`/labels`), for a legend.
+    labels: std::collections::BTreeMap<u32, String>,
     lines: Vec<String>,
 }
 
@@ -296,6 +298,7 @@ fn inspect(
     let mut kept = keep.then(|| Inspection {
         frames: Vec::new(),
         split: None,
+        labels: s.labels.clone(),
         lines: Vec::new(),
     });
     let geometric = profile.geometric(&s.cameras)?;
@@ -375,7 +378,7 @@ fn show(rec: &mp_viz::RecordingStream, tick: i64, path: &Path, k: &Inspection) -
         gripper: &s.gripper,
         choice: None,
     });
-    mp_viz::log_scene(rec, tick, &file, &cams, seg.as_ref(), &k.lines)?;
+    mp_viz::log_scene(rec, tick, &file, &cams, seg.as_ref(), &k.labels, &k.lines)?;
     Ok(())
 }
 
