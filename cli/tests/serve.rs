@@ -57,6 +57,28 @@ fn signal(child: &Child, sig: &str) {
     assert!(ok, "kill {sig}");
 }
 
+/// `mp-serve` on `lib` at a free port, one seed, with `extra` arguments:
+/// the process, its stderr lines, and the URL it says it serves on.
+fn start(lib: &Path, extra: &[&str]) -> (Child, mpsc::Receiver<String>, String) {
+    let mut child = Command::new(env!("CARGO_BIN_EXE_mp-serve"))
+        .args([
+            "--library",
+            lib.to_str().unwrap(),
+            "--bind",
+            "127.0.0.1:0",
+            "--seeds",
+            "1",
+        ])
+        .args(extra)
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let rx = lines(child.stderr.take().unwrap());
+    let started = wait_for(&rx, " on ws://");
+    let url = started[started.find("ws://").unwrap()..].trim().to_owned();
+    (child, rx, url)
+}
+
 fn demos_per_key(url: &str) -> Vec<u64> {
     let c = Client::connect(url).unwrap();
     match c.metadata.get("demos_per_key") {
@@ -75,21 +97,7 @@ fn sighup_reloads_a_damaged_library_is_refused_and_sigterm_drains() {
     let test = generate(&task, 100, &Options::default(), &dir.join("test")).unwrap();
     let lib = dir.join("lib");
     ingest(&lib, &demos[0]);
-    let mut child = Command::new(env!("CARGO_BIN_EXE_mp-serve"))
-        .args([
-            "--library",
-            lib.to_str().unwrap(),
-            "--bind",
-            "127.0.0.1:0",
-            "--seeds",
-            "1",
-        ])
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let rx = lines(child.stderr.take().unwrap());
-    let started = wait_for(&rx, " on ws://");
-    let url = started[started.find("ws://").unwrap()..].trim().to_owned();
+    let (mut child, rx, url) = start(&lib, &[]);
     assert_eq!(demos_per_key(&url), vec![1, 1, 1]);
 
     // A second demo, then SIGHUP: the new library is served.
@@ -137,22 +145,7 @@ fn watch_reloads_a_changed_library_without_a_signal() {
         .collect();
     let lib = dir.join("lib");
     ingest(&lib, &demos[0]);
-    let mut child = Command::new(env!("CARGO_BIN_EXE_mp-serve"))
-        .args([
-            "--library",
-            lib.to_str().unwrap(),
-            "--bind",
-            "127.0.0.1:0",
-            "--seeds",
-            "1",
-            "--watch",
-        ])
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let rx = lines(child.stderr.take().unwrap());
-    let started = wait_for(&rx, " on ws://");
-    let url = started[started.find("ws://").unwrap()..].trim().to_owned();
+    let (mut child, rx, url) = start(&lib, &["--watch"]);
     assert_eq!(demos_per_key(&url), vec![1, 1, 1]);
 
     // A demo added: seen and served, with no signal sent.
@@ -187,23 +180,7 @@ fn a_soak_with_faults_answers_everything_and_the_server_stays_up() {
     let test = generate(&task, 100, &Options::default(), &dir.join("test")).unwrap();
     let lib = dir.join("lib");
     ingest(&lib, &demo);
-    let mut child = Command::new(env!("CARGO_BIN_EXE_mp-serve"))
-        .args([
-            "--library",
-            lib.to_str().unwrap(),
-            "--bind",
-            "127.0.0.1:0",
-            "--seeds",
-            "1",
-            "--max-request-mib",
-            "16",
-        ])
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let rx = lines(child.stderr.take().unwrap());
-    let started = wait_for(&rx, " on ws://");
-    let url = started[started.find("ws://").unwrap()..].trim().to_owned();
+    let (mut child, _rx, url) = start(&lib, &["--max-request-mib", "16"]);
     let metadata = Client::connect(&url).unwrap().metadata;
     let reqs = step_requests(&test, &Profile::default(), &metadata, 0.004, false).unwrap();
     let pool: Vec<Value> = reqs.steps.iter().filter_map(|s| s.3.clone().ok()).collect();

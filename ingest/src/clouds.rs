@@ -274,29 +274,29 @@ pub struct CameraFrame {
     pub removed: Vec<[f32; 3]>,
 }
 
-impl CameraFrame {
-    /// The frame's pixels labelled by the instance they fell into (`reach`
-    /// metres from one of its points), 0 elsewhere: a mask-free scene's
-    /// split drawn back on the images, so that a viewer shows in each
-    /// camera the instances it shows in the world.
-    pub fn label_by(&mut self, instances: &BTreeMap<u32, PointCloud>, reach: f64) {
-        let mut points = Vec::new();
-        let mut owner = Vec::new();
-        for (&id, c) in instances {
-            points.extend(crate::grid::points_of(c));
-            owner.extend(std::iter::repeat_n(id, c.len()));
-        }
-        let grid = Grid::new(&points, reach);
-        let [fx, fy, cx, cy] = self.k;
-        for (i, id) in self.ids.iter_mut().enumerate() {
-            let z = self.depth.get(i).copied().unwrap_or(0.0) as f64;
+/// Every frame's pixels labelled by the instance they fell into (`reach`
+/// metres from one of its points), 0 elsewhere: a mask-free scene's split
+/// drawn back on the images, so that a viewer shows in each camera the
+/// instances it shows in the world.
+pub fn label_frames(frames: &mut [CameraFrame], instances: &BTreeMap<u32, PointCloud>, reach: f64) {
+    let mut points = Vec::new();
+    let mut owner = Vec::new();
+    for (&id, c) in instances {
+        points.extend(crate::grid::points_of(c));
+        owner.extend(std::iter::repeat_n(id, c.len()));
+    }
+    let grid = Grid::new(&points, reach);
+    for f in frames {
+        let [fx, fy, cx, cy] = f.k;
+        for (i, id) in f.ids.iter_mut().enumerate() {
+            let z = f.depth.get(i).copied().unwrap_or(0.0) as f64;
             *id = 0;
             if z <= 0.0 || fx == 0.0 || fy == 0.0 {
                 continue;
             }
-            let (u, v) = ((i % self.width) as f64, (i / self.width) as f64);
+            let (u, v) = ((i % f.width) as f64, (i / f.width) as f64);
             let local = nalgebra::Point3::new((u - cx) / fx * z, (v - cy) / fy * z, z);
-            if let Some(j) = grid.nearest(&points, &(self.pose * local)) {
+            if let Some(j) = grid.nearest(&points, &(f.pose * local)) {
                 *id = owner[j];
             }
         }

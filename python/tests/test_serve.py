@@ -25,6 +25,21 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def demo_scene(library):
+    """A demo's pick sample and its own scene as a clouds-form request."""
+    samples = mp.Library(library).samples().to_pylist()
+    pick = next(s for s in samples if s["phase"] == "pick")
+    place = next(s for s in samples if s["phase"] == "place" and s["episode"] == pick["episode"])
+    return pick, {
+        "task": "phone-on-base",
+        "step": 1,
+        "object_points": np.asarray(pick["b_points"], dtype=np.float32),
+        "object_colors": np.asarray(pick["b_colors"], dtype=np.uint8),
+        "placement_points": np.asarray(place["a_points"], dtype=np.float32),
+        "placement_colors": np.asarray(place["a_colors"], dtype=np.uint8),
+    }
+
+
 @pytest.fixture(scope="module")
 def server(bins, library):
     port = free_port()
@@ -58,17 +73,7 @@ def test_metadata_lists_the_librarys_tasks_and_demos(server, library):
 
 def test_a_demos_own_scene_gets_that_demos_pick(server, library):
     url, _ = server
-    samples = mp.Library(library).samples().to_pylist()
-    pick = next(s for s in samples if s["phase"] == "pick")
-    place = next(s for s in samples if s["phase"] == "place" and s["episode"] == pick["episode"])
-    obs = {
-        "task": "phone-on-base",
-        "step": 1,
-        "object_points": np.asarray(pick["b_points"], dtype=np.float32),
-        "object_colors": np.asarray(pick["b_colors"], dtype=np.uint8),
-        "placement_points": np.asarray(place["a_points"], dtype=np.float32),
-        "placement_colors": np.asarray(place["a_colors"], dtype=np.uint8),
-    }
+    pick, obs = demo_scene(library)
     with serve.Client(url) as c:
         reply = c.infer(obs)
     assert reply["refusal"] is None, reply["refusal"]
@@ -86,17 +91,7 @@ def test_openpis_own_client_talks_to_the_server(server, library):
     and a refusal as its RuntimeError."""
     wcp = pytest.importorskip("openpi_client.websocket_client_policy")
     url, _ = server
-    samples = mp.Library(library).samples().to_pylist()
-    pick = next(s for s in samples if s["phase"] == "pick")
-    place = next(s for s in samples if s["phase"] == "place" and s["episode"] == pick["episode"])
-    obs = {
-        "task": "phone-on-base",
-        "step": 1,
-        "object_points": np.asarray(pick["b_points"], dtype=np.float32),
-        "object_colors": np.asarray(pick["b_colors"], dtype=np.uint8),
-        "placement_points": np.asarray(place["a_points"], dtype=np.float32),
-        "placement_colors": np.asarray(place["a_colors"], dtype=np.uint8),
-    }
+    _, obs = demo_scene(library)
     policy = wcp.WebsocketClientPolicy(url)
     assert policy.get_server_metadata()["server"] == "matchpolicy"
     got = policy.infer(obs)

@@ -232,7 +232,7 @@ pub fn log_scene(
         rec.log(path, &rerun::Clear::recursive()).map_err(rerr(path))?;
     }
     // Without masks the masks' ids are the instances' (see
-    // `CameraFrame::label_by`), tinted as their points are.
+    // `mp_ingest::clouds::label_frames`), tinted as their points are.
     let names = match seg {
         Some(seg) => seg
             .instances

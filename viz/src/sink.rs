@@ -113,6 +113,21 @@ fn camera_grid(views: Vec<(String, String)>) -> Option<ContainerLike> {
     Some(Grid::new(cells).with_grid_columns(columns).into())
 }
 
+/// A scene view over the camera grid of `cameras` (entities under
+/// `world/cameras/`), or the scene alone without cameras.
+fn over_cameras(scene: ContainerLike, cameras: &[String]) -> ContainerLike {
+    let grid = camera_grid(
+        cameras
+            .iter()
+            .map(|c| (c.clone(), format!("world/cameras/{c}/image")))
+            .collect(),
+    );
+    match grid {
+        Some(g) => Vertical::new([scene, g]).with_row_shares([3.0, 2.0]).into(),
+        None => scene,
+    }
+}
+
 fn blueprint(layout: &Layout) -> Blueprint {
     let root: ContainerLike = match layout {
         Layout::Inference { cameras } => {
@@ -124,16 +139,7 @@ fn blueprint(layout: &Layout) -> Blueprint {
                     .with_origin("world")
                     .with_contents(["world/scene/**", "world/predicted/**", "world/expert/**"])
                     .into();
-            let grid = camera_grid(
-                cameras
-                    .iter()
-                    .map(|c| (c.clone(), format!("world/cameras/{c}/image")))
-                    .collect(),
-            );
-            let left: ContainerLike = match grid {
-                Some(g) => Vertical::new([scene, g]).with_row_shares([3.0, 2.0]).into(),
-                None => scene,
-            };
+            let left = over_cameras(scene, cameras);
             let right: ContainerLike = Vertical::new([
                 Spatial3DView::new("match: observed parts over the demo's P_ab")
                     .with_origin("world")
@@ -163,16 +169,7 @@ fn blueprint(layout: &Layout) -> Blueprint {
             .with_origin("world")
             .with_contents(["world/scene/**"])
             .into();
-            let grid = camera_grid(
-                cameras
-                    .iter()
-                    .map(|c| (c.clone(), format!("world/cameras/{c}/image")))
-                    .collect(),
-            );
-            let left: ContainerLike = match grid {
-                Some(g) => Vertical::new([scene, g]).with_row_shares([3.0, 2.0]).into(),
-                None => scene,
-            };
+            let left = over_cameras(scene, cameras);
             let log: ContainerLike = TextLogView::new("instances").with_origin("log").into();
             Horizontal::new([left, log]).with_column_shares([3.0, 2.0]).into()
         }

@@ -476,9 +476,7 @@ fn record(
                 let Some(f) = (s.step as usize).checked_sub(1).and_then(|k| frames.get_mut(k)) else {
                     continue;
                 };
-                for frame in f.iter_mut() {
-                    frame.label_by(&s.instances, 1.5 * voxel);
-                }
+                mp_ingest::clouds::label_frames(f, &s.instances, 1.5 * voxel);
                 let names = labels.get_or_insert_with(Default::default);
                 for &id in s.instances.keys() {
                     names.entry(id).or_insert_with(|| format!("instance {id}"));

@@ -346,9 +346,7 @@ fn inspect(
                     lines.push(line);
                 }
                 if let Some(k) = kept.as_mut() {
-                    for f in &mut k.frames {
-                        f.label_by(&split.instances, 1.5 * voxel);
-                    }
+                    mp_ingest::clouds::label_frames(&mut k.frames, &split.instances, 1.5 * voxel);
                     k.lines = lines;
                     k.split = Some(split);
                 }
