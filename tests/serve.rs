@@ -235,3 +235,54 @@ fn a_mask_free_recording_in_the_camera_form_gets_mp_infers_predictions() {
         );
     }
 }
+
+/// A mask-free two-step recording replayed on one connection: the server
+/// carries the instances that did not move from step 1 to step 2, so the
+/// chosen instances are `mp-infer`'s (whose ids carry across its steps),
+/// step by step, as are the poses.
+#[test]
+fn a_mask_free_episode_keeps_its_instance_ids_across_steps_on_one_connection() {
+    let dir = scratch("mask-free-steps");
+    let t = mp_datasets::tasks::task("stack-blocks").unwrap();
+    let bare = Options {
+        no_masks: true,
+        ..Options::default()
+    };
+    let demos: Vec<PathBuf> = (0..2)
+        .map(|s| generate(&t, s, &bare, &dir.join("demos")).unwrap())
+        .collect();
+    let test = generate(&t, 100, &bare, &dir.join("test")).unwrap();
+    let lib = dir.join("lib");
+    let mut batch = mp_ingest::batch::Batch::open(&lib, Default::default(), Duration::from_secs(30)).unwrap();
+    for d in &demos {
+        batch.ingest(d, &mut |_| {}).unwrap();
+    }
+    let (url, _) = start(&lib, Limits::default());
+    let mut client = Client::connect(&url).unwrap();
+    let rows = replay(
+        &test,
+        &Profile::default(),
+        &mut client,
+        cfg().registration.voxel,
+        true,
+    )
+    .unwrap();
+    let served = Served::load(&lib, &cfg()).unwrap();
+    let ep = infer_log(&test, &Profile::default(), &served.bank, &cfg(), None).unwrap();
+    assert_eq!(rows.len(), ep.predictions.len());
+    assert!(ep.predictions.iter().any(|p| p.step == 2 && p.choice.is_some()));
+    for (r, p) in rows.iter().zip(&ep.predictions) {
+        let c = p.choice.as_ref().expect("a mask-free choice");
+        assert_eq!(
+            (r.object_instance, r.placement_instance),
+            (Some(c.object), Some(c.placement)),
+            "step {} {}",
+            p.step,
+            p.phase
+        );
+        assert_eq!(
+            r.tcp.map(|a| mp_library::pose::to_row_major(&a)),
+            p.tcp.map(|b| mp_library::pose::to_row_major(&b))
+        );
+    }
+}

@@ -19,6 +19,7 @@ pub mod load;
 pub mod msgpack;
 pub mod replay;
 
+use std::collections::BTreeMap;
 use std::io::{Read, Write};
 use std::net::{TcpListener, TcpStream};
 use std::path::{Path, PathBuf};
@@ -127,7 +128,18 @@ impl Served {
 
     /// One request (a msgpack map, see `docs/serving.md`) to its reply;
     /// `Err` is the reason a request is refused, sent as a text frame.
+    /// Instance ids are the request's own; [`Served::infer_in`] carries
+    /// them across an episode's steps.
     pub fn infer(&self, request: &[u8]) -> Result<Value, String> {
+        self.infer_in(request, &mut BTreeMap::new())
+    }
+
+    /// [`Served::infer`] within an episode: `seen` holds the instances of
+    /// the episode's last mask-free camera request, and an instance that
+    /// has not moved since keeps its id (as across `mp-infer`'s steps),
+    /// so a client can follow the parts from step to step. Step 1 starts
+    /// an episode afresh.
+    pub fn infer_in(&self, request: &[u8], seen: &mut BTreeMap<u32, PointCloud>) -> Result<Value, String> {
         let t0 = Instant::now();
         let req = parse(request)?;
         let steps = self.bank.steps_of(&req.task);
@@ -182,6 +194,11 @@ impl Served {
                 let parts =
                     mp_ingest::clouds::segment_views(&mut views, &profile, voxel, &front, tcp, opening)
                         .map_err(|e| e.to_string())?;
+                if req.step <= 1 {
+                    seen.clear();
+                }
+                let parts = mp_ingest::segment::carry_ids(seen, parts);
+                seen.clone_from(&parts);
                 let c =
                     mp_infer::identity::choose(&self.bank, &req.task, req.step, object, placement, &parts)
                         .map_err(|e| e.to_string())?;
@@ -544,6 +561,8 @@ fn connection(stream: TcpStream, state: &Shared, limits: &Limits, stop: &AtomicB
     // message half read stays buffered across them.
     let _ = ws.get_ref().set_read_timeout(Some(TICK.min(limits.idle)));
     let mut quiet = Duration::ZERO;
+    // A connection is an episode: its instances, carried step to step.
+    let mut seen = BTreeMap::new();
     loop {
         let msg = match ws.read() {
             Ok(m) => {
@@ -581,7 +600,7 @@ fn connection(stream: TcpStream, state: &Shared, limits: &Limits, stop: &AtomicB
                     Ok(s) => s.clone(),
                     Err(_) => return,
                 };
-                match fifo.run(limits.max_queue, || served.infer(&b)) {
+                match fifo.run(limits.max_queue, || served.infer_in(&b, &mut seen)) {
                     Some(Ok(v)) => tungstenite::Message::binary(msgpack::to_bytes(&v)),
                     Some(Err(e)) => tungstenite::Message::text(e),
                     None => tungstenite::Message::text(format!(

@@ -156,6 +156,24 @@ pub fn replay(
     let episode = path.display().to_string();
     let mut rows = Vec::new();
     for (step, object, placement, req) in &steps {
+        let reply = match req {
+            Ok(r) => client.infer(r),
+            Err(e) => Err(e.clone()),
+        };
+        // A mask-free camera request's chosen instances, as `mp-infer`
+        // writes them beside its predictions.
+        let chosen = reply.as_ref().map_or((None, None, None), |r| {
+            let id = |k: &str| {
+                r.get(k)
+                    .and_then(Value::as_u64)
+                    .and_then(|v| u32::try_from(v).ok())
+            };
+            (
+                id("object_instance"),
+                id("placement_instance"),
+                r.get("choice_margin").and_then(Value::as_f64),
+            )
+        });
         let row = |phase: Phase, tcp, demo: String, fitness: f64, message: Option<String>| PredictionRecord {
             episode: episode.clone(),
             task: task.clone(),
@@ -170,13 +188,9 @@ pub fn replay(
                 .and_then(|e| e.get((*step as usize).checked_sub(1)?))
                 .map(|s| [&s.pick, &s.preplace, &s.place][phase as usize].tcp),
             message,
-            object_instance: None,
-            placement_instance: None,
-            choice_margin: None,
-        };
-        let reply = match req {
-            Ok(r) => client.infer(r),
-            Err(e) => Err(e.clone()),
+            object_instance: chosen.0,
+            placement_instance: chosen.1,
+            choice_margin: chosen.2,
         };
         for phase in Phase::ALL {
             rows.push(match &reply {
