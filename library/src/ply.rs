@@ -549,10 +549,14 @@ mod tests {
     fn binary_and_ascii_round_trip() {
         let dir = std::env::temp_dir().join(format!("mp-ply-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
-        for ascii in [false, true] {
+        let round_trips = [false, true].map(|ascii| {
             let p = dir.join(format!("c{ascii}.ply"));
             write_ply_format(&p, &sample(), ascii).unwrap();
-            assert_eq!(read_ply(&p).unwrap(), sample());
+            read_ply(&p).unwrap()
+        });
+        let _ = std::fs::remove_dir_all(&dir);
+        for back in round_trips {
+            assert_eq!(back, sample());
         }
     }
 

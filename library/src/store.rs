@@ -375,10 +375,21 @@ mod tests {
         }
     }
 
+    /// Removes a test's library when the test ends, passed or not: each
+    /// run names its own by process id, so none would be reused.
+    struct Cleanup(PathBuf);
+
+    impl Drop for Cleanup {
+        fn drop(&mut self) {
+            let _ = std::fs::remove_dir_all(&self.0);
+        }
+    }
+
     #[test]
     fn appends_read_back_and_never_overwrite() {
         let root = std::env::temp_dir().join(format!("mp-store-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&root);
+        let _cleanup = Cleanup(root.clone());
         let lib = Library::new(&root);
         let lock = lib.lock(Duration::from_secs(1)).unwrap();
         // While locked, a second ingest waits and then gives up.
@@ -422,20 +433,21 @@ mod tests {
     }
 
     /// A fresh library holding one pick sample of mug-on-plate.
-    fn library_with_one_sample(name: &str) -> (PathBuf, Library) {
+    fn library_with_one_sample(name: &str) -> (PathBuf, Library, Cleanup) {
         let root = std::env::temp_dir().join(format!("mp-store-{name}-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&root);
+        let cleanup = Cleanup(root.clone());
         let lib = Library::new(&root);
         let lock = lib.lock(Duration::from_secs(1)).unwrap();
         lib.append("mug-on-plate", "one", &[sample("pick up the mug", true)], &lock)
             .unwrap();
-        (root, lib)
+        (root, lib, cleanup)
     }
 
     #[test]
     fn files_written_by_other_tools_with_snappy_are_read() {
         // pyarrow and polars write snappy unless told otherwise.
-        let (_, lib) = library_with_one_sample("snappy");
+        let (_, lib, _cleanup) = library_with_one_sample("snappy");
         let ours = lib.files().unwrap().remove(0);
         let reader = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(
             std::fs::File::open(&ours).unwrap(),
@@ -465,7 +477,7 @@ mod tests {
 
     #[test]
     fn one_damaged_file_costs_its_samples_not_the_library() {
-        let (root, lib) = library_with_one_sample("damaged");
+        let (root, lib, _cleanup) = library_with_one_sample("damaged");
         let cut = root.join("task=mug-on-plate").join("cut.parquet");
         std::fs::write(&cut, b"PAR1 cut short").unwrap();
         assert!(lib.all().is_err());
