@@ -131,6 +131,28 @@ fn alike(a: [u8; 3], b: [u8; 3]) -> bool {
     let chroma = (0..3).all(|k| (a[k] as f32 / sa - b[k] as f32 / sb).abs() < CHROMA_BREAK);
     chroma && sa.max(sb) / sa.min(sb) < BRIGHTNESS_BREAK
 }
+/// A flat instance (thinner than this many voxels across the plane's
+/// normal) of the table's own colour is table, not a part: a stereo
+/// table's far corner off the plane, or a strip of table-coloured pixels
+/// that a stereo camera's edge spread lifted to a part's height (on
+/// stack-two's red block, where the demo then took it for the placement
+/// and the next scene's table corners looked like it).
+const FLAT: f64 = 2.0;
+/// Table points below which its colour is not judged.
+const MIN_TABLE: usize = 30;
+
+/// The per-channel median colour of a cloud, if it has colours.
+fn median_colour(c: &PointCloud) -> Option<[u8; 3]> {
+    let cols = c.colors.as_ref().filter(|k| !k.is_empty())?;
+    let mut out = [0u8; 3];
+    for (ch, o) in out.iter_mut().enumerate() {
+        let mut v: Vec<u8> = cols.iter().map(|x| x[ch]).collect();
+        v.sort_unstable();
+        *o = v[v.len() / 2];
+    }
+    Some(out)
+}
+
 /// Fewer points than this is a fragment, not a part.
 const MIN_POINTS: usize = 25;
 /// Scene points this near the gripper's model are its own.
@@ -211,6 +233,26 @@ pub fn segment(
     let above = scene.select(&kept);
     let mut instances = split(&above, voxel, &plane.normal);
     grow_down(&mut instances, &scene.select(&low), voxel);
+    let table_cloud = scene.select(&table);
+    if let Some(colour) = median_colour(&table_cloud).filter(|_| table_cloud.len() >= MIN_TABLE) {
+        let flat_table = |c: &PointCloud| {
+            let mut h: Vec<f64> = crate::grid::points_of(c)
+                .iter()
+                .map(|p| plane.height(p))
+                .collect();
+            h.sort_by(f64::total_cmp);
+            let q = |f: f64| h[((h.len() - 1) as f64 * f).round() as usize];
+            !h.is_empty()
+                && q(0.98) - q(0.02) < FLAT * voxel
+                && median_colour(c).is_some_and(|m| alike(m, colour))
+        };
+        let kept: Vec<PointCloud> = instances.into_values().filter(|c| !flat_table(c)).collect();
+        instances = kept
+            .into_iter()
+            .enumerate()
+            .map(|(k, c)| (k as u32 + 1, c))
+            .collect();
+    }
     Ok(Segmentation {
         plane,
         instances,
@@ -802,6 +844,46 @@ mod tests {
         let mut c = PointCloud::from_points(pts);
         c.colors = Some(col);
         c
+    }
+
+    #[test]
+    fn flat_pieces_of_the_tables_colour_are_table_and_a_flat_part_is_not() {
+        // A green cube; beside its top edge a strip of the table's colour
+        // at the cube's height (a stereo edge spread); a table-coloured
+        // patch 12 mm up in a corner (a wavy table's far end); and a blue
+        // tile as flat as both, 8-12 mm up.
+        let mut c = scene(&[([0.0, 0.0], 0.02, 0.004, [30, 160, 40])]);
+        let mut add = |x0: f64, y0: f64, nx: usize, ny: usize, zs: &[f64], rgb: [u8; 3]| {
+            for &z in zs {
+                for i in 0..nx {
+                    for j in 0..ny {
+                        c.points.push([
+                            (x0 + i as f64 * 0.004) as f32,
+                            (y0 + j as f64 * 0.004) as f32,
+                            z as f32,
+                        ]);
+                        if let Some(k) = c.colors.as_mut() {
+                            k.push(rgb);
+                        }
+                    }
+                }
+            }
+        };
+        add(-0.02, 0.026, 11, 3, &[0.146], [120, 120, 120]);
+        add(0.14, 0.14, 10, 10, &[0.112], [120, 120, 120]);
+        add(-0.16, -0.16, 10, 10, &[0.108, 0.112], [40, 60, 200]);
+        let s = segment(&c, None, 0.004, None).expect("a plane");
+        let colours: Vec<[u8; 3]> = s.instances.values().filter_map(median_colour).collect();
+        assert_eq!(colours.len(), 2, "{colours:?}");
+        assert!(
+            colours.contains(&[30, 160, 40]) && colours.contains(&[40, 60, 200]),
+            "{colours:?}"
+        );
+        // Without the table's colour to judge by, nothing is dropped.
+        let mut bare = c.clone();
+        bare.colors = None;
+        let s = segment(&bare, None, 0.004, None).expect("a plane");
+        assert!(s.instances.len() >= 2);
     }
 
     #[test]
