@@ -879,11 +879,12 @@ mod tests {
             colours.contains(&[30, 160, 40]) && colours.contains(&[40, 60, 200]),
             "{colours:?}"
         );
-        // Without the table's colour to judge by, nothing is dropped.
+        // Without colour there is no table colour to judge by: the cube
+        // (with the strip it touches), the patch and the tile all stay.
         let mut bare = c.clone();
         bare.colors = None;
         let s = segment(&bare, None, 0.004, None).expect("a plane");
-        assert!(s.instances.len() >= 2);
+        assert_eq!(s.instances.len(), 3);
     }
 
     #[test]
