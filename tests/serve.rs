@@ -193,13 +193,11 @@ fn the_server_stays_up_through_bad_clients() {
     );
 }
 
-/// A recording without masks, in the camera form with the gripper's pose
-/// and opening: the server segments the scene from geometry and chooses
-/// the parts as `mp-infer` does, to the bit.
-#[test]
-fn a_mask_free_recording_in_the_camera_form_gets_mp_infers_predictions() {
-    let dir = scratch("mask-free");
-    let t = mp_datasets::tasks::task("phone-on-base").unwrap();
+/// A library of two mask-free demos of `task` and one mask-free test
+/// recording of it.
+fn mask_free_library(name: &str, task: &str) -> (PathBuf, PathBuf) {
+    let dir = scratch(name);
+    let t = mp_datasets::tasks::task(task).unwrap();
     let bare = Options {
         no_masks: true,
         ..Options::default()
@@ -213,6 +211,15 @@ fn a_mask_free_recording_in_the_camera_form_gets_mp_infers_predictions() {
     for d in &demos {
         batch.ingest(d, &mut |_| {}).unwrap();
     }
+    (lib, test)
+}
+
+/// A recording without masks, in the camera form with the gripper's pose
+/// and opening: the server segments the scene from geometry and chooses
+/// the parts as `mp-infer` does, to the bit.
+#[test]
+fn a_mask_free_recording_in_the_camera_form_gets_mp_infers_predictions() {
+    let (lib, test) = mask_free_library("mask-free", "phone-on-base");
     let (url, _) = start(&lib, Limits::default());
     let mut client = Client::connect(&url).unwrap();
     let voxel = cfg().registration.voxel;
@@ -242,21 +249,7 @@ fn a_mask_free_recording_in_the_camera_form_gets_mp_infers_predictions() {
 /// step by step, as are the poses.
 #[test]
 fn a_mask_free_episode_keeps_its_instance_ids_across_steps_on_one_connection() {
-    let dir = scratch("mask-free-steps");
-    let t = mp_datasets::tasks::task("stack-blocks").unwrap();
-    let bare = Options {
-        no_masks: true,
-        ..Options::default()
-    };
-    let demos: Vec<PathBuf> = (0..2)
-        .map(|s| generate(&t, s, &bare, &dir.join("demos")).unwrap())
-        .collect();
-    let test = generate(&t, 100, &bare, &dir.join("test")).unwrap();
-    let lib = dir.join("lib");
-    let mut batch = mp_ingest::batch::Batch::open(&lib, Default::default(), Duration::from_secs(30)).unwrap();
-    for d in &demos {
-        batch.ingest(d, &mut |_| {}).unwrap();
-    }
+    let (lib, test) = mask_free_library("mask-free-steps", "stack-blocks");
     let (url, _) = start(&lib, Limits::default());
     let mut client = Client::connect(&url).unwrap();
     let rows = replay(
