@@ -1,4 +1,5 @@
 //! The policy on another simulator's whole sessions (`../shared/policy-dev`,
+//! and `../shared/policy-dev-stereo` recorded by its stereo-depth rig,
 //! read in place, never copied into the repository): the failure modes its
 //! physics scorer showed, checked against each episode's ground-truth
 //! keyframes (`EPISODE.gt.json`). The scorer itself is not run here; these
@@ -17,7 +18,19 @@ use nalgebra::{Matrix3, Rotation3, Translation3, UnitQuaternion, Vector3};
 use support::demo_samples;
 
 fn policy_dev() -> Option<PathBuf> {
-    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/policy-dev");
+    shared("policy-dev")
+}
+
+/// The same kind of sessions recorded by another simulator's stereo-depth
+/// rig (`../shared/policy-dev-stereo`, four test episodes per task).
+fn policy_dev_stereo() -> Option<PathBuf> {
+    shared("policy-dev-stereo")
+}
+
+fn shared(name: &str) -> Option<PathBuf> {
+    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("../shared")
+        .join(name);
     if dir.join("episodes.csv").is_file() {
         Some(dir)
     } else {
@@ -74,12 +87,17 @@ impl Run {
 /// The policy on a task's eight test episodes with its first `demos` train
 /// episodes as the library.
 fn run(dir: &Path, task: &str, demos: usize) -> Vec<Run> {
+    run_on(dir, task, demos, 8)
+}
+
+/// The same on the first `tests` test episodes.
+fn run_on(dir: &Path, task: &str, demos: usize, tests: u32) -> Vec<Run> {
     let train: Vec<PathBuf> = (600..600 + demos as u32)
         .map(|s| episode(dir, task, &format!("train-{s:04}")))
         .collect();
     let cfg = PolicyConfig::default();
     let bank = DemoBank::new(demo_samples(&train), &cfg);
-    (700..708)
+    (700..700 + tests)
         .map(|s| {
             let name = format!("test-{s:04}");
             let log = episode(dir, task, &name);
@@ -174,6 +192,31 @@ fn policy_dev_mug_grasps_find_the_handle() {
     eprintln!("mug grasps within 1 cm: {one}/8 from one demo, {three}/8 from three");
     assert_eq!(three, 8, "{three}/8 from three demos");
     assert_eq!(one, 8, "{one}/8 from one demo");
+}
+
+/// On another simulator's stereo rig a mug's body is noisier than its
+/// handle is large: from one demo (train-0600) the wrong yaw won 2 of the
+/// 4 grasps (test-0701 120 mm off, test-0703 150 mm), the body fitting as
+/// well under it as under the right one. Deciding such rivals on the
+/// points the two yaws disagree on (`TurnTest`) finds every handle.
+#[test]
+fn policy_dev_stereo_mug_grasps_find_the_handle_from_one_demo() {
+    let Some(dir) = policy_dev_stereo() else { return };
+    let runs = run_on(&dir, "mug-on-plate", 1, 4);
+    let off: Vec<String> = runs
+        .iter()
+        .filter_map(|r| match r.predicted(1, Phase::Pick) {
+            Some(p) if distance(&p, &r.expert(1, Phase::Pick)) < 0.01 => None,
+            Some(p) => Some(format!(
+                "{}: {:.0} mm off",
+                r.name,
+                distance(&p, &r.expert(1, Phase::Pick)) * 1e3
+            )),
+            None => Some(format!("{}: no pick", r.name)),
+        })
+        .collect();
+    assert_eq!(runs.len(), 4);
+    assert!(off.is_empty(), "grasps more than 1 cm from the expert's: {off:?}");
 }
 
 /// More demos are never worse: on the tasks with a 1 cm placement (the

@@ -25,7 +25,7 @@ use rayon::prelude::*;
 
 use crate::registration::evaluate::evaluate;
 use crate::registration::{
-    PreparedCloud, Registration, RegistrationConfig, Unseen, register_seeds, shape_score,
+    PreparedCloud, Registration, RegistrationConfig, TurnTest, Unseen, register_seeds, shape_score,
 };
 
 /// Which cloud each observed part is registered onto.
@@ -94,6 +94,15 @@ pub struct PolicyConfig {
     /// 75 / 85 % levelling objects, 70 / 80 % levelling both, 65 / 75 %
     /// levelling placements only, where the peg's fixture lost its yaw).
     pub level_object_below: f64,
+    /// The object's registrations look again at rivals a large turn away
+    /// (see `TurnTest`): an object's yaw decides the grasp, and a mug's is
+    /// its handle's, a tenth of its points. Default on. The placement's
+    /// keep the engine's choice: seen from one side, a plate's turns move
+    /// the unseen side onto the seen one, and without masks those points
+    /// of disagreement differed by 4-6 mm either way
+    /// (policy-dev-stereo without masks, from three demos: a mug put
+    /// 65 mm off its plate's centre).
+    pub object_turns: Option<TurnTest>,
     pub registration: RegistrationConfig,
 }
 
@@ -109,6 +118,7 @@ impl Default for PolicyConfig {
             sure_fitness: 0.98,
             sure_fitness_large: 0.95,
             level_object_below: 10.0,
+            object_turns: Some(TurnTest::default()),
             // Recordings follow REP 103: the world frame is z-up, and a
             // step's parts rest on the table when it is observed. The
             // score's backward cap is as wide as its forward one: what
@@ -693,6 +703,7 @@ fn fill(bank: &DemoBank, keys: &[&str], demos: usize, obs: &Observed, cfg: &Poli
     };
     let object = RegistrationConfig {
         level_below: cfg.level_object_below,
+        turns: cfg.object_turns,
         ..cfg.registration.clone()
     };
     let done: Vec<Registration> = jobs

@@ -113,6 +113,61 @@ pub struct RegistrationConfig {
     /// policy sets it for the objects it registers
     /// (`PolicyConfig::level_object_below`).
     pub level_below: f64,
+    /// Where set, the choice between poses that differ by a large turn
+    /// looks again at the points they disagree on (see [`TurnTest`]).
+    /// Default `None`: the engine does not know which part's bulk is
+    /// symmetric with a small feature deciding its turn; the policy sets
+    /// it for the objects it registers (`PolicyConfig::object_turns`).
+    pub turns: Option<TurnTest>,
+}
+
+/// A second look at the chosen pose's rivals, in voxels of score.
+///
+/// A mug's body is symmetric about its axis and its handle is a tenth of
+/// its points: under two yaws 100-180° apart the mean over all points is
+/// the body's noise, which a stereo rig makes larger than the handle's
+/// share (on `policy-dev-stereo`'s mugs the wrong yaw scored 0.01-0.8 mm
+/// better than the right one on 3 of 12 demo-test pairs). Here the
+/// candidates within `rival_slack` of the chosen one (and not near it)
+/// are refined as it is, and one that then scores within `slack` of it
+/// and better by `gain` on the points the two poses disagree on (those
+/// the turn between them moves off the part: the handle) replaces it.
+/// A cube's turns move too few points off the part to judge, and their
+/// edges' noise differs by under 0.3 mm, well under `gain`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct TurnTest {
+    /// Candidates (before the refinements that follow the choice) this
+    /// many voxels above the chosen one are its rivals. Default 0.5.
+    pub rival_slack: f64,
+    /// Rivals refined at most. Default 2.
+    pub rivals: usize,
+    /// Degrees a rival must be turned from the chosen pose by. Default
+    /// 60: a mug's wrong yaws were 92-169° from the right one; a rival
+    /// nearer than that is the same fit's noise, which the refinements
+    /// judge on all points (a square peg's rival 40° away won on its
+    /// corners on the stereo rig: its pick 2 mm nearer the expert's, its
+    /// place 5 mm farther).
+    pub min_turn_deg: f64,
+    /// A refined rival may score this many voxels worse overall. Default
+    /// 0.25 (1 mm at 4 mm).
+    pub slack: f64,
+    /// And must score this many voxels better on the points of
+    /// disagreement. Default 0.375 (1.5 mm): on those mugs the right yaw
+    /// was 2.0-2.5 mm better there, and a turn of a plate (a placement,
+    /// seen from one side) 0.6-1.3 mm either way.
+    pub gain: f64,
+}
+
+impl Default for TurnTest {
+    fn default() -> Self {
+        Self {
+            rival_slack: 0.5,
+            rivals: 2,
+            min_turn_deg: 60.0,
+            slack: 0.25,
+            gain: 0.375,
+        }
+    }
 }
 
 impl RegistrationConfig {
@@ -135,6 +190,7 @@ impl RegistrationConfig {
             stop_when_seeds_agree: true,
             up: None,
             level_below: 0.0,
+            turns: None,
         }
     }
 }

@@ -15,7 +15,7 @@ use super::multistart::{multistart, multistart_from, upright_grid};
 use super::prepared::{Level, PreparedCloud};
 use super::ransac::{RansacConfig, ransac};
 use super::symmetric::{SymmetricConfig, refine_symmetric};
-use super::{Registration, RegistrationConfig, RegistrationError, Strategy, check_voxel};
+use super::{Registration, RegistrationConfig, RegistrationError, Strategy, TurnTest, check_voxel};
 
 /// Registers `source` onto `target`: the returned transform maps source
 /// points onto the target. Clouds may be raw (any density); they are
@@ -532,19 +532,190 @@ pub fn register_seeds(
     }
     let ransac_iterations = global.ransac_iterations;
 
-    let Candidate {
-        pose: mut transform,
-        mut cost,
-        strategy,
-    } = choose(&candidates, cfg, &color_off, &tilt).unwrap_or(Candidate {
+    let chosen = choose(&candidates, cfg, &color_off, &tilt).unwrap_or(Candidate {
         pose: Pose::identity(),
         cost: judge(&Pose::identity()),
         strategy: Strategy::None,
     });
+    let strategy = chosen.strategy;
     let t = Instant::now();
+    let ranked = |cost: f64, pose: &Pose| cost + cfg.color_weight * color_off(pose).unwrap_or(0.0);
+    let finish = |c: &Candidate| finish(src, tgt, cfg, c, up.as_ref(), small, &judge, &color_off, &tilt);
+    let mut best = finish(&chosen);
+    icp_iterations += best.iterations;
+    // A rival refined as the choice was replaces it only on the points the
+    // two disagree on: overall, the choice scored as well or better (see
+    // `TurnTest`).
+    if let Some(turns) = cfg.turns.as_ref().filter(|_| strategy != Strategy::None) {
+        let chosen_total = ranked(best.cost, &best.pose);
+        for rival in rivals(
+            &candidates,
+            &chosen,
+            turns,
+            cfg,
+            &|c| ranked(c.cost, &c.pose),
+            &tilt,
+        ) {
+            let f = finish(&rival);
+            icp_iterations += f.iterations;
+            if ranked(f.cost, &f.pose) <= chosen_total + turns.slack * cfg.voxel
+                && let Some((mine, theirs)) = decisive(sj, tj, &best.pose, &f.pose, cfg)
+                && theirs < mine - turns.gain * cfg.voxel
+            {
+                best = f;
+            }
+        }
+    }
+    let Finished {
+        pose: transform,
+        cost,
+        scale,
+        ..
+    } = best;
+    timings.insert("symmetric", ms(t));
+    // The reported fitness is Open3D's (geometric, at the RANSAC distance),
+    // against the finest target level, where RMSE sees sub-voxel gains.
+    let fit = evaluate(sj.points(), &tgt.level(2).tree, &transform, max_d);
+    timings.insert("total", ms(total));
+    Registration {
+        // Back from the clouds' stored frames to the caller's.
+        transform: tgt.frame() * transform * src.frame().inverse(),
+        fitness: fit.fitness,
+        inlier_rmse: fit.inlier_rmse,
+        score: cost,
+        color_disagreement: color_off(&transform),
+        scale,
+        ransac_iterations,
+        icp_iterations,
+        multistart: ran_multistart,
+        seeds_agree_on_large: trusted,
+        strategy,
+        timings_ms: timings,
+    }
+}
+
+/// Candidates turned from the chosen one by `min_turn_deg` or more (and
+/// not near each other) whose total is within `rival_slack` voxels of the
+/// chosen one's and that are as upright as it is: the other turns of a
+/// part whose bulk fits alike under them (see `TurnTest`).
+fn rivals(
+    all: &[Candidate],
+    chosen: &Candidate,
+    turns: &TurnTest,
+    cfg: &RegistrationConfig,
+    total: &dyn Fn(&Candidate) -> f64,
+    tilt: &dyn Fn(&Pose) -> f64,
+) -> Vec<Candidate> {
+    let limit = total(chosen) + turns.rival_slack * cfg.voxel;
+    let upright = |p: &Pose| tilt(p) <= UPRIGHT_TILT.to_radians();
+    let mut sorted: Vec<(f64, &Candidate)> = all.iter().map(|c| (total(c), c)).collect();
+    sorted.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let mut out: Vec<Candidate> = Vec::new();
+    for (t, c) in sorted {
+        if t > limit || out.len() >= turns.rivals {
+            break;
+        }
+        if upright(&c.pose) != upright(&chosen.pose)
+            || (chosen.pose.inverse() * c.pose).rotation.angle() < turns.min_turn_deg.to_radians()
+            || out.iter().any(|o| near(&o.pose, &c.pose, cfg.voxel))
+        {
+            continue;
+        }
+        out.push(*c);
+    }
+    out
+}
+
+/// Distance (voxels) past which a point moved by the turn between two
+/// poses counts as off the part: what the two poses disagree on.
+const DECISIVE_OFF: f64 = 2.0;
+/// Least share of each cloud's points that two poses must disagree on for
+/// `decisive` to judge: a part's feature, not its edges' noise. Between a
+/// mug's yaws 18-35 % of either cloud; between a square peg's turns on
+/// the stereo rig 2-7 %, and there the few points of its smoothed corners
+/// favoured either turn by 1.5-3 mm.
+const DECISIVE_MIN_SHARE: f64 = 0.1;
+
+/// Two poses' shape costs on the points they disagree on, `(a's, b's)`:
+/// the source points that the turn from `a` to `b` moves off the source,
+/// and the target points that it moves off the target. Where two poses
+/// differ by a turn under which the part's bulk is symmetric (a mug's
+/// body about its axis), the mean over every point is the body's noise,
+/// the same under both; the few points the turn moves off the part (the
+/// handle) are what tells them apart. `None` where too few points differ
+/// (a cube's or a peg's turns, see `DECISIVE_MIN_SHARE`).
+fn decisive(sj: &Level, tj: &Level, a: &Pose, b: &Pose, cfg: &RegistrationConfig) -> Option<(f64, f64)> {
+    let off = DECISIVE_OFF * cfg.voxel;
+    let moved_off = |points: &[[f32; 3]], tree: &super::neighbors::KdTree, turn: &Pose| -> Vec<[f32; 3]> {
+        let near = tree.within(off as f32);
+        points
+            .iter()
+            .filter(|p| {
+                let q = turn * nalgebra::Point3::new(p[0] as f64, p[1] as f64, p[2] as f64);
+                near.nearest(&[q.x as f32, q.y as f32, q.z as f32]).is_none()
+            })
+            .copied()
+            .collect()
+    };
+    let src = moved_off(sj.points(), &sj.tree, &(a.inverse() * b));
+    let tgt = moved_off(tj.points(), &tj.tree, &(b * a.inverse()));
+    let share =
+        |part: &[[f32; 3]], of: &[[f32; 3]]| part.len() as f64 >= DECISIVE_MIN_SHARE * of.len() as f64;
+    if !share(&src, sj.points()) || !share(&tgt, tj.points()) {
+        return None;
+    }
+    fn seen(l: &Level) -> Option<&[[f32; 3]]> {
+        l.has_view_hints().then(|| l.seen_normals())
+    }
+    let cost = |pose: &Pose| {
+        truncated_chamfer(
+            &src,
+            &sj.tree,
+            &tgt,
+            &tj.tree,
+            pose,
+            cfg.score_cap,
+            cfg.score_cap_target,
+            cfg.score_unseen.map(|unseen| Sides {
+                source: seen(sj),
+                target: seen(tj),
+                unseen,
+            }),
+        )
+    };
+    Some((cost(a), cost(b)))
+}
+
+/// A candidate after the refinements that follow the choice.
+#[derive(Clone, Copy)]
+struct Finished {
+    pose: Pose,
+    cost: f64,
+    scale: f64,
+    iterations: usize,
+}
+
+/// The refinements of a chosen candidate: levelled where it is near level,
+/// then symmetric (geometry both ways), then colored where a print helps.
+#[allow(clippy::too_many_arguments)]
+fn finish(
+    src: &PreparedCloud,
+    tgt: &PreparedCloud,
+    cfg: &RegistrationConfig,
+    chosen: &Candidate,
+    up: Option<&(Vector3<f64>, Vector3<f64>)>,
+    small: bool,
+    judge: &dyn Fn(&Pose) -> f64,
+    color_off: &dyn Fn(&Pose) -> Option<f64>,
+    tilt: &dyn Fn(&Pose) -> f64,
+) -> Finished {
+    let sj = src.level(1);
+    let strategy = chosen.strategy;
+    let (mut transform, mut cost) = (chosen.pose, chosen.cost);
+    let mut icp_iterations = 0;
     // A near-level pose of a resting part is levelled, and stays level
     // through the refinements (see `level`).
-    let levelled = up.as_ref().filter(|_| {
+    let levelled = up.filter(|_| {
         cfg.level_below > 0.0
             && strategy != Strategy::None
             && tilt(&transform) <= cfg.level_below.to_radians()
@@ -623,25 +794,11 @@ pub fn register_seeds(
             (transform, cost) = (p1, c1);
         }
     }
-    timings.insert("symmetric", ms(t));
-    // The reported fitness is Open3D's (geometric, at the RANSAC distance),
-    // against the finest target level, where RMSE sees sub-voxel gains.
-    let fit = evaluate(sj.points(), &tgt.level(2).tree, &transform, max_d);
-    timings.insert("total", ms(total));
-    Registration {
-        // Back from the clouds' stored frames to the caller's.
-        transform: tgt.frame() * transform * src.frame().inverse(),
-        fitness: fit.fitness,
-        inlier_rmse: fit.inlier_rmse,
-        score: cost,
-        color_disagreement: color_off(&transform),
+    Finished {
+        pose: transform,
+        cost,
         scale,
-        ransac_iterations,
-        icp_iterations,
-        multistart: ran_multistart,
-        seeds_agree_on_large: trusted,
-        strategy,
-        timings_ms: timings,
+        iterations: icp_iterations,
     }
 }
 
@@ -795,6 +952,61 @@ mod tests {
         eprintln!("best yaw: plain {p}°, seen {s}°");
         assert!(p.abs() > 30, "the case needs the plain score fooled: {p}°");
         assert!(s.abs() <= 3, "{s}°");
+    }
+
+    /// Two yaws of a mug half a turn apart, seen as cameras on one side of
+    /// a table see it, disagree on its handle and on the side seen: those
+    /// points favour the right yaw by far more than `TurnTest::gain`. A
+    /// cube seen all round is laid on itself by a quarter turn, which
+    /// leaves too few points to judge on.
+    #[test]
+    fn the_points_two_turns_disagree_on_tell_a_mugs_yaw_and_not_a_cubes() {
+        let cfg = crate::policy::PolicyConfig::default().registration;
+        let prep = |c: &PointCloud| PreparedCloud::new(c, cfg.voxel, &cfg.normals, None, "part").unwrap();
+        let mug = mug_seen_from(&[0.0, 60.0, 120.0], 45.0);
+        let (src, tgt) = (prep(&mug), prep(&PointCloud { normals: None, ..mug }));
+        let right = Pose::identity();
+        let half = Pose::from_parts(
+            nalgebra::Translation3::identity(),
+            UnitQuaternion::from_axis_angle(&Vector3::z_axis(), std::f64::consts::PI),
+        );
+        let (r, w) = decisive(src.level(1), tgt.level(1), &right, &half, &cfg).expect("the handle disagrees");
+        let gain = crate::registration::TurnTest::default().gain * cfg.voxel;
+        assert!(
+            w - r > 2.0 * gain,
+            "right {:.2} mm, half a turn {:.2} mm",
+            r * 1e3,
+            w * 1e3
+        );
+        // Either order, the same verdict.
+        let (w2, r2) = decisive(src.level(1), tgt.level(1), &half, &right, &cfg).unwrap();
+        assert!((w2 - w).abs() < 1e-9 && (r2 - r).abs() < 1e-9);
+
+        let mut points = Vec::new();
+        for i in 0..=12 {
+            for j in 0..=12 {
+                let (u, v) = (i as f32 * 0.002 - 0.012, j as f32 * 0.002 - 0.012);
+                points.extend([
+                    [u, v, 0.012],
+                    [u, -0.012, v],
+                    [u, 0.012, v],
+                    [-0.012, u, v],
+                    [0.012, u, v],
+                ]);
+            }
+        }
+        let cube = prep(&PointCloud {
+            points,
+            ..PointCloud::default()
+        });
+        let quarter = Pose::from_parts(
+            nalgebra::Translation3::identity(),
+            UnitQuaternion::from_axis_angle(&Vector3::z_axis(), std::f64::consts::FRAC_PI_2),
+        );
+        assert_eq!(
+            decisive(cube.level(1), cube.level(1), &right, &quarter, &cfg),
+            None
+        );
     }
 
     #[test]
