@@ -124,16 +124,17 @@ pub struct RegistrationConfig {
 /// A second look at the chosen pose's rivals, in voxels of score.
 ///
 /// A mug's body is symmetric about its axis and its handle is a tenth of
-/// its points: under two yaws 100-180° apart the mean over all points is
-/// the body's noise, which a stereo rig makes larger than the handle's
-/// share (on `policy-dev-stereo`'s mugs the wrong yaw scored 0.01-0.8 mm
-/// better than the right one on 3 of 12 demo-test pairs). Here the
-/// candidates within `rival_slack` of the chosen one (and not near it)
-/// are refined as it is, and one that then scores within `slack` of it
-/// and better by `gain` on the points the two poses disagree on (those
-/// the turn between them moves off the part: the handle) replaces it.
-/// A cube's turns move too few points off the part to judge, and their
-/// edges' noise differs by under 0.3 mm, well under `gain`.
+/// its points: under two yaws 92-169° apart the mean over all points is
+/// the body's noise, which a stereo rig makes as large as the handle's
+/// share (on `policy-dev-stereo`'s mugs the wrong yaw came first on 3 of
+/// 12 demo-test pairs, within 0.8 mm of the right one's score either
+/// way). Here the candidates within `rival_slack` of the chosen one,
+/// turned from it by `min_turn_deg` or more, as upright as it and not
+/// near each other, are refined as it is; one that then scores within
+/// `slack` of it and better by `gain` on the points the two poses
+/// disagree on (those the turn between them moves off the part: the
+/// handle) replaces it. A cube's or a peg's turns move too few points off
+/// the part to judge.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct TurnTest {
     /// Candidates (before the refinements that follow the choice) this
@@ -152,9 +153,10 @@ pub struct TurnTest {
     /// 0.25 (1 mm at 4 mm).
     pub slack: f64,
     /// And must score this many voxels better on the points of
-    /// disagreement. Default 0.375 (1.5 mm): on those mugs the right yaw
-    /// was 2.0-2.5 mm better there, and a turn of a plate (a placement,
-    /// seen from one side) 0.6-1.3 mm either way.
+    /// disagreement. Default 0.375 (1.5 mm at 4 mm): on those mugs the
+    /// right yaw was 2.0-2.5 mm better there, a cube's turns differed by
+    /// 0.1-0.25 mm, and a plate's (a placement, seen from one side) by
+    /// 0.6-1.3 mm either way.
     pub gain: f64,
 }
 

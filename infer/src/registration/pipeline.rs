@@ -166,13 +166,26 @@ fn covers_itself(level: &Level, turn: &Pose, max_d: f64) -> bool {
 
 /// A pose's shape cost between two base levels (see `truncated_chamfer`).
 fn shape_cost(sj: &Level, tj: &Level, pose: &Pose, cfg: &RegistrationConfig) -> f64 {
+    shape_cost_of(sj.points(), sj, tj.points(), tj, pose, cfg)
+}
+
+/// The same cost over some of each level's points (see `decisive`),
+/// against the whole other level.
+fn shape_cost_of(
+    source: &[[f32; 3]],
+    sj: &Level,
+    target: &[[f32; 3]],
+    tj: &Level,
+    pose: &Pose,
+    cfg: &RegistrationConfig,
+) -> f64 {
     fn seen(l: &Level) -> Option<&[[f32; 3]]> {
         l.has_view_hints().then(|| l.seen_normals())
     }
     truncated_chamfer(
-        sj.points(),
+        source,
         &sj.tree,
-        tj.points(),
+        target,
         &tj.tree,
         pose,
         cfg.score_cap,
@@ -537,16 +550,15 @@ pub fn register_seeds(
         cost: judge(&Pose::identity()),
         strategy: Strategy::None,
     });
-    let strategy = chosen.strategy;
     let t = Instant::now();
     let ranked = |cost: f64, pose: &Pose| cost + cfg.color_weight * color_off(pose).unwrap_or(0.0);
-    let finish = |c: &Candidate| finish(src, tgt, cfg, c, up.as_ref(), small, &judge, &color_off, &tilt);
-    let mut best = finish(&chosen);
+    let refined = |c: &Candidate| finish(src, tgt, cfg, c, up.as_ref(), small, &judge, &color_off, &tilt);
+    let mut best = refined(&chosen);
     icp_iterations += best.iterations;
-    // A rival refined as the choice was replaces it only on the points the
-    // two disagree on: overall, the choice scored as well or better (see
-    // `TurnTest`).
-    if let Some(turns) = cfg.turns.as_ref().filter(|_| strategy != Strategy::None) {
+    // A rival refined as the choice was must come within the slack of it
+    // overall and win on the points the two disagree on (see `TurnTest`):
+    // overall, the body's noise decides, and either may come out ahead.
+    if let Some(turns) = cfg.turns.as_ref().filter(|_| chosen.strategy != Strategy::None) {
         let chosen_total = ranked(best.cost, &best.pose);
         for rival in rivals(
             &candidates,
@@ -556,7 +568,7 @@ pub fn register_seeds(
             &|c| ranked(c.cost, &c.pose),
             &tilt,
         ) {
-            let f = finish(&rival);
+            let f = refined(&rival);
             icp_iterations += f.iterations;
             if ranked(f.cost, &f.pose) <= chosen_total + turns.slack * cfg.voxel
                 && let Some((mine, theirs)) = decisive(sj, tj, &best.pose, &f.pose, cfg)
@@ -570,6 +582,7 @@ pub fn register_seeds(
         pose: transform,
         cost,
         scale,
+        strategy,
         ..
     } = best;
     timings.insert("symmetric", ms(t));
@@ -647,12 +660,15 @@ const DECISIVE_MIN_SHARE: f64 = 0.1;
 fn decisive(sj: &Level, tj: &Level, a: &Pose, b: &Pose, cfg: &RegistrationConfig) -> Option<(f64, f64)> {
     let off = DECISIVE_OFF * cfg.voxel;
     let moved_off = |points: &[[f32; 3]], tree: &super::neighbors::KdTree, turn: &Pose| -> Vec<[f32; 3]> {
-        let near = tree.within(off as f32);
+        let within = tree.within(off as f32);
         points
             .iter()
             .filter(|p| {
                 let q = turn * nalgebra::Point3::new(p[0] as f64, p[1] as f64, p[2] as f64);
-                near.nearest(&[q.x as f32, q.y as f32, q.z as f32]).is_none()
+                // Without a grid `nearest` answers beyond the radius too.
+                within
+                    .nearest(&[q.x as f32, q.y as f32, q.z as f32])
+                    .is_none_or(|(_, d2)| d2 as f64 > off * off)
             })
             .copied()
             .collect()
@@ -664,25 +680,7 @@ fn decisive(sj: &Level, tj: &Level, a: &Pose, b: &Pose, cfg: &RegistrationConfig
     if !share(&src, sj.points()) || !share(&tgt, tj.points()) {
         return None;
     }
-    fn seen(l: &Level) -> Option<&[[f32; 3]]> {
-        l.has_view_hints().then(|| l.seen_normals())
-    }
-    let cost = |pose: &Pose| {
-        truncated_chamfer(
-            &src,
-            &sj.tree,
-            &tgt,
-            &tj.tree,
-            pose,
-            cfg.score_cap,
-            cfg.score_cap_target,
-            cfg.score_unseen.map(|unseen| Sides {
-                source: seen(sj),
-                target: seen(tj),
-                unseen,
-            }),
-        )
-    };
+    let cost = |pose: &Pose| shape_cost_of(&src, sj, &tgt, tj, pose, cfg);
     Some((cost(a), cost(b)))
 }
 
@@ -692,6 +690,7 @@ struct Finished {
     pose: Pose,
     cost: f64,
     scale: f64,
+    strategy: Strategy,
     iterations: usize,
 }
 
@@ -798,6 +797,7 @@ fn finish(
         pose: transform,
         cost,
         scale,
+        strategy,
         iterations: icp_iterations,
     }
 }
@@ -954,33 +954,50 @@ mod tests {
         assert!(s.abs() <= 3, "{s}°");
     }
 
-    /// Two yaws of a mug half a turn apart, seen as cameras on one side of
-    /// a table see it, disagree on its handle and on the side seen: those
-    /// points favour the right yaw by far more than `TurnTest::gain`. A
+    /// Two yaws of a mug a third of a turn apart disagree on its handle
+    /// and on the sides seen: those points favour the right yaw by far
+    /// more than `TurnTest::gain`, whichever of the two is asked first. A
     /// cube seen all round is laid on itself by a quarter turn, which
     /// leaves too few points to judge on.
     #[test]
     fn the_points_two_turns_disagree_on_tell_a_mugs_yaw_and_not_a_cubes() {
         let cfg = crate::policy::PolicyConfig::default().registration;
         let prep = |c: &PointCloud| PreparedCloud::new(c, cfg.voxel, &cfg.normals, None, "part").unwrap();
-        let mug = mug_seen_from(&[0.0, 60.0, 120.0], 45.0);
-        let (src, tgt) = (prep(&mug), prep(&PointCloud { normals: None, ..mug }));
-        let right = Pose::identity();
-        let half = Pose::from_parts(
-            nalgebra::Translation3::identity(),
-            UnitQuaternion::from_axis_angle(&Vector3::z_axis(), std::f64::consts::PI),
+        // The demo's mug seen by other cameras, and elsewhere on the table.
+        let right = Pose::from_parts(
+            nalgebra::Translation3::new(0.1, -0.05, 0.0),
+            UnitQuaternion::from_axis_angle(&Vector3::z_axis(), 40f64.to_radians()),
         );
-        let (r, w) = decisive(src.level(1), tgt.level(1), &right, &half, &cfg).expect("the handle disagrees");
-        let gain = crate::registration::TurnTest::default().gain * cfg.voxel;
+        let demo = PointCloud {
+            normals: None,
+            ..mug_seen_from(&[30.0, 90.0, 150.0], 45.0)
+        }
+        .transformed(&right);
+        let (src, tgt) = (
+            prep(&mug_seen_from(&[0.0, 60.0, 120.0], 45.0)).with_view_hints(),
+            prep(&demo),
+        );
+        let third = Pose::from_parts(
+            nalgebra::Translation3::identity(),
+            UnitQuaternion::from_axis_angle(&Vector3::z_axis(), 120f64.to_radians()),
+        );
+        let wrong = right * third;
+        let gain = TurnTest::default().gain * cfg.voxel;
+        let (sj, tj) = (src.level(1), tgt.level(1));
+        let (r, w) = decisive(sj, tj, &right, &wrong, &cfg).expect("the handle disagrees");
         assert!(
             w - r > 2.0 * gain,
-            "right {:.2} mm, half a turn {:.2} mm",
+            "right {:.2} mm, a third of a turn off {:.2} mm",
             r * 1e3,
             w * 1e3
         );
-        // Either order, the same verdict.
-        let (w2, r2) = decisive(src.level(1), tgt.level(1), &half, &right, &cfg).unwrap();
-        assert!((w2 - w).abs() < 1e-9 && (r2 - r).abs() < 1e-9);
+        let (w2, r2) = decisive(sj, tj, &wrong, &right, &cfg).expect("asked the other way");
+        assert!(
+            w2 - r2 > 2.0 * gain,
+            "the other way: right {:.2} mm, off {:.2} mm",
+            r2 * 1e3,
+            w2 * 1e3
+        );
 
         let mut points = Vec::new();
         for i in 0..=12 {
@@ -1003,10 +1020,14 @@ mod tests {
             nalgebra::Translation3::identity(),
             UnitQuaternion::from_axis_angle(&Vector3::z_axis(), std::f64::consts::FRAC_PI_2),
         );
+        let still = Pose::identity();
         assert_eq!(
-            decisive(cube.level(1), cube.level(1), &right, &quarter, &cfg),
+            decisive(cube.level(1), cube.level(1), &still, &quarter, &cfg),
             None
         );
+        // Not the cube's symmetry: a quarter turn about another axis.
+        let elsewhere = Pose::translation(0.01, 0.0, 0.0) * quarter;
+        assert!(decisive(cube.level(1), cube.level(1), &still, &elsewhere, &cfg).is_some());
     }
 
     #[test]
