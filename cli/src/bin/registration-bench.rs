@@ -16,7 +16,7 @@ use std::path::PathBuf;
 use anyhow::Context;
 use clap::{Parser, ValueEnum};
 use mp_infer::pair_set::{Pair, read_pair_set};
-use mp_infer::registration::{Matcher, PreparedCloud, RegistrationConfig, ranking_cost, register};
+use mp_infer::registration::{Matcher, PreparedCloud, RegistrationConfig, TurnTest, ranking_cost, register};
 use mp_library::Pose;
 use mp_library::pose::{from_row_major, to_row_major};
 
@@ -58,6 +58,11 @@ struct Args {
     /// starts about the vertical and prefer upright poses.
     #[arg(long)]
     upright: bool,
+    /// Look again at rivals a far turn away, judged on the points the two
+    /// poses disagree on, as the policy registers its objects (see
+    /// `TurnTest`).
+    #[arg(long)]
+    turns: bool,
     /// Override how far the last refinement's scale may move from 1.
     #[arg(long)]
     max_scale_change: Option<f64>,
@@ -219,6 +224,9 @@ fn main() -> anyhow::Result<()> {
     }
     if args.upright {
         cfg.up = Some([0.0, 0.0, 1.0]);
+    }
+    if args.turns {
+        cfg.turns = Some(TurnTest::default());
     }
     cfg.correspondence.matcher = match args.matcher {
         MatcherArg::Brute => Matcher::BruteForce,

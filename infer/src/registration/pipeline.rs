@@ -984,20 +984,18 @@ mod tests {
         let wrong = right * third;
         let gain = TurnTest::default().gain * cfg.voxel;
         let (sj, tj) = (src.level(1), tgt.level(1));
-        let (r, w) = decisive(sj, tj, &right, &wrong, &cfg).expect("the handle disagrees");
-        assert!(
-            w - r > 2.0 * gain,
-            "right {:.2} mm, a third of a turn off {:.2} mm",
-            r * 1e3,
-            w * 1e3
-        );
-        let (w2, r2) = decisive(sj, tj, &wrong, &right, &cfg).expect("asked the other way");
-        assert!(
-            w2 - r2 > 2.0 * gain,
-            "the other way: right {:.2} mm, off {:.2} mm",
-            r2 * 1e3,
-            w2 * 1e3
-        );
+        // Either order, the right yaw wins on the points of disagreement.
+        for (first, right_first) in [(&right, true), (&wrong, false)] {
+            let second = if right_first { &wrong } else { &right };
+            let (c1, c2) = decisive(sj, tj, first, second, &cfg).expect("the handle disagrees");
+            let (r, w) = if right_first { (c1, c2) } else { (c2, c1) };
+            assert!(
+                w - r > 2.0 * gain,
+                "right first: {right_first}; right {:.2} mm, a third of a turn off {:.2} mm",
+                r * 1e3,
+                w * 1e3
+            );
+        }
 
         let mut points = Vec::new();
         for i in 0..=12 {
