@@ -13,9 +13,10 @@ use std::path::{Path, PathBuf};
 use mp_cli::infer_log;
 use mp_infer::policy::{DemoBank, PolicyConfig, Prediction};
 use mp_ingest::Profile;
+use mp_ingest::segment::Mode;
 use mp_library::{Phase, Pose};
 use nalgebra::{Matrix3, Rotation3, Translation3, UnitQuaternion, Vector3};
-use support::demo_samples;
+use support::demo_samples_with;
 
 fn policy_dev() -> Option<PathBuf> {
     shared("policy-dev")
@@ -92,16 +93,21 @@ fn run(dir: &Path, task: &str, demos: usize) -> Vec<Run> {
 
 /// The same on the first `tests` test episodes.
 fn run_on(dir: &Path, task: &str, demos: usize, tests: u32) -> Vec<Run> {
+    run_with(dir, task, demos, tests, &Profile::default())
+}
+
+/// The same under `profile`, for the demos and the tests alike.
+fn run_with(dir: &Path, task: &str, demos: usize, tests: u32, profile: &Profile) -> Vec<Run> {
     let train: Vec<PathBuf> = (600..600 + demos as u32)
         .map(|s| episode(dir, task, &format!("train-{s:04}")))
         .collect();
     let cfg = PolicyConfig::default();
-    let bank = DemoBank::new(demo_samples(&train), &cfg);
+    let bank = DemoBank::new(demo_samples_with(&train, profile), &cfg);
     (700..700 + tests)
         .map(|s| {
             let name = format!("test-{s:04}");
             let log = episode(dir, task, &name);
-            let ep = infer_log(&log, &Profile::default(), &bank, &cfg, None).unwrap();
+            let ep = infer_log(&log, profile, &bank, &cfg, None).unwrap();
             let gt: serde_json::Value =
                 serde_json::from_str(&std::fs::read_to_string(log.with_extension("gt.json")).unwrap())
                     .unwrap();
@@ -216,6 +222,43 @@ fn policy_dev_stereo_mug_grasps_find_the_handle_from_one_demo() {
         })
         .collect();
     assert!(off.is_empty(), "grasps more than 1 cm from the expert's: {off:?}");
+}
+
+/// A stereo rig's fattened edges tip a small resting part's registration
+/// by up to 13°, and a pick tipped with it grasps the part off its faces:
+/// at a 10° levelling bound (`PolicyConfig::level_object_below`), a duck
+/// was picked 10.8° off the expert's approach, and without masks the
+/// same duck 12.9° off and stack-two's second block 7° off (it was
+/// missed). Every pick from one demo, with masks and with the scene
+/// segmented from geometry (the masks unused), comes from within 2° of
+/// the expert's approach.
+#[test]
+fn policy_dev_stereo_small_parts_are_picked_level_with_and_without_masks() {
+    let Some(dir) = policy_dev_stereo() else { return };
+    let geometric = Profile::default().segmenting(Some(Mode::Geometric));
+    let mut tipped = Vec::new();
+    for (profile, how) in [(Profile::default(), "masks"), (geometric, "geometry")] {
+        for task in ["duck-in-tray", "stack-two"] {
+            for r in run_with(&dir, task, 1, 4, &profile) {
+                for step in 1..=r.expert.len() as u32 {
+                    let e = r.expert(step, Phase::Pick);
+                    match r.predicted(step, Phase::Pick) {
+                        Some(p) if approach_deg(&p, &e) <= 2.0 => {}
+                        Some(p) => tipped.push(format!(
+                            "{how} {task} {} step {step}: {:.1}°",
+                            r.name,
+                            approach_deg(&p, &e)
+                        )),
+                        None => tipped.push(format!("{how} {task} {} step {step}: no pick", r.name)),
+                    }
+                }
+            }
+        }
+    }
+    assert!(
+        tipped.is_empty(),
+        "picks tipped off the expert's approach: {tipped:?}"
+    );
 }
 
 /// More demos are never worse: on the tasks with a 1 cm placement (the

@@ -87,12 +87,15 @@ pub struct PolicyConfig {
     /// The object's registrations (at pick and place) are levelled where
     /// they tip the vertical by at most this many degrees (see
     /// `RegistrationConfig::level_below`); the placement's keep every
-    /// rotation. Default 10°. A part small enough to grasp is a few
+    /// rotation. Default 20°. A part small enough to grasp is a few
     /// hundred points, and on a stereo rig its fattened edges tip it by
-    /// 2-11°; a placement's broad top pins its tilt, which then carries
-    /// the rig's own (policy-dev-stereo from 1 / 3 demos: 70 / 80 % ->
-    /// 75 / 85 % levelling objects, 70 / 80 % levelling both, 65 / 75 %
+    /// 2-13° (a duck 10.8° and 12.9°, a block without masks 10.0°, all
+    /// resting upright); a part's other rests are a quarter turn or more
+    /// away. A placement's broad top pins its tilt, which then carries the
+    /// rig's own (policy-dev-stereo from 1 / 3 demos: 70 / 80 % -> 75 /
+    /// 85 % levelling objects, 70 / 80 % levelling both, 65 / 75 %
     /// levelling placements only, where the peg's fixture lost its yaw).
+    /// At 10° the block was picked tipped 7° and missed.
     pub level_object_below: f64,
     /// The object's registrations look again at rivals a large turn away
     /// (see `TurnTest`): an object's yaw decides the grasp, and a mug's is
@@ -117,7 +120,7 @@ impl Default for PolicyConfig {
             demos_per_round: Some(1),
             sure_fitness: 0.98,
             sure_fitness_large: 0.95,
-            level_object_below: 10.0,
+            level_object_below: 20.0,
             object_turns: Some(TurnTest::default()),
             // Recordings follow REP 103: the world frame is z-up, and a
             // step's parts rest on the table when it is observed. The

@@ -1,5 +1,8 @@
 //! Helpers the cross-crate tests share.
 
+// Each test crate compiles this module and uses some of it.
+#![allow(dead_code)]
+
 use std::path::PathBuf;
 
 use mp_ingest::{Profile, Session};
@@ -7,12 +10,16 @@ use mp_library::DemoSample;
 
 /// What mp-ingest would add to a library for these recordings.
 pub fn demo_samples(logs: &[PathBuf]) -> Vec<DemoSample> {
-    let profile = Profile::default();
+    demo_samples_with(logs, &Profile::default())
+}
+
+/// The same under `profile` (a segmentation asked for, say).
+pub fn demo_samples_with(logs: &[PathBuf], profile: &Profile) -> Vec<DemoSample> {
     logs.iter()
         .flat_map(|p| {
-            let s = Session::open(p, &profile).unwrap();
+            let s = Session::open(p, profile).unwrap();
             let name = p.display().to_string();
-            mp_ingest::demos::demonstration(&s, &profile, None, &name, &name, 0)
+            mp_ingest::demos::demonstration(&s, profile, None, &name, &name, 0)
                 .unwrap()
                 .samples
         })
