@@ -72,6 +72,30 @@ fn a_masked_and_a_mask_free_demo_agree_on_the_roles() {
     }
 }
 
+/// A part of two colours, one resting on the other, splits without masks
+/// as a cube standing on another does: a plug's dark cap on its grey body,
+/// a bottle's label edge above its glass. The demo's motion joins them:
+/// the pieces that went with the gripper are the object. Before, the
+/// plug's object was its 51-point cap, its centre 16 mm from the whole
+/// plug's (482 points with masks).
+#[test]
+fn pieces_the_demo_carried_together_are_one_object() {
+    let dir = scratch("carried");
+    for task in ["plug-charger", "stack-wine"] {
+        let masked = samples(&record(task, 0, false, &dir.join("m")), &Profile::default()).unwrap();
+        let bare = samples(&record(task, 0, true, &dir.join("n")), &Profile::default()).unwrap();
+        for (m, b) in masked.iter().zip(&bare).filter(|(m, _)| m.phase == Phase::Pick) {
+            let (nm, nb) = (m.part_b.len() as f64, b.part_b.len() as f64);
+            assert!(
+                centroid_gap(&m.part_b, &b.part_b) < 0.005 && (nb / nm - 1.0).abs() < 0.25,
+                "{task} step {}: the mask-free object is {nb} points {:.1} mm from the masked one's ({nm} points)",
+                m.step,
+                centroid_gap(&m.part_b, &b.part_b) * 1e3
+            );
+        }
+    }
+}
+
 /// A profile may name cameras without a mask; `--segment masks` on such a
 /// recording says which camera lacks one.
 #[test]

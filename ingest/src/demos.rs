@@ -108,6 +108,19 @@ pub fn demonstration(
     let mut warnings = Vec::new();
     let times = observation_times(session, &steps);
     let (views, splits) = observe_split(session, profile, &times, voxel, &mut warnings);
+    // Without masks, what went with the object is told from the scene
+    // after its release: the next step's observation, or one after the
+    // last release where the recording goes on (its warnings are not the
+    // steps': a recording may end at the release).
+    let after_last = match (geometric, steps.last()) {
+        (true, Some(last)) => {
+            let t = last.place.time + 500_000_000;
+            observe_split(session, profile, &[t], voxel, &mut Vec::new())
+                .0
+                .pop()
+        }
+        _ => None,
+    };
     let gripper = match &profile.gripper_mesh {
         Some(p) => crate::gripper_mesh::load(p).unwrap_or_else(|e| {
             warnings.push(format!("gripper_mesh: {e}; using the built-in gripper"));
@@ -184,17 +197,26 @@ pub fn demonstration(
                 })?,
         };
         let object_name = name_of(object_id, &roles.0);
-        let object = view.get(&object_id).cloned().ok_or(DemoError::NoObject {
+        let mut object = view.get(&object_id).cloned().ok_or(DemoError::NoObject {
             step: n,
             at: session.rel(times[k]),
         })?;
         let carry: Pose = step.place.tcp * step.pick.tcp.inverse();
+        let along = match views.get(k + 1).or(after_last.as_ref()) {
+            Some(after) if geometric => carried_along(view, object_id, &carry, after, voxel),
+            _ => Vec::new(),
+        };
+        for id in &along {
+            if let Some(c) = view.get(id) {
+                object.extend(c);
+            }
+        }
         let moved = object.transformed(&carry);
         let placement_id = match &profile.placement {
             Some(name) if !geometric => id_of(name, n)?,
             _ => view
                 .iter()
-                .filter(|(id, _)| labelled(id) && **id != object_id)
+                .filter(|(id, _)| labelled(id) && **id != object_id && !along.contains(id))
                 .map(|(id, c)| (*id, cloud_distance(c, &moved)))
                 .min_by(|a, b| a.1.total_cmp(&b.1))
                 .map(|x| x.0)
@@ -254,6 +276,61 @@ pub fn demonstration(
     })
 }
 
+/// The instances other than the object that touch it in the step's
+/// observation and went with it: moved by the gripper's motion `carry`,
+/// most of their points land on the scene `after` the release, and most
+/// of the places they left are empty there. Colour splits one part where
+/// a piece of another colour rests on it (a plug's dark cap on its grey
+/// body, a bottle's label above its glass) as it splits a cube from the
+/// cube it stands on; only the demo's motion tells the two apart. A stereo
+/// rig's depth also breaks a small block in two now and then
+/// (policy-dev-stereo without masks: 3 of 30 demo objects).
+fn carried_along(
+    view: &std::collections::BTreeMap<u32, PointCloud>,
+    object_id: u32,
+    carry: &Pose,
+    after: &std::collections::BTreeMap<u32, PointCloud>,
+    voxel: f64,
+) -> Vec<u32> {
+    use crate::grid::{Grid, points_of};
+    use nalgebra::Point3;
+    let Some(object) = view.get(&object_id) else {
+        return Vec::new();
+    };
+    let there: Vec<Point3<f64>> = after.values().flat_map(points_of).collect();
+    if there.is_empty() {
+        return Vec::new();
+    }
+    // Two voxels: a released part settles by a few millimetres.
+    let landed = Grid::new(&there, 2.0 * voxel);
+    let own = points_of(object);
+    let touching = Grid::new(&own, 1.5 * voxel);
+    let mut out = Vec::new();
+    for (&id, c) in view {
+        if id == object_id || c.is_empty() {
+            continue;
+        }
+        let pts = points_of(c);
+        if !pts.iter().any(|p| touching.nearest(&own, p).is_some()) {
+            continue;
+        }
+        let n = pts.len() as f64;
+        let went = pts
+            .iter()
+            .filter(|p| landed.nearest(&there, &(carry * **p)).is_some())
+            .count() as f64;
+        let left = pts.iter().filter(|p| landed.nearest(&there, p).is_none()).count() as f64;
+        if went >= CARRIED_SHARE * n && left >= CARRIED_SHARE * n {
+            out.push(id);
+        }
+    }
+    out
+}
+
+/// The share of a touching piece's points that must have gone with the
+/// object, and the share of its places that must be empty after.
+const CARRIED_SHARE: f64 = 0.6;
+
 /// The content hash that makes a second ingest of the same recording a
 /// no-op: xxh3-64 over the bytes of its files, in order. Not
 /// cryptographic (it need not be); fast enough (~10 GB/s) that hashing a
@@ -264,4 +341,51 @@ pub fn content_hash<'a>(parts: impl IntoIterator<Item = &'a [u8]>) -> String {
         h.update(p);
     }
     format!("{:016x}", h.digest())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::collections::BTreeMap;
+
+    /// A box of points on a 4 mm grid, filled.
+    fn solid(lo: [f32; 3], hi: [f32; 3]) -> PointCloud {
+        let mut pts = Vec::new();
+        let n = |k: usize| ((hi[k] - lo[k]) / 0.004).round() as i32;
+        for i in 0..=n(0) {
+            for j in 0..=n(1) {
+                for k in 0..=n(2) {
+                    pts.push([
+                        lo[0] + i as f32 * 0.004,
+                        lo[1] + j as f32 * 0.004,
+                        lo[2] + k as f32 * 0.004,
+                    ]);
+                }
+            }
+        }
+        PointCloud::from_points(pts)
+    }
+
+    /// A cap (the object, nearest the grasp) on a body: carried 20 cm
+    /// together, the body went along; the cap lifted off alone left the
+    /// body behind; a piece apart from the object is not asked about.
+    #[test]
+    fn a_piece_that_moved_with_the_object_went_along_and_its_support_did_not() {
+        let carry = Pose::translation(0.2, 0.0, 0.0);
+        let body = solid([0.0, 0.0, 0.0], [0.05, 0.04, 0.028]);
+        let cap = solid([0.015, 0.01, 0.032], [0.035, 0.03, 0.044]);
+        let far = solid([0.0, 0.15, 0.0], [0.03, 0.18, 0.03]);
+        let view: BTreeMap<u32, PointCloud> = [(1, cap.clone()), (2, body.clone()), (3, far.clone())].into();
+        let moved: BTreeMap<u32, PointCloud> = [
+            (7, cap.transformed(&carry)),
+            (8, body.transformed(&carry)),
+            (9, far.transformed(&carry)),
+        ]
+        .into();
+        assert_eq!(carried_along(&view, 1, &carry, &moved, 0.004), vec![2]);
+        let lifted: BTreeMap<u32, PointCloud> = [(7, cap.transformed(&carry)), (8, body), (9, far)].into();
+        assert!(carried_along(&view, 1, &carry, &lifted, 0.004).is_empty());
+        // Nothing seen after the release: nothing is judged.
+        assert!(carried_along(&view, 1, &carry, &BTreeMap::new(), 0.004).is_empty());
+    }
 }
