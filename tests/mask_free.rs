@@ -178,6 +178,34 @@ fn a_mask_free_episode_is_predicted_from_a_mask_free_demo() {
     }
 }
 
+/// A door in its frame: without masks one instance, in the demo as in a
+/// new scene (their seam blends the two colours). The demo's motion parts
+/// them: the door is what went with the gripper, and the frame with its
+/// door closed is the placement. In the new scene the one instance is
+/// both; before, a distractor was taken for the placement and the door
+/// was put 38-47 cm off (the own benchmark's open-door tests).
+#[test]
+fn a_door_and_its_frame_seen_as_one_instance_are_told_apart_by_the_demo() {
+    let dir = scratch("door");
+    let demo = record("open-door", 0, true, &dir.join("demo"));
+    let bank = DemoBank::new(
+        samples(&demo, &Profile::default()).unwrap(),
+        &PolicyConfig::default(),
+    );
+    let test = record("open-door", 1000, true, &dir.join("test"));
+    let ep = infer_log(&test, &Profile::default(), &bank, &PolicyConfig::default(), None).unwrap();
+    assert_eq!(ep.predictions.len(), 3);
+    for p in &ep.predictions {
+        let (Some(tcp), Some(expert)) = (p.tcp, p.expert) else {
+            panic!("{:?} {:?}: {:?}", p.step, p.phase, p.error)
+        };
+        let (t, r) = pose_error(&expert, &tcp);
+        assert!(t < 0.01 && r < 10.0, "{:?}: {:.1} mm {r:.1}°", p.phase, t * 1e3);
+        let c = p.choice.as_ref().expect("a choice among instances");
+        assert_eq!(c.object, c.placement, "{c:?}");
+    }
+}
+
 /// A cube of side `side` at `(x, y)` on the table, as a camera above sees
 /// it (top and sides), coloured `rgb`.
 fn cube(x: f32, y: f32, side: f32, rgb: [u8; 3]) -> PointCloud {
@@ -257,4 +285,36 @@ fn a_distractor_of_the_objects_shape_at_another_size_is_not_chosen() {
         err.contains("instances 3 and 4") || err.contains("instances 4 and 3"),
         "{err}"
     );
+}
+
+/// Where the demo's placement holds its object (a door split from its
+/// frame by the demo's motion, the frame kept with its door closed), one
+/// instance of a new scene is both; where the two merely stand close, no
+/// one instance is taken for both, however like their sum it looks.
+#[test]
+fn one_instance_is_both_roles_only_where_the_demos_placement_held_its_object() {
+    let (wood, grey) = ([180, 130, 80], [100, 100, 110]);
+    let door = cube(0.0, 0.0, 0.04, wood);
+    let mut frame = cube(0.044, 0.0, 0.04, grey);
+    frame.extend(&door);
+    let gripper = PointCloud::from_points(vec![[0.0, 0.0, 0.1]; 3]);
+    let bank_of = |placement: &PointCloud| {
+        DemoBank::new(
+            vec![
+                sample(Phase::Pick, gripper.clone(), door.clone()),
+                sample(Phase::Place, placement.clone(), door.clone()),
+            ],
+            &PolicyConfig::default(),
+        )
+    };
+    let mut whole = cube(0.2, 0.1, 0.04, wood);
+    whole.extend(&cube(0.244, 0.1, 0.04, grey));
+    let scene: BTreeMap<u32, PointCloud> = [(1, whole), (2, cube(-0.2, 0.0, 0.03, [30, 160, 40]))].into();
+    let c = choose(&bank_of(&frame), "stack", 1, "red block", "blue block", &scene).unwrap();
+    assert_eq!((c.object, c.placement), (1, 1), "{c:?}");
+    // The same look, a millimetre over: a placement beside its object,
+    // not holding it.
+    let beside = frame.transformed(&Pose::translation(0.001, 0.0, 0.0));
+    let c = choose(&bank_of(&beside), "stack", 1, "red block", "blue block", &scene);
+    assert!(c.as_ref().is_ok_and(|c| c.object != c.placement), "{c:?}");
 }

@@ -101,7 +101,9 @@ pub enum ChoiceError {
         object: String,
         placement: String,
     },
-    #[error("{found} instance(s) in view; the step needs two")]
+    #[error(
+        "{found} instance(s) in view; the step needs two (or one, where its demos' object and placement were one)"
+    )]
     TooFew { found: usize },
     #[error("cannot tell which is the {role}: instances {a} and {b} look alike (margin {margin:.3})")]
     Alike {
@@ -142,6 +144,50 @@ fn demo_looks(
     (obj, pl)
 }
 
+/// The demos' looks of a step's object and placement as one part, where
+/// the demo's placement holds its object: without masks a closed door and
+/// its frame are one instance, and the demo's motion alone parts them,
+/// keeping the instance as found for the placement (`mp_ingest::demos`).
+/// A new scene shows them as one instance too, so the pair (i, i) is then
+/// a candidate, compared with these looks. Parts that merely stand close
+/// (a duck beside its tray) share no points and give none.
+fn demo_union_looks(bank: &DemoBank, task: &str, step: u32, object: &str, placement: &str) -> Vec<Look> {
+    let picks = bank
+        .by_key
+        .get(&mp_library::key_for(Phase::Pick, object, placement))
+        .into_iter()
+        .flatten();
+    let places: Vec<_> = bank
+        .by_key
+        .get(&mp_library::key_for(Phase::Place, object, placement))
+        .into_iter()
+        .flatten()
+        .collect();
+    let mut out = Vec::new();
+    for d in picks.filter(|d| d.sample.task == task && d.sample.step == step) {
+        let Some(pl) = places
+            .iter()
+            .find(|p| p.sample.episode == d.sample.episode && p.sample.step == step)
+        else {
+            continue;
+        };
+        let (o, p) = (&d.sample.part_b, &pl.sample.part_a);
+        if holds(p, o) {
+            out.extend(Look::of(p));
+        }
+    }
+    out
+}
+
+/// Whether nearly all of `part`'s points are points of `whole` (bit for
+/// bit: the demo took both from one instance).
+fn holds(whole: &PointCloud, part: &PointCloud) -> bool {
+    let key = |p: &[f32; 3]| p.map(f32::to_bits);
+    let set: std::collections::HashSet<[u32; 3]> = whole.points.iter().map(key).collect();
+    let inside = part.points.iter().filter(|p| set.contains(&key(p))).count();
+    !part.is_empty() && inside as f64 >= 0.9 * part.len() as f64
+}
+
 /// Chooses a step's object and placement among `instances`. `Err` says
 /// why not: no demo to compare with, too few instances, or two pairs
 /// alike (naming both).
@@ -165,7 +211,8 @@ pub fn choose(
         .iter()
         .filter_map(|(id, c)| Look::of(c).map(|l| (*id, l)))
         .collect();
-    if looks.len() < 2 {
+    let unions = demo_union_looks(bank, task, step, object, placement);
+    if looks.is_empty() || (looks.len() < 2 && unions.is_empty()) {
         return Err(ChoiceError::TooFew { found: looks.len() });
     }
     let best_of = |l: &Look, demos: &[Look]| demos.iter().map(|d| l.cost(d)).fold(f64::INFINITY, f64::min);
@@ -174,6 +221,9 @@ pub fn choose(
         for (p, lp) in &looks {
             if o != p {
                 pairs.push((best_of(lo, &obj) + best_of(lp, &pl), *o, *p));
+            } else if !unions.is_empty() {
+                // Two roles' worth of cost, as a pair of instances has.
+                pairs.push((2.0 * best_of(lo, &unions), *o, *o));
             }
         }
     }

@@ -211,6 +211,21 @@ pub fn demonstration(
                 object.extend(c);
             }
         }
+        // Where part of the object's instance stayed (a door's frame), the
+        // object is the part that went, and the instance as the step
+        // found it (the frame with its door closed) is a candidate
+        // placement: a new scene shows them as one instance too.
+        let mut split_view;
+        let mut view = view;
+        if let Some(after) = views.get(k + 1).or(after_last.as_ref()).filter(|_| geometric)
+            && let Some((went, _)) = left_behind(&object, &carry, after, voxel)
+        {
+            split_view = view.clone();
+            let id = split_view.keys().max().map_or(1, |m| m + 1);
+            split_view.insert(id, object);
+            object = went;
+            view = &split_view;
+        }
         let moved = object.transformed(&carry);
         let placement_id = match &profile.placement {
             Some(name) if !geometric => id_of(name, n)?,
@@ -327,6 +342,42 @@ fn carried_along(
     out
 }
 
+/// The object's instance split into the points that went with the
+/// gripper and those that stayed, where both are a fifth of it or more:
+/// without masks a door and its frame, touching along the hinge and the
+/// jambs in colours the seam blends, are one instance, and only the
+/// demo's motion parts them. A point went where, moved by `carry`, it
+/// lands on the scene `after` the release; it stayed where it does not
+/// and its own place is still filled there. Near a hinge both hold: those
+/// points went.
+fn left_behind(
+    object: &PointCloud,
+    carry: &Pose,
+    after: &std::collections::BTreeMap<u32, PointCloud>,
+    voxel: f64,
+) -> Option<(PointCloud, PointCloud)> {
+    use crate::grid::{Grid, points_of};
+    use nalgebra::Point3;
+    let there: Vec<Point3<f64>> = after.values().flat_map(points_of).collect();
+    if there.is_empty() {
+        return None;
+    }
+    let landed = Grid::new(&there, 2.0 * voxel);
+    let (mut went, mut stayed) = (Vec::new(), Vec::new());
+    for (i, p) in points_of(object).iter().enumerate() {
+        if landed.nearest(&there, &(carry * p)).is_none() && landed.nearest(&there, p).is_some() {
+            stayed.push(i);
+        } else {
+            went.push(i);
+        }
+    }
+    let least = (LEFT_BEHIND_SHARE * object.len() as f64).max(1.0) as usize;
+    (went.len() >= least && stayed.len() >= least).then(|| (object.select(&went), object.select(&stayed)))
+}
+
+/// The least share of an instance on each side of a split by motion.
+const LEFT_BEHIND_SHARE: f64 = 0.2;
+
 /// The share of a touching piece's points that must have gone with the
 /// object, and the share of its places that must be empty after.
 const CARRIED_SHARE: f64 = 0.6;
@@ -387,5 +438,33 @@ mod tests {
         assert!(carried_along(&view, 1, &carry, &lifted, 0.004).is_empty());
         // Nothing seen after the release: nothing is judged.
         assert!(carried_along(&view, 1, &carry, &BTreeMap::new(), 0.004).is_empty());
+    }
+
+    /// One instance, a door closed in its frame: swung 70° about its
+    /// hinge, every door point went and most of the far jamb's stayed (the
+    /// jamb at the hinge turns onto itself, and goes with the door). A block
+    /// carried whole is not split.
+    #[test]
+    fn a_door_swung_open_leaves_its_frame_behind() {
+        let door = solid([0.004, 0.0, 0.0], [0.2, 0.008, 0.2]);
+        let near = solid([-0.02, -0.02, 0.0], [-0.004, 0.03, 0.24]);
+        let far = solid([0.204, -0.02, 0.0], [0.22, 0.03, 0.24]);
+        let mut both = door.clone();
+        both.extend(&near);
+        both.extend(&far);
+        let swing = Pose::rotation(nalgebra::Vector3::z() * 70f64.to_radians());
+        let after: BTreeMap<u32, PointCloud> =
+            [(1, door.transformed(&swing)), (2, near.clone()), (3, far.clone())].into();
+        let (went, stayed) = left_behind(&both, &swing, &after, 0.004).expect("split");
+        let count =
+            |c: &PointCloud, lo: f32, hi: f32| c.points.iter().filter(|p| p[0] > lo && p[0] < hi).count();
+        assert_eq!(count(&went, 0.002, 0.202), door.len());
+        // Less the few the swing lays onto the opened door's edge.
+        assert!(count(&stayed, 0.202, 0.3) * 10 >= far.len() * 8);
+        assert_eq!(count(&stayed, 0.002, 0.202), 0);
+        let lift = Pose::translation(0.0, 0.3, 0.0);
+        let block = solid([0.0, 0.0, 0.0], [0.03, 0.03, 0.03]);
+        let gone: BTreeMap<u32, PointCloud> = [(1, block.transformed(&lift))].into();
+        assert!(left_behind(&block, &lift, &gone, 0.004).is_none());
     }
 }
