@@ -84,7 +84,14 @@ fn pieces_the_demo_carried_together_are_one_object() {
     for task in ["plug-charger", "stack-wine"] {
         let masked = samples(&record(task, 0, false, &dir.join("m")), &Profile::default()).unwrap();
         let bare = samples(&record(task, 0, true, &dir.join("n")), &Profile::default()).unwrap();
-        for (m, b) in masked.iter().zip(&bare).filter(|(m, _)| m.phase == Phase::Pick) {
+        assert_eq!(masked.len(), bare.len(), "{task}");
+        let picks: Vec<_> = masked
+            .iter()
+            .zip(&bare)
+            .filter(|(m, _)| m.phase == Phase::Pick)
+            .collect();
+        assert!(!picks.is_empty(), "{task}");
+        for (m, b) in picks {
             let (nm, nb) = (m.part_b.len() as f64, b.part_b.len() as f64);
             assert!(
                 centroid_gap(&m.part_b, &b.part_b) < 0.005 && (nb / nm - 1.0).abs() < 0.25,

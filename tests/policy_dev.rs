@@ -229,9 +229,9 @@ fn policy_dev_stereo_mug_grasps_find_the_handle_from_one_demo() {
 /// at a 10° levelling bound (`PolicyConfig::level_object_below`), a duck
 /// was picked 10.8° off the expert's approach, and without masks the
 /// same duck 12.9° off and stack-two's second block 7° off (it was
-/// missed). Every pick from one demo, with masks and with the scene
-/// segmented from geometry (the masks unused), comes from within 2° of
-/// the expert's approach.
+/// missed). Every pick of the first four test episodes from one demo, with
+/// masks and with the scene segmented from geometry (the masks unused),
+/// comes from within 2° of the expert's approach.
 #[test]
 fn policy_dev_stereo_small_parts_are_picked_level_with_and_without_masks() {
     let Some(dir) = policy_dev_stereo() else { return };

@@ -212,7 +212,9 @@ pub fn choose(
         .filter_map(|(id, c)| Look::of(c).map(|l| (*id, l)))
         .collect();
     let unions = demo_union_looks(bank, task, step, object, placement);
-    if looks.is_empty() || (looks.len() < 2 && unions.is_empty()) {
+    // One instance alone is not taken for both roles, however it looks:
+    // with nothing to compare it with, the choice could not be refused.
+    if looks.len() < 2 {
         return Err(ChoiceError::TooFew { found: looks.len() });
     }
     let best_of = |l: &Look, demos: &[Look]| demos.iter().map(|d| l.cost(d)).fold(f64::INFINITY, f64::min);
@@ -230,7 +232,13 @@ pub fn choose(
     pairs.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)).then(a.2.cmp(&b.2)));
     let (cost, o, p) = pairs[0];
     let runner = pairs.iter().find(|x| x.1 != o || x.2 != p);
-    let margin = runner.map_or(f64::INFINITY, |r| r.0 - cost);
+    // Two instances each taken for both roles differ by twice their
+    // looks' difference (see the pairs above): the margin is one role's.
+    let both = |x: &(f64, u32, u32)| x.1 == x.2;
+    let margin = runner.map_or(f64::INFINITY, |r| {
+        let m = r.0 - cost;
+        if both(&pairs[0]) && both(r) { m / 2.0 } else { m }
+    });
     if let Some(r) = runner.filter(|_| margin < MIN_MARGIN) {
         let (role, a, b) = if r.1 != o {
             (object, o, r.1)

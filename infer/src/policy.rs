@@ -90,8 +90,8 @@ pub struct PolicyConfig {
     /// rotation. Default 20°. A part small enough to grasp is a few
     /// hundred points, and on a stereo rig its fattened edges tip it by
     /// 2-13° (a duck 10.8° and 12.9°, a block without masks 10.0°, all
-    /// resting upright); a part's other rests are a quarter turn or more
-    /// away. A placement's broad top pins its tilt, which then carries the
+    /// resting upright); the other rests of these benchmarks' parts are a
+    /// quarter turn or more away (a part leaning in a rack would not be). A placement's broad top pins its tilt, which then carries the
     /// rig's own (policy-dev-stereo from 1 / 3 demos: 70 / 80 % -> 75 /
     /// 85 % levelling objects, 70 / 80 % levelling both, 65 / 75 %
     /// levelling placements only, where the peg's fixture lost its yaw).

@@ -211,37 +211,53 @@ pub fn demonstration(
                 object.extend(c);
             }
         }
-        // Where part of the object's instance stayed (a door's frame), the
-        // object is the part that went, and the instance as the step
-        // found it (the frame with its door closed) is a candidate
-        // placement: a new scene shows them as one instance too.
-        let mut split_view;
-        let mut view = view;
-        if let Some(after) = views.get(k + 1).or(after_last.as_ref()).filter(|_| geometric)
-            && let Some((went, _)) = left_behind(&object, &carry, after, voxel)
-        {
-            split_view = view.clone();
-            let id = split_view.keys().max().map_or(1, |m| m + 1);
-            split_view.insert(id, object);
-            object = went;
-            view = &split_view;
-        }
-        let moved = object.transformed(&carry);
-        let placement_id = match &profile.placement {
-            Some(name) if !geometric => id_of(name, n)?,
-            _ => view
-                .iter()
+        // The placement: the labelled instance nearest the object carried
+        // to the place pose (never the object's own instance or a piece
+        // that went along).
+        let nearest = |moved: &PointCloud| {
+            view.iter()
                 .filter(|(id, _)| labelled(id) && **id != object_id && !along.contains(id))
-                .map(|(id, c)| (*id, cloud_distance(c, &moved)))
+                .map(|(id, c)| (*id, cloud_distance(c, moved)))
                 .min_by(|a, b| a.1.total_cmp(&b.1))
-                .map(|x| x.0)
-                .ok_or(DemoError::NoPlacement {
-                    step: n,
-                    object: object_name.clone(),
-                })?,
+        };
+        // Where part of the object's instance stayed (a door's frame), the
+        // object is the part that went and the placement the instance as
+        // the step found it (the frame with its door closed, and what went
+        // along), if what stayed is nearer the carried part than any other
+        // instance: a new scene shows the two as one instance too. It is
+        // ranked by the part that stayed, so the object's own points never
+        // win it; where another instance is nearer, the split is not kept.
+        let split = views
+            .get(k + 1)
+            .or(after_last.as_ref())
+            .filter(|_| geometric)
+            .and_then(|after| left_behind(&object, &carry, after, voxel))
+            .filter(|(went, stayed)| {
+                let moved = went.transformed(&carry);
+                let own = cloud_distance(stayed, &moved);
+                nearest(&moved).is_none_or(|(_, d)| own < d)
+            });
+        let (placement_id, placement) = match (&profile.placement, split) {
+            (Some(name), _) if !geometric => {
+                let id = id_of(name, n)?;
+                (id, view.get(&id).cloned())
+            }
+            (_, Some((went, _))) => {
+                let whole = std::mem::replace(&mut object, went);
+                (object_id, Some(whole))
+            }
+            (_, None) => {
+                let id = nearest(&object.transformed(&carry))
+                    .map(|x| x.0)
+                    .ok_or(DemoError::NoPlacement {
+                        step: n,
+                        object: object_name.clone(),
+                    })?;
+                (id, view.get(&id).cloned())
+            }
         };
         let placement_name = name_of(placement_id, &roles.1);
-        let placement = view.get(&placement_id).cloned().ok_or(DemoError::NoPlacement {
+        let placement = placement.ok_or(DemoError::NoPlacement {
             step: n,
             object: object_name.clone(),
         })?;
@@ -346,10 +362,11 @@ fn carried_along(
 /// gripper and those that stayed, where both are a fifth of it or more:
 /// without masks a door and its frame, touching along the hinge and the
 /// jambs in colours the seam blends, are one instance, and only the
-/// demo's motion parts them. A point went where, moved by `carry`, it
-/// lands on the scene `after` the release; it stayed where it does not
-/// and its own place is still filled there. Near a hinge both hold: those
-/// points went.
+/// demo's motion parts them. A point stayed where, moved by `carry`, it
+/// lands nowhere on the scene `after` the release and its own place is
+/// still filled there; every other point went with the gripper, those
+/// near a hinge (both hold) and those hidden after the place (neither
+/// holds) too: what a split must show is a part left where it was.
 fn left_behind(
     object: &PointCloud,
     carry: &Pose,
@@ -442,7 +459,8 @@ mod tests {
 
     /// One instance, a door closed in its frame: swung 70° about its
     /// hinge, every door point went and most of the far jamb's stayed (the
-    /// jamb at the hinge turns onto itself, and goes with the door). A block
+    /// hinge jamb's points at the axis turn onto itself and go with the
+    /// door). A block
     /// carried whole is not split.
     #[test]
     fn a_door_swung_open_leaves_its_frame_behind() {
@@ -462,6 +480,15 @@ mod tests {
         // Less the few the swing lays onto the opened door's edge.
         assert!(count(&stayed, 0.202, 0.3) * 10 >= far.len() * 8);
         assert_eq!(count(&stayed, 0.002, 0.202), 0);
+        // The hinge jamb's points within a voxel of the axis turn onto the
+        // jamb itself: they went with the door.
+        let at_axis = |c: &PointCloud| {
+            c.points
+                .iter()
+                .filter(|p| p[0] < 0.0 && p[0].hypot(p[1]) < 0.004)
+                .count()
+        };
+        assert!(at_axis(&near) > 0 && at_axis(&went) == at_axis(&near));
         let lift = Pose::translation(0.0, 0.3, 0.0);
         let block = solid([0.0, 0.0, 0.0], [0.03, 0.03, 0.03]);
         let gone: BTreeMap<u32, PointCloud> = [(1, block.transformed(&lift))].into();

@@ -1,8 +1,8 @@
 //! Keeping a resting part level: where both clouds rest on the same
 //! horizontal surface (`RegistrationConfig::up`), a pose that tips the
 //! vertical by a few degrees is noise, not a different rest. A stereo
-//! rig's fattened edges and correlated depth noise tilt a 2-3 cm part by
-//! 2-11° (policy-dev-stereo's block places, against under 2° on clean
+//! rig's fattened edges and correlated depth noise tilt a 2-5 cm part by
+//! 2-13° (policy-dev-stereo's block places and duck picks, against under 2° on clean
 //! depth), and a tilted place pose drops a block off its partner or
 //! tips a peg on the hole's rim. So a near-level pose is levelled, and
 //! the refinements after it turn about the vertical only (four degrees of

@@ -107,7 +107,7 @@ pub struct RegistrationConfig {
     /// Where `up` is set, a pose that tips it by at most this many degrees
     /// is levelled, and refined about the vertical only (see `level`): the
     /// part rests as its demo does, and the tilt is the depth's noise (a
-    /// stereo rig tilts 2-3 cm parts by up to 11°; a part in another rest
+    /// stereo rig tilts 2-5 cm parts by up to 13°; a part in another rest
     /// is tipped by 30° or more). Default 0 (off): the engine does not
     /// know which part is small enough for its tilt to be noise; the
     /// policy sets it for the objects it registers
