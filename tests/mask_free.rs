@@ -158,28 +158,39 @@ fn a_generated_profile_without_masks_ingests_its_recording() {
     assert_eq!(samples(&log, &profile).unwrap().len(), 3);
 }
 
+/// The predictions for a mask-free test episode (seed 1000) of `task`
+/// from one mask-free demo (seed 0), each within 1 cm and 10° of the
+/// expert's, with the choice among instances each was made with.
+fn mask_free_one_demo(task: &str) -> Vec<mp_infer::identity::Choice> {
+    let dir = scratch(task);
+    let demo = record(task, 0, true, &dir.join("demo"));
+    let bank = DemoBank::new(
+        samples(&demo, &Profile::default()).unwrap(),
+        &PolicyConfig::default(),
+    );
+    let test = record(task, 1000, true, &dir.join("test"));
+    let ep = infer_log(&test, &Profile::default(), &bank, &PolicyConfig::default(), None).unwrap();
+    assert_eq!(ep.predictions.len(), 3);
+    ep.predictions
+        .iter()
+        .map(|p| {
+            let (Some(tcp), Some(expert)) = (p.tcp, p.expert) else {
+                panic!("{:?} {:?}: {:?}", p.step, p.phase, p.error)
+            };
+            // Neither task's part is symmetric, so the plain error is the test.
+            let (t, r) = pose_error(&expert, &tcp);
+            assert!(t < 0.01 && r < 10.0, "{:?}: {:.1} mm {r:.1}°", p.phase, t * 1e3);
+            p.choice.clone().expect("a choice among instances")
+        })
+        .collect()
+}
+
 /// One mask-free demo, one mask-free test episode: the policy finds the
 /// object and placement among the instances (distractors included) and
 /// predicts every keyframe within 1 cm and 10° of the expert's.
 #[test]
 fn a_mask_free_episode_is_predicted_from_a_mask_free_demo() {
-    let dir = scratch("infer");
-    let demo = record("mug-on-coaster", 0, true, &dir.join("demo"));
-    let bank = DemoBank::new(
-        samples(&demo, &Profile::default()).unwrap(),
-        &PolicyConfig::default(),
-    );
-    let test = record("mug-on-coaster", 1000, true, &dir.join("test"));
-    let ep = infer_log(&test, &Profile::default(), &bank, &PolicyConfig::default(), None).unwrap();
-    assert_eq!(ep.predictions.len(), 3);
-    for p in &ep.predictions {
-        let (Some(tcp), Some(expert)) = (p.tcp, p.expert) else {
-            panic!("{:?} {:?}: {:?}", p.step, p.phase, p.error)
-        };
-        let (t, r) = pose_error(&expert, &tcp);
-        // The mug is turned by its handle, so the plain error is the test.
-        assert!(t < 0.01 && r < 10.0, "{:?}: {:.1} mm {r:.1}°", p.phase, t * 1e3);
-        let c = p.choice.as_ref().expect("a choice among instances");
+    for c in mask_free_one_demo("mug-on-coaster") {
         assert!(c.margin > mp_infer::identity::MIN_MARGIN);
         assert_ne!(c.object, c.placement);
     }
@@ -193,22 +204,7 @@ fn a_mask_free_episode_is_predicted_from_a_mask_free_demo() {
 /// was put 38-47 cm off (the own benchmark's open-door tests).
 #[test]
 fn a_door_and_its_frame_seen_as_one_instance_are_told_apart_by_the_demo() {
-    let dir = scratch("door");
-    let demo = record("open-door", 0, true, &dir.join("demo"));
-    let bank = DemoBank::new(
-        samples(&demo, &Profile::default()).unwrap(),
-        &PolicyConfig::default(),
-    );
-    let test = record("open-door", 1000, true, &dir.join("test"));
-    let ep = infer_log(&test, &Profile::default(), &bank, &PolicyConfig::default(), None).unwrap();
-    assert_eq!(ep.predictions.len(), 3);
-    for p in &ep.predictions {
-        let (Some(tcp), Some(expert)) = (p.tcp, p.expert) else {
-            panic!("{:?} {:?}: {:?}", p.step, p.phase, p.error)
-        };
-        let (t, r) = pose_error(&expert, &tcp);
-        assert!(t < 0.01 && r < 10.0, "{:?}: {:.1} mm {r:.1}°", p.phase, t * 1e3);
-        let c = p.choice.as_ref().expect("a choice among instances");
+    for c in mask_free_one_demo("open-door") {
         assert_eq!(c.object, c.placement, "{c:?}");
     }
 }

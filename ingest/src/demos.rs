@@ -202,10 +202,14 @@ pub fn demonstration(
             at: session.rel(times[k]),
         })?;
         let carry: Pose = step.place.tcp * step.pick.tcp.inverse();
-        let along = match views.get(k + 1).or(after_last.as_ref()) {
-            Some(after) if geometric => carried_along(view, object_id, &carry, after, voxel),
-            _ => Vec::new(),
-        };
+        let after = views
+            .get(k + 1)
+            .or(after_last.as_ref())
+            .filter(|_| geometric)
+            .and_then(|scene| After::of(scene, voxel));
+        let along = after
+            .as_ref()
+            .map_or_else(Vec::new, |a| carried_along(view, object_id, &carry, a, voxel));
         for id in &along {
             if let Some(c) = view.get(id) {
                 object.extend(c);
@@ -227,11 +231,9 @@ pub fn demonstration(
         // instance: a new scene shows the two as one instance too. It is
         // ranked by the part that stayed, so the object's own points never
         // win it; where another instance is nearer, the split is not kept.
-        let split = views
-            .get(k + 1)
-            .or(after_last.as_ref())
-            .filter(|_| geometric)
-            .and_then(|after| left_behind(&object, &carry, after, voxel))
+        let split = after
+            .as_ref()
+            .and_then(|a| left_behind(&object, &carry, a))
             .filter(|(went, stayed)| {
                 let moved = went.transformed(&carry);
                 let own = cloud_distance(stayed, &moved);
@@ -320,20 +322,13 @@ fn carried_along(
     view: &std::collections::BTreeMap<u32, PointCloud>,
     object_id: u32,
     carry: &Pose,
-    after: &std::collections::BTreeMap<u32, PointCloud>,
+    after: &After,
     voxel: f64,
 ) -> Vec<u32> {
     use crate::grid::{Grid, points_of};
-    use nalgebra::Point3;
     let Some(object) = view.get(&object_id) else {
         return Vec::new();
     };
-    let there: Vec<Point3<f64>> = after.values().flat_map(points_of).collect();
-    if there.is_empty() {
-        return Vec::new();
-    }
-    // Two voxels: a released part settles by a few millimetres.
-    let landed = Grid::new(&there, 2.0 * voxel);
     let own = points_of(object);
     let touching = Grid::new(&own, 1.5 * voxel);
     let mut out = Vec::new();
@@ -346,11 +341,8 @@ fn carried_along(
             continue;
         }
         let n = pts.len() as f64;
-        let went = pts
-            .iter()
-            .filter(|p| landed.nearest(&there, &(carry * **p)).is_some())
-            .count() as f64;
-        let left = pts.iter().filter(|p| landed.nearest(&there, p).is_none()).count() as f64;
+        let went = pts.iter().filter(|p| after.filled(&(carry * **p))).count() as f64;
+        let left = pts.iter().filter(|p| !after.filled(p)).count() as f64;
         if went >= CARRIED_SHARE * n && left >= CARRIED_SHARE * n {
             out.push(id);
         }
@@ -367,22 +359,10 @@ fn carried_along(
 /// still filled there; every other point went with the gripper, those
 /// near a hinge (both hold) and those hidden after the place (neither
 /// holds) too: what a split must show is a part left where it was.
-fn left_behind(
-    object: &PointCloud,
-    carry: &Pose,
-    after: &std::collections::BTreeMap<u32, PointCloud>,
-    voxel: f64,
-) -> Option<(PointCloud, PointCloud)> {
-    use crate::grid::{Grid, points_of};
-    use nalgebra::Point3;
-    let there: Vec<Point3<f64>> = after.values().flat_map(points_of).collect();
-    if there.is_empty() {
-        return None;
-    }
-    let landed = Grid::new(&there, 2.0 * voxel);
+fn left_behind(object: &PointCloud, carry: &Pose, after: &After) -> Option<(PointCloud, PointCloud)> {
     let (mut went, mut stayed) = (Vec::new(), Vec::new());
-    for (i, p) in points_of(object).iter().enumerate() {
-        if landed.nearest(&there, &(carry * p)).is_none() && landed.nearest(&there, p).is_some() {
+    for (i, p) in crate::grid::points_of(object).iter().enumerate() {
+        if !after.filled(&(carry * p)) && after.filled(p) {
             stayed.push(i);
         } else {
             went.push(i);
@@ -390,6 +370,32 @@ fn left_behind(
     }
     let least = (LEFT_BEHIND_SHARE * object.len() as f64).max(1.0) as usize;
     (went.len() >= least && stayed.len() >= least).then(|| (object.select(&went), object.select(&stayed)))
+}
+
+/// The scene after a release, as the demo's motion is judged on it: built
+/// once per step for both judgements.
+struct After {
+    points: Vec<nalgebra::Point3<f64>>,
+    grid: crate::grid::Grid,
+}
+
+impl After {
+    /// `None` where nothing was seen (a recording that ends at the
+    /// release): nothing is judged then.
+    fn of(scene: &std::collections::BTreeMap<u32, PointCloud>, voxel: f64) -> Option<After> {
+        let points: Vec<_> = scene.values().flat_map(crate::grid::points_of).collect();
+        if points.is_empty() {
+            return None;
+        }
+        // Two voxels: a released part settles by a few millimetres.
+        let grid = crate::grid::Grid::new(&points, 2.0 * voxel);
+        Some(After { points, grid })
+    }
+
+    /// Whether the scene has a point near `p`.
+    fn filled(&self, p: &nalgebra::Point3<f64>) -> bool {
+        self.grid.nearest(&self.points, p).is_some()
+    }
 }
 
 /// The least share of an instance on each side of a split by motion.
@@ -450,11 +456,12 @@ mod tests {
             (9, far.transformed(&carry)),
         ]
         .into();
-        assert_eq!(carried_along(&view, 1, &carry, &moved, 0.004), vec![2]);
+        let after = |scene: &BTreeMap<u32, PointCloud>| After::of(scene, 0.004).expect("a scene");
+        assert_eq!(carried_along(&view, 1, &carry, &after(&moved), 0.004), vec![2]);
         let lifted: BTreeMap<u32, PointCloud> = [(7, cap.transformed(&carry)), (8, body), (9, far)].into();
-        assert!(carried_along(&view, 1, &carry, &lifted, 0.004).is_empty());
+        assert!(carried_along(&view, 1, &carry, &after(&lifted), 0.004).is_empty());
         // Nothing seen after the release: nothing is judged.
-        assert!(carried_along(&view, 1, &carry, &BTreeMap::new(), 0.004).is_empty());
+        assert!(After::of(&BTreeMap::new(), 0.004).is_none());
     }
 
     /// One instance, a door closed in its frame: swung 70° about its
@@ -473,7 +480,8 @@ mod tests {
         let swing = Pose::rotation(nalgebra::Vector3::z() * 70f64.to_radians());
         let after: BTreeMap<u32, PointCloud> =
             [(1, door.transformed(&swing)), (2, near.clone()), (3, far.clone())].into();
-        let (went, stayed) = left_behind(&both, &swing, &after, 0.004).expect("split");
+        let (went, stayed) =
+            left_behind(&both, &swing, &After::of(&after, 0.004).expect("a scene")).expect("split");
         let count =
             |c: &PointCloud, lo: f32, hi: f32| c.points.iter().filter(|p| p[0] > lo && p[0] < hi).count();
         assert_eq!(count(&went, 0.002, 0.202), door.len());
@@ -492,6 +500,6 @@ mod tests {
         let lift = Pose::translation(0.0, 0.3, 0.0);
         let block = solid([0.0, 0.0, 0.0], [0.03, 0.03, 0.03]);
         let gone: BTreeMap<u32, PointCloud> = [(1, block.transformed(&lift))].into();
-        assert!(left_behind(&block, &lift, &gone, 0.004).is_none());
+        assert!(left_behind(&block, &lift, &After::of(&gone, 0.004).expect("a scene")).is_none());
     }
 }
