@@ -382,3 +382,43 @@ fn policy_dev_peg_is_put_over_the_hole() {
     }
     assert!(bad.is_empty(), "{bad:#?}");
 }
+
+/// With the front camera alone, the hand that lingers after stack-two's
+/// first release hides the next block from it (every frame of that
+/// observation): the demo's second step is still the blue block onto the
+/// red one, from the block as the first observation saw it (before, the
+/// green block under the red one was taken for the object), and every test
+/// episode's second pick is predicted on the blue block (before, one was
+/// refused as not in view and the rest went to the green block).
+#[test]
+fn policy_dev_a_block_the_hand_hides_from_the_one_camera_is_found_where_it_was_seen() {
+    let Some(dir) = policy_dev() else { return };
+    let front = mp_ingest::profile::CameraTopics {
+        color: "/front/color/image_raw".into(),
+        depth: "/front/aligned_depth_to_color/image_raw".into(),
+        info: "/front/color/camera_info".into(),
+        mask: Some("/front/mask".into()),
+    };
+    let profile = Profile {
+        cameras: Some([("front".to_string(), front)].into()),
+        ..Profile::default()
+    };
+    let demo = demo_samples_with(&[episode(&dir, "stack-two", "train-0600")], &profile);
+    let objects: Vec<(u32, &str)> = demo
+        .iter()
+        .filter(|s| s.phase == Phase::Pick)
+        .map(|s| (s.step, s.object.as_str()))
+        .collect();
+    assert_eq!(objects, [(1, "red_block"), (2, "blue_block")]);
+    let runs = run_with(&dir, "stack-two", 1, 8, &profile);
+    let mut off = Vec::new();
+    for r in &runs {
+        let e = r.expert(2, Phase::Pick);
+        match r.predicted(2, Phase::Pick) {
+            Some(p) if distance(&p, &e) <= 0.01 => {}
+            Some(p) => off.push(format!("{}: {:.0} mm", r.name, distance(&p, &e) * 1e3)),
+            None => off.push(format!("{}: none", r.name)),
+        }
+    }
+    assert!(off.is_empty(), "second picks off the blue block: {off:?}");
+}

@@ -50,6 +50,18 @@ pub fn infer_log(
     let (views, splits) = observe_split(&session, profile, &times, voxel, &mut warnings);
     let mut out = Vec::new();
     let mut scenes = Vec::new();
+    let label_id = |name: &str| session.labels.iter().find(|(_, n)| *n == name).map(|(id, _)| *id);
+    // The labelled parts the library's steps move, in order (see
+    // `with_hidden`): a step the log cannot show moves nothing here.
+    let mut moved = vec![u32::MAX; steps.iter().map(|s| s.0 as usize).max().unwrap_or(0)];
+    for (step, object, _) in &steps {
+        if let (Some(m), Some(id)) = (
+            (*step as usize).checked_sub(1).and_then(|i| moved.get_mut(i)),
+            label_id(object),
+        ) {
+            *m = id;
+        }
+    }
     for (step, object, placement) in &steps {
         let phases = Phase::ALL;
         let keys = phases.map(|ph| mp_library::key_for(ph, object, placement));
@@ -67,7 +79,7 @@ pub fn infer_log(
             );
             continue;
         };
-        let find = |name: &str| labelled(&session, view, name);
+        let seen;
         // Without labels, or where the library's parts have no label
         // names (demos recorded without masks), the instances that look
         // like the demos' parts. A labelled scene without the named part
@@ -103,7 +115,14 @@ pub fn infer_log(
                 }
             }
         } else {
-            (find(object), find(placement))
+            // A labelled part the hand hides here is taken from the last
+            // observation that saw it, where no step since moved it.
+            let k = *step as usize - 1;
+            seen = mp_ingest::demos::with_hidden(&views, k, &moved[..k.min(moved.len())]);
+            (
+                labelled(&session, &seen, object),
+                labelled(&session, &seen, placement),
+            )
         };
         if let (Some(o), Some(p)) = (ob, pl) {
             scenes.push(StepScene {

@@ -142,9 +142,16 @@ pub fn demonstration(
             })
     };
     let mut samples = Vec::new();
+    // The instances each step moved, in order (see `with_hidden`).
+    let mut moved = Vec::new();
     for (k, step) in steps.iter().enumerate() {
         let n = k + 1;
-        let view = &views[k];
+        let seen = if geometric {
+            views[k].clone()
+        } else {
+            with_hidden(&views, k, &moved)
+        };
+        let view = &seen;
         if view.is_empty() {
             // Nothing seen because nothing decoded: say why, not that the
             // scene is empty.
@@ -196,6 +203,7 @@ pub fn demonstration(
                     at: session.rel(times[k]),
                 })?,
         };
+        moved.push(object_id);
         let object_name = name_of(object_id, &roles.0);
         let mut object = view.get(&object_id).cloned().ok_or(DemoError::NoObject {
             step: n,
@@ -307,6 +315,33 @@ pub fn demonstration(
         samples,
         warnings,
     })
+}
+
+/// Observation `k`'s labelled instances, with each part the robot's hand
+/// hides there (absent, or under half the points of its fullest earlier
+/// sighting) taken from that sighting, where no step since moved it:
+/// `moved[s]` is the instance step `s + 1` moved, after observation `s`.
+/// A hand that lingers over the part it released hides what lies beyond
+/// it from a camera: with another simulator's front camera alone, 0.5 s
+/// after stack-two's first release the hand hid the next block whole, and
+/// the demo's second step took the block below for the object.
+pub fn with_hidden(
+    views: &[std::collections::BTreeMap<u32, PointCloud>],
+    k: usize,
+    moved: &[u32],
+) -> std::collections::BTreeMap<u32, PointCloud> {
+    let mut out = views.get(k).cloned().unwrap_or_default();
+    for (j, earlier) in views.iter().enumerate().take(k) {
+        for (id, c) in earlier {
+            if moved.iter().skip(j).take(k - j).any(|m| m == id) {
+                continue;
+            }
+            if out.get(id).is_none_or(|now| 2 * now.len() < c.len()) {
+                out.insert(*id, c.clone());
+            }
+        }
+    }
+    out
 }
 
 /// The instances other than the object that touch it in the step's
@@ -501,5 +536,35 @@ mod tests {
         let block = solid([0.0, 0.0, 0.0], [0.03, 0.03, 0.03]);
         let gone: BTreeMap<u32, PointCloud> = [(1, block.transformed(&lift))].into();
         assert!(left_behind(&block, &lift, &After::of(&gone, 0.004).expect("a scene")).is_none());
+    }
+
+    /// Observation 1 after step 1 moved part 1: part 2, hidden whole by the
+    /// hand, and part 3, down to a third of its points, come from
+    /// observation 0; part 4, seen at half its points, stays as seen; part
+    /// 1 moved, so its earlier cloud is never used, though it is hidden now.
+    #[test]
+    fn a_part_the_hand_hides_comes_from_its_last_sighting_unless_a_step_moved_it() {
+        let part =
+            |x: f32, n: usize| PointCloud::from_points((0..n).map(|i| [x, i as f32 * 0.004, 0.0]).collect());
+        let start: BTreeMap<u32, PointCloud> = [
+            (1, part(0.0, 30)),
+            (2, part(0.1, 30)),
+            (3, part(0.2, 30)),
+            (4, part(0.3, 30)),
+        ]
+        .into();
+        let after: BTreeMap<u32, PointCloud> = [(3, part(0.2, 10)), (4, part(0.3, 15))].into();
+        let views = [start.clone(), after.clone()];
+        let seen = with_hidden(&views, 1, &[1]);
+        assert!(
+            !seen.contains_key(&1),
+            "a moved part came back from before it moved"
+        );
+        assert_eq!(seen[&2], start[&2]);
+        assert_eq!(seen[&3], start[&3]);
+        assert_eq!(seen[&4], after[&4]);
+        // Where step 1 moved nothing the earlier sightings hold for part 1 too.
+        assert_eq!(with_hidden(&views, 1, &[u32::MAX])[&1], start[&1]);
+        assert_eq!(with_hidden(&views, 0, &[]), start);
     }
 }
