@@ -393,16 +393,7 @@ fn policy_dev_peg_is_put_over_the_hole() {
 #[test]
 fn policy_dev_a_block_the_hand_hides_from_the_one_camera_is_found_where_it_was_seen() {
     let Some(dir) = policy_dev() else { return };
-    let front = mp_ingest::profile::CameraTopics {
-        color: "/front/color/image_raw".into(),
-        depth: "/front/aligned_depth_to_color/image_raw".into(),
-        info: "/front/color/camera_info".into(),
-        mask: Some("/front/mask".into()),
-    };
-    let profile = Profile {
-        cameras: Some([("front".to_string(), front)].into()),
-        ..Profile::default()
-    };
+    let profile = front_camera_only();
     let demo = demo_samples_with(&[episode(&dir, "stack-two", "train-0600")], &profile);
     let objects: Vec<(u32, &str)> = demo
         .iter()
@@ -421,4 +412,39 @@ fn policy_dev_a_block_the_hand_hides_from_the_one_camera_is_found_where_it_was_s
         }
     }
     assert!(off.is_empty(), "second picks off the blue block: {off:?}");
+}
+
+/// The recordings read through their front camera alone.
+fn front_camera_only() -> Profile {
+    let front = mp_ingest::profile::CameraTopics {
+        color: "/front/color/image_raw".into(),
+        depth: "/front/aligned_depth_to_color/image_raw".into(),
+        info: "/front/color/camera_info".into(),
+        mask: Some("/front/mask".into()),
+    };
+    Profile {
+        cameras: Some([("front".to_string(), front)].into()),
+        ..Profile::default()
+    }
+}
+
+/// A demo whose grasp holds a part no camera saw says so: the front camera
+/// alone never sees the mug's handle (the TCP 4.5-5 cm from every point
+/// seen of the mug), three cameras do.
+#[test]
+fn policy_dev_a_demo_grasping_what_no_camera_saw_is_warned_of() {
+    let Some(dir) = policy_dev() else { return };
+    let log = episode(&dir, "mug-on-plate", "train-0600");
+    let warned = |profile: &Profile| {
+        let s = mp_ingest::Session::open(&log, profile).unwrap();
+        let demo = mp_ingest::demos::demonstration(&s, profile, None, "demo", "demo", 0).unwrap();
+        demo.warnings
+            .iter()
+            .any(|w| w.contains("out of the cameras' view"))
+    };
+    assert!(
+        warned(&front_camera_only()),
+        "no warning with the front camera alone"
+    );
+    assert!(!warned(&Profile::default()), "a warning with three cameras");
 }

@@ -271,6 +271,15 @@ pub fn demonstration(
             step: n,
             object: object_name.clone(),
         })?;
+        let reach = cloud_distance(&object, &tcp_pick);
+        if reach > GRASP_IN_VIEW {
+            warnings.push(format!(
+                "step {n}: at the pick the TCP is {:.1} cm from every point seen of the {object_name}: what the \
+                 gripper holds (a handle?) was out of the cameras' view, and a scene that shows it will not match \
+                 this demo's grasp (a camera that sees that side would)",
+                reach * 100.0
+            ));
+        }
         let strip = |mut c: PointCloud| {
             c.normals = None;
             c
@@ -316,6 +325,14 @@ pub fn demonstration(
         warnings,
     })
 }
+
+/// Farther than this (metres) from every point seen of the object, the
+/// TCP at the pick holds a part no camera saw. Over the benchmarks' demos
+/// with three cameras the TCP is within 1.4 cm of the object's points
+/// (the fingers close on a seen surface); with the front camera alone,
+/// another simulator's mug demos are 4.5-5 cm off, their handle hidden
+/// behind the body.
+const GRASP_IN_VIEW: f64 = 0.03;
 
 /// Observation `k`'s labelled instances, with each part the robot's hand
 /// hides there (absent, or under half the points of its fullest earlier
