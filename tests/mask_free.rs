@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 
 use mp_cli::infer_log;
 use mp_datasets::session::{Options, generate};
-use mp_infer::identity::choose;
+use mp_infer::identity::{Look, choose};
 use mp_infer::policy::{DemoBank, PolicyConfig};
 use mp_ingest::demos::{DemoError, demonstration, role_names};
 use mp_ingest::segment::Mode;
@@ -320,4 +320,42 @@ fn one_instance_is_both_roles_only_where_the_demos_placement_held_its_object() {
     let beside = frame.transformed(&Pose::translation(0.001, 0.0, 0.0));
     let c = choose(&bank_of(&beside), "stack", 1, "red block", "blue block", &scene);
     assert!(c.as_ref().is_ok_and(|c| c.object != c.placement), "{c:?}");
+}
+
+/// Two instances of a scene that could each be both roles (two doors in
+/// their frames) are compared on one role's look: each such pair counts
+/// its look twice (once per role), so the margin of the choice is half
+/// their pairs' difference, the one look's.
+#[test]
+fn two_instances_each_both_roles_are_told_apart_by_one_roles_margin() {
+    let (wood, grey) = ([180, 130, 80], [100, 100, 110]);
+    let unit = |x: f32, side: f32| {
+        let mut c = cube(x, 0.1, side, wood);
+        c.extend(&cube(x + side + 0.004, 0.1, side, grey));
+        c
+    };
+    let door = cube(0.0, 0.0, 0.04, wood);
+    let mut frame = cube(0.044, 0.0, 0.04, grey);
+    frame.extend(&door);
+    let gripper = PointCloud::from_points(vec![[0.0, 0.0, 0.1]; 3]);
+    let bank = DemoBank::new(
+        vec![
+            sample(Phase::Pick, gripper, door.clone()),
+            sample(Phase::Place, frame.clone(), door),
+        ],
+        &PolicyConfig::default(),
+    );
+    let (same, larger) = (unit(0.2, 0.04), unit(-0.3, 0.044));
+    let scene: BTreeMap<u32, PointCloud> = [(1, same.clone()), (2, larger.clone())].into();
+    let c = choose(&bank, "stack", 1, "red block", "blue block", &scene).unwrap();
+    assert_eq!((c.object, c.placement), (1, 1), "{c:?}");
+    let demo = Look::of(&frame).unwrap();
+    let cost = |x: &PointCloud| Look::of(x).unwrap().cost(&demo);
+    let one_look = cost(&larger) - cost(&same);
+    assert!(one_look > mp_infer::identity::MIN_MARGIN, "{one_look}");
+    assert!(
+        (c.margin - one_look).abs() < 1e-9,
+        "margin {} against one look's {one_look}",
+        c.margin
+    );
 }
