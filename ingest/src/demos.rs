@@ -347,15 +347,19 @@ pub fn with_hidden(
     k: usize,
     moved: &[u32],
 ) -> std::collections::BTreeMap<u32, PointCloud> {
-    let mut out = views.get(k).cloned().unwrap_or_default();
+    let mut fullest: std::collections::BTreeMap<u32, &PointCloud> = std::collections::BTreeMap::new();
     for (j, earlier) in views.iter().enumerate().take(k) {
         for (id, c) in earlier {
-            if moved.iter().skip(j).take(k - j).any(|m| m == id) {
-                continue;
+            let moved_since = moved.iter().skip(j).take(k - j).any(|m| m == id);
+            if !moved_since && fullest.get(id).is_none_or(|f| c.len() > f.len()) {
+                fullest.insert(*id, c);
             }
-            if out.get(id).is_none_or(|now| 2 * now.len() < c.len()) {
-                out.insert(*id, c.clone());
-            }
+        }
+    }
+    let mut out = views.get(k).cloned().unwrap_or_default();
+    for (id, c) in fullest {
+        if out.get(&id).is_none_or(|now| 2 * now.len() < c.len()) {
+            out.insert(id, c.clone());
         }
     }
     out
@@ -573,6 +577,12 @@ mod tests {
         let after: BTreeMap<u32, PointCloud> = [(3, part(0.2, 10)), (4, part(0.3, 15))].into();
         let views = [start.clone(), after.clone()];
         let seen = with_hidden(&views, 1, &[1]);
+        // Of two earlier sightings the fuller counts: part 3 at 10 points
+        // against 25 and then 30.
+        let mut fuller = start.clone();
+        fuller.insert(3, part(0.2, 25));
+        let three = with_hidden(&[fuller, start.clone(), after.clone()], 2, &[u32::MAX, u32::MAX]);
+        assert_eq!(three[&3], start[&3]);
         assert!(
             !seen.contains_key(&1),
             "a moved part came back from before it moved"
