@@ -279,3 +279,66 @@ fn a_mask_free_episode_keeps_its_instance_ids_across_steps_on_one_connection() {
         );
     }
 }
+
+/// Another simulator's stack-two read through its front camera alone
+/// (`../shared/policy-dev`; skipped without it): the hand that lingers
+/// after the first release hides the blue block at test-0704's second
+/// observation. `mp-infer` takes the block from where the first
+/// observation saw it; so do the replayed clouds and, within the
+/// connection's episode, the server's own fusion of the cameras, pose
+/// for pose.
+#[test]
+fn a_part_the_hand_hides_is_found_alike_by_the_server_and_mp_infer() {
+    let dev = Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/policy-dev/episodes/stack-two");
+    if !dev.join("test-0704.mcap").is_file() {
+        eprintln!(
+            "skipped: {} is absent (the shared policy sessions)",
+            dev.display()
+        );
+        return;
+    }
+    let front = mp_ingest::profile::CameraTopics {
+        color: "/front/color/image_raw".into(),
+        depth: "/front/aligned_depth_to_color/image_raw".into(),
+        info: "/front/color/camera_info".into(),
+        mask: Some("/front/mask".into()),
+    };
+    let profile = Profile {
+        cameras: Some([("front".to_string(), front)].into()),
+        ..Profile::default()
+    };
+    let lib = scratch("hidden").join("lib");
+    let options = mp_ingest::batch::Options {
+        profile: Some(profile.clone()),
+        ..Default::default()
+    };
+    let mut batch = mp_ingest::batch::Batch::open(&lib, options, Duration::from_secs(30)).unwrap();
+    batch.ingest(&dev.join("train-0600.mcap"), &mut |_| {}).unwrap();
+    drop(batch);
+    let (url, _) = start(&lib, Limits::default());
+    let mut client = Client::connect(&url).unwrap();
+    let served = Served::load(&lib, &cfg()).unwrap();
+    let log = dev.join("test-0704.mcap");
+    let voxel = cfg().registration.voxel;
+    let ep = infer_log(&log, &profile, &served.bank, &cfg(), None).unwrap();
+    assert!(
+        ep.predictions.iter().all(|p| p.tcp.is_some()),
+        "mp-infer: {:?}",
+        ep.predictions.iter().map(|p| &p.error).collect::<Vec<_>>()
+    );
+    for cameras in [false, true] {
+        let rows = replay(&log, &profile, &mut client, voxel, cameras).unwrap();
+        assert_eq!(rows.len(), ep.predictions.len(), "cameras {cameras}");
+        for (r, p) in rows.iter().zip(&ep.predictions) {
+            assert_eq!((r.step, r.phase), (p.step, p.phase));
+            let (a, b) = (r.tcp.expect("a pose from the server"), p.tcp.expect("a pose"));
+            assert_eq!(
+                mp_library::pose::to_row_major(&a),
+                mp_library::pose::to_row_major(&b),
+                "step {} {} (cameras {cameras}): bit for bit",
+                p.step,
+                p.phase
+            );
+        }
+    }
+}

@@ -50,18 +50,7 @@ pub fn infer_log(
     let (views, splits) = observe_split(&session, profile, &times, voxel, &mut warnings);
     let mut out = Vec::new();
     let mut scenes = Vec::new();
-    let label_id = |name: &str| session.labels.iter().find(|(_, n)| *n == name).map(|(id, _)| *id);
-    // The labelled parts the library's steps move, in order (see
-    // `with_hidden`): a step the log cannot show moves nothing here.
-    let mut moved = vec![u32::MAX; steps.iter().map(|s| s.0 as usize).max().unwrap_or(0)];
-    for (step, object, _) in &steps {
-        if let (Some(m), Some(id)) = (
-            (*step as usize).checked_sub(1).and_then(|i| moved.get_mut(i)),
-            label_id(object),
-        ) {
-            *m = id;
-        }
-    }
+    let moved = moved_labels(&session.labels, &steps);
     for (step, object, placement) in &steps {
         let phases = Phase::ALL;
         let keys = phases.map(|ph| mp_library::key_for(ph, object, placement));
@@ -166,6 +155,20 @@ pub fn infer_log(
         warnings,
         segmented,
     })
+}
+
+/// The label each step moves, by step number (index `step - 1`; a step
+/// without a labelled object moves nothing): what `with_hidden` needs to
+/// know which earlier sightings still hold.
+pub fn moved_labels(labels: &BTreeMap<u32, String>, steps: &[(u32, String, String)]) -> Vec<u32> {
+    let mut moved = vec![u32::MAX; steps.iter().map(|s| s.0 as usize).max().unwrap_or(0)];
+    for (step, object, _) in steps {
+        let id = labels.iter().find(|(_, n)| *n == object).map(|(id, _)| *id);
+        if let (Some(m), Some(id)) = ((*step as usize).checked_sub(1).and_then(|i| moved.get_mut(i)), id) {
+            *m = id;
+        }
+    }
+    moved
 }
 
 /// The cloud of the part labelled `name` in one observation, if it is in

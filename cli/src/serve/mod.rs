@@ -137,8 +137,10 @@ impl Served {
     /// [`Served::infer`] within an episode: `seen` holds the instances of
     /// the episode's last mask-free camera request, and an instance that
     /// has not moved since keeps its id (as across `mp-infer`'s steps),
-    /// so a client can follow the parts from step to step. Step 1 starts
-    /// an episode afresh.
+    /// so a client can follow the parts from step to step; of masked
+    /// requests, each labelled part's fullest sighting since it last
+    /// moved, for the parts the hand hides (`demos::with_hidden`). Step 1
+    /// starts an episode afresh.
     pub fn infer_in(&self, request: &[u8], seen: &mut BTreeMap<u32, PointCloud>) -> Result<Value, String> {
         let t0 = Instant::now();
         let req = parse(request)?;
@@ -173,6 +175,22 @@ impl Served {
                     &front,
                     false,
                 );
+                // A labelled part the hand hides is taken from its
+                // fullest sighting in the episode's earlier requests, where
+                // no step since moved it (as `mp-infer` takes it).
+                if req.step <= 1 {
+                    seen.clear();
+                }
+                let previous = steps.iter().find(|(s, _, _)| s + 1 == req.step);
+                if let Some((id, _)) = previous.and_then(|(_, o, _)| labels.iter().find(|(_, n)| n == o)) {
+                    seen.remove(id);
+                }
+                let clouds = mp_ingest::demos::with_hidden(&[seen.clone(), clouds], 1, &[]);
+                for (id, c) in &clouds {
+                    if seen.get(id).is_none_or(|s| c.len() > s.len()) {
+                        seen.insert(*id, c.clone());
+                    }
+                }
                 let find = |name: &str| {
                     labels
                         .iter()

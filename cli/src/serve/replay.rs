@@ -86,13 +86,17 @@ pub fn step_requests(
             .map(|(id, n)| (Value::UInt(*id as u64), Value::str(n.clone())))
             .collect(),
     );
+    // A labelled part the hand hides is taken from where it was seen, as
+    // `mp-infer` takes it.
+    let moved = crate::episode::moved_labels(&session.labels, &served);
     let steps = served
         .into_iter()
         .map(|(step, object, placement)| {
-            let find = |name: &str| {
-                let view = (step as usize).checked_sub(1).and_then(|i| views.get(i))?;
-                crate::episode::labelled(&session, view, name)
-            };
+            let seen = (step as usize)
+                .checked_sub(1)
+                .filter(|&k| k < views.len())
+                .map(|k| mp_ingest::demos::with_hidden(&views, k, &moved[..k.min(moved.len())]));
+            let find = |name: &str| crate::episode::labelled(&session, seen.as_ref()?, name);
             if cameras {
                 let k = (step as usize).checked_sub(1);
                 let req = k
