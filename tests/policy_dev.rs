@@ -448,3 +448,31 @@ fn policy_dev_a_demo_grasping_what_no_camera_saw_is_warned_of() {
     );
     assert!(!warned(&Profile::default()), "a warning with three cameras");
 }
+
+/// Through the front camera alone, stack-two's red block after the first
+/// release shows the camera another face than the demo's did: its best
+/// fit onto the demo's swapped a face for another and tipped the block
+/// 89-91° (test-0705, test-0706), so the blue block was put beside it. The
+/// same fit stood upright competes now: test-0705's registers within 30°
+/// of the vertical, and no test's red block registered upright before is
+/// tipped now. (test-0706's stood-up fit scores worse than the slack
+/// allows, and stays tipped.)
+#[test]
+fn policy_dev_a_block_seen_by_one_camera_is_registered_upright() {
+    let Some(dir) = policy_dev() else { return };
+    let mut tipped = Vec::new();
+    for r in run_with(&dir, "stack-two", 1, 8, &front_camera_only()) {
+        for p in r
+            .predictions
+            .iter()
+            .filter(|p| p.step == 2 && p.phase == Phase::Place)
+        {
+            let t_a = p.t_a.expect("a placement registration");
+            let tilt = (t_a.rotation * Vector3::z()).angle(&Vector3::z()).to_degrees();
+            if tilt > 30.0 {
+                tipped.push(r.name.clone());
+            }
+        }
+    }
+    assert_eq!(tipped, ["test-0706"], "red blocks registered tipped");
+}

@@ -5,7 +5,7 @@ use std::collections::BTreeMap;
 use std::time::Instant;
 
 use mp_library::{PointCloud, Pose};
-use nalgebra::Vector3;
+use nalgebra::{UnitQuaternion, Vector3};
 use rayon::prelude::*;
 
 use super::correspondence::match_features;
@@ -139,6 +139,23 @@ fn choose(
     }
     let u = best_of(&|c, t| t <= bt + UPRIGHT_SLACK * cfg.voxel && upright(c));
     Some(u.map_or(b, |u| u.0))
+}
+
+/// `pose` turned about the source's centre, by the least turn, until it
+/// keeps the vertical (`up`: in the source's and the target's frames).
+fn stood_upright(pose: &Pose, up: &(Vector3<f64>, Vector3<f64>), src: &[[f32; 3]]) -> Pose {
+    let n = src.len().max(1) as f64;
+    let c = src.iter().fold(Vector3::zeros(), |s, p| {
+        s + Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64)
+    }) / n;
+    let tipped = pose.rotation * up.0;
+    let Some(turn) = UnitQuaternion::rotation_between(&tipped, &up.1) else {
+        return *pose;
+    };
+    let centre = pose * nalgebra::Point3::from(c);
+    let rotation = turn * pose.rotation;
+    let translation = centre.coords - rotation * c;
+    Pose::from_parts(translation.into(), rotation)
 }
 
 /// Degrees a pose may tip the vertical by and still count as upright.
@@ -544,6 +561,25 @@ pub fn register_seeds(
         icp_iterations += found.icp_iterations;
     }
     let ransac_iterations = global.ransac_iterations;
+    // Where the best fit tips the part over and no upright pose comes near
+    // it, the same fit stood upright about the part's centre, refined,
+    // competes too: a partial view of a cube (one camera, a face hidden
+    // under the hand) may fit its demo best with one face swapped for
+    // another, and a part at rest is seldom tipped against its demo.
+    if let Some(up) = up.as_ref()
+        && let Some(best) = choose(&candidates, cfg, &color_off, &tilt)
+        && tilt(&best.pose) > UPRIGHT_TILT.to_radians()
+    {
+        let stood = stood_upright(&best.pose, up, sj.points());
+        let start = Candidate {
+            pose: stood,
+            cost: judge(&stood),
+            strategy: Strategy::Multistart,
+        };
+        let (found, it) = refine_distinct(src, tgt, cfg, vec![start], Strategy::UprightIcp, 1);
+        candidates.extend(found);
+        icp_iterations += it;
+    }
 
     let chosen = choose(&candidates, cfg, &color_off, &tilt).unwrap_or(Candidate {
         pose: Pose::identity(),
@@ -807,6 +843,23 @@ mod tests {
     use super::*;
     use crate::registration::NormalConfig;
     use nalgebra::{UnitQuaternion, Vector3};
+
+    /// A pose that tips the part over, stood upright: it keeps the
+    /// vertical, puts the part's centre where the tipped pose did, and
+    /// keeps the turn about the vertical.
+    #[test]
+    fn a_tipped_pose_stood_upright_keeps_the_parts_centre_and_heading() {
+        let z = Vector3::z();
+        let tip = UnitQuaternion::from_axis_angle(&Vector3::x_axis(), 80f64.to_radians());
+        let yaw = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), 30f64.to_radians());
+        let pose = Pose::from_parts(nalgebra::Translation3::new(0.1, -0.2, 0.05), tip * yaw);
+        let src = [[0.01f32, 0.0, 0.0], [0.03, 0.02, 0.0], [0.02, 0.01, 0.03]];
+        let stood = stood_upright(&pose, &(z, z), &src);
+        assert!((stood.rotation * z).angle(&z) < 1e-9);
+        let c = nalgebra::Point3::new(0.02, 0.01, 0.01);
+        assert!(((stood * c) - (pose * c)).norm() < 1e-9);
+        assert!(stood.rotation.angle_to(&yaw) < 1e-9, "{:?}", stood.rotation);
+    }
 
     /// `ranking_cost` gives, for a registration's answer in the caller's
     /// frames, what the engine ranked that answer by (its shape cost plus
