@@ -476,3 +476,34 @@ fn policy_dev_a_block_seen_by_one_camera_is_registered_upright() {
     }
     assert_eq!(tipped, ["test-0706"], "red blocks registered tipped");
 }
+
+/// The same hidden block without masks: segmented from geometry through
+/// the front camera alone, the demo's second object is the blue block as
+/// the first observation saw it (its centre within 2 cm of the truth),
+/// where it was the green block's 269 points before.
+#[test]
+fn policy_dev_a_block_the_hand_hides_is_found_without_masks_too() {
+    let Some(dir) = policy_dev() else { return };
+    let profile = front_camera_only().segmenting(Some(Mode::Geometric));
+    let log = episode(&dir, "stack-two", "train-0600");
+    let demo = demo_samples_with(std::slice::from_ref(&log), &profile);
+    let pick = demo
+        .iter()
+        .find(|s| s.step == 2 && s.phase == Phase::Pick)
+        .expect("a second step");
+    let gt: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(log.with_extension("gt.json")).unwrap()).unwrap();
+    let blue = gt["objects"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|o| o["name"] == "blue_block")
+        .map(|o| pose_of(&o["spec"]["pose"]))
+        .unwrap();
+    let off = (pick.part_b.centroid() - blue.translation.vector).norm();
+    assert!(
+        off < 0.02,
+        "the second object is {:.1} cm from the blue block",
+        off * 100.0
+    );
+}

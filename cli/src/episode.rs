@@ -51,6 +51,8 @@ pub fn infer_log(
     let mut out = Vec::new();
     let mut scenes = Vec::new();
     let moved = moved_labels(&session.labels, &steps);
+    // Without names, the instance each step chose as its object, by step.
+    let mut chosen = vec![u32::MAX; moved.len()];
     for (step, object, placement) in &steps {
         let phases = Phase::ALL;
         let keys = phases.map(|ph| mp_library::key_for(ph, object, placement));
@@ -61,7 +63,7 @@ pub fn infer_log(
         };
         // The observations are the steps' own, by step number (1-based):
         // a step the library lacks must not shift the later ones.
-        let Some(view) = (*step as usize).checked_sub(1).and_then(|i| views.get(i)) else {
+        let Some(_) = (*step as usize).checked_sub(1).and_then(|i| views.get(i)) else {
             refuse_all(
                 &mut out,
                 "needs the scene after the previous step, which this log does not show",
@@ -81,7 +83,16 @@ pub fn infer_log(
                 refuse_all(&mut out, &e.to_string());
                 continue;
             }
-            let parts: BTreeMap<u32, mp_library::PointCloud> = view
+            // An instance the hand hides here is taken from where it was
+            // seen, where no step since moved it.
+            let k = *step as usize - 1;
+            let since = &chosen[..k.min(chosen.len())];
+            seen = if geometric {
+                mp_ingest::demos::with_hidden_scene(&views, k, since, voxel)
+            } else {
+                mp_ingest::demos::with_hidden(&views, k, since)
+            };
+            let parts: BTreeMap<u32, mp_library::PointCloud> = seen
                 .iter()
                 .filter(|(id, _)| {
                     geometric
@@ -94,7 +105,10 @@ pub fn infer_log(
                 .collect();
             match mp_infer::identity::choose(bank, &task, *step, object, placement, &parts) {
                 Ok(c) => {
-                    let got = (view.get(&c.object), view.get(&c.placement));
+                    let got = (seen.get(&c.object), seen.get(&c.placement));
+                    if let Some(m) = chosen.get_mut(k) {
+                        *m = c.object;
+                    }
                     choice = Some(c);
                     got
                 }

@@ -147,7 +147,7 @@ pub fn demonstration(
     for (k, step) in steps.iter().enumerate() {
         let n = k + 1;
         let seen = if geometric {
-            views[k].clone()
+            with_hidden_scene(&views, k, &moved, voxel)
         } else {
             with_hidden(&views, k, &moved)
         };
@@ -360,6 +360,40 @@ pub fn with_hidden(
     for (id, c) in fullest {
         if out.get(&id).is_none_or(|now| 2 * now.len() < c.len()) {
             out.insert(id, c.clone());
+        }
+    }
+    out
+}
+
+/// [`with_hidden`] for instances segmented from geometry, whose ids an
+/// unmoved instance keeps from step to step (`segment::carry_ids`): an
+/// instance of an earlier observation that is absent here, that no step
+/// since moved, and whose place nothing here fills (under a fifth of its
+/// points with one of this observation's within 1.5 voxels: not merged
+/// into another instance, not moved aside) is taken from its latest
+/// sighting.
+pub fn with_hidden_scene(
+    views: &[std::collections::BTreeMap<u32, PointCloud>],
+    k: usize,
+    moved: &[u32],
+    voxel: f64,
+) -> std::collections::BTreeMap<u32, PointCloud> {
+    use crate::grid::{Grid, points_of};
+    let mut out = views.get(k).cloned().unwrap_or_default();
+    let now: Vec<_> = out.values().flat_map(points_of).collect();
+    let grid = (!now.is_empty()).then(|| Grid::new(&now, 1.5 * voxel));
+    for j in (0..k.min(views.len())).rev() {
+        for (id, c) in &views[j] {
+            if out.contains_key(id) || moved.iter().skip(j).take(k - j).any(|m| m == id) {
+                continue;
+            }
+            let pts = points_of(c);
+            let filled = grid
+                .as_ref()
+                .map_or(0, |g| pts.iter().filter(|p| g.nearest(&now, p).is_some()).count());
+            if !pts.is_empty() && 5 * filled < pts.len() {
+                out.insert(*id, c.clone());
+            }
         }
     }
     out
@@ -593,5 +627,28 @@ mod tests {
         // Where step 1 moved nothing the earlier sightings hold for part 1 too.
         assert_eq!(with_hidden(&views, 1, &[u32::MAX])[&1], start[&1]);
         assert_eq!(with_hidden(&views, 0, &[]), start);
+    }
+
+    /// Without labels: an instance hidden whole comes back from before; one
+    /// whose place another instance now fills (merged into it) does not,
+    /// nor one a step moved.
+    #[test]
+    fn a_hidden_instance_comes_back_only_where_nothing_fills_its_place() {
+        let start: BTreeMap<u32, PointCloud> = [
+            (1, solid([0.0, 0.0, 0.0], [0.02, 0.02, 0.02])),
+            (2, solid([0.1, 0.0, 0.0], [0.12, 0.02, 0.02])),
+            (3, solid([0.2, 0.0, 0.0], [0.22, 0.02, 0.02])),
+        ]
+        .into();
+        // Instance 3 is now part of a larger instance 9 where it stood.
+        let after: BTreeMap<u32, PointCloud> = [(9, solid([0.2, 0.0, 0.0], [0.22, 0.02, 0.05]))].into();
+        let views = [start.clone(), after];
+        let seen = with_hidden_scene(&views, 1, &[1], 0.004);
+        assert!(!seen.contains_key(&1), "a moved instance came back");
+        assert_eq!(seen.get(&2), Some(&start[&2]), "the hidden instance");
+        assert!(
+            !seen.contains_key(&3),
+            "a merged instance came back beside what it merged into"
+        );
     }
 }
