@@ -84,10 +84,14 @@ pub fn infer_log(
                 continue;
             }
             // An instance the hand hides here is taken from where it was
-            // seen, where no step since moved it.
+            // seen, where no step since moved it; not after a step that
+            // chose nothing, whose moved part's old place would look
+            // hidden.
             let k = *step as usize - 1;
             let since = &chosen[..k.min(chosen.len())];
-            seen = if geometric {
+            seen = if since.contains(&u32::MAX) {
+                views[k].clone()
+            } else if geometric {
                 mp_ingest::demos::with_hidden_scene(&views, k, since, voxel)
             } else {
                 mp_ingest::demos::with_hidden(&views, k, since)
