@@ -16,7 +16,7 @@ use mp_ingest::Profile;
 use mp_ingest::segment::Mode;
 use mp_library::{Phase, Pose};
 use nalgebra::{Matrix3, Rotation3, Translation3, UnitQuaternion, Vector3};
-use support::demo_samples_with;
+use support::{demo_samples_with, front_camera_only};
 
 fn policy_dev() -> Option<PathBuf> {
     shared("policy-dev")
@@ -412,20 +412,6 @@ fn policy_dev_a_block_the_hand_hides_from_the_one_camera_is_found_where_it_was_s
         }
     }
     assert!(off.is_empty(), "second picks off the blue block: {off:?}");
-}
-
-/// The recordings read through their front camera alone.
-fn front_camera_only() -> Profile {
-    let front = mp_ingest::profile::CameraTopics {
-        color: "/front/color/image_raw".into(),
-        depth: "/front/aligned_depth_to_color/image_raw".into(),
-        info: "/front/color/camera_info".into(),
-        mask: Some("/front/mask".into()),
-    };
-    Profile {
-        cameras: Some([("front".to_string(), front)].into()),
-        ..Profile::default()
-    }
 }
 
 /// A demo whose grasp holds a part no camera saw says so: the front camera

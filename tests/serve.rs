@@ -2,6 +2,8 @@
 //! predictions, and the server stays up through malformed, oversized,
 //! slow, vanishing and too many clients.
 
+mod support;
+
 use std::io::{Read, Write};
 use std::net::{TcpListener, TcpStream};
 use std::path::{Path, PathBuf};
@@ -13,7 +15,7 @@ use mp_cli::infer_log;
 use mp_cli::serve::msgpack::{self, NdArray, Value};
 use mp_cli::serve::{Client, Limits, Served, replay::replay, serve};
 use mp_datasets::session::{Options, generate};
-use mp_infer::policy::PolicyConfig;
+use mp_infer::policy::{PolicyConfig, Prediction};
 use mp_ingest::Profile;
 
 fn scratch(name: &str) -> PathBuf {
@@ -81,20 +83,27 @@ fn a_replayed_session_gets_exactly_mp_infers_predictions_from_clouds_and_from_ca
             );
         }
         let ep = infer_log(log, &Profile::default(), &served.bank, &cfg(), None).unwrap();
-        assert_eq!(rows.len(), ep.predictions.len());
+        same_poses(&rows, &ep.predictions, &log.display().to_string());
         for (r, p) in rows.iter().zip(&ep.predictions) {
-            assert_eq!((r.step, r.phase), (p.step, p.phase));
-            let (a, b) = (r.tcp.expect("a pose"), p.tcp.expect("a pose"));
-            assert_eq!(
-                mp_library::pose::to_row_major(&a),
-                mp_library::pose::to_row_major(&b),
-                "{} step {} {}: bit for bit",
-                log.display(),
-                p.step,
-                p.phase
-            );
             assert_eq!(r.demo, p.demo);
         }
+    }
+}
+
+/// The server's rows are `mp-infer`'s predictions, step, phase and pose,
+/// bit for bit.
+fn same_poses(rows: &[mp_library::predictions::PredictionRecord], preds: &[Prediction], what: &str) {
+    assert_eq!(rows.len(), preds.len(), "{what}");
+    for (r, p) in rows.iter().zip(preds) {
+        assert_eq!((r.step, r.phase), (p.step, p.phase));
+        let (a, b) = (r.tcp.expect("a pose from the server"), p.tcp.expect("a pose"));
+        assert_eq!(
+            mp_library::pose::to_row_major(&a),
+            mp_library::pose::to_row_major(&b),
+            "{what} step {} {}: bit for bit",
+            p.step,
+            p.phase
+        );
     }
 }
 
@@ -297,16 +306,7 @@ fn a_part_the_hand_hides_is_found_alike_by_the_server_and_mp_infer() {
         );
         return;
     }
-    let front = mp_ingest::profile::CameraTopics {
-        color: "/front/color/image_raw".into(),
-        depth: "/front/aligned_depth_to_color/image_raw".into(),
-        info: "/front/color/camera_info".into(),
-        mask: Some("/front/mask".into()),
-    };
-    let profile = Profile {
-        cameras: Some([("front".to_string(), front)].into()),
-        ..Profile::default()
-    };
+    let profile = support::front_camera_only();
     let lib = scratch("hidden").join("lib");
     let options = mp_ingest::batch::Options {
         profile: Some(profile.clone()),
@@ -328,17 +328,6 @@ fn a_part_the_hand_hides_is_found_alike_by_the_server_and_mp_infer() {
     );
     for cameras in [false, true] {
         let rows = replay(&log, &profile, &mut client, voxel, cameras).unwrap();
-        assert_eq!(rows.len(), ep.predictions.len(), "cameras {cameras}");
-        for (r, p) in rows.iter().zip(&ep.predictions) {
-            assert_eq!((r.step, r.phase), (p.step, p.phase));
-            let (a, b) = (r.tcp.expect("a pose from the server"), p.tcp.expect("a pose"));
-            assert_eq!(
-                mp_library::pose::to_row_major(&a),
-                mp_library::pose::to_row_major(&b),
-                "step {} {} (cameras {cameras}): bit for bit",
-                p.step,
-                p.phase
-            );
-        }
+        same_poses(&rows, &ep.predictions, &format!("cameras {cameras}"));
     }
 }

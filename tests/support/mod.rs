@@ -25,3 +25,18 @@ pub fn demo_samples_with(logs: &[PathBuf], profile: &Profile) -> Vec<DemoSample>
         })
         .collect()
 }
+
+/// Another simulator's recordings (`../shared/policy-dev`) read through
+/// their front camera alone.
+pub fn front_camera_only() -> Profile {
+    let front = mp_ingest::profile::CameraTopics {
+        color: "/front/color/image_raw".into(),
+        depth: "/front/aligned_depth_to_color/image_raw".into(),
+        info: "/front/color/camera_info".into(),
+        mask: Some("/front/mask".into()),
+    };
+    Profile {
+        cameras: Some([("front".to_string(), front)].into()),
+        ..Profile::default()
+    }
+}
