@@ -290,6 +290,58 @@ fn a_distractor_of_the_objects_shape_at_another_size_is_not_chosen() {
     );
 }
 
+/// The same scene labelled by class: both red cubes "red block". The
+/// label alone would give the lower id, the 4 cm cube; by look it is the
+/// 2.5 cm one, and two alike are refused, both named. A label that names
+/// one instance needs no look at all.
+#[test]
+fn a_label_naming_two_instances_is_resolved_by_look() {
+    let (red, blue) = ([200, 30, 30], [30, 40, 200]);
+    let demo_obj = cube(0.0, 0.0, 0.025, red);
+    let gripper = PointCloud::from_points(vec![[0.0, 0.0, 0.1]; 3]);
+    let bank = DemoBank::new(
+        vec![
+            sample(Phase::Pick, gripper, demo_obj.clone()),
+            sample(Phase::Place, cube(0.1, 0.0, 0.04, blue), demo_obj),
+        ],
+        &PolicyConfig::default(),
+    );
+    let scene: BTreeMap<u32, PointCloud> = [
+        (1, cube(-0.2, 0.1, 0.04, red)),
+        (2, cube(0.15, -0.1, 0.04, blue)),
+        (3, cube(0.0, 0.2, 0.025, red)),
+    ]
+    .into_iter()
+    .collect();
+    let mut labels: BTreeMap<u32, String> = [(1, "red block"), (2, "blue block"), (3, "red block")]
+        .map(|(i, n)| (i, n.to_owned()))
+        .into();
+    let by = |labels: &BTreeMap<u32, String>, scene: &BTreeMap<u32, PointCloud>| {
+        mp_infer::identity::by_label(&bank, "stack", 1, "red block", "blue block", labels, scene)
+    };
+    let named = by(&labels, &scene).unwrap();
+    assert_eq!((named.object, named.placement), (3, 2), "{named:?}");
+    assert!(named.choice.is_some_and(|c| c.margin > 0.3));
+    let mut twins = scene.clone();
+    twins.insert(4, cube(0.2, 0.2, 0.025, red));
+    labels.insert(4, "red block".into());
+    let err = by(&labels, &twins).unwrap_err().to_string();
+    assert!(
+        err.contains("instances 3 and 4") || err.contains("instances 4 and 3"),
+        "{err}"
+    );
+    // One "red block" in view: it, unlooked at, whatever it looks like.
+    labels.insert(1, "rock".into());
+    labels.remove(&4);
+    let named = by(&labels, &scene).unwrap();
+    assert_eq!((named.object, named.placement, named.choice), (3, 2, None));
+    labels.remove(&3);
+    assert_eq!(
+        by(&labels, &scene).unwrap_err().to_string(),
+        "the red block is not in view"
+    );
+}
+
 /// Where the demo's placement holds its object (a door split from its
 /// frame by the demo's motion, the frame kept with its door closed), one
 /// instance of a new scene is both; where the two merely stand close, no

@@ -337,3 +337,62 @@ fn bad_logs_get_their_own_errors() {
         ep.warnings
     );
 }
+
+/// A segmenter that labels by class names a second instance "mug" too
+/// (`Options::class_labels`: the first distractor). The object is then
+/// told by its look against the demo's, whichever id is lower: each test
+/// episode's keyframes are within 1 cm and 10° of the expert's, the choice
+/// is written beside them, and in some episode the object is not the
+/// lowest id with its label (where taking the first label found grasped
+/// the distractor).
+#[test]
+fn a_label_shared_by_two_instances_is_told_by_look() {
+    let dir = scratch("class-labels");
+    let t = mp_datasets::tasks::task("mug-on-coaster").unwrap();
+    let demo = generate(&t, 0, &Options::default(), &dir.join("demo")).unwrap();
+    let cfg = PolicyConfig::default();
+    let bank = DemoBank::new(demo_samples(&[demo]), &cfg);
+    let opts = Options {
+        class_labels: true,
+        ..Options::default()
+    };
+    let mut not_first = 0;
+    for seed in 1000..1004 {
+        let log = generate(&t, seed, &opts, &dir.join("test")).unwrap();
+        let session = mp_ingest::Session::open(&log, &Profile::default()).unwrap();
+        let mugs: Vec<u32> = session
+            .labels
+            .iter()
+            .filter(|(_, n)| *n == "mug")
+            .map(|(id, _)| *id)
+            .collect();
+        assert_eq!(mugs.len(), 2, "{seed}: {:?}", session.labels);
+        let ep = infer_log(&log, &Profile::default(), &bank, &cfg, None).unwrap();
+        assert_eq!(ep.predictions.len(), 3, "{seed}");
+        for p in &ep.predictions {
+            let (Some(tcp), Some(expert)) = (p.tcp, p.expert) else {
+                panic!("{seed} {:?}: {:?}", p.phase, p.error)
+            };
+            let (dt, dr) = pose_error(&expert, &tcp);
+            assert!(
+                dt < 0.01 && dr < 10.0,
+                "{seed} {:?}: {:.1} mm {dr:.1}°",
+                p.phase,
+                dt * 1e3
+            );
+            let c = p
+                .choice
+                .as_ref()
+                .expect("the choice written beside the prediction");
+            assert!(
+                mugs.contains(&c.object) && c.margin > mp_infer::identity::MIN_MARGIN,
+                "{c:?}"
+            );
+        }
+        not_first += usize::from(ep.predictions[0].choice.as_ref().map(|c| c.object) != Some(mugs[0]));
+    }
+    assert!(
+        not_first > 0,
+        "every object had the lowest id: the test would not see a first-found label"
+    );
+}

@@ -331,3 +331,43 @@ fn a_part_the_hand_hides_is_found_alike_by_the_server_and_mp_infer() {
         same_poses(&rows, &ep.predictions, &format!("cameras {cameras}"));
     }
 }
+
+/// A label that names two instances (`Options::class_labels`: a
+/// distractor labelled as the object), in the camera form: the server
+/// tells the object by look as `mp-infer` does, to the bit, in episodes
+/// where it is not the lowest id with its label as well.
+#[test]
+fn a_label_shared_by_two_instances_is_resolved_alike_by_the_server_and_mp_infer() {
+    let (lib, _) = library("class-labels");
+    let dir = scratch("class-labels-test");
+    let t = mp_datasets::tasks::task("phone-on-base").unwrap();
+    let opts = Options {
+        class_labels: true,
+        ..Options::default()
+    };
+    let (url, _) = start(&lib, Limits::default());
+    let served = Served::load(&lib, &cfg()).unwrap();
+    let voxel = cfg().registration.voxel;
+    let mut not_first = 0;
+    for seed in 100..104 {
+        let log = generate(&t, seed, &opts, &dir).unwrap();
+        let mut client = Client::connect(&url).unwrap();
+        let rows = replay(&log, &Profile::default(), &mut client, voxel, true).unwrap();
+        let ep = infer_log(&log, &Profile::default(), &served.bank, &cfg(), None).unwrap();
+        same_poses(&rows, &ep.predictions, &format!("seed {seed}"));
+        let session = mp_ingest::Session::open(&log, &Profile::default()).unwrap();
+        let object = t.steps[0].object;
+        let first = session
+            .labels
+            .iter()
+            .find(|(_, n)| *n == object)
+            .map(|(id, _)| *id);
+        let chosen = ep.predictions[0].choice.as_ref().map(|c| c.object);
+        assert!(
+            chosen.is_some(),
+            "seed {seed}: two instances are labelled '{object}'"
+        );
+        not_first += usize::from(chosen != first);
+    }
+    assert!(not_first > 0, "every object had the lowest id");
+}

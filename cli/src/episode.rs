@@ -50,7 +50,7 @@ pub fn infer_log(
     let (views, splits) = observe_split(&session, profile, &times, voxel, &mut warnings);
     let mut out = Vec::new();
     let mut scenes = Vec::new();
-    let moved = moved_labels(&session.labels, &steps);
+    let mut moved = moved_labels(&session.labels, &steps);
     // Without names, the instance each step chose as its object, by step.
     let mut chosen = vec![u32::MAX; moved.len()];
     for (step, object, placement) in &steps {
@@ -126,10 +126,26 @@ pub fn infer_log(
             // observation that saw it, where no step since moved it.
             let k = *step as usize - 1;
             seen = mp_ingest::demos::with_hidden(&views, k, &moved[..k.min(moved.len())]);
-            (
-                labelled(&session, &seen, object),
-                labelled(&session, &seen, placement),
-            )
+            // A label shared by several instances (a class, not an
+            // instance: two mugs) is resolved by the demos' looks.
+            match mp_infer::identity::by_label(bank, &task, *step, object, placement, &session.labels, &seen)
+            {
+                Ok(named) => {
+                    if let Some(m) = moved.get_mut(k) {
+                        *m = named.object;
+                    }
+                    choice = named.choice;
+                    (seen.get(&named.object), seen.get(&named.placement))
+                }
+                Err(mp_infer::identity::NamedError::NotInView(_)) => (
+                    labelled(&session, &seen, object),
+                    labelled(&session, &seen, placement),
+                ),
+                Err(why) => {
+                    refuse_all(&mut out, &why.to_string());
+                    continue;
+                }
+            }
         };
         if let (Some(o), Some(p)) = (ob, pl) {
             scenes.push(StepScene {

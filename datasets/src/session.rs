@@ -71,6 +71,10 @@ pub struct Options {
     /// and the gripper opening as JSON on `/gripper` (named in a profile
     /// written beside the recording); labels, task and keyframes stay ROS 2.
     pub foxglove: bool,
+    /// The first distractor labelled with the first step's object's name,
+    /// as a segmenter that labels by class names a second mug "mug": which
+    /// is the object is then told by look, not by label.
+    pub class_labels: bool,
 }
 
 impl Default for Options {
@@ -96,6 +100,7 @@ impl Default for Options {
             size_jitter: 0.0,
             compressed: false,
             foxglove: false,
+            class_labels: false,
         }
     }
 }
@@ -334,7 +339,8 @@ fn record(
         labels.insert(ids[i], p.name.to_owned());
     }
     labels.insert(gripper_id, "gripper".into());
-    labels.insert(distractor_ids[0], "distractor box".into());
+    let first_object = task.steps.first().map(|s| s.object).filter(|_| opts.class_labels);
+    labels.insert(distractor_ids[0], first_object.unwrap_or("distractor box").into());
     labels.insert(distractor_ids[1], "distractor cube".into());
     let label_list: Vec<(u16, &str)> = labels.iter().map(|(k, v)| (*k, v.as_str())).collect();
 

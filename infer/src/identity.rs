@@ -217,20 +217,40 @@ pub fn choose(
     if looks.len() < 2 {
         return Err(ChoiceError::TooFew { found: looks.len() });
     }
+    pair_up(&obj, &pl, &looks, &looks, &unions, object, placement)
+}
+
+/// The best (object, placement) pair of `objects` x `placements` by the
+/// demos' looks, unless the runner-up is nearly as good. A pair (i, i) is
+/// a candidate only where the demos' placement held their object
+/// (`unions`).
+fn pair_up(
+    obj: &[Look],
+    pl: &[Look],
+    objects: &[(u32, Look)],
+    placements: &[(u32, Look)],
+    unions: &[Look],
+    object: &str,
+    placement: &str,
+) -> Result<Choice, ChoiceError> {
     let best_of = |l: &Look, demos: &[Look]| demos.iter().map(|d| l.cost(d)).fold(f64::INFINITY, f64::min);
     let mut pairs: Vec<(f64, u32, u32)> = Vec::new();
-    for (o, lo) in &looks {
-        for (p, lp) in &looks {
+    for (o, lo) in objects {
+        for (p, lp) in placements {
             if o != p {
-                pairs.push((best_of(lo, &obj) + best_of(lp, &pl), *o, *p));
+                pairs.push((best_of(lo, obj) + best_of(lp, pl), *o, *p));
             } else if !unions.is_empty() {
                 // Two roles' worth of cost, as a pair of instances has.
-                pairs.push((2.0 * best_of(lo, &unions), *o, *o));
+                pairs.push((2.0 * best_of(lo, unions), *o, *o));
             }
         }
     }
     pairs.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)).then(a.2.cmp(&b.2)));
-    let (cost, o, p) = pairs[0];
+    let Some(&(cost, o, p)) = pairs.first() else {
+        return Err(ChoiceError::TooFew {
+            found: objects.len().max(placements.len()),
+        });
+    };
     let runner = pairs.iter().find(|x| x.1 != o || x.2 != p);
     // Two instances each taken for both roles differ by twice their
     // looks' difference (see the pairs above): the margin is one role's.
@@ -256,6 +276,89 @@ pub fn choose(
         object: o,
         placement: p,
         margin,
+    })
+}
+
+/// A masked scene's instances of a step: its object and placement by
+/// their labels, and where a label names several instances (a segmenter
+/// that labels by class: two mugs, both "mug"), the one of each that
+/// looks like the demos' (see [`choose`]), naming both when they cannot
+/// be told apart.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Named {
+    pub object: u32,
+    pub placement: u32,
+    /// The look-alike choice, where a label was shared.
+    pub choice: Option<Choice>,
+}
+
+/// Why a masked scene's step has no instances.
+#[derive(Clone, Debug, PartialEq, thiserror::Error)]
+pub enum NamedError {
+    #[error("the {0} is not in view")]
+    NotInView(String),
+    #[error(transparent)]
+    Choice(#[from] ChoiceError),
+}
+
+/// Finds a step's labelled object and placement among `instances` (an
+/// instance of fewer than three points is not in view).
+pub fn by_label(
+    bank: &DemoBank,
+    task: &str,
+    step: u32,
+    object: &str,
+    placement: &str,
+    labels: &BTreeMap<u32, String>,
+    instances: &BTreeMap<u32, PointCloud>,
+) -> Result<Named, NamedError> {
+    let named = |name: &str| -> Vec<u32> {
+        labels
+            .iter()
+            .filter(|(id, n)| *n == name && instances.get(id).is_some_and(|c| c.len() >= 3))
+            .map(|(id, _)| *id)
+            .collect()
+    };
+    let (objects, placements) = (named(object), named(placement));
+    for (ids, name) in [(&objects, object), (&placements, placement)] {
+        if ids.is_empty() {
+            return Err(NamedError::NotInView(name.to_owned()));
+        }
+    }
+    if let ([o], [p]) = (objects.as_slice(), placements.as_slice()) {
+        return Ok(Named {
+            object: *o,
+            placement: *p,
+            choice: None,
+        });
+    }
+    let (obj, pl) = demo_looks(bank, task, step, object, placement);
+    if obj.is_empty() || pl.is_empty() {
+        return Err(ChoiceError::NoDemo {
+            step,
+            object: object.to_owned(),
+            placement: placement.to_owned(),
+        }
+        .into());
+    }
+    let looks = |ids: &[u32]| -> Vec<(u32, Look)> {
+        ids.iter()
+            .filter_map(|id| Some((*id, Look::of(instances.get(id)?)?)))
+            .collect()
+    };
+    let c = pair_up(
+        &obj,
+        &pl,
+        &looks(&objects),
+        &looks(&placements),
+        &[],
+        object,
+        placement,
+    )?;
+    Ok(Named {
+        object: c.object,
+        placement: c.placement,
+        choice: Some(c),
     })
 }
 

@@ -389,8 +389,9 @@ pub struct Prediction {
     pub expert: Option<Pose>,
     pub error: Option<String>,
     pub ms: f64,
-    /// In a scene without labels, the instances taken for the object and
-    /// the placement, and the margin of that choice.
+    /// In a scene without labels, or where a label names several
+    /// instances, the instances taken for the object and the placement,
+    /// and the margin of that choice.
     pub choice: Option<crate::identity::Choice>,
 }
 

@@ -59,6 +59,11 @@ enum Command {
         /// With `--profile`, the profile names no mask and no labels topic.
         #[arg(long)]
         no_masks: bool,
+        /// Label the first distractor with the first step's object's name,
+        /// as a segmenter that labels by class does (two "mug"s): mp-infer
+        /// then tells the object by its look, as without masks.
+        #[arg(long, conflicts_with = "no_masks")]
+        class_labels: bool,
         /// Publish /keyframes annotations (pick, preplace, place).
         #[arg(long)]
         keyframes: bool,
@@ -242,6 +247,7 @@ fn main() -> anyhow::Result<()> {
             depth,
             mask16,
             no_masks,
+            class_labels,
             keyframes,
             profile,
             rosbag2,
@@ -290,6 +296,7 @@ fn main() -> anyhow::Result<()> {
                 size_jitter,
                 compressed,
                 foxglove,
+                class_labels,
                 ..Default::default()
             };
             let started = std::time::Instant::now();

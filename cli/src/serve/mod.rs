@@ -131,17 +131,12 @@ impl Served {
     /// Instance ids are the request's own; [`Served::infer_in`] carries
     /// them across an episode's steps.
     pub fn infer(&self, request: &[u8]) -> Result<Value, String> {
-        self.infer_in(request, &mut BTreeMap::new())
+        self.infer_in(request, &mut Episode::default())
     }
 
-    /// [`Served::infer`] within an episode: `seen` holds the instances of
-    /// the episode's last mask-free camera request, and an instance that
-    /// has not moved since keeps its id (as across `mp-infer`'s steps),
-    /// so a client can follow the parts from step to step; of masked
-    /// requests, each labelled part's fullest sighting since it last
-    /// moved, for the parts the hand hides (`demos::with_hidden`). Step 1
+    /// [`Served::infer`] within an episode (see [`Episode`]). Step 1
     /// starts an episode afresh.
-    pub fn infer_in(&self, request: &[u8], seen: &mut BTreeMap<u32, PointCloud>) -> Result<Value, String> {
+    pub fn infer_in(&self, request: &[u8], episode: &mut Episode) -> Result<Value, String> {
         let t0 = Instant::now();
         let req = parse(request)?;
         let steps = self.bank.steps_of(&req.task);
@@ -179,11 +174,20 @@ impl Served {
                 // fullest sighting in the episode's earlier requests, where
                 // no step since moved it (as `mp-infer` takes it).
                 if req.step <= 1 {
-                    seen.clear();
+                    episode.seen.clear();
+                    episode.moved.clear();
                 }
+                let seen = &mut episode.seen;
                 let previous = steps.iter().find(|(s, _, _)| s + 1 == req.step);
-                if let Some((id, _)) = previous.and_then(|(_, o, _)| labels.iter().find(|(_, n)| n == o)) {
-                    seen.remove(id);
+                let moved = episode
+                    .moved
+                    .get(&(req.step.saturating_sub(1)))
+                    .copied()
+                    .or_else(|| {
+                        previous.and_then(|(_, o, _)| labels.iter().find(|(_, n)| n == o).map(|(id, _)| *id))
+                    });
+                if let Some(id) = moved {
+                    seen.remove(&id);
                 }
                 let clouds = mp_ingest::demos::with_hidden(&[seen.clone(), clouds], 1, &[]);
                 for (id, c) in &clouds {
@@ -191,16 +195,24 @@ impl Served {
                         seen.insert(*id, c.clone());
                     }
                 }
-                let find = |name: &str| {
-                    labels
-                        .iter()
-                        .find(|(_, n)| n == name)
-                        .and_then(|(id, _)| clouds.get(id))
-                        .filter(|c| c.len() >= 3)
-                        .cloned()
-                        .ok_or_else(|| format!("the {name} is not in view"))
-                };
-                (find(object)?, find(placement)?)
+                // A label shared by several instances is resolved by the
+                // demos' looks, as `mp-infer` resolves it.
+                let named = mp_infer::identity::by_label(
+                    &self.bank,
+                    &req.task,
+                    req.step,
+                    object,
+                    placement,
+                    &labels.iter().cloned().collect(),
+                    &clouds,
+                )
+                .map_err(|e| e.to_string())?;
+                episode.moved.insert(req.step, named.object);
+                choice = named.choice.map(|c| (c.object, c.placement, c.margin));
+                match (clouds.get(&named.object), clouds.get(&named.placement)) {
+                    (Some(o), Some(p)) => (o.clone(), p.clone()),
+                    _ => return Err("the chosen instances are not in the scene".into()),
+                }
             }
             Parts::Cameras(mut views, None, gripper) => {
                 // No masks: the scene split from geometry, and the step's
@@ -213,10 +225,10 @@ impl Served {
                     mp_ingest::clouds::segment_views(&mut views, &profile, voxel, &front, tcp, opening)
                         .map_err(|e| e.to_string())?;
                 if req.step <= 1 {
-                    seen.clear();
+                    episode.seen.clear();
                 }
-                let parts = mp_ingest::segment::carry_ids(seen, parts);
-                seen.clone_from(&parts);
+                let parts = mp_ingest::segment::carry_ids(&episode.seen, parts);
+                episode.seen.clone_from(&parts);
                 let c =
                     mp_infer::identity::choose(&self.bank, &req.task, req.step, object, placement, &parts)
                         .map_err(|e| e.to_string())?;
@@ -246,6 +258,21 @@ impl Served {
         }
         Ok(r)
     }
+}
+
+/// What a connection's episode carries from step to step.
+#[derive(Debug, Default)]
+pub struct Episode {
+    /// The instances of the episode's last mask-free camera request: an
+    /// instance that has not moved since keeps its id (as across
+    /// `mp-infer`'s steps), so a client can follow the parts from step to
+    /// step. Of masked requests, each labelled part's fullest sighting
+    /// since it last moved, for the parts the hand hides
+    /// (`demos::with_hidden`).
+    pub seen: BTreeMap<u32, PointCloud>,
+    /// The instance each masked step took for its object, by step: what
+    /// the next step must not take from before (a label may name several).
+    pub moved: BTreeMap<u32, u32>,
 }
 
 /// What a request observed: the step's segmented clouds, or the cameras.
@@ -580,7 +607,7 @@ fn connection(stream: TcpStream, state: &Shared, limits: &Limits, stop: &AtomicB
     let _ = ws.get_ref().set_read_timeout(Some(TICK.min(limits.idle)));
     let mut quiet = Duration::ZERO;
     // A connection is an episode: its instances, carried step to step.
-    let mut seen = BTreeMap::new();
+    let mut episode = Episode::default();
     loop {
         let msg = match ws.read() {
             Ok(m) => {
@@ -618,7 +645,7 @@ fn connection(stream: TcpStream, state: &Shared, limits: &Limits, stop: &AtomicB
                     Ok(s) => s.clone(),
                     Err(_) => return,
                 };
-                match fifo.run(limits.max_queue, || served.infer_in(&b, &mut seen)) {
+                match fifo.run(limits.max_queue, || served.infer_in(&b, &mut episode)) {
                     Some(Ok(v)) => tungstenite::Message::binary(msgpack::to_bytes(&v)),
                     Some(Err(e)) => tungstenite::Message::text(e),
                     None => tungstenite::Message::text(format!(
