@@ -37,6 +37,9 @@ pub fn infer_log(
             bank.tasks().join(", ")
         ));
     }
+    if let Some(why) = session.no_camera() {
+        return Err(why);
+    }
     let expert = keyframes(&session, profile).ok().map(|k| k.0);
     let times = match &expert {
         Some(e) => observation_times(&session, e),

@@ -21,6 +21,8 @@ pub enum DemoError {
     NoLabels { topic: String },
     #[error("step {step}: no labelled object in view at t = {at:.3} s")]
     NoObject { step: usize, at: f64 },
+    #[error("{0}")]
+    NoCamera(String),
     #[error("step {step}: every camera's images failed at t = {at:.3} s: {causes}")]
     NoImages { step: usize, at: f64, causes: String },
     #[error("step {step}: no labelled placement near the {object} at the place keyframe")]
@@ -104,6 +106,9 @@ pub fn demonstration(
         });
     }
     let (steps, _) = keyframes(session, profile)?;
+    if let Some(why) = session.no_camera() {
+        return Err(DemoError::NoCamera(why));
+    }
     let voxel = profile.voxel.unwrap_or(0.004);
     let mut warnings = Vec::new();
     let times = observation_times(session, &steps);

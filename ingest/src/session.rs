@@ -54,6 +54,9 @@ pub struct Session {
     pub annotations: Vec<(Nanos, String)>,
     pub task: Option<String>,
     pub cameras: Vec<CameraStreams>,
+    /// Where no camera was found: per CameraInfo topic, what it lacked
+    /// (see [`Session::no_camera`]).
+    pub camera_notes: Vec<CameraNote>,
     /// Every image topic's message times (log time), sorted: a uniform
     /// clock over the cameras is planned from them before any pixel is
     /// read (see `crate::lerobot`).
@@ -148,10 +151,35 @@ pub fn mcap_files(path: &Path) -> Result<(Vec<PathBuf>, Vec<String>), SessionErr
     Ok((files, warnings))
 }
 
+/// What a CameraInfo topic that gave no camera lacked beside it.
+#[derive(Clone, Debug, PartialEq)]
+pub struct CameraNote {
+    pub info: String,
+    pub lacks: Lacks,
+    /// `<ns>/depth/image_rect_raw` is there: depth in the depth camera's
+    /// own frame (realsense-ros without `align_depth.enable`).
+    pub unaligned: bool,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord)]
+pub enum Lacks {
+    Color,
+    Depth,
+    Both,
+}
+
 /// Camera namespaces from the CameraInfo topics, and their streams by the
 /// contract's default names.
+#[cfg(test)]
 fn discover_cameras(channels: &BTreeMap<String, Channel>) -> Vec<CameraStreams> {
+    discover_with_notes(channels).0
+}
+
+/// [`discover_cameras`], and per CameraInfo topic that gave no camera what
+/// it lacked, in the words a user fixes a recording with.
+fn discover_with_notes(channels: &BTreeMap<String, Channel>) -> (Vec<CameraStreams>, Vec<CameraNote>) {
     let mut out = Vec::new();
+    let mut notes = Vec::new();
     for ch in channels.values() {
         if !same_type(&ch.schema, "sensor_msgs/msg/CameraInfo") && ch.schema != "foxglove.CameraCalibration" {
             continue;
@@ -190,7 +218,22 @@ fn discover_cameras(channels: &BTreeMap<String, Channel>) -> Vec<CameraStreams> 
         ]);
         // A camera without a mask is still a camera: its points are
         // segmented from geometry (a robot's own bag records none).
-        let (Some(color), Some(depth)) = (color, depth) else {
+        let (Some(color), Some(depth)) = (color.clone(), depth.clone()) else {
+            let lacks = match (&color, &depth) {
+                (None, None) => Lacks::Both,
+                (None, Some(_)) => Lacks::Color,
+                _ => Lacks::Depth,
+            };
+            // realsense-ros publishes depth in the depth camera's own
+            // frame unless asked to align it.
+            let unaligned = ["depth/image_rect_raw", "depth/image_rect_raw/compressedDepth"]
+                .iter()
+                .any(|t| channels.contains_key(&format!("{ns}/{t}")));
+            notes.push(CameraNote {
+                info: ch.topic.clone(),
+                lacks,
+                unaligned,
+            });
             continue;
         };
         let name = ns.trim_start_matches('/').replace('/', "_");
@@ -205,7 +248,7 @@ fn discover_cameras(channels: &BTreeMap<String, Channel>) -> Vec<CameraStreams> 
             info: None,
         });
     }
-    out
+    (out, notes)
 }
 
 impl Session {
@@ -231,6 +274,7 @@ impl Session {
             annotations: Vec::new(),
             task: None,
             cameras: Vec::new(),
+            camera_notes: Vec::new(),
             image_stamps: BTreeMap::new(),
             warnings: Vec::new(),
             decoder: Default::default(),
@@ -336,7 +380,13 @@ impl Session {
                     info: None,
                 })
                 .collect(),
-            None => discover_cameras(&s.channels),
+            None => {
+                let (cameras, notes) = discover_with_notes(&s.channels);
+                if cameras.is_empty() {
+                    s.camera_notes = notes;
+                }
+                cameras
+            }
         };
         for cam in &mut s.cameras {
             cam.info = infos.get(&cam.topics.info).cloned();
@@ -361,10 +411,57 @@ impl Session {
         Ok(s)
     }
 
+    /// Why the recording has no camera, where it has none: a camera is a
+    /// CameraInfo topic with a colour image and a depth image registered
+    /// to it beside it (`docs/recordings.md`), and each CameraInfo topic
+    /// found is said with what it lacked.
+    pub fn no_camera(&self) -> Option<String> {
+        if !self.cameras.is_empty() {
+            return None;
+        }
+        Some(no_camera_reason(&self.camera_notes))
+    }
+
     /// Seconds since the first message.
     pub fn rel(&self, t: Nanos) -> f64 {
         t.saturating_sub(self.start) as f64 * 1e-9
     }
+}
+
+/// The reason [`Session::no_camera`] gives for what each CameraInfo topic
+/// lacked.
+fn no_camera_reason(notes: &[CameraNote]) -> String {
+    if notes.is_empty() {
+        return "no camera: no sensor_msgs/msg/CameraInfo topic (a camera is a CameraInfo topic with a colour image and a depth image registered to it; a --profile can name them)".to_owned();
+    }
+    let mut parts = Vec::new();
+    for lacks in [Lacks::Depth, Lacks::Color, Lacks::Both] {
+        let infos: Vec<&str> = notes
+            .iter()
+            .filter(|n| n.lacks == lacks)
+            .map(|n| n.info.as_str())
+            .collect();
+        if infos.is_empty() {
+            continue;
+        }
+        let what = match lacks {
+            Lacks::Depth => {
+                "no depth registered to the colour image (<ns>/aligned_depth_to_color/image_raw or <ns>/depth/image_raw)"
+            }
+            Lacks::Color => "no colour image (<ns>/color/image_raw or <ns>/image_raw)",
+            Lacks::Both => {
+                "no colour image and no depth (<ns>/color/image_raw, <ns>/aligned_depth_to_color/image_raw)"
+            }
+        };
+        parts.push(format!("{what} beside {}", infos.join(", ")));
+    }
+    let mut why = format!("no camera: {}", parts.join("; "));
+    if notes.iter().any(|n| n.unaligned) {
+        why.push_str(
+            "; <ns>/depth/image_rect_raw is depth in the depth camera's own frame, not registered to the colour (realsense-ros: record with align_depth.enable:=true, or name a registered depth topic in a --profile)",
+        );
+    }
+    why
 }
 
 /// One message as the first pass needs it: images keep no payload.
@@ -638,6 +735,46 @@ mod tests {
         std::fs::remove_file(dir.join("metadata.yaml")).expect("rm");
         assert_eq!(mcap_files(&dir).expect("files").0.len(), 3);
         let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    /// realsense-ros without `align_depth.enable` records depth in the
+    /// depth camera's frame (`depth/image_rect_raw`): no camera, and the
+    /// reason says which CameraInfo lacked what and how to record it.
+    #[test]
+    fn a_camera_without_registered_depth_is_named_with_the_fix() {
+        const INFO: &str = "sensor_msgs/msg/CameraInfo";
+        const RAW: &str = "sensor_msgs/msg/Image";
+        let chans = channels(&[
+            ("/camera/camera/color/camera_info", INFO),
+            ("/camera/camera/color/image_raw", RAW),
+            ("/camera/camera/depth/camera_info", INFO),
+            ("/camera/camera/depth/image_rect_raw", RAW),
+        ]);
+        let (cams, notes) = discover_with_notes(&chans);
+        assert!(cams.is_empty());
+        let color = notes
+            .iter()
+            .find(|n| n.info == "/camera/camera/color/camera_info")
+            .expect("a note");
+        assert_eq!((color.lacks, color.unaligned), (Lacks::Depth, true));
+        let why = no_camera_reason(&notes);
+        assert!(
+            why.contains("beside /camera/camera/color/camera_info")
+                && why.contains("align_depth.enable:=true"),
+            "{why}"
+        );
+        // With the aligned topic there, that namespace is a camera.
+        let mut aligned = chans.clone();
+        aligned.extend(channels(&[(
+            "/camera/camera/aligned_depth_to_color/image_raw",
+            RAW,
+        )]));
+        let (cams, _) = discover_with_notes(&aligned);
+        assert_eq!(cams.len(), 1);
+        assert_eq!(
+            cams[0].topics.depth,
+            "/camera/camera/aligned_depth_to_color/image_raw"
+        );
     }
 
     #[test]

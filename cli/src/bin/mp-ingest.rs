@@ -227,6 +227,9 @@ fn inspect(
         );
     }
     println!("  cameras:");
+    if let Some(why) = s.no_camera() {
+        println!("    {why}");
+    }
     for cam in &s.cameras {
         match &cam.info {
             Some(i) => println!(
