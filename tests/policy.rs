@@ -396,3 +396,53 @@ fn a_label_shared_by_two_instances_is_told_by_look() {
         "every object had the lowest id: the test would not see a first-found label"
     );
 }
+
+/// realsense-ros without `align_depth.enable`: depth from its own camera
+/// 15 mm beside the colour one, on `depth/image_rect_raw` with its own
+/// CameraInfo (`Options::unaligned_depth`). Registered to the colour
+/// camera when decoded, demos and tests alike, every keyframe is within
+/// 5 mm and 3° of the expert's. Read as if it were aligned, every camera
+/// was skipped (its depth another size than its mask).
+#[test]
+fn depth_in_its_own_cameras_frame_is_registered_to_the_colour() {
+    let dir = scratch("unaligned");
+    let t = mp_datasets::tasks::task("phone-on-base").unwrap();
+    let opts = Options {
+        unaligned_depth: true,
+        ..Options::default()
+    };
+    let demo = generate(&t, 0, &opts, &dir.join("demo")).unwrap();
+    let session = mp_ingest::Session::open(&demo, &Profile::default()).unwrap();
+    assert_eq!(session.cameras.len(), 3);
+    for cam in &session.cameras {
+        assert!(
+            cam.topics.depth.ends_with("/depth/image_rect_raw"),
+            "{:?}",
+            cam.topics
+        );
+        let (Some(d), Some(c)) = (&cam.depth_info, &cam.info) else {
+            panic!("{}: both cameras' CameraInfo", cam.name)
+        };
+        // Another size and focal length than the colour's, as a D435's.
+        assert!(d.width < c.width && d.k[0] < c.k[0], "{d:?} {c:?}");
+    }
+    let cfg = PolicyConfig::default();
+    let bank = DemoBank::new(demo_samples(&[demo]), &cfg);
+    for seed in 100..102 {
+        let log = generate(&t, seed, &opts, &dir.join("test")).unwrap();
+        let ep = infer_log(&log, &Profile::default(), &bank, &cfg, None).unwrap();
+        assert_eq!(ep.predictions.len(), 3);
+        for p in &ep.predictions {
+            let (Some(tcp), Some(expert)) = (p.tcp, p.expert) else {
+                panic!("{seed} {:?}: {:?}", p.phase, p.error)
+            };
+            let (dt, dr) = pose_error(&expert, &tcp);
+            assert!(
+                dt < 0.005 && dr < 3.0,
+                "{seed} {:?}: {:.1} mm {dr:.1}°",
+                p.phase,
+                dt * 1e3
+            );
+        }
+    }
+}

@@ -75,6 +75,11 @@ pub struct Options {
     /// as a segmenter that labels by class names a second mug "mug": which
     /// is the object is then told by look, not by label.
     pub class_labels: bool,
+    /// Depth from its own camera 15 mm beside the colour one, on
+    /// `<cam>/depth/image_rect_raw` with `<cam>/depth/camera_info`, as
+    /// realsense-ros records it without `align_depth.enable` (raw ROS 2
+    /// topics, default names only).
+    pub unaligned_depth: bool,
 }
 
 impl Default for Options {
@@ -101,6 +106,7 @@ impl Default for Options {
             compressed: false,
             foxglove: false,
             class_labels: false,
+            unaligned_depth: false,
         }
     }
 }
@@ -358,6 +364,18 @@ fn record(
             (c.optical_frame(), recorded)
         })
         .collect();
+    // The depth cameras ride on the colour ones (as recorded, so a
+    // miscalibrated rig's depth follows its colour camera's error).
+    let statics: Vec<(String, Pose)> = if opts.unaligned_depth {
+        let depth: Vec<(String, Pose)> = cameras
+            .iter()
+            .zip(&statics)
+            .map(|(c, (_, recorded))| (depth_frame(c), recorded * colour_to_depth()))
+            .collect();
+        statics.into_iter().chain(depth).collect()
+    } else {
+        statics
+    };
     let tf_of = |parent: &str, child: &str, p: &Pose| -> (String, String, [f64; 3], [f64; 4]) {
         let q = p.rotation;
         (
@@ -556,6 +574,19 @@ fn record(
                         &mut brng,
                     );
                 }
+                if opts.unaligned_depth {
+                    // The depth as its own camera beside the colour one
+                    // sees it (the same noise model).
+                    let dcam = depth_camera(cam);
+                    let mut drng = Rng::new(frng.next_u64() ^ 0xDE97_0000);
+                    frame.depth = scene
+                        .render_with(
+                            &dcam,
+                            if tof_noise { Some(&mut drng) } else { None },
+                            opts.defects.flying_pixels,
+                        )
+                        .depth;
+                }
                 write_frame(&mut rec, naming, cam, stamp, &frame, opts)?;
             }
         }
@@ -619,6 +650,37 @@ fn write_image(
     Ok(())
 }
 
+/// A depth camera's pose in its colour camera's optical frame: 15 mm to
+/// the left and turned 0.3°, about a RealSense D435's.
+fn colour_to_depth() -> Pose {
+    Pose::from_parts(
+        nalgebra::Translation3::new(-0.015, 0.0, 0.0),
+        nalgebra::UnitQuaternion::from_euler_angles(0.0, 0.3f64.to_radians(), 0.0),
+    )
+}
+
+/// The depth camera beside colour camera `cam`: its own pose, a wider
+/// field of view at four fifths of the resolution (a D435's depth sees
+/// 87° across where its colour sees 69°).
+fn depth_camera(cam: &Camera) -> Camera {
+    let (width, height) = (cam.width * 4 / 5, cam.height * 4 / 5);
+    let fx = cam.fx * 0.6;
+    Camera {
+        name: cam.name.clone(),
+        width,
+        height,
+        fx,
+        fy: fx,
+        cx: width as f64 / 2.0 - 0.5,
+        cy: height as f64 / 2.0 - 0.5,
+        pose: cam.pose * colour_to_depth(),
+    }
+}
+
+fn depth_frame(cam: &Camera) -> String {
+    format!("{}_depth_optical_frame", cam.name)
+}
+
 fn write_frame(
     rec: &mut Recording,
     naming: &Naming,
@@ -673,10 +735,16 @@ fn write_frame(
     } else {
         mm.iter().flat_map(|d| d.to_le_bytes()).collect()
     };
+    // The depth's own row length (its camera's, where that is another).
+    let dw = if opts.unaligned_depth {
+        depth_camera(cam).width
+    } else {
+        w
+    };
     let px = match (opts.compressed, float) {
         (false, _) => Pixels::Raw {
             encoding: if float { "32FC1" } else { "16UC1" },
-            step: if float { w * 4 } else { w * 2 },
+            step: if float { dw * 4 } else { dw * 2 },
             data: &raw_depth,
         },
         (true, false) => Pixels::Compressed {
@@ -688,7 +756,19 @@ fn write_frame(
             data: compressed::compressed_depth_32(&f.depth, w, h),
         },
     };
-    write_image(rec, &topic("depth"), stamp, &frame_id, (w, h), px, opts)?;
+    if opts.unaligned_depth {
+        let d = depth_camera(cam);
+        let (topic, frame) = (format!("/{}/depth/image_rect_raw", cam.name), depth_frame(cam));
+        write_image(rec, &topic, stamp, &frame, (d.width, d.height), px, opts)?;
+        rec.write(
+            &format!("/{}/depth/camera_info", cam.name),
+            "sensor_msgs/msg/CameraInfo",
+            stamp,
+            &ros::camera_info(stamp, &frame, d.width, d.height, &d.k()),
+        )?;
+    } else {
+        write_image(rec, &topic("depth"), stamp, &frame_id, (w, h), px, opts)?;
+    }
     let info = naming.camera(&cam.name, "info");
     if opts.foxglove {
         rec.write_encoded(

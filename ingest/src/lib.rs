@@ -19,6 +19,8 @@
 //! - [`grid`]: a hash grid for fixed-radius neighbours.
 //! - [`perception`]: one frame set's images decoded and checked; spilled
 //!   labels and flying points removed, within and across cameras.
+//! - [`register`]: depth in the depth camera's own frame registered to
+//!   the colour camera's pixels (realsense-ros without `align_depth`).
 //! - [`temporal`]: a still scene's frames of one camera fused into one
 //!   depth image (per-pixel median within a label).
 //! - [`thin`]: thin parts the depth lost (labelled pixels without depth)
@@ -46,6 +48,7 @@ pub mod mcap_file;
 pub mod messages;
 pub mod perception;
 pub mod profile;
+pub mod register;
 pub mod segment;
 pub mod session;
 pub mod silhouette;

@@ -150,7 +150,33 @@ impl View {
             move |e| format!("{topic}: {e}")
         }
         let depth_img = depth_msg.parse().map_err(named(&cam.topics.depth))?;
-        let depth = images::depth(&depth_img, profile.depth_scale()).map_err(named(&cam.topics.depth))?;
+        let mut depth = images::depth(&depth_img, profile.depth_scale()).map_err(named(&cam.topics.depth))?;
+        let stamp = if depth_img.stamp == 0 {
+            depth_msg.log_time
+        } else {
+            depth_img.stamp
+        };
+        let mut frame = if depth_img.frame_id.is_empty() {
+            info.frame_id.clone()
+        } else {
+            depth_img.frame_id.clone()
+        };
+        if let Some(di) = &cam.depth_info {
+            // Depth in the depth camera's own frame: registered to the
+            // colour camera, whose pixels the masks and colour share.
+            let from = if depth_img.frame_id.is_empty() {
+                di.frame_id.clone()
+            } else {
+                depth_img.frame_id.clone()
+            };
+            let colour_to_depth = session
+                .tf
+                .lookup(&info.frame_id, &from, stamp)
+                .map_err(|e| format!("{}: registering depth to colour: {e}", cam.topics.depth))?;
+            depth = crate::register::to_colour(&depth, di, info, &colour_to_depth)
+                .map_err(named(&cam.topics.depth))?;
+            frame = info.frame_id.clone();
+        }
         let (w, h) = (depth.width, depth.height);
         let ids = match (mask_msg, &cam.topics.mask) {
             (Some(msg), Some(topic)) => {
@@ -170,16 +196,6 @@ impl View {
                 .iter()
                 .map(|&z| if z > 0.0 { crate::segment::SCENE } else { 0 })
                 .collect(),
-        };
-        let frame = if depth_img.frame_id.is_empty() {
-            info.frame_id.clone()
-        } else {
-            depth_img.frame_id.clone()
-        };
-        let stamp = if depth_img.stamp == 0 {
-            depth_msg.log_time
-        } else {
-            depth_img.stamp
         };
         let pose = session
             .tf

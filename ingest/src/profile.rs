@@ -16,6 +16,13 @@ pub struct CameraTopics {
     /// from geometry and colour ([`crate::segment`]).
     #[serde(default)]
     pub mask: Option<String>,
+    /// The depth camera's own CameraInfo, where `depth` is in that
+    /// camera's frame rather than registered to the colour image
+    /// (realsense-ros's `depth/image_rect_raw`): the depth is then
+    /// registered to the colour here, through the TF between the two
+    /// frames.
+    #[serde(default)]
+    pub depth_info: Option<String>,
 }
 
 #[derive(Clone, Debug, Default, Deserialize, PartialEq)]

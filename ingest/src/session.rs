@@ -39,6 +39,9 @@ pub struct CameraStreams {
     pub name: String,
     pub topics: CameraTopics,
     pub info: Option<CameraInfo>,
+    /// The depth camera's own intrinsics and frame, where the depth is
+    /// not registered to the colour (`CameraTopics::depth_info`).
+    pub depth_info: Option<CameraInfo>,
 }
 
 pub struct Session {
@@ -218,6 +221,21 @@ fn discover_with_notes(channels: &BTreeMap<String, Channel>) -> (Vec<CameraStrea
         ]);
         // A camera without a mask is still a camera: its points are
         // segmented from geometry (a robot's own bag records none).
+        // realsense-ros without `align_depth.enable`: depth in the depth
+        // camera's own frame, with that camera's CameraInfo beside it;
+        // registered to the colour when decoded.
+        let unaligned = match (&color, &depth) {
+            (Some(_), None) => ["depth/image_rect_raw", "depth/image_rect_raw/compressedDepth"]
+                .iter()
+                .map(|t| format!("{ns}/{t}"))
+                .find(|t| channels.contains_key(t))
+                .zip(Some(format!("{ns}/depth/camera_info")).filter(|i| channels.contains_key(i))),
+            _ => None,
+        };
+        let (depth, depth_info) = match unaligned {
+            Some((d, i)) => (Some(d), Some(i)),
+            None => (depth, None),
+        };
         let (Some(color), Some(depth)) = (color.clone(), depth.clone()) else {
             let lacks = match (&color, &depth) {
                 (None, None) => Lacks::Both,
@@ -244,8 +262,10 @@ fn discover_with_notes(channels: &BTreeMap<String, Channel>) -> (Vec<CameraStrea
                 depth,
                 info: ch.topic.clone(),
                 mask,
+                depth_info,
             },
             info: None,
+            depth_info: None,
         });
     }
     (out, notes)
@@ -378,6 +398,7 @@ impl Session {
                     name: name.clone(),
                     topics: topics.clone(),
                     info: None,
+                    depth_info: None,
                 })
                 .collect(),
             None => {
@@ -390,11 +411,13 @@ impl Session {
         };
         for cam in &mut s.cameras {
             cam.info = infos.get(&cam.topics.info).cloned();
+            cam.depth_info = cam.topics.depth_info.as_ref().and_then(|t| infos.get(t)).cloned();
             for t in [
                 Some(&cam.topics.color),
                 Some(&cam.topics.depth),
                 Some(&cam.topics.info),
                 cam.topics.mask.as_ref(),
+                cam.topics.depth_info.as_ref(),
             ]
             .into_iter()
             .flatten()
@@ -458,7 +481,7 @@ fn no_camera_reason(notes: &[CameraNote]) -> String {
     let mut why = format!("no camera: {}", parts.join("; "));
     if notes.iter().any(|n| n.unaligned) {
         why.push_str(
-            "; <ns>/depth/image_rect_raw is depth in the depth camera's own frame, not registered to the colour (realsense-ros: record with align_depth.enable:=true, or name a registered depth topic in a --profile)",
+            "; <ns>/depth/image_rect_raw is depth in the depth camera's own frame, read only with that camera's CameraInfo (<ns>/depth/camera_info) to register it by (realsense-ros: record depth/camera_info too, or launch with align_depth.enable:=true)",
         );
     }
     why
@@ -738,19 +761,21 @@ mod tests {
     }
 
     /// realsense-ros without `align_depth.enable` records depth in the
-    /// depth camera's frame (`depth/image_rect_raw`): no camera, and the
-    /// reason says which CameraInfo lacked what and how to record it.
+    /// depth camera's frame (`depth/image_rect_raw`). With that camera's
+    /// CameraInfo beside it, it is a camera whose depth is registered when
+    /// decoded; without, no camera, and the reason names the CameraInfo
+    /// topic, what it lacked and how to record it. The aligned topic wins
+    /// where both are there.
     #[test]
-    fn a_camera_without_registered_depth_is_named_with_the_fix() {
+    fn unaligned_depth_is_taken_with_its_camera_info_and_named_without() {
         const INFO: &str = "sensor_msgs/msg/CameraInfo";
         const RAW: &str = "sensor_msgs/msg/Image";
-        let chans = channels(&[
+        let bare = channels(&[
             ("/camera/camera/color/camera_info", INFO),
             ("/camera/camera/color/image_raw", RAW),
-            ("/camera/camera/depth/camera_info", INFO),
             ("/camera/camera/depth/image_rect_raw", RAW),
         ]);
-        let (cams, notes) = discover_with_notes(&chans);
+        let (cams, notes) = discover_with_notes(&bare);
         assert!(cams.is_empty());
         let color = notes
             .iter()
@@ -760,11 +785,20 @@ mod tests {
         let why = no_camera_reason(&notes);
         assert!(
             why.contains("beside /camera/camera/color/camera_info")
+                && why.contains("/depth/camera_info")
                 && why.contains("align_depth.enable:=true"),
             "{why}"
         );
-        // With the aligned topic there, that namespace is a camera.
-        let mut aligned = chans.clone();
+        let mut with_info = bare.clone();
+        with_info.extend(channels(&[("/camera/camera/depth/camera_info", INFO)]));
+        let (cams, _) = discover_with_notes(&with_info);
+        assert_eq!(cams.len(), 1, "{cams:?}");
+        assert_eq!(cams[0].topics.depth, "/camera/camera/depth/image_rect_raw");
+        assert_eq!(
+            cams[0].topics.depth_info.as_deref(),
+            Some("/camera/camera/depth/camera_info")
+        );
+        let mut aligned = with_info.clone();
         aligned.extend(channels(&[(
             "/camera/camera/aligned_depth_to_color/image_raw",
             RAW,
@@ -775,6 +809,7 @@ mod tests {
             cams[0].topics.depth,
             "/camera/camera/aligned_depth_to_color/image_raw"
         );
+        assert_eq!(cams[0].topics.depth_info, None);
     }
 
     #[test]

@@ -34,6 +34,7 @@ pub fn front_camera_only() -> Profile {
         depth: "/front/aligned_depth_to_color/image_raw".into(),
         info: "/front/color/camera_info".into(),
         mask: Some("/front/mask".into()),
+        depth_info: None,
     };
     Profile {
         cameras: Some([("front".to_string(), front)].into()),

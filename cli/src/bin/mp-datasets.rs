@@ -64,6 +64,12 @@ enum Command {
         /// then tells the object by its look, as without masks.
         #[arg(long, conflicts_with = "no_masks")]
         class_labels: bool,
+        /// Depth from its own camera 15 mm beside the colour one, on
+        /// <cam>/depth/image_rect_raw with <cam>/depth/camera_info, as
+        /// realsense-ros records without align_depth.enable:=true;
+        /// mp-ingest registers it to the colour.
+        #[arg(long, conflicts_with_all = ["profile", "compressed", "foxglove"])]
+        unaligned_depth: bool,
         /// Publish /keyframes annotations (pick, preplace, place).
         #[arg(long)]
         keyframes: bool,
@@ -248,6 +254,7 @@ fn main() -> anyhow::Result<()> {
             mask16,
             no_masks,
             class_labels,
+            unaligned_depth,
             keyframes,
             profile,
             rosbag2,
@@ -297,6 +304,7 @@ fn main() -> anyhow::Result<()> {
                 compressed,
                 foxglove,
                 class_labels,
+                unaligned_depth,
                 ..Default::default()
             };
             let started = std::time::Instant::now();

@@ -245,6 +245,14 @@ fn inspect(
             ),
             None => println!("    {:10} no CameraInfo on {}", cam.name, cam.topics.info),
         }
+        match (&cam.topics.depth_info, &cam.depth_info) {
+            (Some(_), Some(d)) => println!(
+                "    {:10} depth in its own camera ({}x{} fx {:.1} frame {}), registered to the colour",
+                "", d.width, d.height, d.k[0], d.frame_id
+            ),
+            (Some(t), None) => println!("    {:10} no depth CameraInfo on {t}", ""),
+            _ => {}
+        }
     }
     println!("  tf:");
     for (parent, child, is_static, n) in s.tf.edges() {
