@@ -161,6 +161,12 @@ impl View {
         } else {
             depth_img.frame_id.clone()
         };
+        if let (Some(t), None) = (&cam.topics.depth_info, &cam.depth_info) {
+            return Err(format!(
+                "{}: depth in its own camera's frame, and no CameraInfo on {t} to register it to the colour by",
+                cam.topics.depth
+            ));
+        }
         if let Some(di) = &cam.depth_info {
             // Depth in the depth camera's own frame: registered to the
             // colour camera, whose pixels the masks and colour share.

@@ -178,8 +178,9 @@ fn discover_cameras(channels: &BTreeMap<String, Channel>) -> Vec<CameraStreams> 
     discover_with_notes(channels).0
 }
 
-/// [`discover_cameras`], and per CameraInfo topic that gave no camera what
-/// it lacked, in the words a user fixes a recording with.
+/// Camera namespaces from the CameraInfo topics and their streams by the
+/// contract's default names; and per CameraInfo topic that gave no
+/// camera, what it lacked, in the words a user fixes a recording with.
 fn discover_with_notes(channels: &BTreeMap<String, Channel>) -> (Vec<CameraStreams>, Vec<CameraNote>) {
     let mut out = Vec::new();
     let mut notes = Vec::new();
