@@ -255,32 +255,43 @@ fn sample(phase: Phase, a: PointCloud, b: PointCloud) -> DemoSample {
 /// a new scene a red cube of 4 cm (the object's shape and colour, another
 /// size) is not taken for the object; two cubes alike are refused, both
 /// named.
-#[test]
-fn a_distractor_of_the_objects_shape_at_another_size_is_not_chosen() {
-    let (red, blue) = ([200, 30, 30], [30, 40, 200]);
-    let demo_obj = cube(0.0, 0.0, 0.025, red);
-    let demo_pl = cube(0.1, 0.0, 0.04, blue);
+const RED: [u8; 3] = [200, 30, 30];
+const BLUE: [u8; 3] = [30, 40, 200];
+
+/// One demo of the stack: a 2.5 cm red cube onto a 4 cm blue one.
+fn red_on_blue_bank() -> DemoBank {
+    let demo_obj = cube(0.0, 0.0, 0.025, RED);
     let gripper = PointCloud::from_points(vec![[0.0, 0.0, 0.1]; 3]);
-    let bank = DemoBank::new(
+    DemoBank::new(
         vec![
             sample(Phase::Pick, gripper, demo_obj.clone()),
-            sample(Phase::Place, demo_pl.clone(), demo_obj.clone()),
+            sample(Phase::Place, cube(0.1, 0.0, 0.04, BLUE), demo_obj),
         ],
         &PolicyConfig::default(),
-    );
-    let scene: BTreeMap<u32, PointCloud> = [
-        (1, cube(-0.2, 0.1, 0.04, red)),
-        (2, cube(0.15, -0.1, 0.04, blue)),
-        (3, cube(0.0, 0.2, 0.025, red)),
+    )
+}
+
+/// A new scene: a 4 cm red cube (1), the 4 cm blue one (2), a 2.5 cm red
+/// cube (3).
+fn red_red_blue_scene() -> BTreeMap<u32, PointCloud> {
+    [
+        (1, cube(-0.2, 0.1, 0.04, RED)),
+        (2, cube(0.15, -0.1, 0.04, BLUE)),
+        (3, cube(0.0, 0.2, 0.025, RED)),
     ]
     .into_iter()
-    .collect();
+    .collect()
+}
+
+#[test]
+fn a_distractor_of_the_objects_shape_at_another_size_is_not_chosen() {
+    let (bank, scene) = (red_on_blue_bank(), red_red_blue_scene());
     let c = choose(&bank, "stack", 1, "red block", "blue block", &scene).unwrap();
     assert_eq!((c.object, c.placement), (3, 2), "{c:?}");
     assert!(c.margin > 0.3, "{c:?}");
     // A second small red cube: which is the object cannot be told.
     let mut twins = scene.clone();
-    twins.insert(4, cube(0.2, 0.2, 0.025, red));
+    twins.insert(4, cube(0.2, 0.2, 0.025, RED));
     let err = choose(&bank, "stack", 1, "red block", "blue block", &twins)
         .unwrap_err()
         .to_string();
@@ -296,23 +307,7 @@ fn a_distractor_of_the_objects_shape_at_another_size_is_not_chosen() {
 /// one instance needs no look at all.
 #[test]
 fn a_label_naming_two_instances_is_resolved_by_look() {
-    let (red, blue) = ([200, 30, 30], [30, 40, 200]);
-    let demo_obj = cube(0.0, 0.0, 0.025, red);
-    let gripper = PointCloud::from_points(vec![[0.0, 0.0, 0.1]; 3]);
-    let bank = DemoBank::new(
-        vec![
-            sample(Phase::Pick, gripper, demo_obj.clone()),
-            sample(Phase::Place, cube(0.1, 0.0, 0.04, blue), demo_obj),
-        ],
-        &PolicyConfig::default(),
-    );
-    let scene: BTreeMap<u32, PointCloud> = [
-        (1, cube(-0.2, 0.1, 0.04, red)),
-        (2, cube(0.15, -0.1, 0.04, blue)),
-        (3, cube(0.0, 0.2, 0.025, red)),
-    ]
-    .into_iter()
-    .collect();
+    let (bank, scene) = (red_on_blue_bank(), red_red_blue_scene());
     let mut labels: BTreeMap<u32, String> = [(1, "red block"), (2, "blue block"), (3, "red block")]
         .map(|(i, n)| (i, n.to_owned()))
         .into();
@@ -323,7 +318,7 @@ fn a_label_naming_two_instances_is_resolved_by_look() {
     assert_eq!((named.object, named.placement), (3, 2), "{named:?}");
     assert!(named.choice.is_some_and(|c| c.margin > 0.3));
     let mut twins = scene.clone();
-    twins.insert(4, cube(0.2, 0.2, 0.025, red));
+    twins.insert(4, cube(0.2, 0.2, 0.025, RED));
     labels.insert(4, "red block".into());
     let err = by(&labels, &twins).unwrap_err().to_string();
     assert!(

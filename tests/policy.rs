@@ -338,6 +338,24 @@ fn bad_logs_get_their_own_errors() {
     );
 }
 
+/// Every prediction of episode `seed` within `metres` and `degrees` of
+/// the expert's keyframe (a plain error: these tasks' parts are not
+/// symmetric).
+fn near_the_expert(ep: &Episode, seed: u64, metres: f64, degrees: f64) {
+    for p in &ep.predictions {
+        let (Some(tcp), Some(expert)) = (p.tcp, p.expert) else {
+            panic!("{seed} {:?}: {:?}", p.phase, p.error)
+        };
+        let (dt, dr) = pose_error(&expert, &tcp);
+        assert!(
+            dt < metres && dr < degrees,
+            "{seed} {:?}: {:.1} mm {dr:.1}°",
+            p.phase,
+            dt * 1e3
+        );
+    }
+}
+
 /// A segmenter that labels by class names a second instance "mug" too
 /// (`Options::class_labels`: the first distractor). The object is then
 /// told by its look against the demo's, whichever id is lower: each test
@@ -369,17 +387,8 @@ fn a_label_shared_by_two_instances_is_told_by_look() {
         assert_eq!(mugs.len(), 2, "{seed}: {:?}", session.labels);
         let ep = infer_log(&log, &Profile::default(), &bank, &cfg, None).unwrap();
         assert_eq!(ep.predictions.len(), 3, "{seed}");
+        near_the_expert(&ep, seed, 0.01, 10.0);
         for p in &ep.predictions {
-            let (Some(tcp), Some(expert)) = (p.tcp, p.expert) else {
-                panic!("{seed} {:?}: {:?}", p.phase, p.error)
-            };
-            let (dt, dr) = pose_error(&expert, &tcp);
-            assert!(
-                dt < 0.01 && dr < 10.0,
-                "{seed} {:?}: {:.1} mm {dr:.1}°",
-                p.phase,
-                dt * 1e3
-            );
             let c = p
                 .choice
                 .as_ref()
@@ -432,17 +441,6 @@ fn depth_in_its_own_cameras_frame_is_registered_to_the_colour() {
         let log = generate(&t, seed, &opts, &dir.join("test")).unwrap();
         let ep = infer_log(&log, &Profile::default(), &bank, &cfg, None).unwrap();
         assert_eq!(ep.predictions.len(), 3);
-        for p in &ep.predictions {
-            let (Some(tcp), Some(expert)) = (p.tcp, p.expert) else {
-                panic!("{seed} {:?}: {:?}", p.phase, p.error)
-            };
-            let (dt, dr) = pose_error(&expert, &tcp);
-            assert!(
-                dt < 0.005 && dr < 3.0,
-                "{seed} {:?}: {:.1} mm {dr:.1}°",
-                p.phase,
-                dt * 1e3
-            );
-        }
+        near_the_expert(&ep, seed, 0.005, 3.0);
     }
 }

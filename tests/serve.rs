@@ -239,17 +239,7 @@ fn a_mask_free_recording_in_the_camera_form_gets_mp_infers_predictions() {
     let rows = replay(&test, &Profile::default(), &mut client, voxel, true).unwrap();
     let served = Served::load(&lib, &cfg()).unwrap();
     let ep = infer_log(&test, &Profile::default(), &served.bank, &cfg(), None).unwrap();
-    assert_eq!(rows.len(), ep.predictions.len());
-    for (r, p) in rows.iter().zip(&ep.predictions) {
-        let (a, b) = (r.tcp.expect("a pose"), p.tcp.expect("a pose"));
-        assert_eq!(
-            mp_library::pose::to_row_major(&a),
-            mp_library::pose::to_row_major(&b),
-            "step {} {}: bit for bit",
-            p.step,
-            p.phase
-        );
-    }
+    same_poses(&rows, &ep.predictions, "mask-free");
 }
 
 /// A mask-free two-step recording replayed on one connection: the server

@@ -80,7 +80,7 @@ pub fn infer_log(
         // says it is not in view.
         let roles = mp_ingest::demos::role_names(&task, *step as usize);
         let unnamed = (object, placement) == (&roles.0, &roles.1);
-        let mut choice = None;
+        let choice;
         let (ob, pl) = if geometric || unnamed {
             if let Some(Some(Err(e))) = splits.get(*step as usize - 1) {
                 refuse_all(&mut out, &e.to_string());
@@ -140,10 +140,6 @@ pub fn infer_log(
                     choice = named.choice;
                     (seen.get(&named.object), seen.get(&named.placement))
                 }
-                Err(mp_infer::identity::NamedError::NotInView(_)) => (
-                    labelled(&session, &seen, object),
-                    labelled(&session, &seen, placement),
-                ),
                 Err(why) => {
                     refuse_all(&mut out, &why.to_string());
                     continue;

@@ -51,6 +51,16 @@ impl Camera {
         let y = z.cross(&x);
         let r = nalgebra::Rotation3::from_basis_unchecked(&[x, y, z]);
         let fx = width as f64 / 2.0 / (hfov_deg.to_radians() / 2.0).tan();
+        let pose = Pose::from_parts(
+            nalgebra::Translation3::from(e),
+            nalgebra::UnitQuaternion::from_rotation_matrix(&r),
+        );
+        Self::centred(name, width, height, fx, pose)
+    }
+
+    /// Square pixels of focal length `fx` and the principal point at the
+    /// image's centre.
+    pub fn centred(name: &str, width: u32, height: u32, fx: f64, pose: Pose) -> Self {
         Self {
             name: name.to_owned(),
             width,
@@ -59,10 +69,7 @@ impl Camera {
             fy: fx,
             cx: width as f64 / 2.0 - 0.5,
             cy: height as f64 / 2.0 - 0.5,
-            pose: Pose::from_parts(
-                nalgebra::Translation3::from(e),
-                nalgebra::UnitQuaternion::from_rotation_matrix(&r),
-            ),
+            pose,
         }
     }
 

@@ -663,18 +663,13 @@ fn colour_to_depth() -> Pose {
 /// field of view at four fifths of the resolution (a D435's depth sees
 /// 87° across where its colour sees 69°).
 fn depth_camera(cam: &Camera) -> Camera {
-    let (width, height) = (cam.width * 4 / 5, cam.height * 4 / 5);
-    let fx = cam.fx * 0.6;
-    Camera {
-        name: cam.name.clone(),
-        width,
-        height,
-        fx,
-        fy: fx,
-        cx: width as f64 / 2.0 - 0.5,
-        cy: height as f64 / 2.0 - 0.5,
-        pose: cam.pose * colour_to_depth(),
-    }
+    Camera::centred(
+        &cam.name,
+        cam.width * 4 / 5,
+        cam.height * 4 / 5,
+        cam.fx * 0.6,
+        cam.pose * colour_to_depth(),
+    )
 }
 
 fn depth_frame(cam: &Camera) -> String {

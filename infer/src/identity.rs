@@ -125,7 +125,7 @@ fn demo_looks(
     step: u32,
     object: &str,
     placement: &str,
-) -> (Vec<Look>, Vec<Look>) {
+) -> Result<(Vec<Look>, Vec<Look>), ChoiceError> {
     let (mut obj, mut pl) = (Vec::new(), Vec::new());
     for (phase, out, part_a) in [(Phase::Pick, &mut obj, false), (Phase::Place, &mut pl, true)] {
         let key = mp_library::key_for(phase, object, placement);
@@ -141,7 +141,14 @@ fn demo_looks(
             out.extend(Look::of(c));
         }
     }
-    (obj, pl)
+    if obj.is_empty() || pl.is_empty() {
+        return Err(ChoiceError::NoDemo {
+            step,
+            object: object.to_owned(),
+            placement: placement.to_owned(),
+        });
+    }
+    Ok((obj, pl))
 }
 
 /// The demos' looks of a step's object and placement as one part, where
@@ -199,14 +206,7 @@ pub fn choose(
     placement: &str,
     instances: &BTreeMap<u32, PointCloud>,
 ) -> Result<Choice, ChoiceError> {
-    let (obj, pl) = demo_looks(bank, task, step, object, placement);
-    if obj.is_empty() || pl.is_empty() {
-        return Err(ChoiceError::NoDemo {
-            step,
-            object: object.to_owned(),
-            placement: placement.to_owned(),
-        });
-    }
+    let (obj, pl) = demo_looks(bank, task, step, object, placement)?;
     let looks: Vec<(u32, Look)> = instances
         .iter()
         .filter_map(|(id, c)| Look::of(c).map(|l| (*id, l)))
@@ -332,15 +332,7 @@ pub fn by_label(
             choice: None,
         });
     }
-    let (obj, pl) = demo_looks(bank, task, step, object, placement);
-    if obj.is_empty() || pl.is_empty() {
-        return Err(ChoiceError::NoDemo {
-            step,
-            object: object.to_owned(),
-            placement: placement.to_owned(),
-        }
-        .into());
-    }
+    let (obj, pl) = demo_looks(bank, task, step, object, placement)?;
     let looks = |ids: &[u32]| -> Vec<(u32, Look)> {
         ids.iter()
             .filter_map(|id| Some((*id, Look::of(instances.get(id)?)?)))

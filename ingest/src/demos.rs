@@ -355,7 +355,7 @@ pub fn with_hidden(
     let mut fullest: std::collections::BTreeMap<u32, &PointCloud> = std::collections::BTreeMap::new();
     for (j, earlier) in views.iter().enumerate().take(k) {
         for (id, c) in earlier {
-            let moved_since = moved.iter().skip(j).take(k - j).any(|m| m == id);
+            let moved_since = moved_between(moved, j, k, *id);
             if !moved_since && fullest.get(id).is_none_or(|f| c.len() > f.len()) {
                 fullest.insert(*id, c);
             }
@@ -368,6 +368,12 @@ pub fn with_hidden(
         }
     }
     out
+}
+
+/// Whether a step from observation `j` up to (not including) `k` moved
+/// instance `id` (`moved[s]`: what step `s + 1` moved).
+fn moved_between(moved: &[u32], j: usize, k: usize, id: u32) -> bool {
+    moved.iter().skip(j).take(k - j).any(|&m| m == id)
 }
 
 /// [`with_hidden`] for instances segmented from geometry, whose ids an
@@ -389,7 +395,7 @@ pub fn with_hidden_scene(
     let grid = (!now.is_empty()).then(|| Grid::new(&now, 1.5 * voxel));
     for j in (0..k.min(views.len())).rev() {
         for (id, c) in &views[j] {
-            if out.contains_key(id) || moved.iter().skip(j).take(k - j).any(|m| m == id) {
+            if out.contains_key(id) || moved_between(moved, j, k, *id) {
                 continue;
             }
             let pts = points_of(c);

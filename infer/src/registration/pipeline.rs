@@ -5,7 +5,7 @@ use std::collections::BTreeMap;
 use std::time::Instant;
 
 use mp_library::{PointCloud, Pose};
-use nalgebra::{UnitQuaternion, Vector3};
+use nalgebra::Vector3;
 use rayon::prelude::*;
 
 use super::correspondence::match_features;
@@ -142,20 +142,13 @@ fn choose(
 }
 
 /// `pose` turned about the source's centre, by the least turn, until it
-/// keeps the vertical (`up`: in the source's and the target's frames).
+/// keeps the vertical (`up`: in the source's and the target's frames):
+/// the levelling of a near-level pose ([`super::level::level`]), applied
+/// to one tipped over.
 fn stood_upright(pose: &Pose, up: &(Vector3<f64>, Vector3<f64>), src: &[[f32; 3]]) -> Pose {
     let n = src.len().max(1) as f64;
-    let c = src.iter().fold(Vector3::zeros(), |s, p| {
-        s + Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64)
-    }) / n;
-    let tipped = pose.rotation * up.0;
-    let Some(turn) = UnitQuaternion::rotation_between(&tipped, &up.1) else {
-        return *pose;
-    };
-    let centre = pose * nalgebra::Point3::from(c);
-    let rotation = turn * pose.rotation;
-    let translation = centre.coords - rotation * c;
-    Pose::from_parts(translation.into(), rotation)
+    let c = src.iter().map(|p| super::v3(*p)).sum::<Vector3<f64>>() / n;
+    super::level::level(pose, &up.0, &up.1, &c)
 }
 
 /// Degrees a pose may tip the vertical by and still count as upright.
