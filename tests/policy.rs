@@ -410,7 +410,8 @@ fn a_label_shared_by_two_instances_is_told_by_look() {
 /// 15 mm beside the colour one, on `depth/image_rect_raw` with its own
 /// CameraInfo (`Options::unaligned_depth`). Registered to the colour
 /// camera when decoded, demos and tests alike, every keyframe is within
-/// 5 mm and 3° of the expert's. Read as if it were aligned, every camera
+/// 5 mm and 3° of the expert's, the tests' depth compressed as
+/// image_transport records it. Read as if it were aligned, every camera
 /// was skipped (its depth another size than its mask).
 #[test]
 fn depth_in_its_own_cameras_frame_is_registered_to_the_colour() {
@@ -437,8 +438,23 @@ fn depth_in_its_own_cameras_frame_is_registered_to_the_colour() {
     }
     let cfg = PolicyConfig::default();
     let bank = DemoBank::new(demo_samples(&[demo]), &cfg);
+    // The tests as image_transport records them, the depth on
+    // `depth/image_rect_raw/compressedDepth`.
+    let compressed = Options {
+        compressed: true,
+        ..opts.clone()
+    };
     for seed in 100..102 {
-        let log = generate(&t, seed, &opts, &dir.join("test")).unwrap();
+        let log = generate(&t, seed, &compressed, &dir.join("test")).unwrap();
+        let session = mp_ingest::Session::open(&log, &Profile::default()).unwrap();
+        assert!(
+            session.cameras.iter().all(
+                |c| c.topics.depth.ends_with("/depth/image_rect_raw/compressedDepth")
+                    && c.depth_info.is_some()
+            ),
+            "{:?}",
+            session.cameras.iter().map(|c| &c.topics).collect::<Vec<_>>()
+        );
         let ep = infer_log(&log, &Profile::default(), &bank, &cfg, None).unwrap();
         assert_eq!(ep.predictions.len(), 3);
         near_the_expert(&ep, seed, 0.005, 3.0);

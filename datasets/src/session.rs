@@ -77,8 +77,9 @@ pub struct Options {
     pub class_labels: bool,
     /// Depth from its own camera 15 mm beside the colour one, on
     /// `<cam>/depth/image_rect_raw` with `<cam>/depth/camera_info`, as
-    /// realsense-ros records it without `align_depth.enable` (raw ROS 2
-    /// topics, default names only).
+    /// realsense-ros records it without `align_depth.enable` (ROS 2
+    /// topics, raw or compressed, default names only; not Foxglove's or a
+    /// profile's). With stereo depth, the depth camera's own matcher makes it.
     pub unaligned_depth: bool,
 }
 
@@ -552,8 +553,10 @@ fn record(
                     if tof_noise { Some(&mut frng) } else { None },
                     opts.defects.flying_pixels,
                 );
-                if let Some(st) = stereo {
-                    let camera_seed = seed ^ 0x57E2_E000 ^ (c as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15);
+                let camera_seed = seed ^ 0x57E2_E000 ^ (c as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15);
+                // Unaligned depth is the depth camera's own, so that camera's
+                // matcher makes it (below), at its resolution and focal length.
+                if let Some(st) = stereo.filter(|_| !opts.unaligned_depth) {
                     let mut srng = Rng::new(frng.next_u64() ^ 0x0057_E2E0);
                     st.apply(
                         &mut frame.depth,
@@ -579,13 +582,25 @@ fn record(
                     // sees it (the same noise model).
                     let dcam = depth_camera(cam);
                     let mut drng = Rng::new(frng.next_u64() ^ 0xDE97_0000);
-                    frame.depth = scene
+                    let mut depth = scene
                         .render_with(
                             &dcam,
                             if tof_noise { Some(&mut drng) } else { None },
                             opts.defects.flying_pixels,
                         )
                         .depth;
+                    if let Some(st) = stereo {
+                        let mut srng = Rng::new(drng.next_u64() ^ 0x0057_E2E0);
+                        st.apply(
+                            &mut depth,
+                            dcam.width as usize,
+                            dcam.height as usize,
+                            dcam.fx,
+                            camera_seed,
+                            &mut srng,
+                        );
+                    }
+                    frame.depth = depth;
                 }
                 write_frame(&mut rec, naming, cam, stamp, &frame, opts)?;
             }
@@ -731,10 +746,11 @@ fn write_frame(
         mm.iter().flat_map(|d| d.to_le_bytes()).collect()
     };
     // The depth's own row length (its camera's, where that is another).
-    let dw = if opts.unaligned_depth {
-        depth_camera(cam).width
+    let (dw, dh) = if opts.unaligned_depth {
+        let d = depth_camera(cam);
+        (d.width, d.height)
     } else {
-        w
+        (w, h)
     };
     let px = match (opts.compressed, float) {
         (false, _) => Pixels::Raw {
@@ -744,16 +760,22 @@ fn write_frame(
         },
         (true, false) => Pixels::Compressed {
             format: "16UC1; compressedDepth png",
-            data: compressed::compressed_depth_16(&mm, w, h),
+            data: compressed::compressed_depth_16(&mm, dw, dh),
         },
         (true, true) => Pixels::Compressed {
             format: "32FC1; compressedDepth png",
-            data: compressed::compressed_depth_32(&f.depth, w, h),
+            data: compressed::compressed_depth_32(&f.depth, dw, dh),
         },
     };
     if opts.unaligned_depth {
         let d = depth_camera(cam);
-        let (topic, frame) = (format!("/{}/depth/image_rect_raw", cam.name), depth_frame(cam));
+        let raw = format!("/{}/depth/image_rect_raw", cam.name);
+        let topic = if opts.compressed {
+            format!("{raw}/compressedDepth")
+        } else {
+            raw
+        };
+        let frame = depth_frame(cam);
         write_image(rec, &topic, stamp, &frame, (d.width, d.height), px, opts)?;
         rec.write(
             &format!("/{}/depth/camera_info", cam.name),

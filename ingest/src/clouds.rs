@@ -339,7 +339,6 @@ fn observed(
     keep: bool,
 ) -> Observed {
     let mut frames = Vec::new();
-    let mut dumped = 0usize;
     let geometric = profile.geometric(&session.cameras).unwrap_or(false);
     let openings = if geometric {
         crate::keyframes::opening(session, profile).unwrap_or_default()
@@ -424,11 +423,10 @@ fn observed(
                     &clouds,
                     profile,
                     voxel,
-                    dumped,
+                    dump_index(&session.path),
                     dir.as_ref(),
                 );
             }
-            dumped += 1;
             if let Some(removed) = removed {
                 frames.push(
                     views
@@ -784,6 +782,19 @@ fn fuse(
     parts
 }
 
+/// The next observation number of `path`'s dumps in this process: a
+/// recording's observations are asked for in more than one call (a
+/// mask-free demo's view after its last release comes after its steps'),
+/// and each needs its own files.
+fn dump_index(path: &std::path::Path) -> usize {
+    static SEEN: std::sync::Mutex<BTreeMap<std::path::PathBuf, usize>> =
+        std::sync::Mutex::new(BTreeMap::new());
+    let mut seen = SEEN.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+    let k = seen.entry(path.to_path_buf()).or_insert(0);
+    *k += 1;
+    *k - 1
+}
+
 /// The diagnostic `MP_DUMP_CLOUDS=DIR`: each observation's fused clouds,
 /// and each camera's share of them, as PLY files named
 /// `<recording>-o<observation>-id<instance>-<camera or all>.ply`, so that
@@ -954,6 +965,17 @@ pub fn cloud_distance(a: &PointCloud, b: &PointCloud) -> f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_recordings_dumps_are_numbered_across_calls() {
+        let (a, b) = (
+            std::path::Path::new("/nowhere/dump-index-a.mcap"),
+            std::path::Path::new("/nowhere/dump-index-b.mcap"),
+        );
+        assert_eq!((dump_index(a), dump_index(a)), (0, 1));
+        assert_eq!(dump_index(b), 0);
+        assert_eq!(dump_index(a), 2);
+    }
 
     #[test]
     fn a_fast_camera_keeps_the_earliest_frames_after_the_time() {

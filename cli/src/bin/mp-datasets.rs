@@ -66,9 +66,10 @@ enum Command {
         class_labels: bool,
         /// Depth from its own camera 15 mm beside the colour one, on
         /// <cam>/depth/image_rect_raw with <cam>/depth/camera_info, as
-        /// realsense-ros records without align_depth.enable:=true;
-        /// mp-ingest registers it to the colour.
-        #[arg(long, conflicts_with_all = ["profile", "compressed", "foxglove"])]
+        /// realsense-ros records without align_depth.enable:=true (with
+        /// --stereo-depth, that camera's own matcher; with --compressed, on
+        /// .../compressedDepth); mp-ingest registers it to the colour.
+        #[arg(long, conflicts_with_all = ["profile", "foxglove"])]
         unaligned_depth: bool,
         /// Publish /keyframes annotations (pick, preplace, place).
         #[arg(long)]
