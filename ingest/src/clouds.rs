@@ -384,6 +384,10 @@ fn observed(
                 let model = own_gripper
                     .clone()
                     .unwrap_or_else(|| gripper_with_fingers_at(opening / 2.0 + 0.005));
+                let model = match tcp {
+                    Some(at) => swept(&model, at, |s| session.tf.lookup(profile.world(), profile.gripper(), s).ok(), t),
+                    None => model,
+                };
                 let split = crate::segment::segment(
                     &scene,
                     tcp.map(|tcp| crate::segment::GripperAt { model: &model, tcp }),
@@ -506,6 +510,77 @@ pub fn fuse_views(views: &mut [View], profile: &Profile, voxel: f64, front: &Fro
         .collect();
     (clouds, bands, removed)
 }
+
+/// How far apart the hand's poses are taken along its path through the
+/// fused frames: half the margin within which a point counts as the
+/// hand's, so the swept model leaves no gap between two of them.
+const SWEEP_STEP: f64 = 0.005;
+
+/// `model` (in the TCP frame at `at`, the pose at `t`) with the hand's
+/// palm added wherever `pose_at` puts it over the frames fused for `t` (from
+/// [`WINDOW`] before it to [`temporal::SPAN`] after), each pose at least
+/// [`SWEEP_STEP`] from the last one kept. The frames fused for a step that
+/// starts as the hand leaves the last release show the hand all along its
+/// way up; at one pose the rest of it stays in the scene as an instance.
+/// A hand that stays put gives `model` as it is.
+fn swept(
+    model: &PointCloud,
+    at: mp_library::Pose,
+    pose_at: impl Fn(Nanos) -> Option<mp_library::Pose>,
+    t: Nanos,
+) -> PointCloud {
+    const SAMPLES: u64 = 40;
+    let (from, span) = (t.saturating_sub(WINDOW), WINDOW + temporal::SPAN);
+    let mut kept = vec![at];
+    for k in 0..=SAMPLES {
+        let Some(p) = pose_at(from + span / SAMPLES * k) else {
+            continue;
+        };
+        // A point at the palm's far end moves by the turn times its arm
+        // (about 0.1 m) as well as by the shift.
+        let apart = |q: &mp_library::Pose| {
+            let d = q.inverse() * p;
+            d.translation.vector.norm() + 0.1 * d.rotation.angle()
+        };
+        if kept.iter().all(|q| apart(q) >= SWEEP_STEP) {
+            kept.push(p);
+        }
+    }
+    if kept.len() == 1 {
+        return model.clone();
+    }
+    let inv = at.inverse();
+    // Only the hand behind its fingers (the palm and wrist) is swept: the
+    // fingers are what held the part just released, and swept up past it
+    // they would take its top.
+    let palm: Vec<[f32; 3]> = model
+        .points
+        .iter()
+        .copied()
+        .filter(|m| m[2] < -PALM_BEHIND)
+        .collect();
+    let points: Vec<[f32; 3]> = kept[1..]
+        .iter()
+        .flat_map(|p| {
+            let rel = inv * p;
+            palm.iter().map(move |m| {
+                let q = rel * nalgebra::Point3::new(m[0] as f64, m[1] as f64, m[2] as f64);
+                [q.x as f32, q.y as f32, q.z as f32]
+            })
+        })
+        .collect();
+    let mut out = model.clone();
+    out.points
+        .extend(voxel_downsample(&PointCloud::from_points(points), 0.5 * SWEEP_STEP).points);
+    out.normals = None;
+    out.colors = None;
+    out
+}
+
+/// How far behind the TCP (against its approach axis, metres) the hand is
+/// palm, not fingers: the built-in palm starts 5.5 cm back from it (a
+/// profile's own mesh is cut there too).
+const PALM_BEHIND: f32 = 0.055;
 
 /// The mask-free front end on one observation's decoded views (what
 /// `observe` runs per time for a recording without masks, at its first
@@ -965,6 +1040,47 @@ pub fn cloud_distance(a: &PointCloud, b: &PointCloud) -> f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A hand moving 6 cm through the second of frames fused for a step
+    /// is removed all along its way, palm first: the model swept over
+    /// its poses reaches the palm's place 3 and 6 cm on, while the
+    /// fingers, which held the part just released, stay where they were
+    /// at the step's time. One that stays put is its model, to the bit.
+    #[test]
+    fn a_hand_moving_through_the_fused_frames_is_swept() {
+        let model = gripper_with_fingers_at(0.04);
+        let t: Nanos = 2_000_000_000;
+        let at = mp_library::Pose::translation(0.1, 0.0, 0.3);
+        assert_eq!(swept(&model, at, |_| Some(at), t).points, model.points);
+        let moving = |s: Nanos| {
+            let f = ((s as f64 - t as f64) / 1e9).clamp(0.0, 1.0);
+            Some(mp_library::Pose::translation(0.1 + 0.06 * f, 0.0, 0.3))
+        };
+        let sweep = swept(&model, at, moving, t);
+        let near = |c: &PointCloud, q: [f32; 3]| {
+            c.points
+                .iter()
+                .any(|p| (0..3).map(|k| (p[k] - q[k]).powi(2)).sum::<f32>() < 0.004f32.powi(2))
+        };
+        let by = |p: [f32; 3], dx: f32| [p[0] + dx, p[1], p[2]];
+        let back = model
+            .points
+            .iter()
+            .copied()
+            .fold([0.0, 0.0, f32::INFINITY], |a, p| if p[2] < a[2] { p } else { a });
+        let tip =
+            model.points.iter().copied().fold(
+                [0.0, 0.0, f32::NEG_INFINITY],
+                |a, p| if p[2] > a[2] { p } else { a },
+            );
+        for dx in [0.03, 0.06] {
+            assert!(
+                near(&sweep, by(back, dx)) && !near(&model, by(back, dx)),
+                "palm {dx}"
+            );
+        }
+        assert!(!near(&sweep, by(tip, 0.06)), "a fingertip swept");
+    }
 
     #[test]
     fn a_recordings_dumps_are_numbered_across_calls() {
