@@ -275,3 +275,65 @@ fn a_handle_lost_to_one_camera_is_kept_from_another() {
         );
     }
 }
+
+/// The first frame of `topic`'s depth as recorded (metres, 0 = none).
+fn first_depth(log: &Path, topic: &str) -> mp_ingest::images::Raster<f32> {
+    let bytes = std::fs::read(log).unwrap();
+    for m in mcap::MessageStream::new(&bytes).unwrap() {
+        let m = m.unwrap();
+        if m.channel.topic == topic {
+            let schema = m.channel.schema.as_ref().unwrap().name.clone();
+            let msg = mp_ingest::images::parse(&schema, &m.channel.message_encoding, &[], &m.data).unwrap();
+            return mp_ingest::images::depth(&msg, 1.0).unwrap();
+        }
+    }
+    panic!("no {topic} in {}", log.display())
+}
+
+/// Median of |z(u-1) - 2 z(u) + z(u+1)| along rows where all three read,
+/// millimetres: about nothing on smooth surfaces rendered ideally, the
+/// matcher's noise on a stereo camera's.
+fn roughness_mm(d: &mp_ingest::images::Raster<f32>) -> f64 {
+    let mut r: Vec<f64> = Vec::new();
+    for v in 0..d.height {
+        let row = &d.pixels[v * d.width..(v + 1) * d.width];
+        for u in 1..d.width - 1 {
+            let (a, b, c) = (row[u - 1], row[u], row[u + 1]);
+            if a > 0.0 && b > 0.0 && c > 0.0 {
+                r.push(((a - 2.0 * b + c).abs() * 1000.0) as f64);
+            }
+        }
+    }
+    r.sort_by(f64::total_cmp);
+    r[r.len() / 2]
+}
+
+/// realsense-ros without `align_depth` on a stereo camera: the depth the
+/// recording holds on `depth/image_rect_raw` is that camera's own
+/// matcher's, at its own resolution. Before, the stereo model was run on
+/// the colour camera's depth and thrown away, and the depth camera's
+/// render went out without any noise (median roughness 0).
+#[test]
+fn a_depth_camera_of_its_own_records_stereo_depth() {
+    let dir = scratch("unaligned");
+    let t = tasks::task("phone-on-base").unwrap();
+    let record = |matcher: bool, name: &str| {
+        let opts = Options {
+            unaligned_depth: true,
+            noise: false,
+            defects: if matcher { stereo() } else { Defects::default() },
+            ..Options::default()
+        };
+        generate(&t, 3, &opts, &dir.join(name)).unwrap()
+    };
+    let (ideal, stereo) = (record(false, "ideal"), record(true, "stereo"));
+    let (a, b) = (
+        first_depth(&ideal, "/front/depth/image_rect_raw"),
+        first_depth(&stereo, "/front/depth/image_rect_raw"),
+    );
+    // The depth camera's size, not the colour camera's 320x240.
+    assert_eq!((b.width, b.height), (a.width, a.height));
+    assert!(b.width < 320, "{}x{}", b.width, b.height);
+    let (ra, rb) = (roughness_mm(&a), roughness_mm(&b));
+    assert!(ra < 0.5 && rb > 2.0, "ideal {ra:.2} mm, stereo {rb:.2} mm");
+}
