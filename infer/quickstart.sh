@@ -4,7 +4,8 @@
 # the Match Policy on the test episodes, print the per-task table, write the
 # predictions (Parquet and CSV) and a Rerun recording, and score the
 # predictions against the ground truth, symmetry-aware. No downloads; a few
-# minutes on 2 cores.
+# minutes on 2 cores once built (the first build of the workspace, on a
+# fresh clone: about 15 minutes; 17.8 in all, measured on 2026-12-24).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 out="${1:-quickstart-out}"
