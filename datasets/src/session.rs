@@ -746,12 +746,8 @@ fn write_frame(
         mm.iter().flat_map(|d| d.to_le_bytes()).collect()
     };
     // The depth's own row length (its camera's, where that is another).
-    let (dw, dh) = if opts.unaligned_depth {
-        let d = depth_camera(cam);
-        (d.width, d.height)
-    } else {
-        (w, h)
-    };
+    let dcam = opts.unaligned_depth.then(|| depth_camera(cam));
+    let (dw, dh) = dcam.as_ref().map_or((w, h), |d| (d.width, d.height));
     let px = match (opts.compressed, float) {
         (false, _) => Pixels::Raw {
             encoding: if float { "32FC1" } else { "16UC1" },
@@ -767,8 +763,7 @@ fn write_frame(
             data: compressed::compressed_depth_32(&f.depth, dw, dh),
         },
     };
-    if opts.unaligned_depth {
-        let d = depth_camera(cam);
+    if let Some(d) = &dcam {
         let raw = format!("/{}/depth/image_rect_raw", cam.name);
         let topic = if opts.compressed {
             format!("{raw}/compressedDepth")
