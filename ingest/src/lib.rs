@@ -8,6 +8,8 @@
 //! - [`mcap_file`]: one MCAP file's records, every stated length checked,
 //!   never mapped.
 //! - [`session`]: an MCAP file or rosbag2 directory, read once.
+//! - [`sqlite_bag`]: rosbag2's sqlite3 storage (`.db3`), carried over into
+//!   MCAP.
 //! - [`tf`]: the TF buffer (static + dynamic, chained, interpolated).
 //! - [`profile`]: the session profile overriding topics and frames.
 //! - [`keyframes`]: pick / preplace / place, annotated or discovered.
@@ -52,6 +54,7 @@ pub mod register;
 pub mod segment;
 pub mod session;
 pub mod silhouette;
+pub mod sqlite_bag;
 pub mod temporal;
 pub mod tf;
 pub mod thin;

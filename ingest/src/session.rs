@@ -19,8 +19,10 @@ pub enum SessionError {
     Io(#[from] mp_library::IoError),
     #[error("{path}: not an MCAP file or rosbag2 directory ({reason})")]
     NotMcap { path: PathBuf, reason: String },
-    #[error("{path}: no .mcap file in this directory")]
+    #[error("{path}: no .mcap or .db3 file in this directory")]
     EmptyBag { path: PathBuf },
+    #[error("{path}: a rosbag2 sqlite3 file that cannot be read ({reason})")]
+    Sqlite { path: PathBuf, reason: String },
 }
 
 #[derive(Clone, Debug)]
@@ -69,6 +71,9 @@ pub struct Session {
     pub damage: Vec<String>,
     /// Files above this size are read at positions (see [`McapFile`]).
     pub(crate) read_limit: u64,
+    /// The MCAP files a sqlite3 bag's `.db3` files were carried over into
+    /// (`files` names them), removed with the session.
+    _converted: Vec<crate::sqlite_bag::Converted>,
     /// Problems that did not stop reading: bad messages skipped, a cut-off
     /// file read up to the cut, type mismatches.
     pub warnings: Vec<String>,
@@ -115,7 +120,7 @@ pub fn mcap_files(path: &Path) -> Result<(Vec<PathBuf>, Vec<String>), SessionErr
     })?;
     let mut found: Vec<PathBuf> = rd
         .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| p.extension().is_some_and(|x| x == "mcap"))
+        .filter(|p| p.extension().is_some_and(|x| x == "mcap" || x == "db3"))
         .collect();
     found.sort();
     let mut warnings = Vec::new();
@@ -282,10 +287,27 @@ impl Session {
     /// positions rather than whole (tests compare the two ways).
     #[doc(hidden)]
     pub fn open_reading(path: &Path, profile: &Profile, read_limit: u64) -> Result<Self, SessionError> {
-        let (files, bag_warnings) = mcap_files(path)?;
+        let (listed, bag_warnings) = mcap_files(path)?;
+        // A rosbag2 sqlite3 bag (`ros2 bag record`'s default before Iron) is
+        // read as the MCAP it carries over into (see `sqlite_bag`).
+        let mut converted = Vec::new();
+        let mut files = Vec::new();
+        for f in listed {
+            if crate::sqlite_bag::is_sqlite(&f) {
+                let c = crate::sqlite_bag::to_temp_mcap(&f).map_err(|reason| SessionError::Sqlite {
+                    path: f.clone(),
+                    reason,
+                })?;
+                files.push(c.0.clone());
+                converted.push(c);
+            } else {
+                files.push(f);
+            }
+        }
         let mut s = Session {
             path: path.to_owned(),
             files: files.clone(),
+            _converted: converted,
             channels: BTreeMap::new(),
             start: u64::MAX,
             end: 0,

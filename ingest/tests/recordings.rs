@@ -315,3 +315,61 @@ fn demo_samples_name_the_right_parts_and_lie_on_the_true_surfaces() {
         );
     }
 }
+
+/// A bag recorded with rosbag2's sqlite3 storage (`ros2 bag record`'s
+/// default before Iron), as a directory and as its bare `.db3` file, gives
+/// the samples its MCAP gives; a damaged `.db3` is one error naming it.
+#[test]
+fn a_sqlite3_bag_reads_like_its_mcap() {
+    let out = std::path::Path::new(env!("CARGO_TARGET_TMPDIR")).join("mp-recordings-db3");
+    let _ = std::fs::remove_dir_all(&out);
+    let t = mp_datasets::tasks::task("stack-blocks").unwrap();
+    let small = Options {
+        cameras: 2,
+        width: 128,
+        height: 128,
+        ..Options::default()
+    };
+    let mcap = generate(&t, 6, &small, &out).unwrap();
+    let bag = out.join("stack-blocks-0006-bag");
+    std::fs::create_dir_all(&bag).unwrap();
+    let db3 = bag.join("stack-blocks-0006-bag_0.db3");
+    mp_ingest::sqlite_bag::from_mcap(&std::fs::read(&mcap).unwrap(), &db3).unwrap();
+    std::fs::write(
+        bag.join("metadata.yaml"),
+        "rosbag2_bagfile_information:\n  version: 5\n  storage_identifier: sqlite3\n  relative_file_paths:\n    - stack-blocks-0006-bag_0.db3\n",
+    )
+    .unwrap();
+    let profile = Profile::default();
+    let demo = |p: &Path| {
+        let s = Session::open(p, &profile).unwrap();
+        assert!(s.warnings.is_empty(), "{:?}", s.warnings);
+        mp_ingest::demos::demonstration(&s, &profile, None, "x", "x", 0).unwrap()
+    };
+    let want = demo(&mcap);
+    assert!(!want.samples.is_empty());
+    for got in [demo(&bag), demo(&db3)] {
+        assert_eq!(got.samples.len(), want.samples.len());
+        for (x, y) in want.samples.iter().zip(&got.samples) {
+            assert_eq!(x.key, y.key);
+            assert_eq!(x.part_a.points, y.part_a.points);
+            assert_eq!(x.part_b.points, y.part_b.points);
+            assert_eq!((x.t_a, x.t_b), (y.t_a, y.t_b));
+        }
+    }
+    // The temporary MCAP goes with the session.
+    let s = Session::open(&bag, &profile).unwrap();
+    let files = s.files.clone();
+    assert!(files.iter().all(|f| f.exists() && f != &db3));
+    drop(s);
+    assert!(files.iter().all(|f| !f.exists()), "{files:?}");
+    // Half a database is named, with its cause.
+    let bytes = std::fs::read(&db3).unwrap();
+    let cut = out.join("cut.db3");
+    std::fs::write(&cut, &bytes[..bytes.len() / 3]).unwrap();
+    let err = Session::open(&cut, &profile)
+        .err()
+        .expect("a cut bag fails")
+        .to_string();
+    assert!(err.contains("cut.db3") && err.contains("sqlite3"), "{err}");
+}

@@ -14,7 +14,7 @@ use mp_library::pose::pose_error;
 use mp_library::predictions::PredictionRecord;
 use rayon::prelude::*;
 
-/// Runs the Match Policy on logs (MCAP files or rosbag2 directories): for
+/// Runs the Match Policy on logs (MCAP or .db3 files, rosbag2 directories): for
 /// each step, the observed object and placement are registered onto the
 /// library's demos for the step's keys, and the pick, preplace and place
 /// TCP poses are printed (world frame). Where a log holds the expert's own

@@ -8,8 +8,8 @@ use clap::Parser;
 use mp_ingest::batch::{Batch, Outcome};
 use mp_ingest::{Profile, Session, keyframes};
 
-/// Reads robot sessions recorded as plain ROS 2 MCAP (a `ros2 bag record`
-/// file, or its rosbag2 directory) and derives the demonstration: cameras,
+/// Reads robot sessions recorded as plain ROS 2 (a `ros2 bag record` MCAP
+/// file or sqlite3 `.db3` file, or its rosbag2 directory) and derives the demonstration: cameras,
 /// TF, labels and the pick / preplace / place keyframes of each step.
 ///
 /// Each step's object and placement are segmented from the instance masks,
@@ -25,7 +25,7 @@ use mp_ingest::{Profile, Session, keyframes};
 #[derive(Parser)]
 #[command(version, after_help = EXIT_STATUS)]
 struct Args {
-    /// MCAP files, rosbag2 directories, or glob patterns ("bags/*.mcap").
+    /// MCAP or .db3 files, rosbag2 directories, or glob patterns ("bags/*.mcap").
     #[arg(required = true)]
     inputs: Vec<PathBuf>,
     /// Session profile (TOML) overriding topics, frames and thresholds.

@@ -1,0 +1,325 @@
+//! rosbag2's sqlite3 storage, read as the MCAP it would have been.
+//!
+//! `ros2 bag record` wrote `.db3` files by default up to Humble, the
+//! distribution most robots still run, so a user's bag is as often SQLite
+//! as MCAP. Its messages are the same CDR bytes under the same topic
+//! types; only the container differs. So a `.db3` file is carried over,
+//! message by message and in time order, into a temporary MCAP file
+//! (removed when the session is dropped), and everything after reads it as
+//! any other recording: one reader, one set of checks, and a bag of many
+//! gigabytes read a chunk at a time as an MCAP one is. The bag is opened
+//! read-only and never written.
+
+use std::collections::BTreeMap;
+use std::io::{Cursor, Seek, Write};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
+
+use rusqlite::{Connection, OpenFlags};
+
+/// The 16 bytes every SQLite 3 database starts with.
+pub const MAGIC: &[u8] = b"SQLite format 3\0";
+
+/// Whether `path` starts as an SQLite database does.
+pub fn is_sqlite(path: &Path) -> bool {
+    use std::io::Read;
+    let mut head = [0u8; 16];
+    std::fs::File::open(path)
+        .and_then(|mut f| f.read_exact(&mut head))
+        .is_ok()
+        && head == MAGIC
+}
+
+/// A converted bag's MCAP file, removed when dropped.
+#[derive(Debug)]
+pub struct Converted(pub PathBuf);
+
+impl Drop for Converted {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_file(&self.0);
+    }
+}
+
+/// `path` (a `.db3` bag file) carried over into a new MCAP file in the
+/// system's temporary directory.
+pub fn to_temp_mcap(path: &Path) -> Result<Converted, String> {
+    static NEXT: AtomicU64 = AtomicU64::new(0);
+    let stem = path.file_stem().and_then(|s| s.to_str()).unwrap_or("bag");
+    let out = std::env::temp_dir().join(format!(
+        "matchpolicy-{}-{}-{stem}.mcap",
+        std::process::id(),
+        NEXT.fetch_add(1, Ordering::Relaxed)
+    ));
+    let file = std::fs::File::create(&out).map_err(|e| format!("cannot write {}: {e}", out.display()))?;
+    // Removed on every return from here, an error's too.
+    let converted = Converted(out);
+    write_mcap(path, std::io::BufWriter::new(file), u64::MAX)?;
+    Ok(converted)
+}
+
+/// A `.db3` bag's messages as an MCAP file's bytes, in memory; `limit`
+/// bounds the payload bytes carried over.
+pub fn to_mcap(path: &Path, limit: u64) -> Result<Vec<u8>, String> {
+    Ok(write_mcap(path, Cursor::new(Vec::new()), limit)?.into_inner())
+}
+
+fn write_mcap<W: Write + Seek>(path: &Path, out: W, limit: u64) -> Result<W, String> {
+    let sql = |e: rusqlite::Error| e.to_string();
+    let db = Connection::open_with_flags(
+        path,
+        OpenFlags::SQLITE_OPEN_READ_ONLY | OpenFlags::SQLITE_OPEN_NO_MUTEX,
+    )
+    .map_err(sql)?;
+    // Jazzy and later store each type's definition; Humble stores none,
+    // and the readers here know the ROS 2 types by name.
+    let mut definitions: BTreeMap<String, (String, Vec<u8>)> = BTreeMap::new();
+    let has_definitions = db
+        .query_row(
+            "SELECT count(*) FROM sqlite_master WHERE type = 'table' AND name = 'message_definitions'",
+            [],
+            |r| r.get::<_, i64>(0),
+        )
+        .map_err(sql)?
+        > 0;
+    if has_definitions {
+        let mut q = db
+            .prepare("SELECT topic_type, encoding, encoded_message_definition FROM message_definitions")
+            .map_err(sql)?;
+        let rows = q
+            .query_map([], |r| {
+                Ok((
+                    r.get::<_, String>(0)?,
+                    r.get::<_, String>(1)?,
+                    r.get::<_, Vec<u8>>(2)?,
+                ))
+            })
+            .map_err(sql)?;
+        for row in rows {
+            let (ty, enc, def) = row.map_err(sql)?;
+            definitions.insert(ty, (enc, def));
+        }
+    }
+    // Uncompressed: the images are most of it, and compressing them would
+    // cost more time than the disk it saves.
+    let mut writer = mcap::WriteOptions::new()
+        .library("matchpolicy sqlite_bag")
+        .compression(None)
+        .create(out)
+        .map_err(|e| e.to_string())?;
+    let mut channels: BTreeMap<i64, u16> = BTreeMap::new();
+    let mut schemas: BTreeMap<String, u16> = BTreeMap::new();
+    {
+        let mut q = db
+            .prepare("SELECT id, name, type, serialization_format FROM topics ORDER BY id")
+            .map_err(sql)?;
+        let rows = q
+            .query_map([], |r| {
+                Ok((
+                    r.get::<_, i64>(0)?,
+                    r.get::<_, String>(1)?,
+                    r.get::<_, String>(2)?,
+                    r.get::<_, String>(3)?,
+                ))
+            })
+            .map_err(sql)?;
+        for row in rows {
+            let (id, name, ty, format) = row.map_err(sql)?;
+            let schema = match schemas.get(&ty) {
+                Some(&s) => s,
+                None => {
+                    let (enc, def) = definitions
+                        .get(&ty)
+                        .cloned()
+                        .unwrap_or_else(|| ("ros2msg".into(), Vec::new()));
+                    let s = writer.add_schema(&ty, &enc, &def).map_err(|e| e.to_string())?;
+                    schemas.insert(ty.clone(), s);
+                    s
+                }
+            };
+            let c = writer
+                .add_channel(schema, &name, &format, &BTreeMap::new())
+                .map_err(|e| format!("topic {name}: {e}"))?;
+            channels.insert(id, c);
+        }
+    }
+    if channels.is_empty() {
+        return Err("a rosbag2 sqlite3 bag without topics".into());
+    }
+    let mut q = db
+        .prepare("SELECT topic_id, timestamp, data FROM messages ORDER BY timestamp, id")
+        .map_err(sql)?;
+    let mut rows = q.query([]).map_err(sql)?;
+    let (mut carried, mut sequence) = (0u64, 0u32);
+    while let Some(r) = rows.next().map_err(sql)? {
+        let topic: i64 = r.get(0).map_err(sql)?;
+        let stamp: i64 = r.get(1).map_err(sql)?;
+        let data = r
+            .get_ref(2)
+            .map_err(sql)?
+            .as_blob()
+            .map_err(|e| format!("a message's data: {e}"))?;
+        let Some(&channel_id) = channels.get(&topic) else {
+            return Err(format!(
+                "a message of topic id {topic}, which the bag's topics table lacks"
+            ));
+        };
+        let Ok(log_time) = u64::try_from(stamp) else {
+            return Err(format!("a message stamped {stamp} ns, before 1970"));
+        };
+        carried += data.len() as u64;
+        if carried > limit {
+            return Err(format!(
+                "the bag's messages exceed {} MiB; convert it to MCAP (`ros2 bag convert`) to read it in parts",
+                limit >> 20
+            ));
+        }
+        sequence = sequence.wrapping_add(1);
+        let header = mcap::records::MessageHeader {
+            channel_id,
+            sequence,
+            log_time,
+            publish_time: log_time,
+        };
+        writer
+            .write_to_known_channel(&header, data)
+            .map_err(|e| e.to_string())?;
+    }
+    writer.finish().map_err(|e| e.to_string())?;
+    let mut out = writer.into_inner();
+    out.flush().map_err(|e| e.to_string())?;
+    Ok(out)
+}
+
+/// A rosbag2 sqlite3 file written the way rosbag2 writes one (its
+/// `topics` and `messages` tables) from an MCAP file's channels and
+/// messages: for tests, and for users who want to check a bag converted
+/// either way.
+pub fn from_mcap(mcap_bytes: &[u8], out: &Path) -> Result<(), String> {
+    let db = Connection::open(out).map_err(|e| e.to_string())?;
+    db.execute_batch(
+        "CREATE TABLE schema(schema_version INTEGER PRIMARY KEY, ros_distro TEXT NOT NULL);
+         INSERT INTO schema VALUES (3, 'humble');
+         CREATE TABLE metadata(id INTEGER PRIMARY KEY, metadata_version INTEGER NOT NULL, metadata TEXT NOT NULL);
+         CREATE TABLE topics(id INTEGER PRIMARY KEY, name TEXT NOT NULL, type TEXT NOT NULL,
+             serialization_format TEXT NOT NULL, offered_qos_profiles TEXT NOT NULL);
+         CREATE TABLE messages(id INTEGER PRIMARY KEY, topic_id INTEGER NOT NULL, timestamp INTEGER NOT NULL,
+             data BLOB NOT NULL);
+         CREATE INDEX timestamp_idx ON messages (timestamp ASC);
+         BEGIN;",
+    )
+    .map_err(|e| e.to_string())?;
+    let mut topics: BTreeMap<u16, i64> = BTreeMap::new();
+    for m in mcap::MessageStream::new(mcap_bytes).map_err(|e| e.to_string())? {
+        let m = m.map_err(|e| e.to_string())?;
+        let id = match topics.get(&m.channel.id) {
+            Some(&id) => id,
+            None => {
+                let ty = m
+                    .channel
+                    .schema
+                    .as_ref()
+                    .map_or(String::new(), |s| s.name.clone());
+                db.execute(
+                    "INSERT INTO topics(name, type, serialization_format, offered_qos_profiles) VALUES (?1, ?2, ?3, '')",
+                    (&m.channel.topic, &ty, &m.channel.message_encoding),
+                )
+                .map_err(|e| e.to_string())?;
+                let id = db.last_insert_rowid();
+                topics.insert(m.channel.id, id);
+                id
+            }
+        };
+        let stamp = i64::try_from(m.log_time).map_err(|e| e.to_string())?;
+        db.execute(
+            "INSERT INTO messages(topic_id, timestamp, data) VALUES (?1, ?2, ?3)",
+            (id, stamp, &m.data[..]),
+        )
+        .map_err(|e| e.to_string())?;
+    }
+    db.execute_batch("COMMIT;").map_err(|e| e.to_string())?;
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn recording() -> Vec<u8> {
+        let mut w = mcap::WriteOptions::new()
+            .create(Cursor::new(Vec::new()))
+            .expect("writer");
+        let s = w
+            .add_schema("std_msgs/msg/String", "ros2msg", b"string data")
+            .expect("schema");
+        let c = w
+            .add_channel(s, "/task", "cdr", &BTreeMap::new())
+            .expect("channel");
+        let t = w
+            .add_channel(s, "/note", "cdr", &BTreeMap::new())
+            .expect("channel");
+        for (i, (ch, stamp)) in [(c, 30u64), (t, 10), (c, 20)].into_iter().enumerate() {
+            let header = mcap::records::MessageHeader {
+                channel_id: ch,
+                sequence: i as u32,
+                log_time: stamp,
+                publish_time: stamp,
+            };
+            w.write_to_known_channel(&header, &[i as u8; 3]).expect("message");
+        }
+        w.finish().expect("finish");
+        w.into_inner().into_inner()
+    }
+
+    #[test]
+    fn a_db3_bag_reads_as_its_mcap_in_time_order() {
+        let dir = std::env::temp_dir().join(format!("mp-db3-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).expect("dir");
+        let db3 = dir.join("bag_0.db3");
+        let _ = std::fs::remove_file(&db3);
+        from_mcap(&recording(), &db3).expect("db3");
+        assert_eq!(&std::fs::read(&db3).expect("read")[..16], MAGIC);
+        let back = to_mcap(&db3, 1 << 20).expect("carried over");
+        let got: Vec<(String, u64, Vec<u8>)> = mcap::MessageStream::new(&back)
+            .expect("mcap")
+            .map(|m| {
+                let m = m.expect("message");
+                (m.channel.topic.clone(), m.log_time, m.data.to_vec())
+            })
+            .collect();
+        assert_eq!(
+            got,
+            vec![
+                ("/note".to_owned(), 10, vec![1; 3]),
+                ("/task".to_owned(), 20, vec![2; 3]),
+                ("/task".to_owned(), 30, vec![0; 3]),
+            ]
+        );
+        // The payload bound is a clear error, not an allocation.
+        let err = to_mcap(&db3, 5).expect_err("over the limit");
+        assert!(err.contains("ros2 bag convert"), "{err}");
+        // The temporary MCAP holds the same and is gone once dropped.
+        let temp = to_temp_mcap(&db3).expect("temporary");
+        assert_eq!(std::fs::read(&temp.0).expect("temp"), back);
+        let at = temp.0.clone();
+        drop(temp);
+        assert!(!at.exists());
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    #[test]
+    fn a_file_that_is_not_a_bag_says_so() {
+        let dir = std::env::temp_dir().join(format!("mp-db3-bad-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).expect("dir");
+        let f = dir.join("broken.db3");
+        let mut bytes = MAGIC.to_vec();
+        bytes.extend([7u8; 200]);
+        std::fs::write(&f, bytes).expect("write");
+        let err = to_mcap(&f, 1 << 20).expect_err("not a bag");
+        // SQLite's own words (the bundled one, so they do not move).
+        assert!(
+            err.contains("not a database") || err.contains("malformed"),
+            "{err}"
+        );
+        std::fs::remove_dir_all(&dir).ok();
+    }
+}
