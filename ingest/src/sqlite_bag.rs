@@ -87,11 +87,12 @@ fn write_mcap<W: Write + Seek>(path: &Path, out: W, limit: u64) -> Result<W, Str
             .map_err(sql)?;
         let rows = q
             .query_map([], |r| {
-                Ok((
-                    r.get::<_, String>(0)?,
-                    r.get::<_, String>(1)?,
-                    r.get::<_, Vec<u8>>(2)?,
-                ))
+                // TEXT as rosbag2 and rosbags write it; a BLOB is taken too.
+                let def = match r.get_ref(2)? {
+                    rusqlite::types::ValueRef::Text(t) | rusqlite::types::ValueRef::Blob(t) => t.to_vec(),
+                    _ => Vec::new(),
+                };
+                Ok((r.get::<_, String>(0)?, r.get::<_, String>(1)?, def))
             })
             .map_err(sql)?;
         for row in rows {

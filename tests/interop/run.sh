@@ -71,6 +71,10 @@ echo "== a session written by the official Python writer ingests like ours"
 "$ingest" --library "$out/lib-python" "$out/python-writer.mcap"
 "$py" tests/interop/compare_libraries.py "$out/lib-ours" "$out/lib-python"
 "$py" tests/interop/read_library.py "$out/lib-python" 3
+echo "== the same session as a rosbag2 sqlite3 bag written by rosbags ingests to the same samples"
+"$py" tests/interop/to_sqlite_with_rosbags.py "$out/default/plug-charger-0000.mcap" "$out/sqlite-bag"
+"$ingest" --library "$out/lib-sqlite" "$out/sqlite-bag"
+"$py" tests/interop/compare_libraries.py "$out/lib-ours" "$out/lib-sqlite"
 echo "== compressed and Foxglove sessions re-encoded by the official Python packages ingest to the same samples"
 "$py" tests/interop/reencode_with_python.py ros2-compressed "$out/default/plug-charger-0000.mcap" "$out/ros2-compressed.mcap"
 "$py" tests/interop/reencode_with_python.py foxglove "$out/default/plug-charger-0000.mcap" "$out/foxglove.mcap"
@@ -119,4 +123,4 @@ echo "== the Python package: its wheel built with maturin (the same target direc
 "$py" -m maturin build --release --quiet -m python/Cargo.toml --out "$out/wheel"
 "$py" -m pip install -q --disable-pip-version-check --force-reinstall --no-deps "$out"/wheel/matchpolicy-*.whl
 (cd "$out" && MP_BIN_DIR="$target_dir/release" "$py" -m pytest -q -p no:cacheprovider "$OLDPWD/python/tests")
-echo "interop: $((passed + 5)) passed, 0 failed"
+echo "interop: $((passed + 6)) passed, 0 failed"
