@@ -292,12 +292,14 @@ impl Session {
         // read as the MCAP it carries over into (see `sqlite_bag`).
         let mut converted = Vec::new();
         let mut files = Vec::new();
+        let mut sqlite_warnings = Vec::new();
         for f in listed {
             if crate::sqlite_bag::is_sqlite(&f) {
                 let c = crate::sqlite_bag::to_temp_mcap(&f).map_err(|reason| SessionError::Sqlite {
                     path: f.clone(),
                     reason,
                 })?;
+                sqlite_warnings.extend(c.1.iter().map(|w| format!("{}: {w}", f.display())));
                 files.push(c.0.clone());
                 converted.push(c);
             } else {
@@ -325,6 +327,7 @@ impl Session {
             read_limit,
         };
         s.warnings.extend(bag_warnings);
+        s.warnings.extend(sqlite_warnings);
         let mut infos: BTreeMap<String, CameraInfo> = BTreeMap::new();
         for file in &files {
             let map = McapFile::open(file, read_limit).map_err(|source| {

@@ -30,9 +30,10 @@ pub fn is_sqlite(path: &Path) -> bool {
         && head == MAGIC
 }
 
-/// A converted bag's MCAP file, removed when dropped.
+/// A converted bag's MCAP file, removed when dropped, and what was left
+/// out of it (messages a damaged bag could not place), said once per cause.
 #[derive(Debug)]
-pub struct Converted(pub PathBuf);
+pub struct Converted(pub PathBuf, pub Vec<String>);
 
 impl Drop for Converted {
     fn drop(&mut self) {
@@ -52,18 +53,18 @@ pub fn to_temp_mcap(path: &Path) -> Result<Converted, String> {
     ));
     let file = std::fs::File::create(&out).map_err(|e| format!("cannot write {}: {e}", out.display()))?;
     // Removed on every return from here, an error's too.
-    let converted = Converted(out);
-    write_mcap(path, std::io::BufWriter::new(file), u64::MAX)?;
+    let mut converted = Converted(out, Vec::new());
+    converted.1 = write_mcap(path, std::io::BufWriter::new(file), u64::MAX)?.1;
     Ok(converted)
 }
 
 /// A `.db3` bag's messages as an MCAP file's bytes, in memory; `limit`
 /// bounds the payload bytes carried over.
 pub fn to_mcap(path: &Path, limit: u64) -> Result<Vec<u8>, String> {
-    Ok(write_mcap(path, Cursor::new(Vec::new()), limit)?.into_inner())
+    Ok(write_mcap(path, Cursor::new(Vec::new()), limit)?.0.into_inner())
 }
 
-fn write_mcap<W: Write + Seek>(path: &Path, out: W, limit: u64) -> Result<W, String> {
+fn write_mcap<W: Write + Seek>(path: &Path, out: W, limit: u64) -> Result<(W, Vec<String>), String> {
     let sql = |e: rusqlite::Error| e.to_string();
     let db = Connection::open_with_flags(
         path,
@@ -151,6 +152,7 @@ fn write_mcap<W: Write + Seek>(path: &Path, out: W, limit: u64) -> Result<W, Str
         .map_err(sql)?;
     let mut rows = q.query([]).map_err(sql)?;
     let (mut carried, mut sequence) = (0u64, 0u32);
+    let (mut orphans, mut before_epoch) = (0usize, 0usize);
     while let Some(r) = rows.next().map_err(sql)? {
         let topic: i64 = r.get(0).map_err(sql)?;
         let stamp: i64 = r.get(1).map_err(sql)?;
@@ -159,13 +161,15 @@ fn write_mcap<W: Write + Seek>(path: &Path, out: W, limit: u64) -> Result<W, Str
             .map_err(sql)?
             .as_blob()
             .map_err(|e| format!("a message's data: {e}"))?;
+        // A message the bag cannot place is left out, not the bag: the
+        // rest of it is as good as any recording's.
         let Some(&channel_id) = channels.get(&topic) else {
-            return Err(format!(
-                "a message of topic id {topic}, which the bag's topics table lacks"
-            ));
+            orphans += 1;
+            continue;
         };
         let Ok(log_time) = u64::try_from(stamp) else {
-            return Err(format!("a message stamped {stamp} ns, before 1970"));
+            before_epoch += 1;
+            continue;
         };
         carried += data.len() as u64;
         if carried > limit {
@@ -188,7 +192,16 @@ fn write_mcap<W: Write + Seek>(path: &Path, out: W, limit: u64) -> Result<W, Str
     writer.finish().map_err(|e| e.to_string())?;
     let mut out = writer.into_inner();
     out.flush().map_err(|e| e.to_string())?;
-    Ok(out)
+    let mut left_out = Vec::new();
+    if orphans > 0 {
+        left_out.push(format!(
+            "{orphans} message(s) of a topic id the bag's topics table lacks, left out"
+        ));
+    }
+    if before_epoch > 0 {
+        left_out.push(format!("{before_epoch} message(s) stamped before 1970, left out"));
+    }
+    Ok((out, left_out))
 }
 
 /// A rosbag2 sqlite3 file written the way rosbag2 writes one (its
@@ -304,6 +317,36 @@ mod tests {
         let at = temp.0.clone();
         drop(temp);
         assert!(!at.exists());
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    #[test]
+    fn messages_a_damaged_bag_cannot_place_are_left_out_and_said() {
+        let dir = std::env::temp_dir().join(format!("mp-db3-lie-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).expect("dir");
+        let db3 = dir.join("lie.db3");
+        let _ = std::fs::remove_file(&db3);
+        from_mcap(&recording(), &db3).expect("db3");
+        let db = Connection::open(&db3).expect("open");
+        db.execute("UPDATE messages SET topic_id = 99 WHERE timestamp = 10", [])
+            .expect("orphan");
+        db.execute("UPDATE messages SET timestamp = -1 WHERE timestamp = 30", [])
+            .expect("stamp");
+        drop(db);
+        let c = to_temp_mcap(&db3).expect("the rest is read");
+        let bytes = std::fs::read(&c.0).expect("temp");
+        let kept: Vec<u64> = mcap::MessageStream::new(&bytes)
+            .expect("mcap")
+            .map(|m| m.expect("message").log_time)
+            .collect();
+        assert_eq!(kept, vec![20]);
+        assert_eq!(c.1.len(), 2, "{:?}", c.1);
+        assert!(
+            c.1[0].contains("topic id") && c.1[1].contains("before 1970"),
+            "{:?}",
+            c.1
+        );
+        drop(c);
         std::fs::remove_dir_all(&dir).ok();
     }
 

@@ -12,12 +12,17 @@
   short-depth  depth data shorter than height x step
   wrong-enc    16-bit depth declared 32FC1
   two-names    one instance id given two names on /labels
+  db3-*        the same recording as a rosbag2 sqlite3 bag (Humble's
+               layout, Python's sqlite3), then cut, flipped, or lying: a
+               message of a topic id the topics table lacks, a negative
+               timestamp
 
 usage: make_corpus.py GOOD.mcap OUT_DIR
 """
 
 import math
 import random
+import sqlite3
 import sys
 from pathlib import Path
 
@@ -55,6 +60,37 @@ def on_depth(edit):
         if schema == "sensor_msgs/msg/Image" and "depth" in topic:
             edit(m)
     return change
+
+
+def to_db3(src, dst, edit=None):
+    """`src` as a Humble-layout rosbag2 sqlite3 file; `edit(db)` runs on
+    it before it is closed."""
+    db = sqlite3.connect(dst)
+    db.executescript(
+        "CREATE TABLE schema(schema_version INTEGER PRIMARY KEY, ros_distro TEXT NOT NULL);"
+        "INSERT INTO schema VALUES (3, 'humble');"
+        "CREATE TABLE topics(id INTEGER PRIMARY KEY, name TEXT NOT NULL, type TEXT NOT NULL,"
+        " serialization_format TEXT NOT NULL, offered_qos_profiles TEXT NOT NULL);"
+        "CREATE TABLE messages(id INTEGER PRIMARY KEY, topic_id INTEGER NOT NULL,"
+        " timestamp INTEGER NOT NULL, data BLOB NOT NULL);"
+    )
+    ids = {}
+    with open(src, "rb") as f:
+        for schema, channel, message in make_reader(f).iter_messages():
+            if channel.topic not in ids:
+                cur = db.execute(
+                    "INSERT INTO topics(name, type, serialization_format, offered_qos_profiles) VALUES (?, ?, ?, '')",
+                    (channel.topic, schema.name, channel.message_encoding),
+                )
+                ids[channel.topic] = cur.lastrowid
+            db.execute(
+                "INSERT INTO messages(topic_id, timestamp, data) VALUES (?, ?, ?)",
+                (ids[channel.topic], message.log_time, message.data),
+            )
+    if edit:
+        edit(db)
+    db.commit()
+    db.close()
 
 
 def main(good, out):
@@ -108,7 +144,21 @@ def main(good, out):
     }
     for name, change in cases.items():
         rewrite(good, out / f"{name}.mcap", change)
-    print(f"{out}: {len(list(out.glob('*.mcap')))} damaged recordings from {good}")
+    bag = out / "db3-good.db3.tmp"
+    to_db3(good, bag)
+    db3 = bag.read_bytes()
+    bag.unlink()
+    for pct in (10, 50, 90):
+        (out / f"db3-cut-{pct:02d}.db3").write_bytes(db3[: len(db3) * pct // 100])
+    for k in range(6):
+        b = bytearray(db3)
+        at = rng.randrange(len(b))
+        b[at] ^= 1 << rng.randrange(8)
+        (out / f"db3-flip-{k:02d}.db3").write_bytes(bytes(b))
+    to_db3(good, out / "db3-orphan.db3", lambda db: db.execute("UPDATE messages SET topic_id = 999 WHERE id = 7"))
+    to_db3(good, out / "db3-negative.db3", lambda db: db.execute("UPDATE messages SET timestamp = -5 WHERE id = 3"))
+    n = len(list(out.glob("*.mcap"))) + len(list(out.glob("*.db3")))
+    print(f"{out}: {n} damaged recordings from {good}")
 
 
 if __name__ == "__main__":

@@ -18,7 +18,7 @@ trap 'rm -rf "$out"' EXIT
 "$py" tests/fuzz/make_corpus.py "$out/good/phone-on-base-0041.mcap" "$out/corpus"
 
 n=0
-for f in "$out"/corpus/*.mcap; do
+for f in "$out"/corpus/*.mcap "$out"/corpus/*.db3; do
     name="$(basename "$f")"
     for tool in ingest infer; do
         set +e
