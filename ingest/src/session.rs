@@ -21,7 +21,7 @@ pub enum SessionError {
     NotMcap { path: PathBuf, reason: String },
     #[error("{path}: no .mcap or .db3 file in this directory")]
     EmptyBag { path: PathBuf },
-    #[error("{path}: a rosbag2 sqlite3 file that cannot be read ({reason})")]
+    #[error("{path}: a rosbag2 storage file that cannot be read ({reason})")]
     Sqlite { path: PathBuf, reason: String },
 }
 
@@ -293,18 +293,39 @@ impl Session {
         let mut converted = Vec::new();
         let mut files = Vec::new();
         let mut sqlite_warnings = Vec::new();
-        for f in listed {
-            if crate::sqlite_bag::is_sqlite(&f) {
-                let c = crate::sqlite_bag::to_temp_mcap(&f).map_err(|reason| SessionError::Sqlite {
-                    path: f.clone(),
+        // `ros2 bag record --compression-mode file|message` (zstd).
+        let compression = match std::fs::read_to_string(path.join("metadata.yaml")) {
+            Ok(yaml) if path.is_dir() => {
+                crate::sqlite_bag::compression(&yaml).map_err(|reason| SessionError::NotMcap {
+                    path: path.join("metadata.yaml"),
                     reason,
-                })?;
-                sqlite_warnings.extend(c.1.iter().map(|w| format!("{}: {w}", f.display())));
-                files.push(c.0.clone());
-                converted.push(c);
-            } else {
-                files.push(f);
+                })?
             }
+            _ => crate::sqlite_bag::Compression::None,
+        };
+        let failed = |f: &Path| {
+            let path = f.to_owned();
+            move |reason| SessionError::Sqlite { path, reason }
+        };
+        for listed_file in listed {
+            let mut f = listed_file.clone();
+            if crate::sqlite_bag::is_zstd(&f) {
+                let c = crate::sqlite_bag::decompressed(&f).map_err(failed(&listed_file))?;
+                f = c.0.clone();
+                converted.push(c);
+            }
+            if crate::sqlite_bag::is_sqlite(&f) {
+                let c = crate::sqlite_bag::to_temp_mcap(&f, compression).map_err(failed(&listed_file))?;
+                sqlite_warnings.extend(c.1.iter().map(|w| format!("{}: {w}", listed_file.display())));
+                f = c.0.clone();
+                converted.push(c);
+            } else if compression == crate::sqlite_bag::Compression::Message {
+                return Err(SessionError::NotMcap {
+                    path: listed_file,
+                    reason: "an MCAP bag with rosbag2's per-message compression, which is not read; `ros2 bag convert` it without compression".into(),
+                });
+            }
+            files.push(f);
         }
         let mut s = Session {
             path: path.to_owned(),

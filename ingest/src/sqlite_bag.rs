@@ -20,6 +20,91 @@ use rusqlite::{Connection, OpenFlags};
 /// The 16 bytes every SQLite 3 database starts with.
 pub const MAGIC: &[u8] = b"SQLite format 3\0";
 
+/// A zstd frame's first four bytes.
+const ZSTD_MAGIC: [u8; 4] = [0x28, 0xB5, 0x2F, 0xFD];
+
+/// The largest message a message-compressed bag's payload is decompressed
+/// to (1 GiB, as [`crate::mcap_file::MAX_CHUNK`] bounds a chunk).
+const MAX_MESSAGE: u64 = 1 << 30;
+
+/// How `ros2 bag record --compression-mode` compressed a bag (its
+/// `metadata.yaml`'s `compression_mode`; zstd, the one format rosbag2
+/// ships).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum Compression {
+    #[default]
+    None,
+    /// Each storage file zstd-compressed whole (`bag_0.db3.zstd`).
+    File,
+    /// Each message's payload zstd-compressed inside the storage file.
+    Message,
+}
+
+/// The compression a rosbag2 `metadata.yaml` states; an error for a
+/// format other than zstd.
+pub fn compression(yaml: &str) -> Result<Compression, String> {
+    let value = |key: &str| {
+        yaml.lines()
+            .find_map(|l| l.trim().strip_prefix(key))
+            .map(|v| {
+                v.trim()
+                    .trim_matches(|c| c == '"' || c == '\'')
+                    .to_ascii_lowercase()
+            })
+            .unwrap_or_default()
+    };
+    let (mode, format) = (value("compression_mode:"), value("compression_format:"));
+    let mode = match mode.as_str() {
+        "" | "none" => return Ok(Compression::None),
+        "file" => Compression::File,
+        "message" => Compression::Message,
+        other => {
+            return Err(format!(
+                "compression_mode '{other}' is not rosbag2's (file or message)"
+            ));
+        }
+    };
+    if format != "zstd" {
+        return Err(format!(
+            "compression_format '{format}': only rosbag2's zstd is read"
+        ));
+    }
+    Ok(mode)
+}
+
+/// Whether `path` starts as a zstd frame does.
+pub fn is_zstd(path: &Path) -> bool {
+    use std::io::Read;
+    let mut head = [0u8; 4];
+    std::fs::File::open(path)
+        .and_then(|mut f| f.read_exact(&mut head))
+        .is_ok()
+        && head == ZSTD_MAGIC
+}
+
+/// A file-compressed bag's storage file (`bag_0.db3.zstd`,
+/// `bag_0.mcap.zstd`) decompressed into a new temporary file.
+pub fn decompressed(path: &Path) -> Result<Converted, String> {
+    let stem = path.file_stem().and_then(|s| s.to_str()).unwrap_or("bag");
+    let out = temp_path(stem, "");
+    let mut file = std::fs::File::create(&out).map_err(|e| format!("cannot write {}: {e}", out.display()))?;
+    let converted = Converted(out, Vec::new());
+    let input = std::fs::File::open(path).map_err(|e| e.to_string())?;
+    zstd::stream::copy_decode(input, &mut file).map_err(|e| format!("its zstd compression: {e}"))?;
+    Ok(converted)
+}
+
+/// A new path in the system's temporary directory, unique to this
+/// process and call.
+fn temp_path(stem: &str, extension: &str) -> PathBuf {
+    static NEXT: AtomicU64 = AtomicU64::new(0);
+    std::env::temp_dir().join(format!(
+        "matchpolicy-{}-{}-{stem}{extension}",
+        std::process::id(),
+        NEXT.fetch_add(1, Ordering::Relaxed)
+    ))
+}
+
 /// Whether `path` starts as an SQLite database does.
 pub fn is_sqlite(path: &Path) -> bool {
     use std::io::Read;
@@ -42,29 +127,33 @@ impl Drop for Converted {
 }
 
 /// `path` (a `.db3` bag file) carried over into a new MCAP file in the
-/// system's temporary directory.
-pub fn to_temp_mcap(path: &Path) -> Result<Converted, String> {
-    static NEXT: AtomicU64 = AtomicU64::new(0);
+/// system's temporary directory; with [`Compression::Message`], each
+/// payload decompressed on the way.
+pub fn to_temp_mcap(path: &Path, compression: Compression) -> Result<Converted, String> {
     let stem = path.file_stem().and_then(|s| s.to_str()).unwrap_or("bag");
-    let out = std::env::temp_dir().join(format!(
-        "matchpolicy-{}-{}-{stem}.mcap",
-        std::process::id(),
-        NEXT.fetch_add(1, Ordering::Relaxed)
-    ));
+    let out = temp_path(stem, ".mcap");
     let file = std::fs::File::create(&out).map_err(|e| format!("cannot write {}: {e}", out.display()))?;
     // Removed on every return from here, an error's too.
     let mut converted = Converted(out, Vec::new());
-    converted.1 = write_mcap(path, std::io::BufWriter::new(file), u64::MAX)?.1;
+    let unpack = compression == Compression::Message;
+    converted.1 = write_mcap(path, std::io::BufWriter::new(file), u64::MAX, unpack)?.1;
     Ok(converted)
 }
 
-/// A `.db3` bag's messages as an MCAP file's bytes, in memory; `limit`
-/// bounds the payload bytes carried over.
+/// A `.db3` bag's messages as an MCAP file's bytes, in memory (a small
+/// bag, a test); `limit` bounds the payload bytes carried over.
 pub fn to_mcap(path: &Path, limit: u64) -> Result<Vec<u8>, String> {
-    Ok(write_mcap(path, Cursor::new(Vec::new()), limit)?.0.into_inner())
+    Ok(write_mcap(path, Cursor::new(Vec::new()), limit, false)?
+        .0
+        .into_inner())
 }
 
-fn write_mcap<W: Write + Seek>(path: &Path, out: W, limit: u64) -> Result<(W, Vec<String>), String> {
+fn write_mcap<W: Write + Seek>(
+    path: &Path,
+    out: W,
+    limit: u64,
+    unpack: bool,
+) -> Result<(W, Vec<String>), String> {
     let sql = |e: rusqlite::Error| e.to_string();
     let db = Connection::open_with_flags(
         path,
@@ -147,6 +236,8 @@ fn write_mcap<W: Write + Seek>(path: &Path, out: W, limit: u64) -> Result<(W, Ve
     if channels.is_empty() {
         return Err("a rosbag2 sqlite3 bag without topics".into());
     }
+    // rosbag2's timestamp index (its rows carry the id) gives this order
+    // without a sort.
     let mut q = db
         .prepare("SELECT topic_id, timestamp, data FROM messages ORDER BY timestamp, id")
         .map_err(sql)?;
@@ -170,6 +261,18 @@ fn write_mcap<W: Write + Seek>(path: &Path, out: W, limit: u64) -> Result<(W, Ve
         let Ok(log_time) = u64::try_from(stamp) else {
             before_epoch += 1;
             continue;
+        };
+        let unpacked;
+        let data = if unpack {
+            use std::io::Read;
+            let mut v = Vec::new();
+            zstd::stream::read::Decoder::new(data)
+                .and_then(|d| d.take(MAX_MESSAGE).read_to_end(&mut v))
+                .map_err(|e| format!("a message-compressed bag's payload (topic id {topic}): {e}"))?;
+            unpacked = v;
+            &unpacked[..]
+        } else {
+            data
         };
         carried += data.len() as u64;
         if carried > limit {
@@ -204,10 +307,10 @@ fn write_mcap<W: Write + Seek>(path: &Path, out: W, limit: u64) -> Result<(W, Ve
     Ok((out, left_out))
 }
 
-/// A rosbag2 sqlite3 file written the way rosbag2 writes one (its
-/// `topics` and `messages` tables) from an MCAP file's channels and
-/// messages: for tests, and for users who want to check a bag converted
-/// either way.
+/// A rosbag2 sqlite3 file written the way Humble's rosbag2 writes one (its
+/// `topics` and `messages` tables, the timestamp index) from an MCAP
+/// file's channels and messages: what the tests record their sqlite3 bags
+/// with.
 pub fn from_mcap(mcap_bytes: &[u8], out: &Path) -> Result<(), String> {
     let db = Connection::open(out).map_err(|e| e.to_string())?;
     db.execute_batch(
@@ -312,7 +415,7 @@ mod tests {
         let err = to_mcap(&db3, 5).expect_err("over the limit");
         assert!(err.contains("ros2 bag convert"), "{err}");
         // The temporary MCAP holds the same and is gone once dropped.
-        let temp = to_temp_mcap(&db3).expect("temporary");
+        let temp = to_temp_mcap(&db3, Compression::None).expect("temporary");
         assert_eq!(std::fs::read(&temp.0).expect("temp"), back);
         let at = temp.0.clone();
         drop(temp);
@@ -333,7 +436,7 @@ mod tests {
         db.execute("UPDATE messages SET timestamp = -1 WHERE timestamp = 30", [])
             .expect("stamp");
         drop(db);
-        let c = to_temp_mcap(&db3).expect("the rest is read");
+        let c = to_temp_mcap(&db3, Compression::None).expect("the rest is read");
         let bytes = std::fs::read(&c.0).expect("temp");
         let kept: Vec<u64> = mcap::MessageStream::new(&bytes)
             .expect("mcap")
@@ -348,6 +451,27 @@ mod tests {
         );
         drop(c);
         std::fs::remove_dir_all(&dir).ok();
+    }
+
+    #[test]
+    fn rosbag2s_compression_modes_are_read_from_its_metadata() {
+        let meta = |mode: &str, format: &str| {
+            format!(
+                "rosbag2_bagfile_information:\n  compression_format: {format}\n  compression_mode: {mode}\n"
+            )
+        };
+        assert_eq!(compression(&meta("\"\"", "\"\"")), Ok(Compression::None));
+        assert_eq!(
+            compression("rosbag2_bagfile_information:\n  version: 5\n"),
+            Ok(Compression::None)
+        );
+        assert_eq!(compression(&meta("FILE", "zstd")), Ok(Compression::File));
+        assert_eq!(compression(&meta("MESSAGE", "zstd")), Ok(Compression::Message));
+        assert!(
+            compression(&meta("MESSAGE", "lz4"))
+                .expect_err("lz4")
+                .contains("zstd")
+        );
     }
 
     #[test]

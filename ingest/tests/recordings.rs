@@ -340,6 +340,37 @@ fn a_sqlite3_bag_reads_like_its_mcap() {
         "rosbag2_bagfile_information:\n  version: 5\n  storage_identifier: sqlite3\n  relative_file_paths:\n    - stack-blocks-0006-bag_0.db3\n",
     )
     .unwrap();
+    // `ros2 bag record --compression-format zstd --compression-mode file`,
+    // and `... message`.
+    let meta = |file: &str, mode: &str| {
+        format!(
+            "rosbag2_bagfile_information:\n  version: 5\n  storage_identifier: sqlite3\n  compression_format: zstd\n  compression_mode: {mode}\n  relative_file_paths:\n    - {file}\n"
+        )
+    };
+    let filed = out.join("file-compressed");
+    std::fs::create_dir_all(&filed).unwrap();
+    let packed = zstd::stream::encode_all(&std::fs::read(&db3).unwrap()[..], 3).unwrap();
+    std::fs::write(filed.join("b_0.db3.zstd"), packed).unwrap();
+    std::fs::write(filed.join("metadata.yaml"), meta("b_0.db3.zstd", "FILE")).unwrap();
+    let messaged = out.join("message-compressed");
+    std::fs::create_dir_all(&messaged).unwrap();
+    std::fs::copy(&db3, messaged.join("b_0.db3")).unwrap();
+    {
+        let db = rusqlite::Connection::open(messaged.join("b_0.db3")).unwrap();
+        let rows: Vec<(i64, Vec<u8>)> = db
+            .prepare("SELECT id, data FROM messages")
+            .unwrap()
+            .query_map([], |r| Ok((r.get(0)?, r.get(1)?)))
+            .unwrap()
+            .map(|r| r.unwrap())
+            .collect();
+        for (id, data) in rows {
+            let packed = zstd::stream::encode_all(&data[..], 3).unwrap();
+            db.execute("UPDATE messages SET data = ?1 WHERE id = ?2", (packed, id))
+                .unwrap();
+        }
+    }
+    std::fs::write(messaged.join("metadata.yaml"), meta("b_0.db3", "MESSAGE")).unwrap();
     let profile = Profile::default();
     let demo = |p: &Path| {
         let s = Session::open(p, &profile).unwrap();
@@ -348,7 +379,7 @@ fn a_sqlite3_bag_reads_like_its_mcap() {
     };
     let want = demo(&mcap);
     assert!(!want.samples.is_empty());
-    for got in [demo(&bag), demo(&db3)] {
+    for got in [demo(&bag), demo(&db3), demo(&filed), demo(&messaged)] {
         assert_eq!(got.samples.len(), want.samples.len());
         for (x, y) in want.samples.iter().zip(&got.samples) {
             assert_eq!(x.key, y.key);
@@ -371,5 +402,5 @@ fn a_sqlite3_bag_reads_like_its_mcap() {
         .err()
         .expect("a cut bag fails")
         .to_string();
-    assert!(err.contains("cut.db3") && err.contains("sqlite3"), "{err}");
+    assert!(err.contains("cut.db3") && err.contains("malformed"), "{err}");
 }

@@ -71,10 +71,12 @@ echo "== a session written by the official Python writer ingests like ours"
 "$ingest" --library "$out/lib-python" "$out/python-writer.mcap"
 "$py" tests/interop/compare_libraries.py "$out/lib-ours" "$out/lib-python"
 "$py" tests/interop/read_library.py "$out/lib-python" 3
-echo "== the same session as a rosbag2 sqlite3 bag written by rosbags ingests to the same samples"
-"$py" tests/interop/to_sqlite_with_rosbags.py "$out/default/plug-charger-0000.mcap" "$out/sqlite-bag"
-"$ingest" --library "$out/lib-sqlite" "$out/sqlite-bag"
-"$py" tests/interop/compare_libraries.py "$out/lib-ours" "$out/lib-sqlite"
+echo "== the same session as a rosbag2 sqlite3 bag written by rosbags (plain, file- and message-compressed) ingests to the same samples"
+for mode in "" file message; do
+    "$py" tests/interop/to_sqlite_with_rosbags.py "$out/default/plug-charger-0000.mcap" "$out/sqlite-bag$mode" $mode
+    "$ingest" --library "$out/lib-sqlite$mode" "$out/sqlite-bag$mode"
+    "$py" tests/interop/compare_libraries.py "$out/lib-ours" "$out/lib-sqlite$mode"
+done
 echo "== compressed and Foxglove sessions re-encoded by the official Python packages ingest to the same samples"
 "$py" tests/interop/reencode_with_python.py ros2-compressed "$out/default/plug-charger-0000.mcap" "$out/ros2-compressed.mcap"
 "$py" tests/interop/reencode_with_python.py foxglove "$out/default/plug-charger-0000.mcap" "$out/foxglove.mcap"
