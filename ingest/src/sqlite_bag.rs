@@ -74,12 +74,17 @@ pub fn compression(yaml: &str) -> Result<Compression, String> {
 
 /// Whether `path` starts as a zstd frame does.
 pub fn is_zstd(path: &Path) -> bool {
+    starts_with(path, &ZSTD_MAGIC)
+}
+
+/// Whether the file at `path` begins with `magic`.
+fn starts_with(path: &Path, magic: &[u8]) -> bool {
     use std::io::Read;
-    let mut head = [0u8; 4];
+    let mut head = vec![0u8; magic.len()];
     std::fs::File::open(path)
         .and_then(|mut f| f.read_exact(&mut head))
         .is_ok()
-        && head == ZSTD_MAGIC
+        && head == magic
 }
 
 /// A file-compressed bag's storage file (`bag_0.db3.zstd`,
@@ -107,12 +112,7 @@ fn temp_path(stem: &str, extension: &str) -> PathBuf {
 
 /// Whether `path` starts as an SQLite database does.
 pub fn is_sqlite(path: &Path) -> bool {
-    use std::io::Read;
-    let mut head = [0u8; 16];
-    std::fs::File::open(path)
-        .and_then(|mut f| f.read_exact(&mut head))
-        .is_ok()
-        && head == MAGIC
+    starts_with(path, MAGIC)
 }
 
 /// A converted bag's MCAP file, removed when dropped, and what was left

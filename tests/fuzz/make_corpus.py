@@ -93,18 +93,25 @@ def to_db3(src, dst, edit=None):
     db.close()
 
 
+def cut_and_flip(data, out, name, cuts, flips, rng):
+    """`data` cut at each of `cuts` percent, and `flips` copies with one
+    byte flipped at a random offset, written as OUT/NAME-cut-PP, NAME-flip-KK."""
+    stem, ext = name
+    for pct in cuts:
+        (out / f"{stem}cut-{pct:02d}{ext}").write_bytes(data[: len(data) * pct // 100])
+    for k in range(flips):
+        b = bytearray(data)
+        at = rng.randrange(len(b))
+        b[at] ^= 1 << rng.randrange(8)
+        (out / f"{stem}flip-{k:02d}{ext}").write_bytes(bytes(b))
+
+
 def main(good, out):
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     data = Path(good).read_bytes()
     rng = random.Random(0)
-    for pct in (1, 10, 35, 60, 90, 99):
-        (out / f"cut-{pct:02d}.mcap").write_bytes(data[: len(data) * pct // 100])
-    for k in range(12):
-        b = bytearray(data)
-        at = rng.randrange(len(b))
-        b[at] ^= 1 << rng.randrange(8)
-        (out / f"flip-{k:02d}.mcap").write_bytes(bytes(b))
+    cut_and_flip(data, out, ("", ".mcap"), (1, 10, 35, 60, 90, 99), 12, rng)
     for k in range(4):
         b = bytearray(data)
         at = rng.randrange(len(b) - 256)
@@ -148,13 +155,7 @@ def main(good, out):
     to_db3(good, bag)
     db3 = bag.read_bytes()
     bag.unlink()
-    for pct in (10, 50, 90):
-        (out / f"db3-cut-{pct:02d}.db3").write_bytes(db3[: len(db3) * pct // 100])
-    for k in range(6):
-        b = bytearray(db3)
-        at = rng.randrange(len(b))
-        b[at] ^= 1 << rng.randrange(8)
-        (out / f"db3-flip-{k:02d}.db3").write_bytes(bytes(b))
+    cut_and_flip(db3, out, ("db3-", ".db3"), (10, 50, 90), 6, rng)
     to_db3(good, out / "db3-orphan.db3", lambda db: db.execute("UPDATE messages SET topic_id = 999 WHERE id = 7"))
     to_db3(good, out / "db3-negative.db3", lambda db: db.execute("UPDATE messages SET timestamp = -5 WHERE id = 3"))
     n = len(list(out.glob("*.mcap"))) + len(list(out.glob("*.db3")))
