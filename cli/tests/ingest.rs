@@ -125,6 +125,12 @@ fn a_damaged_input_fails_the_run_but_not_the_batch() {
         "a per-input summary: {log}"
     );
     assert!(log.contains("broken.mcap"), "the error names the file: {log}");
+    let listed = log.split("failed inputs (1 of 2):").nth(1).unwrap_or_default();
+    assert_eq!(
+        listed.matches("broken.mcap").count(),
+        1,
+        "the failure list names the file once: {listed}"
+    );
     // The good session after it was still ingested.
     let lib = mp_library::store::Library::new(dir.join("lib"));
     let samples: usize = lib

@@ -145,9 +145,13 @@ impl Batch {
             self.now_ms,
         )
         .map_err(|error| match session.damage.first() {
+            // The input's own path is said once, before the whole line.
             Some(w) => BatchError::Damaged {
                 error,
-                damage: w.clone(),
+                damage: w
+                    .strip_prefix(&format!("{}: ", input.display()))
+                    .unwrap_or(w)
+                    .to_owned(),
             },
             None => error.into(),
         })?;

@@ -115,6 +115,75 @@ pub fn is_sqlite(path: &Path) -> bool {
     starts_with(path, MAGIC)
 }
 
+/// The bag opened for reading, with nothing written beside it where that
+/// can be helped. A database in WAL mode (rosbag2's `resilient` storage
+/// preset) makes SQLite create `-wal` and `-shm` files next to it even to
+/// read it, which fails where the reader cannot write: a shared dataset, a
+/// read-only mount. Without a `-wal` file beside it, every message is in
+/// the database itself, so it is opened immutable, which needs neither.
+/// With one (a bag still being recorded, or one whose recorder died), the
+/// journal holds messages the database does not, and SQLite reads them
+/// only as it reads any journal.
+fn open_read_only(path: &Path) -> Result<Connection, String> {
+    let flags = OpenFlags::SQLITE_OPEN_READ_ONLY | OpenFlags::SQLITE_OPEN_NO_MUTEX;
+    let journal = beside(path, "-wal");
+    if in_wal_mode(path)
+        && !journal.exists()
+        && let Some(uri) = immutable_uri(path)
+    {
+        return Connection::open_with_flags(uri, flags | OpenFlags::SQLITE_OPEN_URI)
+            .map_err(|e| e.to_string());
+    }
+    let db = Connection::open_with_flags(path, flags).map_err(|e| e.to_string())?;
+    if let Err(e) = db.query_row("SELECT count(*) FROM sqlite_master", [], |r| r.get::<_, i64>(0)) {
+        if journal.exists() {
+            return Err(format!(
+                "{e}; its WAL journal {} holds messages not yet in it, which SQLite reads only where it \
+                 may write beside the bag: copy the bag's directory somewhere writable",
+                journal.display()
+            ));
+        }
+        return Err(e.to_string());
+    }
+    Ok(db)
+}
+
+/// `path` with `suffix` appended to its file name (SQLite's side files).
+fn beside(path: &Path, suffix: &str) -> PathBuf {
+    let mut name = path.as_os_str().to_owned();
+    name.push(suffix);
+    PathBuf::from(name)
+}
+
+/// Whether the database's header says WAL mode (its read and write
+/// format versions, bytes 18 and 19, are 2).
+fn in_wal_mode(path: &Path) -> bool {
+    use std::io::Read;
+    let mut head = [0u8; 20];
+    std::fs::File::open(path)
+        .and_then(|mut f| f.read_exact(&mut head))
+        .is_ok()
+        && head.starts_with(MAGIC)
+        && head[18] == 2
+        && head[19] == 2
+}
+
+/// An SQLite URI that opens `path` read-only and immutable (no locks, no
+/// side files); `None` for a path that is not UTF-8.
+fn immutable_uri(path: &Path) -> Option<String> {
+    let path = std::path::absolute(path).ok()?;
+    let mut uri = String::from("file:");
+    for b in path.to_str()?.bytes() {
+        if b.is_ascii_alphanumeric() || b"/-._~".contains(&b) {
+            uri.push(b as char);
+        } else {
+            uri.push_str(&format!("%{b:02X}"));
+        }
+    }
+    uri.push_str("?mode=ro&immutable=1");
+    Some(uri)
+}
+
 /// A converted bag's MCAP file, removed when dropped, and what was left
 /// out of it (messages a damaged bag could not place), said once per cause.
 #[derive(Debug)]
@@ -155,11 +224,7 @@ fn write_mcap<W: Write + Seek>(
     unpack: bool,
 ) -> Result<(W, Vec<String>), String> {
     let sql = |e: rusqlite::Error| e.to_string();
-    let db = Connection::open_with_flags(
-        path,
-        OpenFlags::SQLITE_OPEN_READ_ONLY | OpenFlags::SQLITE_OPEN_NO_MUTEX,
-    )
-    .map_err(sql)?;
+    let db = open_read_only(path)?;
     // Jazzy and later store each type's definition; Humble stores none,
     // and the readers here know the ROS 2 types by name.
     let mut definitions: BTreeMap<String, (String, Vec<u8>)> = BTreeMap::new();
@@ -488,6 +553,62 @@ mod tests {
             err.contains("not a database") || err.contains("malformed"),
             "{err}"
         );
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    #[test]
+    fn a_wal_mode_bag_is_read_without_files_beside_it() {
+        let dir = std::env::temp_dir().join(format!("mp-db3-wal-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).expect("dir");
+        // A path SQLite's URIs must escape.
+        let db3 = dir.join("wal bag%#?.db3");
+        let _ = std::fs::remove_file(&db3);
+        from_mcap(&recording(), &db3).expect("db3");
+        let plain = to_mcap(&db3, 1 << 20).expect("rollback journal");
+        let db = Connection::open(&db3).expect("open");
+        let mode: String = db
+            .query_row("PRAGMA journal_mode=WAL", [], |r| r.get(0))
+            .expect("wal");
+        assert_eq!(mode, "wal");
+        drop(db);
+        assert!(in_wal_mode(&db3) && !beside(&db3, "-wal").exists());
+        // Read, it leaves no shared-memory file even while open (which a
+        // directory the reader cannot write would refuse).
+        let reader = open_read_only(&db3).expect("immutable");
+        let n: i64 = reader
+            .query_row("SELECT count(*) FROM messages", [], |r| r.get(0))
+            .expect("count");
+        assert_eq!(n, 3);
+        assert!(!beside(&db3, "-shm").exists() && !beside(&db3, "-wal").exists());
+        drop(reader);
+        assert_eq!(to_mcap(&db3, 1 << 20).expect("wal mode"), plain);
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    #[test]
+    fn a_bag_being_recorded_in_wal_mode_is_read_with_its_journal() {
+        let dir = std::env::temp_dir().join(format!("mp-db3-rec-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).expect("dir");
+        let db3 = dir.join("recording.db3");
+        let _ = std::fs::remove_file(&db3);
+        from_mcap(&recording(), &db3).expect("db3");
+        // The recorder, still open: WAL mode, nothing checkpointed, and a
+        // fourth message only in the journal.
+        let recorder = Connection::open(&db3).expect("open");
+        let _: String = recorder
+            .query_row("PRAGMA journal_mode=WAL", [], |r| r.get(0))
+            .expect("wal");
+        recorder
+            .execute_batch("PRAGMA wal_autocheckpoint=0; INSERT INTO messages(topic_id, timestamp, data) SELECT topic_id, 40, data FROM messages WHERE timestamp = 30;")
+            .expect("insert");
+        assert!(beside(&db3, "-wal").exists());
+        let back = to_mcap(&db3, 1 << 20).expect("read beside the recorder");
+        let stamps: Vec<u64> = mcap::MessageStream::new(&back)
+            .expect("mcap")
+            .map(|m| m.expect("message").log_time)
+            .collect();
+        assert_eq!(stamps, vec![10, 20, 30, 40], "the journal's message is read");
+        drop(recorder);
         std::fs::remove_dir_all(&dir).ok();
     }
 }

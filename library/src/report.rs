@@ -35,6 +35,16 @@ pub fn error_line(e: &(dyn Error + 'static)) -> String {
     one_line(chain)
 }
 
+/// `why` prefixed by the input it is about, unless the error already
+/// names it first (most do: "{path}: ..."), so a failure list says each
+/// path once.
+pub fn about(input: &str, why: &str) -> String {
+    match why.strip_prefix(input) {
+        Some(rest) if rest.starts_with(": ") => why.to_owned(),
+        _ => format!("{input}: {why}"),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -64,5 +74,18 @@ mod tests {
             })),
             "reading the library: /etc/passwd/lib: Not a directory"
         );
+    }
+
+    #[test]
+    fn a_failure_names_its_input_once() {
+        let why = "cut.db3: a rosbag2 storage file that cannot be read (file is not a database)";
+        assert_eq!(about("cut.db3", why), why);
+        assert_eq!(
+            about("a.mcap", "no task name"),
+            "a.mcap: no task name",
+            "an error that does not name the input is prefixed"
+        );
+        // A path that only begins like the input's is not the input.
+        assert_eq!(about("a.mcap", "a.mcap.bak: gone"), "a.mcap: a.mcap.bak: gone");
     }
 }

@@ -293,8 +293,9 @@ fn run(args: &Args) -> anyhow::Result<bool> {
     for ((log, _), (result, secs)) in jobs.iter().zip(&results) {
         let ep = match result {
             Err(e) => {
-                println!("{log}: error: {e}");
-                failures.push(format!("{log}: {e}"));
+                let line = mp_library::report::about(log, &e.to_string());
+                println!("error: {line}");
+                failures.push(line);
                 continue;
             }
             Ok(ep) => ep,

@@ -164,7 +164,7 @@ fn ingest(args: &Args, profile: &Profile) -> anyhow::Result<Totals> {
                 t.failed += 1;
                 let why = mp_library::report::error_line(&e);
                 say(format!("  skipped: {why}"));
-                failures.push(format!("{}: {why}", input.display()));
+                failures.push(mp_library::report::about(&input.display().to_string(), &why));
             }
         }
         bar.inc(size(input));
