@@ -77,6 +77,7 @@ mod tests {
             object_instance: None,
             placement_instance: None,
             choice_margin: None,
+            candidates: Vec::new(),
         }
     }
 

@@ -227,6 +227,7 @@ pub fn read_predictions(path: &Path) -> Result<Vec<PredictionRecord>, ScoreError
                 object_instance: None,
                 placement_instance: None,
                 choice_margin: None,
+                candidates: Vec::new(),
             });
         }
         Ok(out)

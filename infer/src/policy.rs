@@ -412,6 +412,15 @@ impl Prediction {
             object_instance: self.choice.as_ref().map(|c| c.object),
             placement_instance: self.choice.as_ref().map(|c| c.placement),
             choice_margin: self.choice.as_ref().map(|c| c.margin),
+            candidates: self
+                .candidates
+                .iter()
+                .map(|c| mp_library::predictions::DemoCandidate {
+                    demo: c.demo.clone(),
+                    fitness: c.fitness,
+                    score: c.score,
+                })
+                .collect(),
         }
     }
 }

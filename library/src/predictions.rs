@@ -10,12 +10,19 @@
 //! `object_instance`, `placement_instance` (the instances taken for the
 //! two parts) and `choice_margin` (how much better that pair matched the
 //! demos than the runner-up); null otherwise, and absent from older files.
+//! `candidates` lists every demo registered for the row's key (`demo`,
+//! `fitness`, `score`; the lowest score is chosen), so that a wrong choice
+//! of demo can be told from a wrong registration; empty in older files.
 
 use std::path::Path;
 use std::sync::Arc;
 
-use arrow::array::{Array, ArrayRef, AsArray, Float64Builder, RecordBatch, UInt32Builder};
-use arrow::datatypes::{Field, Float64Type, Schema, UInt32Type};
+use arrow::array::{
+    Array, ArrayRef, AsArray, Float64Array, Float64Builder, ListArray, RecordBatch, StringArray, StructArray,
+    UInt32Builder,
+};
+use arrow::buffer::OffsetBuffer;
+use arrow::datatypes::{DataType, Field, Fields, Float64Type, Schema, UInt32Type};
 
 use crate::columns::{Columns, poses, read_batches, strings, write_atomic};
 use crate::store::StoreError;
@@ -36,6 +43,82 @@ pub struct PredictionRecord {
     pub object_instance: Option<u32>,
     pub placement_instance: Option<u32>,
     pub choice_margin: Option<f64>,
+    pub candidates: Vec<DemoCandidate>,
+}
+
+/// One demo registered for a prediction's key, as the policy ranked it.
+#[derive(Clone, Debug, PartialEq)]
+pub struct DemoCandidate {
+    pub demo: String,
+    /// Mean fitness of its registered parts.
+    pub fitness: f64,
+    /// Mean ranking cost of its registered parts (lower is better).
+    pub score: f64,
+}
+
+fn candidate_fields() -> Fields {
+    Fields::from(vec![
+        Field::new("demo", DataType::Utf8, false),
+        Field::new("fitness", DataType::Float64, false),
+        Field::new("score", DataType::Float64, false),
+    ])
+}
+
+/// The `candidates` column: a list of (demo, fitness, score) per row.
+fn candidates_column(rows: &[PredictionRecord]) -> Result<ArrayRef, arrow::error::ArrowError> {
+    let all: Vec<&DemoCandidate> = rows.iter().flat_map(|r| &r.candidates).collect();
+    let values: Vec<ArrayRef> = vec![
+        Arc::new(StringArray::from(
+            all.iter().map(|c| c.demo.as_str()).collect::<Vec<_>>(),
+        )),
+        Arc::new(Float64Array::from(
+            all.iter().map(|c| c.fitness).collect::<Vec<_>>(),
+        )),
+        Arc::new(Float64Array::from(
+            all.iter().map(|c| c.score).collect::<Vec<_>>(),
+        )),
+    ];
+    let fields = candidate_fields();
+    let entries = StructArray::try_new(fields.clone(), values, None)?;
+    let item = Arc::new(Field::new("item", DataType::Struct(fields), false));
+    let offsets = OffsetBuffer::from_lengths(rows.iter().map(|r| r.candidates.len()));
+    Ok(Arc::new(ListArray::try_new(
+        item,
+        offsets,
+        Arc::new(entries),
+        None,
+    )?))
+}
+
+/// Row `i`'s candidates; none where the file has no such column.
+fn candidates_at(column: Option<&ListArray>, i: usize) -> Vec<DemoCandidate> {
+    let Some(entries) = column.filter(|c| !c.is_null(i)).map(|c| c.value(i)) else {
+        return Vec::new();
+    };
+    let Some(entries) = entries.as_struct_opt() else {
+        return Vec::new();
+    };
+    let floats = |name: &str| {
+        entries
+            .column_by_name(name)
+            .and_then(|a| a.as_primitive_opt::<Float64Type>())
+    };
+    let (Some(demo), Some(fitness), Some(score)) = (
+        entries
+            .column_by_name("demo")
+            .and_then(|a| a.as_string_opt::<i32>()),
+        floats("fitness"),
+        floats("score"),
+    ) else {
+        return Vec::new();
+    };
+    (0..entries.len())
+        .map(|k| DemoCandidate {
+            demo: demo.value(k).to_owned(),
+            fitness: fitness.value(k),
+            score: score.value(k),
+        })
+        .collect()
 }
 
 /// The predictions as one Arrow batch, in the file's schema.
@@ -68,6 +151,7 @@ pub fn to_batch(rows: &[PredictionRecord]) -> Result<RecordBatch, arrow::error::
         ("object_instance", Arc::new(object.finish()), true),
         ("placement_instance", Arc::new(placement.finish()), true),
         ("choice_margin", Arc::new(margin.finish()), true),
+        ("candidates", candidates_column(rows)?, false),
     ];
     let schema = Schema::new(
         columns
@@ -123,6 +207,9 @@ pub fn read(path: &Path) -> Result<Vec<PredictionRecord>, StoreError> {
         let margin = batch
             .column_by_name("choice_margin")
             .and_then(|a| a.as_primitive_opt::<Float64Type>());
+        let candidates = batch
+            .column_by_name("candidates")
+            .and_then(|a| a.as_list_opt::<i32>());
         let at_u32 =
             |a: Option<&arrow::array::UInt32Array>, i: usize| a.filter(|a| !a.is_null(i)).map(|a| a.value(i));
         for i in 0..batch.num_rows() {
@@ -146,6 +233,7 @@ pub fn read(path: &Path) -> Result<Vec<PredictionRecord>, StoreError> {
                 object_instance: at_u32(object, i),
                 placement_instance: at_u32(placement, i),
                 choice_margin: margin.filter(|a| !a.is_null(i)).map(|a| a.value(i)),
+                candidates: candidates_at(candidates, i),
             });
         }
     }
@@ -178,6 +266,18 @@ mod tests {
                 object_instance: Some(3),
                 placement_instance: Some(1),
                 choice_margin: Some(0.5),
+                candidates: vec![
+                    DemoCandidate {
+                        demo: "d-1".into(),
+                        fitness: 0.8,
+                        score: 0.004,
+                    },
+                    DemoCandidate {
+                        demo: "d-2".into(),
+                        fitness: 0.9,
+                        score: 0.005,
+                    },
+                ],
             },
             PredictionRecord {
                 episode: "b.mcap".into(),
@@ -193,6 +293,7 @@ mod tests {
                 object_instance: None,
                 placement_instance: None,
                 choice_margin: None,
+                candidates: Vec::new(),
             },
         ];
         let dir = std::env::temp_dir().join(format!("mp-pred-{}", std::process::id()));
@@ -215,6 +316,8 @@ mod tests {
             (Some(3), Some(1), Some(0.5))
         );
         assert_eq!((back[1].object_instance, back[1].choice_margin), (None, None));
+        assert_eq!(back[0].candidates, rows[0].candidates);
+        assert!(back[1].candidates.is_empty());
         std::fs::remove_dir_all(&dir).unwrap();
     }
 
@@ -236,6 +339,7 @@ mod tests {
             object_instance: None,
             placement_instance: None,
             choice_margin: None,
+            candidates: Vec::new(),
         };
         let dir = std::env::temp_dir().join(format!("mp-pred-nan-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();

@@ -33,6 +33,9 @@ def test_predictions_match_mp_infer_bit_for_bit(bins, library, policy, test_logs
     py = pa.concat_tables([t.replace_schema_metadata(None) for t in ours])
     assert py.column("episode").to_pylist() == cli.column("episode").to_pylist()
     assert py.column("phase").to_pylist() == cli.column("phase").to_pylist()
+    # The demos each key weighed, with their fitness and score, alike too.
+    assert py.column("candidates").to_pylist() == cli.column("candidates").to_pylist()
+    assert all(row for row in cli.column("candidates").to_pylist())
     a, b = mp.poses(py), mp.poses(cli)
     assert np.array_equal(np.isnan(a), np.isnan(b))
     assert np.array_equal(a[~np.isnan(a)], b[~np.isnan(b)])

@@ -99,6 +99,9 @@ rerun analytics disable >/dev/null 2>&1 || true
 "$gen" generate --task phone-on-base --episodes 1 --seed 50 --out "$out/viz/test"
 "$ingest" --library "$out/viz/lib" "$out"/viz/demos/*.mcap
 "$infer" --library "$out/viz/lib" --seeds 1 --rerun "$out/viz/run.rrd" "$out"/viz/test/*.mcap
+# The predictions file, as a user reads it: every demo's candidacy per row.
+"$infer" --library "$out/viz/lib" --seeds 1 --all-demos --out "$out/viz/pred.parquet" "$out"/viz/test/*.mcap > /dev/null
+"$py" tests/interop/read_predictions.py "$out/viz/pred.parquet" 3
 "$viz" library "$out/viz/lib" --out "$out/viz/lib.rrd"
 # A two-step episode, whose recording (three 320x240 cameras at each
 # step) must stay under 3 MB so that a batch of a hundred stays practical.

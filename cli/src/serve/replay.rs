@@ -195,6 +195,7 @@ pub fn replay(
             object_instance: chosen.0,
             placement_instance: chosen.1,
             choice_margin: chosen.2,
+            candidates: Vec::new(),
         };
         for phase in Phase::ALL {
             rows.push(match &reply {
