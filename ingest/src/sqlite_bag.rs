@@ -148,6 +148,38 @@ fn open_read_only(path: &Path) -> Result<Connection, String> {
     Ok(db)
 }
 
+/// The query of every message in time order (stamp, then id), that SQLite
+/// answers without sorting the messages themselves. rosbag2's timestamp
+/// index (its entries carry the id) gives the order as it is. A bag
+/// without one (another writer's, or an older rosbag2's) gets one for the
+/// read, of stamps and ids only, in SQLite's temporary database (the bag
+/// itself is read-only), instead of a sort that would copy every payload
+/// through SQLite's temporary files: a bag of many gigabytes twice over.
+fn in_time_order(db: &Connection) -> Result<&'static str, String> {
+    let indexed: i64 = db
+        .query_row(
+            "SELECT count(*) FROM sqlite_master AS m, pragma_index_info(m.name) AS i \
+             WHERE m.type = 'index' AND m.tbl_name = 'messages' AND i.seqno = 0 AND i.name = 'timestamp'",
+            [],
+            |r| r.get(0),
+        )
+        .map_err(|e| e.to_string())?;
+    if indexed > 0 {
+        return Ok("SELECT topic_id, timestamp, data FROM messages ORDER BY timestamp, id");
+    }
+    db.execute_batch(
+        "CREATE TEMP TABLE mp_order AS SELECT id, timestamp FROM messages;
+         CREATE INDEX temp.mp_order_time ON mp_order (timestamp, id);",
+    )
+    .map_err(|e| format!("ordering the bag's messages by time: {e}"))?;
+    // CROSS JOIN keeps the ordered table outside, so each message is
+    // looked up by its id in that order.
+    Ok(
+        "SELECT m.topic_id, m.timestamp, m.data FROM mp_order AS o CROSS JOIN messages AS m \
+        ON m.id = o.id ORDER BY o.timestamp, o.id",
+    )
+}
+
 /// `path` with `suffix` appended to its file name (SQLite's side files).
 fn beside(path: &Path, suffix: &str) -> PathBuf {
     let mut name = path.as_os_str().to_owned();
@@ -301,11 +333,7 @@ fn write_mcap<W: Write + Seek>(
     if channels.is_empty() {
         return Err("a rosbag2 sqlite3 bag without topics".into());
     }
-    // rosbag2's timestamp index (its rows carry the id) gives this order
-    // without a sort.
-    let mut q = db
-        .prepare("SELECT topic_id, timestamp, data FROM messages ORDER BY timestamp, id")
-        .map_err(sql)?;
+    let mut q = db.prepare(in_time_order(&db)?).map_err(sql)?;
     let mut rows = q.query([]).map_err(sql)?;
     let (mut carried, mut sequence) = (0u64, 0u32);
     let (mut orphans, mut before_epoch) = (0usize, 0usize);
@@ -609,6 +637,41 @@ mod tests {
             .collect();
         assert_eq!(stamps, vec![10, 20, 30, 40], "the journal's message is read");
         drop(recorder);
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    #[test]
+    fn a_bag_without_a_timestamp_index_is_read_in_time_order_without_a_sort() {
+        let dir = std::env::temp_dir().join(format!("mp-db3-noidx-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).expect("dir");
+        let db3 = dir.join("noindex.db3");
+        let _ = std::fs::remove_file(&db3);
+        from_mcap(&recording(), &db3).expect("db3");
+        let indexed = to_mcap(&db3, 1 << 20).expect("indexed");
+        let db = Connection::open(&db3).expect("open");
+        // Out of time order in the table, and no index: another writer's.
+        db.execute_batch(
+            "DROP INDEX timestamp_idx;
+             UPDATE messages SET id = id + 100 WHERE timestamp = 10;",
+        )
+        .expect("unindex");
+        drop(db);
+        assert_eq!(to_mcap(&db3, 1 << 20).expect("unindexed"), indexed);
+        // Neither query sorts the messages (SQLite's plan says where it would).
+        let plan = |db: &Connection| {
+            let q = in_time_order(db).expect("query");
+            let mut s = db.prepare(&format!("EXPLAIN QUERY PLAN {q}")).expect("plan");
+            let rows = s.query_map([], |r| r.get::<_, String>(3)).expect("rows");
+            rows.map(|r| r.expect("row")).collect::<Vec<_>>().join("; ")
+        };
+        let unindexed = Connection::open_with_flags(&db3, OpenFlags::SQLITE_OPEN_READ_ONLY).expect("ro");
+        let p = plan(&unindexed);
+        assert!(!p.contains("TEMP B-TREE"), "{p}");
+        let db = Connection::open(&db3).expect("open");
+        db.execute_batch("CREATE INDEX timestamp_idx ON messages (timestamp ASC);")
+            .expect("index");
+        let p = plan(&db);
+        assert!(!p.contains("TEMP B-TREE") && p.contains("timestamp_idx"), "{p}");
         std::fs::remove_dir_all(&dir).ok();
     }
 }
