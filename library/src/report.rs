@@ -35,14 +35,13 @@ pub fn error_line(e: &(dyn Error + 'static)) -> String {
     one_line(chain)
 }
 
-/// `why` prefixed by the input it is about, unless the error already
-/// names it first (most do: "{path}: ..."), so a failure list says each
-/// path once.
-pub fn about(input: &str, why: &str) -> String {
-    match why.strip_prefix(input) {
-        Some(rest) if rest.starts_with(": ") => why.to_owned(),
-        _ => format!("{input}: {why}"),
-    }
+/// `why` without the input's own name before it: most errors name their
+/// file first ("{path}: ..."), and a line that names the input already
+/// would say it twice.
+pub fn cause<'a>(input: &str, why: &'a str) -> &'a str {
+    why.strip_prefix(input)
+        .and_then(|rest| rest.strip_prefix(": "))
+        .unwrap_or(why)
 }
 
 #[cfg(test)]
@@ -79,13 +78,12 @@ mod tests {
     #[test]
     fn a_failure_names_its_input_once() {
         let why = "cut.db3: a rosbag2 storage file that cannot be read (file is not a database)";
-        assert_eq!(about("cut.db3", why), why);
         assert_eq!(
-            about("a.mcap", "no task name"),
-            "a.mcap: no task name",
-            "an error that does not name the input is prefixed"
+            cause("cut.db3", why),
+            "a rosbag2 storage file that cannot be read (file is not a database)"
         );
+        assert_eq!(cause("a.mcap", "no task name"), "no task name");
         // A path that only begins like the input's is not the input.
-        assert_eq!(about("a.mcap", "a.mcap.bak: gone"), "a.mcap: a.mcap.bak: gone");
+        assert_eq!(cause("a.mcap", "a.mcap.bak: gone"), "a.mcap.bak: gone");
     }
 }

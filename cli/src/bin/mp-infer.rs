@@ -293,9 +293,10 @@ fn run(args: &Args) -> anyhow::Result<bool> {
     for ((log, _), (result, secs)) in jobs.iter().zip(&results) {
         let ep = match result {
             Err(e) => {
-                let line = mp_library::report::about(log, &e.to_string());
-                println!("error: {line}");
-                failures.push(line);
+                let why = e.to_string();
+                let why = mp_library::report::cause(log, &why);
+                println!("{log}: error: {why}");
+                failures.push(format!("{log}: {why}"));
                 continue;
             }
             Ok(ep) => ep,

@@ -163,8 +163,10 @@ fn ingest(args: &Args, profile: &Profile) -> anyhow::Result<Totals> {
                 // itself; the rest of the batch goes on.
                 t.failed += 1;
                 let why = mp_library::report::error_line(&e);
+                let name = input.display().to_string();
+                let why = mp_library::report::cause(&name, &why);
                 say(format!("  skipped: {why}"));
-                failures.push(mp_library::report::about(&input.display().to_string(), &why));
+                failures.push(format!("{name}: {why}"));
             }
         }
         bar.inc(size(input));
