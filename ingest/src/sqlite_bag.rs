@@ -119,16 +119,23 @@ pub fn is_sqlite(path: &Path) -> bool {
 /// can be helped. A database in WAL mode (rosbag2's `resilient` storage
 /// preset) makes SQLite create `-wal` and `-shm` files next to it even to
 /// read it, which fails where the reader cannot write: a shared dataset, a
-/// read-only mount. Without a `-wal` file beside it, every message is in
-/// the database itself, so it is opened immutable, which needs neither.
-/// With one (a bag still being recorded, or one whose recorder died), the
-/// journal holds messages the database does not, and SQLite reads them
-/// only as it reads any journal.
+/// read-only mount. Without a journal beside it (none, or one emptied by a
+/// checkpoint), every message is in the database itself, so it is opened
+/// immutable, which needs neither. With one (a bag still being recorded,
+/// or one whose recorder died), the journal holds messages the database
+/// does not, and SQLite reads a journal only through its `-shm` index,
+/// which takes a directory it may write. The journal is looked for beside
+/// the file SQLite opens, a symlinked bag's target (git-annex, DVC). A
+/// recorder that starts on the bag between that look and the read is not
+/// seen; a bag is read once recorded.
 fn open_read_only(path: &Path) -> Result<Connection, String> {
     let flags = OpenFlags::SQLITE_OPEN_READ_ONLY | OpenFlags::SQLITE_OPEN_NO_MUTEX;
+    let path = &std::fs::canonicalize(path).unwrap_or_else(|_| path.to_owned());
     let journal = beside(path, "-wal");
+    // A WAL file's header alone is 32 bytes: shorter, it holds no frame.
+    let journaled = std::fs::metadata(&journal).is_ok_and(|m| m.len() >= 32);
     if in_wal_mode(path)
-        && !journal.exists()
+        && !journaled
         && let Some(uri) = immutable_uri(path)
     {
         return Connection::open_with_flags(uri, flags | OpenFlags::SQLITE_OPEN_URI)
@@ -136,7 +143,11 @@ fn open_read_only(path: &Path) -> Result<Connection, String> {
     }
     let db = Connection::open_with_flags(path, flags).map_err(|e| e.to_string())?;
     if let Err(e) = db.query_row("SELECT count(*) FROM sqlite_master", [], |r| r.get::<_, i64>(0)) {
-        if journal.exists() {
+        let unwritable = matches!(
+            e.sqlite_error_code(),
+            Some(rusqlite::ErrorCode::ReadOnly | rusqlite::ErrorCode::CannotOpen)
+        );
+        if journaled && unwritable {
             return Err(format!(
                 "{e}; its WAL journal {} holds messages not yet in it, which SQLite reads only where it \
                  may write beside the bag: copy the bag's directory somewhere writable",
@@ -158,8 +169,8 @@ fn open_read_only(path: &Path) -> Result<Connection, String> {
 fn in_time_order(db: &Connection) -> Result<&'static str, String> {
     let indexed: i64 = db
         .query_row(
-            "SELECT count(*) FROM sqlite_master AS m, pragma_index_info(m.name) AS i \
-             WHERE m.type = 'index' AND m.tbl_name = 'messages' AND i.seqno = 0 AND i.name = 'timestamp'",
+            "SELECT count(*) FROM pragma_index_list('messages') AS l, pragma_index_info(l.name) AS i \
+             WHERE l.partial = 0 AND i.seqno = 0 AND i.name = 'timestamp'",
             [],
             |r| r.get(0),
         )
@@ -201,11 +212,18 @@ fn in_wal_mode(path: &Path) -> bool {
 }
 
 /// An SQLite URI that opens `path` read-only and immutable (no locks, no
-/// side files); `None` for a path that is not UTF-8.
+/// side files): `file://` and the absolute path, its bytes beyond the
+/// unreserved ones percent-encoded; `None` for a path that is neither
+/// Unix bytes nor UTF-8.
 fn immutable_uri(path: &Path) -> Option<String> {
     let path = std::path::absolute(path).ok()?;
-    let mut uri = String::from("file:");
-    for b in path.to_str()?.bytes() {
+    #[cfg(unix)]
+    let bytes = std::os::unix::ffi::OsStrExt::as_bytes(path.as_os_str()).to_vec();
+    #[cfg(not(unix))]
+    let bytes = path.to_str()?.replace('\\', "/").into_bytes();
+    // The empty authority: a path that begins with "//" stays a path.
+    let mut uri = String::from("file://");
+    for b in bytes {
         if b.is_ascii_alphanumeric() || b"/-._~".contains(&b) {
             uri.push(b as char);
         } else {
@@ -636,6 +654,15 @@ mod tests {
             .map(|m| m.expect("message").log_time)
             .collect();
         assert_eq!(stamps, vec![10, 20, 30, 40], "the journal's message is read");
+        // Through a symlink elsewhere (a git-annex or DVC dataset), the
+        // journal beside the target is found all the same.
+        #[cfg(unix)]
+        {
+            let link = dir.join("linked").join("bag.db3");
+            std::fs::create_dir_all(link.parent().expect("parent")).expect("dir");
+            std::os::unix::fs::symlink(&db3, &link).expect("symlink");
+            assert_eq!(to_mcap(&link, 1 << 20).expect("through the link"), back);
+        }
         drop(recorder);
         std::fs::remove_dir_all(&dir).ok();
     }

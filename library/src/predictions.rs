@@ -90,35 +90,36 @@ fn candidates_column(rows: &[PredictionRecord]) -> Result<ArrayRef, arrow::error
     )?))
 }
 
-/// Row `i`'s candidates; none where the file has no such column.
-fn candidates_at(column: Option<&ListArray>, i: usize) -> Vec<DemoCandidate> {
-    let Some(entries) = column.filter(|c| !c.is_null(i)).map(|c| c.value(i)) else {
-        return Vec::new();
-    };
-    let Some(entries) = entries.as_struct_opt() else {
-        return Vec::new();
-    };
+/// Row `i`'s candidates, from a `candidates` column of the file's schema
+/// (a column of another shape is an error, not an empty list: a file
+/// rewritten by another tool would otherwise lose them silently). An
+/// entry with a null field is left out.
+fn candidates_at(column: &ListArray, i: usize, c: &Columns) -> Result<Vec<DemoCandidate>, StoreError> {
+    if column.is_null(i) {
+        return Ok(Vec::new());
+    }
+    let entries = column.value(i);
+    let bad = || c.missing("candidates");
+    let entries = entries.as_struct_opt().ok_or_else(bad)?;
     let floats = |name: &str| {
         entries
             .column_by_name(name)
             .and_then(|a| a.as_primitive_opt::<Float64Type>())
+            .ok_or_else(bad)
     };
-    let (Some(demo), Some(fitness), Some(score)) = (
-        entries
-            .column_by_name("demo")
-            .and_then(|a| a.as_string_opt::<i32>()),
-        floats("fitness"),
-        floats("score"),
-    ) else {
-        return Vec::new();
-    };
-    (0..entries.len())
+    let demo = entries
+        .column_by_name("demo")
+        .and_then(|a| a.as_string_opt::<i32>())
+        .ok_or_else(bad)?;
+    let (fitness, score) = (floats("fitness")?, floats("score")?);
+    Ok((0..entries.len())
+        .filter(|&k| entries.is_valid(k) && demo.is_valid(k) && fitness.is_valid(k) && score.is_valid(k))
         .map(|k| DemoCandidate {
             demo: demo.value(k).to_owned(),
             fitness: fitness.value(k),
             score: score.value(k),
         })
-        .collect()
+        .collect())
 }
 
 /// The predictions as one Arrow batch, in the file's schema.
@@ -207,9 +208,11 @@ pub fn read(path: &Path) -> Result<Vec<PredictionRecord>, StoreError> {
         let margin = batch
             .column_by_name("choice_margin")
             .and_then(|a| a.as_primitive_opt::<Float64Type>());
-        let candidates = batch
-            .column_by_name("candidates")
-            .and_then(|a| a.as_list_opt::<i32>());
+        // Files from before the candidates have none.
+        let candidates = match batch.column_by_name("candidates") {
+            None => None,
+            Some(a) => Some(a.as_list_opt::<i32>().ok_or_else(|| c.missing("candidates"))?),
+        };
         let at_u32 =
             |a: Option<&arrow::array::UInt32Array>, i: usize| a.filter(|a| !a.is_null(i)).map(|a| a.value(i));
         for i in 0..batch.num_rows() {
@@ -233,7 +236,10 @@ pub fn read(path: &Path) -> Result<Vec<PredictionRecord>, StoreError> {
                 object_instance: at_u32(object, i),
                 placement_instance: at_u32(placement, i),
                 choice_margin: margin.filter(|a| !a.is_null(i)).map(|a| a.value(i)),
-                candidates: candidates_at(candidates, i),
+                candidates: match candidates {
+                    Some(list) => candidates_at(list, i, &c)?,
+                    None => Vec::new(),
+                },
             });
         }
     }
@@ -347,6 +353,46 @@ mod tests {
         let err = write(&f, &[row]).unwrap_err().to_string();
         assert!(err.contains("not finite") && err.contains("p.parquet"), "{err}");
         assert!(!f.exists(), "nothing written");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn a_candidates_column_of_another_shape_is_an_error_not_an_empty_list() {
+        let row = PredictionRecord {
+            episode: "a.mcap".into(),
+            task: "t".into(),
+            step: 1,
+            phase: Phase::Pick,
+            key: "k".into(),
+            tcp: None,
+            fitness: 0.9,
+            demo: "d".into(),
+            expert: None,
+            message: None,
+            object_instance: None,
+            placement_instance: None,
+            choice_margin: None,
+            candidates: Vec::new(),
+        };
+        let batch = to_batch(&[row]).unwrap();
+        // As another tool might rewrite it: the list flattened to text.
+        let at = batch.schema().index_of("candidates").unwrap();
+        let mut columns = batch.columns().to_vec();
+        columns[at] = Arc::new(StringArray::from(vec!["d 0.9 0.004"]));
+        let mut fields: Vec<Field> = batch
+            .schema()
+            .fields()
+            .iter()
+            .map(|f| f.as_ref().clone())
+            .collect();
+        fields[at] = Field::new("candidates", DataType::Utf8, false);
+        let rewritten = RecordBatch::try_new(Arc::new(Schema::new(fields)), columns).unwrap();
+        let dir = std::env::temp_dir().join(format!("mp-pred-shape-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let f = dir.join("p.parquet");
+        crate::columns::write_atomic(&f, &dir.join(".p.tmp"), &rewritten, None).unwrap();
+        let err = read(&f).unwrap_err().to_string();
+        assert!(err.contains("candidates") && err.contains("p.parquet"), "{err}");
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }
