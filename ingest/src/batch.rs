@@ -27,8 +27,9 @@ pub enum BatchError {
     #[error(transparent)]
     Profile(#[from] ProfileError),
     /// A damaged recording fails for what the damage took away (the task,
-    /// the gripper): the damage is the cause.
-    #[error("{error}; the recording is damaged: {damage}")]
+    /// the gripper): the damage is the cause, so it comes first, naming
+    /// the file it is in (a bag's own storage file, too).
+    #[error("{damage}; so {error}")]
     Damaged { error: DemoError, damage: String },
     #[error(transparent)]
     Demo(#[from] DemoError),
@@ -145,13 +146,9 @@ impl Batch {
             self.now_ms,
         )
         .map_err(|error| match session.damage.first() {
-            // The input's own path is said once, before the whole line.
             Some(w) => BatchError::Damaged {
                 error,
-                damage: w
-                    .strip_prefix(&format!("{}: ", input.display()))
-                    .unwrap_or(w)
-                    .to_owned(),
+                damage: w.clone(),
             },
             None => error.into(),
         })?;
