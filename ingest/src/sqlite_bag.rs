@@ -79,12 +79,18 @@ pub fn is_zstd(path: &Path) -> bool {
 
 /// Whether the file at `path` begins with `magic`.
 fn starts_with(path: &Path, magic: &[u8]) -> bool {
+    head(path, magic.len()).is_some_and(|h| h == magic)
+}
+
+/// The file's first `n` bytes; `None` for a file shorter than that or
+/// one that cannot be read.
+fn head(path: &Path, n: usize) -> Option<Vec<u8>> {
     use std::io::Read;
-    let mut head = vec![0u8; magic.len()];
+    let mut bytes = vec![0u8; n];
     std::fs::File::open(path)
-        .and_then(|mut f| f.read_exact(&mut head))
-        .is_ok()
-        && head == magic
+        .and_then(|mut f| f.read_exact(&mut bytes))
+        .ok()
+        .map(|()| bytes)
 }
 
 /// A file-compressed bag's storage file (`bag_0.db3.zstd`,
@@ -201,14 +207,7 @@ fn beside(path: &Path, suffix: &str) -> PathBuf {
 /// Whether the database's header says WAL mode (its read and write
 /// format versions, bytes 18 and 19, are 2).
 fn in_wal_mode(path: &Path) -> bool {
-    use std::io::Read;
-    let mut head = [0u8; 20];
-    std::fs::File::open(path)
-        .and_then(|mut f| f.read_exact(&mut head))
-        .is_ok()
-        && head.starts_with(MAGIC)
-        && head[18] == 2
-        && head[19] == 2
+    head(path, 20).is_some_and(|h| h.starts_with(MAGIC) && h[18..20] == [2, 2])
 }
 
 /// An SQLite URI that opens `path` read-only and immutable (no locks, no
@@ -472,6 +471,17 @@ pub fn from_mcap(mcap_bytes: &[u8], out: &Path) -> Result<(), String> {
 mod tests {
     use super::*;
 
+    /// A fresh directory for test `name` and the path `file` in it,
+    /// holding [`recording`] as a Humble-layout `.db3` bag.
+    fn bag(name: &str, file: &str) -> (PathBuf, PathBuf) {
+        let dir = std::env::temp_dir().join(format!("mp-db3-{name}{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).expect("dir");
+        let db3 = dir.join(file);
+        from_mcap(&recording(), &db3).expect("db3");
+        (dir, db3)
+    }
+
     fn recording() -> Vec<u8> {
         let mut w = mcap::WriteOptions::new()
             .create(Cursor::new(Vec::new()))
@@ -500,11 +510,7 @@ mod tests {
 
     #[test]
     fn a_db3_bag_reads_as_its_mcap_in_time_order() {
-        let dir = std::env::temp_dir().join(format!("mp-db3-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).expect("dir");
-        let db3 = dir.join("bag_0.db3");
-        let _ = std::fs::remove_file(&db3);
-        from_mcap(&recording(), &db3).expect("db3");
+        let (dir, db3) = bag("", "bag_0.db3");
         assert_eq!(&std::fs::read(&db3).expect("read")[..16], MAGIC);
         let back = to_mcap(&db3, 1 << 20).expect("carried over");
         let got: Vec<(String, u64, Vec<u8>)> = mcap::MessageStream::new(&back)
@@ -536,11 +542,7 @@ mod tests {
 
     #[test]
     fn messages_a_damaged_bag_cannot_place_are_left_out_and_said() {
-        let dir = std::env::temp_dir().join(format!("mp-db3-lie-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).expect("dir");
-        let db3 = dir.join("lie.db3");
-        let _ = std::fs::remove_file(&db3);
-        from_mcap(&recording(), &db3).expect("db3");
+        let (dir, db3) = bag("lie-", "lie.db3");
         let db = Connection::open(&db3).expect("open");
         db.execute("UPDATE messages SET topic_id = 99 WHERE timestamp = 10", [])
             .expect("orphan");
@@ -604,12 +606,8 @@ mod tests {
 
     #[test]
     fn a_wal_mode_bag_is_read_without_files_beside_it() {
-        let dir = std::env::temp_dir().join(format!("mp-db3-wal-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).expect("dir");
         // A path SQLite's URIs must escape.
-        let db3 = dir.join("wal bag%#?.db3");
-        let _ = std::fs::remove_file(&db3);
-        from_mcap(&recording(), &db3).expect("db3");
+        let (dir, db3) = bag("wal-", "wal bag%#?.db3");
         let plain = to_mcap(&db3, 1 << 20).expect("rollback journal");
         let db = Connection::open(&db3).expect("open");
         let mode: String = db
@@ -633,11 +631,7 @@ mod tests {
 
     #[test]
     fn a_bag_being_recorded_in_wal_mode_is_read_with_its_journal() {
-        let dir = std::env::temp_dir().join(format!("mp-db3-rec-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).expect("dir");
-        let db3 = dir.join("recording.db3");
-        let _ = std::fs::remove_file(&db3);
-        from_mcap(&recording(), &db3).expect("db3");
+        let (dir, db3) = bag("rec-", "recording.db3");
         // The recorder, still open: WAL mode, nothing checkpointed, and a
         // fourth message only in the journal.
         let recorder = Connection::open(&db3).expect("open");
@@ -669,11 +663,7 @@ mod tests {
 
     #[test]
     fn a_bag_without_a_timestamp_index_is_read_in_time_order_without_a_sort() {
-        let dir = std::env::temp_dir().join(format!("mp-db3-noidx-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).expect("dir");
-        let db3 = dir.join("noindex.db3");
-        let _ = std::fs::remove_file(&db3);
-        from_mcap(&recording(), &db3).expect("db3");
+        let (dir, db3) = bag("noidx-", "noindex.db3");
         let indexed = to_mcap(&db3, 1 << 20).expect("indexed");
         let db = Connection::open(&db3).expect("open");
         // Out of time order in the table, and no index: another writer's.

@@ -251,6 +251,26 @@ mod tests {
     use super::*;
     use nalgebra::{Translation3, UnitQuaternion};
 
+    /// A pick row with `tcp` and nothing else of note.
+    fn pick(tcp: Option<Pose>) -> PredictionRecord {
+        PredictionRecord {
+            episode: "a.mcap".into(),
+            task: "t".into(),
+            step: 1,
+            phase: Phase::Pick,
+            key: "k".into(),
+            tcp,
+            fitness: 0.9,
+            demo: "d".into(),
+            expert: None,
+            message: None,
+            object_instance: None,
+            placement_instance: None,
+            choice_margin: None,
+            candidates: Vec::new(),
+        }
+    }
+
     #[test]
     fn predictions_round_trip_with_nulls() {
         let p = Pose::from_parts(
@@ -331,22 +351,7 @@ mod tests {
     fn a_pose_that_is_not_finite_is_never_written() {
         let mut bad = Pose::identity();
         bad.translation.vector.x = f64::NAN;
-        let row = PredictionRecord {
-            episode: "a.mcap".into(),
-            task: "t".into(),
-            step: 1,
-            phase: Phase::Pick,
-            key: "k".into(),
-            tcp: Some(bad),
-            fitness: 0.9,
-            demo: "d".into(),
-            expert: None,
-            message: None,
-            object_instance: None,
-            placement_instance: None,
-            choice_margin: None,
-            candidates: Vec::new(),
-        };
+        let row = pick(Some(bad));
         let dir = std::env::temp_dir().join(format!("mp-pred-nan-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         let f = dir.join("p.parquet");
@@ -358,22 +363,7 @@ mod tests {
 
     #[test]
     fn a_candidates_column_of_another_shape_is_an_error_not_an_empty_list() {
-        let row = PredictionRecord {
-            episode: "a.mcap".into(),
-            task: "t".into(),
-            step: 1,
-            phase: Phase::Pick,
-            key: "k".into(),
-            tcp: None,
-            fitness: 0.9,
-            demo: "d".into(),
-            expert: None,
-            message: None,
-            object_instance: None,
-            placement_instance: None,
-            choice_margin: None,
-            candidates: Vec::new(),
-        };
+        let row = pick(None);
         let batch = to_batch(&[row]).unwrap();
         // As another tool might rewrite it: the list flattened to text.
         let at = batch.schema().index_of("candidates").unwrap();
