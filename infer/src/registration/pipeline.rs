@@ -157,6 +157,77 @@ const UPRIGHT_TILT: f64 = 30.0;
 /// still win over it.
 const UPRIGHT_SLACK: f64 = 0.25;
 
+/// Normalised gray level by which a turned answer's print must agree
+/// better than the answer's own to win over it: more than the spread of
+/// right poses' disagreement (0.03-0.06). Measured: on the stereo rig
+/// without masks, a 2.5 cm block's quarter turns differ by 0.03-0.04,
+/// the colours its neighbours bleed onto it, and a turn on that evidence
+/// lost a stack; the turns of the own benchmark's square socket, told
+/// apart only by its texture, by 0.045-0.065; policy-dev's trays and
+/// plates by 0.06-0.14.
+const PRINT_MARGIN: f64 = 0.045;
+/// Voxels of score a quarter turn of the answer may cost more than the
+/// answer, as it is turned and before any refinement, to be refined.
+const PRINT_TURN_START: f64 = 1.0;
+/// Voxels of score the refined turn may cost more than the answer and
+/// still win on its print.
+const PRINT_TURN_SLACK: f64 = 0.25;
+
+/// A part whose shape is the same under quarter turns about the vertical
+/// (a square socket, a box) fits alike under each, and where the search
+/// brought only one of them to the answer, the print was never asked
+/// about the others. The turn of the answer (`best`, `up` in the source's
+/// stored frame) whose print agrees best, if its shape still fits, is
+/// refined; it wins where the shape cannot tell the two apart (see
+/// `decisive`) and the print agrees better by `PRINT_MARGIN`. Returns the
+/// winner, if one, and the ICP iterations spent.
+#[allow(clippy::too_many_arguments)]
+fn print_turn(
+    sj: &Level,
+    tj: &Level,
+    cfg: &RegistrationConfig,
+    up: &Vector3<f64>,
+    best: &Finished,
+    judge: &dyn Fn(&Pose) -> f64,
+    color_off: &dyn Fn(&Pose) -> Option<f64>,
+    refined: &dyn Fn(&Candidate) -> Finished,
+) -> (Option<Finished>, usize) {
+    let Some(before) = color_off(&best.pose) else {
+        return (None, 0);
+    };
+    let turned = quarter_turns(sj.points(), up)
+        .into_iter()
+        .map(|turn| best.pose * turn)
+        .filter(|p| judge(p) <= best.cost + PRINT_TURN_START * cfg.voxel)
+        .filter_map(|p| color_off(&p).map(|c| (p, c)))
+        .filter(|(_, c)| *c < before)
+        .min_by(|a, b| a.1.total_cmp(&b.1));
+    let Some((start, _)) = turned else {
+        return (None, 0);
+    };
+    let f = refined(&Candidate {
+        pose: start,
+        cost: judge(&start),
+        strategy: best.strategy,
+    });
+    let wins = f.cost <= best.cost + PRINT_TURN_SLACK * cfg.voxel
+        && decisive(sj, tj, &best.pose, &f.pose, cfg).is_none()
+        && color_off(&f.pose).is_some_and(|after| after < before - PRINT_MARGIN);
+    (wins.then_some(f), f.iterations)
+}
+
+/// The three quarter turns about the vertical `up` (in the source's
+/// frame) through the source's centre, as source-to-source poses.
+fn quarter_turns(src: &[[f32; 3]], up: &Vector3<f64>) -> [Pose; 3] {
+    let n = src.len().max(1) as f64;
+    let centre = src.iter().map(|p| super::v3(*p)).sum::<Vector3<f64>>() / n;
+    let axis = nalgebra::Unit::new_normalize(*up);
+    [1.0, 2.0, 3.0].map(|k| {
+        let q = nalgebra::UnitQuaternion::from_axis_angle(&axis, k * std::f64::consts::FRAC_PI_2);
+        Pose::from_parts(nalgebra::Translation3::from(centre - q * centre), q)
+    })
+}
+
 /// The symmetric refinement is kept unless it raises the score by more
 /// than this many voxels.
 const SYMMETRIC_SLACK: f64 = 0.1;
@@ -607,6 +678,13 @@ pub fn register_seeds(
             }
         }
     }
+    if let Some((us, _)) = up.as_ref()
+        && chosen.strategy != Strategy::None
+    {
+        let (turned, iterations) = print_turn(sj, tj, cfg, us, &best, &judge, &color_off, &refined);
+        icp_iterations += iterations;
+        best = turned.unwrap_or(best);
+    }
     let Finished {
         pose: transform,
         cost,
@@ -907,9 +985,6 @@ mod tests {
         assert!(ranking_cost(&s, &t, &shifted, &cfg) > cost + 1e-3);
     }
 
-    /// A 20 cm disc seen face on covers itself under any turn about its
-    /// axis, and under no tilt; a shift by half the disc is no symmetry
-    /// either.
     /// A mug (8 cm body, a 3 cm handle) as cameras at the given azimuths (degrees)
     /// see it: the points whose outward normal faces one of them, each
     /// with the direction toward that camera as its view hint.
@@ -1074,6 +1149,9 @@ mod tests {
         assert!(decisive(cube.level(1), cube.level(1), &still, &elsewhere, &cfg).is_some());
     }
 
+    /// A 20 cm disc seen face on covers itself under any turn about its
+    /// axis, and under no tilt; a shift by half the disc is no symmetry
+    /// either.
     #[test]
     fn a_disc_covers_itself_under_turns_about_its_axis_only() {
         let mut points = Vec::new();
@@ -1122,5 +1200,82 @@ mod tests {
             UnitQuaternion::identity(),
         );
         assert!(!covers_itself(level, &shifted, d), "shifted by half the disc");
+    }
+
+    /// A square socket (9 cm, 2 cm tall) with a dark face plate along one
+    /// axis (6 x 2.4 cm) fits its shape alike under every quarter turn,
+    /// and only the plate tells the half turns that are right from the
+    /// quarter turns that are not. Given the wrong quarter turn as the
+    /// answer, `print_turn` finds a right one; given a right one, it keeps
+    /// it.
+    #[test]
+    fn a_square_parts_print_tells_its_quarter_turns_apart() {
+        let (mut points, mut colors) = (Vec::new(), Vec::new());
+        let mut put = |p: [f32; 3], dark: bool| {
+            points.push(p);
+            colors.push(if dark { [40, 40, 40] } else { [235, 235, 225] });
+        };
+        for i in 0..=45 {
+            for j in 0..=45 {
+                let (u, v) = (i as f32 * 0.002 - 0.045, j as f32 * 0.002 - 0.045);
+                put([u, v, 0.02], u.abs() <= 0.03 && v.abs() <= 0.012);
+                if j <= 10 {
+                    let z = j as f32 * 0.002;
+                    for p in [[u, -0.045, z], [u, 0.045, z], [-0.045, u, z], [0.045, u, z]] {
+                        put(p, false);
+                    }
+                }
+            }
+        }
+        let socket = PointCloud {
+            points,
+            colors: Some(colors),
+            ..PointCloud::default()
+        };
+        let cfg = crate::policy::PolicyConfig::default().registration;
+        let placed = Pose::from_parts(
+            nalgebra::Translation3::new(0.1, -0.2, 0.0),
+            UnitQuaternion::from_axis_angle(&Vector3::z_axis(), 0.7),
+        );
+        let tgt = PreparedCloud::canonical(&socket, cfg.voxel, &cfg.normals, "demo").unwrap();
+        let src = PreparedCloud::new(
+            &socket.transformed(&placed),
+            cfg.voxel,
+            &cfg.normals,
+            None,
+            "observed",
+        )
+        .unwrap();
+        let (sj, tj) = (src.level(1), tgt.level(1));
+        // The vertical and the right answer in the clouds' stored frames.
+        let up = (
+            src.frame().rotation.inverse() * Vector3::z(),
+            tgt.frame().rotation.inverse() * Vector3::z(),
+        );
+        let right = tgt.frame().inverse() * placed.inverse() * src.frame();
+        let judge = |p: &Pose| shape_cost(sj, tj, p, &cfg);
+        let color_off = |p: &Pose| print_off(sj, tj, p, &cfg);
+        let tilt = |p: &Pose| (p.rotation * up.0).angle(&up.1);
+        let refined =
+            |c: &Candidate| finish(&src, &tgt, &cfg, c, Some(&up), false, &judge, &color_off, &tilt);
+        let answer = |pose: Pose| Finished {
+            pose,
+            cost: judge(&pose),
+            scale: 1.0,
+            strategy: Strategy::RansacIcp,
+            iterations: 0,
+        };
+        // Off a right answer by degrees, up to the plate's half turn.
+        let off = |p: &Pose| {
+            let deg = (right.inverse() * p).rotation.angle().to_degrees();
+            deg.min((180.0 - deg).abs())
+        };
+        let wrong = right * quarter_turns(sj.points(), &up.0)[0];
+        assert!(off(&wrong) > 89.0);
+        let (found, _) = print_turn(sj, tj, &cfg, &up.0, &answer(wrong), &judge, &color_off, &refined);
+        let found = found.expect("the print prefers a right turn");
+        assert!(off(&found.pose) < 1.0, "{:.1}° off", off(&found.pose));
+        let (kept, _) = print_turn(sj, tj, &cfg, &up.0, &answer(right), &judge, &color_off, &refined);
+        assert!(kept.is_none(), "a right answer is kept");
     }
 }
