@@ -146,9 +146,14 @@ fn choose(
 /// the levelling of a near-level pose ([`super::level::level`]), applied
 /// to one tipped over.
 fn stood_upright(pose: &Pose, up: &(Vector3<f64>, Vector3<f64>), src: &[[f32; 3]]) -> Pose {
-    let n = src.len().max(1) as f64;
-    let c = src.iter().map(|p| super::v3(*p)).sum::<Vector3<f64>>() / n;
+    let c = centre(src);
     super::level::level(pose, &up.0, &up.1, &c)
+}
+
+/// The points' centroid (the origin for none).
+fn centre(points: &[[f32; 3]]) -> Vector3<f64> {
+    let n = points.len().max(1) as f64;
+    points.iter().map(|p| super::v3(*p)).sum::<Vector3<f64>>() / n
 }
 
 /// Degrees a pose may tip the vertical by and still count as upright.
@@ -158,29 +163,34 @@ const UPRIGHT_TILT: f64 = 30.0;
 const UPRIGHT_SLACK: f64 = 0.25;
 
 /// Normalised gray level by which a turned answer's print must agree
-/// better than the answer's own to win over it: more than the spread of
-/// right poses' disagreement (0.03-0.06). Measured: on the stereo rig
+/// better than the answer's own to win over it: more than the width of
+/// the range right poses' disagreement spreads over (0.03-0.06). Measured: on the stereo rig
 /// without masks, a 2.5 cm block's quarter turns differ by 0.03-0.04,
 /// the colours its neighbours bleed onto it, and a turn on that evidence
 /// lost a stack; the turns of the own benchmark's square socket, told
 /// apart only by its texture, by 0.045-0.065; policy-dev's trays and
-/// plates by 0.06-0.14.
+/// plates by 0.06-0.14. The socket's low end is at the margin: a turn
+/// that misses it stays as the search left it, as before this stage.
 const PRINT_MARGIN: f64 = 0.045;
 /// Voxels of score a quarter turn of the answer may cost more than the
 /// answer, as it is turned and before any refinement, to be refined.
-const PRINT_TURN_START: f64 = 1.0;
+const PRINT_TURN_START_SLACK: f64 = 1.0;
 /// Voxels of score the refined turn may cost more than the answer and
 /// still win on its print.
 const PRINT_TURN_SLACK: f64 = 0.25;
 
 /// A part whose shape is the same under quarter turns about the vertical
-/// (a square socket, a box) fits alike under each, and where the search
-/// brought only one of them to the answer, the print was never asked
-/// about the others. The turn of the answer (`best`, `up` in the source's
-/// stored frame) whose print agrees best, if its shape still fits, is
-/// refined; it wins where the shape cannot tell the two apart (see
-/// `decisive`) and the print agrees better by `PRINT_MARGIN`. Returns the
-/// winner, if one, and the ICP iterations spent.
+/// (a square socket, a box, a tray; a plate under any turn) fits alike
+/// under each, and where the search brought only one of them to the
+/// answer, the print was never asked about the others. Of the answer's
+/// quarter turns (`best`, `up` in the source's stored frame, about the
+/// source's centroid: for a one-sided view only near the part's axis, and
+/// the slack below absorbs some of that) that score within
+/// `PRINT_TURN_START_SLACK` as they stand and whose print already agrees
+/// better, the best-agreeing is refined; it wins where the shape cannot
+/// tell the two apart (see `decisive`) and the print agrees better by
+/// `PRINT_MARGIN`. Returns the winner, if one, and the ICP iterations
+/// spent.
 #[allow(clippy::too_many_arguments)]
 fn print_turn(
     sj: &Level,
@@ -198,16 +208,17 @@ fn print_turn(
     let turned = quarter_turns(sj.points(), up)
         .into_iter()
         .map(|turn| best.pose * turn)
-        .filter(|p| judge(p) <= best.cost + PRINT_TURN_START * cfg.voxel)
-        .filter_map(|p| color_off(&p).map(|c| (p, c)))
-        .filter(|(_, c)| *c < before)
-        .min_by(|a, b| a.1.total_cmp(&b.1));
-    let Some((start, _)) = turned else {
+        .map(|p| (p, judge(&p)))
+        .filter(|(_, cost)| *cost <= best.cost + PRINT_TURN_START_SLACK * cfg.voxel)
+        .filter_map(|(p, cost)| color_off(&p).map(|c| (p, cost, c)))
+        .filter(|(.., c)| *c < before)
+        .min_by(|a, b| a.2.total_cmp(&b.2));
+    let Some((start, cost, _)) = turned else {
         return (None, 0);
     };
     let f = refined(&Candidate {
         pose: start,
-        cost: judge(&start),
+        cost,
         strategy: best.strategy,
     });
     let wins = f.cost <= best.cost + PRINT_TURN_SLACK * cfg.voxel
@@ -219,8 +230,7 @@ fn print_turn(
 /// The three quarter turns about the vertical `up` (in the source's
 /// frame) through the source's centre, as source-to-source poses.
 fn quarter_turns(src: &[[f32; 3]], up: &Vector3<f64>) -> [Pose; 3] {
-    let n = src.len().max(1) as f64;
-    let centre = src.iter().map(|p| super::v3(*p)).sum::<Vector3<f64>>() / n;
+    let centre = centre(src);
     let axis = nalgebra::Unit::new_normalize(*up);
     [1.0, 2.0, 3.0].map(|k| {
         let q = nalgebra::UnitQuaternion::from_axis_angle(&axis, k * std::f64::consts::FRAC_PI_2);
@@ -827,8 +837,7 @@ fn finish(
             && tilt(&transform) <= cfg.level_below.to_radians()
     });
     if let Some((us, ut)) = levelled {
-        let n = sj.points().len().max(1) as f64;
-        let centre = sj.points().iter().map(|p| super::v3(*p)).sum::<Vector3<f64>>() / n;
+        let centre = centre(sj.points());
         transform = super::level::level(&transform, us, ut, &centre);
         cost = judge(&transform);
     }
@@ -1275,6 +1284,10 @@ mod tests {
         let (found, _) = print_turn(sj, tj, &cfg, &up.0, &answer(wrong), &judge, &color_off, &refined);
         let found = found.expect("the print prefers a right turn");
         assert!(off(&found.pose) < 1.0, "{:.1}° off", off(&found.pose));
+        // And in the right place: the socket's centre where the truth puts it.
+        let c = nalgebra::Point3::from(centre(sj.points()));
+        let shift = (found.pose * c - right * c).norm();
+        assert!(shift < 1e-3, "{:.2} mm off", shift * 1e3);
         let (kept, _) = print_turn(sj, tj, &cfg, &up.0, &answer(right), &judge, &color_off, &refined);
         assert!(kept.is_none(), "a right answer is kept");
     }
