@@ -355,7 +355,7 @@ pub fn icp_level_tracked(
     let (mut prev_fit, mut prev_rmse) = (-1.0f64, -1.0f64);
     let n = src.points.len();
     let chunks = n.div_ceil(CHUNK);
-    let centroid = src.points.iter().map(|p| v3(*p)).sum::<Vector3<f64>>() / n.max(1) as f64;
+    let centroid = super::centre(src.points);
     let radius = src
         .points
         .iter()

@@ -218,6 +218,12 @@ pub(crate) fn v3(p: [f32; 3]) -> nalgebra::Vector3<f64> {
     nalgebra::Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64)
 }
 
+/// The points' centroid (the origin for none), summed in order in `f64`.
+pub(crate) fn centre(points: &[[f32; 3]]) -> nalgebra::Vector3<f64> {
+    let n = points.len().max(1) as f64;
+    points.iter().map(|p| v3(*p)).sum::<nalgebra::Vector3<f64>>() / n
+}
+
 pub(crate) fn check_voxel(voxel: f64) -> Result<(), RegistrationError> {
     if voxel.is_finite() && voxel > 0.0 {
         Ok(())

@@ -8,6 +8,7 @@ use mp_library::{PointCloud, Pose};
 use nalgebra::Vector3;
 use rayon::prelude::*;
 
+use super::centre;
 use super::correspondence::match_features;
 use super::evaluate::{Sides, color_disagreement, evaluate, truncated_chamfer};
 use super::icp::{IcpConfig, icp_level_tracked};
@@ -150,12 +151,6 @@ fn stood_upright(pose: &Pose, up: &(Vector3<f64>, Vector3<f64>), src: &[[f32; 3]
     super::level::level(pose, &up.0, &up.1, &c)
 }
 
-/// The points' centroid (the origin for none).
-fn centre(points: &[[f32; 3]]) -> Vector3<f64> {
-    let n = points.len().max(1) as f64;
-    points.iter().map(|p| super::v3(*p)).sum::<Vector3<f64>>() / n
-}
-
 /// Degrees a pose may tip the vertical by and still count as upright.
 const UPRIGHT_TILT: f64 = 30.0;
 /// Voxels of score an upright pose may cost more than a tipped one and
@@ -164,8 +159,9 @@ const UPRIGHT_SLACK: f64 = 0.25;
 
 /// Normalised gray level by which a turned answer's print must agree
 /// better than the answer's own to win over it: more than the width of
-/// the range right poses' disagreement spreads over (0.03-0.06). Measured: on the stereo rig
-/// without masks, a 2.5 cm block's quarter turns differ by 0.03-0.04,
+/// the range right poses' disagreement spreads over (0.03-0.06).
+/// Measured: on the stereo rig without masks, a 2.5 cm block's quarter
+/// turns differ by 0.03-0.04,
 /// the colours its neighbours bleed onto it, and a turn on that evidence
 /// lost a stack; the turns of the own benchmark's square socket, told
 /// apart only by its texture, by 0.045-0.065; policy-dev's trays and

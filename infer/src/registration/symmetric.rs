@@ -166,7 +166,7 @@ pub fn refine_symmetric(
             iterations: 0,
         };
     }
-    let c = sp.iter().map(|p| v3(*p)).sum::<Vector3<f64>>() / n as f64;
+    let c = super::centre(sp);
     let mut m = Similarity {
         r: init.rotation,
         s: 1.0,
