@@ -27,6 +27,9 @@ pub struct Defects {
     pub flying_pixels: bool,
     /// Active stereo depth instead of the time-of-flight noise model.
     pub stereo: Option<crate::stereo::Stereo>,
+    /// Exposure and white balance per camera and episode, up to this share
+    /// off (0: every camera sees the scene's true colours).
+    pub lighting: f64,
 }
 
 impl Defects {
@@ -59,6 +62,27 @@ pub fn miscalibrate(pose: &Pose, metres: f64, degrees: f64, rng: &mut Rng) -> Po
     // The error is in the camera's own frame, as a hand-eye or extrinsic
     // calibration error is: it turns the camera about its optical centre.
     *pose * Pose::from_parts(Translation3::from(shift), turn)
+}
+
+/// One camera's exposure and white balance in one episode: per channel,
+/// the gain its colours are recorded with. Auto exposure and auto white
+/// balance settle differently per camera and per scene, so a demo's part
+/// and the same part in a test (or in the camera beside) differ in colour
+/// by a common gain, up to `share` off in exposure and a third of that per
+/// channel, with bright surfaces clipped.
+pub fn camera_gains(share: f64, rng: &mut Rng) -> [f64; 3] {
+    let exposure = rng.range(-share, share).exp();
+    let balance = share / 3.0;
+    [0, 1, 2].map(|_| exposure * rng.range(-balance, balance).exp())
+}
+
+/// `color` as recorded by a camera of these gains.
+pub fn expose(color: &mut [[u8; 3]], gains: [f64; 3]) {
+    for px in color {
+        for (c, g) in px.iter_mut().zip(gains) {
+            *c = (*c as f64 * g).round().clamp(0.0, 255.0) as u8;
+        }
+    }
 }
 
 /// Instance labels spilled across boundaries, as a learned segmenter does:
@@ -116,6 +140,33 @@ mod tests {
         let d = p.inverse() * q;
         assert!((d.translation.vector.norm() - 0.002).abs() < 1e-12);
         assert!((d.rotation.angle().to_degrees() - 0.3).abs() < 1e-9);
+    }
+
+    #[test]
+    fn a_cameras_gains_stay_within_the_asked_share_and_clip() {
+        let mut rng = Rng::new(5);
+        let (mut lo, mut hi) = (f64::MAX, f64::MIN);
+        for _ in 0..200 {
+            let g = camera_gains(0.3, &mut rng);
+            for k in g {
+                lo = lo.min(k);
+                hi = hi.max(k);
+            }
+            // The channels share the exposure; white balance parts them
+            // by at most 2 × 0.1 in log gain.
+            let spread = g.iter().map(|k| k.ln()).fold(f64::MIN, f64::max)
+                - g.iter().map(|k| k.ln()).fold(f64::MAX, f64::min);
+            assert!(spread <= 0.2 + 1e-12, "white balance {spread}");
+        }
+        assert!(
+            lo >= (-0.4f64).exp() - 1e-12 && hi <= 0.4f64.exp() + 1e-12,
+            "{lo}..{hi}"
+        );
+        assert!(lo < 0.8 && hi > 1.25, "the draws cover the range: {lo}..{hi}");
+        let mut px = [[200u8, 100, 0], [10, 20, 30]];
+        expose(&mut px, [1.5, 0.5, 2.0]);
+        assert_eq!(px, [[255, 50, 0], [15, 10, 60]]);
+        assert_eq!(camera_gains(0.0, &mut rng), [1.0; 3]);
     }
 
     #[test]

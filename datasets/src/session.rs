@@ -355,6 +355,12 @@ fn record(
     // A miscalibrated rig records its cameras where it believes they are;
     // they render from where they are.
     let mut calib_rng = Rng::new(seed ^ 0xCA11_B8A7_E000_0001);
+    // Each camera's exposure and white balance, from its own stream.
+    let mut light_rng = Rng::new(seed ^ 0x0119_47E5_0000_0001);
+    let gains: Vec<[f64; 3]> = cameras
+        .iter()
+        .map(|_| defects::camera_gains(opts.defects.lighting, &mut light_rng))
+        .collect();
     let statics: Vec<(String, Pose)> = cameras
         .iter()
         .map(|c| {
@@ -566,6 +572,9 @@ fn record(
                         camera_seed,
                         &mut srng,
                     );
+                }
+                if opts.defects.lighting > 0.0 {
+                    defects::expose(&mut frame.color, gains[c]);
                 }
                 if opts.defects.mask_bleed > 0.0 {
                     let mut brng = Rng::new(frng.next_u64() ^ 0xB1EE_D000);

@@ -123,6 +123,12 @@ enum Command {
         /// scene is otherwise the one the seed draws without it.
         #[arg(long, value_name = "F", default_value_t = 0.0)]
         size_jitter: f64,
+        /// Record each camera with its own exposure and white balance, drawn
+        /// per episode: up to F off in exposure (gain e^±F) and F/3 per
+        /// channel, bright surfaces clipped, as auto exposure and white
+        /// balance settle on a real rig (at most 1). Example: --lighting 0.3
+        #[arg(long, value_name = "F", default_value_t = 0.0)]
+        lighting: f64,
         /// Record image_transport's compressed topics instead of raw images:
         /// jpeg colour at quality 90 on <cam>/color/image_raw/compressed,
         /// png masks on <cam>/mask/compressed, and compressed_depth's png
@@ -267,11 +273,15 @@ fn main() -> anyhow::Result<()> {
             flying_pixels,
             stereo_depth,
             size_jitter,
+            lighting,
             compressed,
             foxglove,
         } => {
             if !(0.0..=10.0).contains(&mask_bleed) {
                 anyhow::bail!("--mask-bleed must be 0 to 10 pixels, got {mask_bleed}");
+            }
+            if !(0.0..=1.0).contains(&lighting) {
+                anyhow::bail!("--lighting must be 0 to 1, got {lighting}");
             }
             let t = mp_datasets::tasks::task(&task).ok_or_else(|| {
                 anyhow::anyhow!("unknown task '{task}'; `mp-datasets list` shows the tasks")
@@ -300,6 +310,7 @@ fn main() -> anyhow::Result<()> {
                     mask_bleed,
                     flying_pixels,
                     stereo: stereo_depth.then(mp_datasets::stereo::Stereo::default),
+                    lighting,
                 },
                 size_jitter,
                 compressed,

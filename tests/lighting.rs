@@ -1,0 +1,80 @@
+//! `mp-datasets generate --lighting`: each camera records the scene under
+//! its own exposure and white balance, and nothing else in the session
+//! moves (the same depth, masks and poses as without it), so a policy's
+//! loss under it is the colours' alone.
+
+use mp_datasets::defects::Defects;
+use mp_datasets::session::{Options, generate};
+use mp_ingest::clouds::observe_frames;
+use mp_ingest::demos::observation_times;
+use mp_ingest::{Profile, Session, keyframes};
+
+fn frames(lighting: f64, dir: &std::path::Path) -> Vec<mp_ingest::clouds::CameraFrame> {
+    let _ = std::fs::remove_dir_all(dir);
+    let task = mp_datasets::tasks::task("mug-on-coaster").unwrap();
+    let opts = Options {
+        width: 160,
+        height: 128,
+        defects: Defects {
+            lighting,
+            ..Defects::default()
+        },
+        ..Options::default()
+    };
+    let log = generate(&task, 4, &opts, dir).unwrap();
+    let profile = Profile::default();
+    let s = Session::open(&log, &profile).unwrap();
+    let (steps, _) = keyframes(&s, &profile).unwrap();
+    let times = observation_times(&s, &steps);
+    let (_, mut frames) = observe_frames(&s, &profile, &times[..1], 0.004, &mut Vec::new());
+    let _ = std::fs::remove_dir_all(dir);
+    frames.remove(0)
+}
+
+#[test]
+fn a_lit_session_differs_from_the_plain_one_in_each_cameras_colour_gains_alone() {
+    let root = std::path::Path::new(env!("CARGO_TARGET_TMPDIR"));
+    let plain = frames(0.0, &root.join("lighting-plain"));
+    let lit = frames(0.3, &root.join("lighting-lit"));
+    assert_eq!(plain.len(), 3);
+    let mut per_camera = Vec::new();
+    for (p, l) in plain.iter().zip(&lit) {
+        assert_eq!(p.camera, l.camera);
+        assert_eq!(p.depth, l.depth, "{}: depth moved", p.camera);
+        assert_eq!(p.ids, l.ids, "{}: ids moved", p.camera);
+        assert_eq!(p.pose, l.pose, "{}: pose moved", p.camera);
+        let (pc, lc) = (p.rgb.as_ref().unwrap(), l.rgb.as_ref().unwrap());
+        // Each channel's gain, from the pixels neither dark nor clipped.
+        let gain = [0, 1, 2].map(|k| {
+            let mut r: Vec<f64> = pc
+                .iter()
+                .zip(lc)
+                .filter(|(a, b)| a[k] >= 40 && b[k] < 250)
+                .map(|(a, b)| b[k] as f64 / a[k] as f64)
+                .collect();
+            r.sort_by(f64::total_cmp);
+            let g = r[r.len() / 2];
+            // One gain for the whole image: every pixel within rounding.
+            let off = r.iter().filter(|x| (*x - g).abs() > 0.02).count();
+            assert!(
+                off * 100 <= r.len(),
+                "{}: channel {k} is not one gain ({off} of {})",
+                p.camera,
+                r.len()
+            );
+            g
+        });
+        assert!(
+            gain.iter().all(|g| (0.6..=1.6).contains(g)),
+            "{}: {gain:?}",
+            p.camera
+        );
+        per_camera.push(gain);
+    }
+    // Cameras settle apart: the three do not share one exposure.
+    let spread = |k: usize| {
+        let v: Vec<f64> = per_camera.iter().map(|g| g[k]).collect();
+        v.iter().cloned().fold(f64::MIN, f64::max) - v.iter().cloned().fold(f64::MAX, f64::min)
+    };
+    assert!((0..3).any(|k| spread(k) > 0.05), "{per_camera:?}");
+}
