@@ -1,7 +1,8 @@
 //! `mp-datasets generate --lighting`: each camera records the scene under
 //! its own exposure and white balance, and nothing else in the session
 //! moves (the same depth, masks and poses as without it), so a policy's
-//! loss under it is the colours' alone.
+//! loss under it is the colours' alone; and the front end brings the
+//! cameras back to one exposure.
 
 use mp_datasets::defects::Defects;
 use mp_datasets::session::{Options, generate};
@@ -32,7 +33,7 @@ fn frames(lighting: f64, dir: &std::path::Path) -> Vec<mp_ingest::clouds::Camera
 }
 
 #[test]
-fn a_lit_session_differs_from_the_plain_one_in_each_cameras_colour_gains_alone() {
+fn a_lit_session_differs_in_colour_alone_and_its_cameras_are_brought_to_one_exposure() {
     let root = std::path::Path::new(env!("CARGO_TARGET_TMPDIR"));
     let plain = frames(0.0, &root.join("lighting-plain"));
     let lit = frames(0.3, &root.join("lighting-lit"));
@@ -71,10 +72,18 @@ fn a_lit_session_differs_from_the_plain_one_in_each_cameras_colour_gains_alone()
         );
         per_camera.push(gain);
     }
-    // Cameras settle apart: the three do not share one exposure.
-    let spread = |k: usize| {
+    // The front end brings the cameras to one exposure (ingest's
+    // `exposure`): each channel's gain is now one for the rig. Recorded,
+    // the three differed by up to 20 % (`MP_FRONT` without `exposure`).
+    for k in 0..3 {
         let v: Vec<f64> = per_camera.iter().map(|g| g[k]).collect();
-        v.iter().cloned().fold(f64::MIN, f64::max) - v.iter().cloned().fold(f64::MAX, f64::min)
-    };
-    assert!((0..3).any(|k| spread(k) > 0.05), "{per_camera:?}");
+        let spread = v.iter().cloned().fold(f64::MIN, f64::max) - v.iter().cloned().fold(f64::MAX, f64::min);
+        assert!(spread < 0.015, "channel {k}: {per_camera:?}");
+    }
+    // Only their disagreement is taken out: the scene's own exposure,
+    // common to the cameras, stays.
+    assert!(
+        per_camera[0].iter().any(|g| (g - 1.0).abs() > 0.05),
+        "{per_camera:?}"
+    );
 }

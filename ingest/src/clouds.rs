@@ -135,6 +135,9 @@ pub struct FrontEnd {
     /// it brought the cameras from 4-15 mm of disagreement to 1-6 mm, yet
     /// the policy's score did not rise (docs/benchmarks.md).
     pub slide: bool,
+    /// The cameras' colours brought to one exposure and white balance
+    /// ([`crate::exposure`]).
+    pub exposure: bool,
     pub depth: bool,
     /// The spread band found (stereo cameras) and left out of the cameras'
     /// alignment.
@@ -153,6 +156,7 @@ impl Default for FrontEnd {
             align: true,
             thin: true,
             slide: false,
+            exposure: true,
             depth: true,
             edges: true,
             trim: false,
@@ -168,6 +172,7 @@ impl FrontEnd {
         align: false,
         thin: false,
         slide: false,
+        exposure: false,
         depth: false,
         edges: false,
         trim: false,
@@ -176,7 +181,7 @@ impl FrontEnd {
     };
 
     /// All stages, unless the environment variable `MP_FRONT` names the
-    /// ones to run ("temporal,align,slide,thin,depth,edges,trim,cross,prune", or "none"): a diagnostic
+    /// ones to run ("temporal,align,slide,exposure,thin,depth,edges,trim,cross,prune", or "none"): a diagnostic
     /// switch for measuring what each is worth on a rig.
     pub fn from_env() -> Self {
         let Ok(v) = std::env::var("MP_FRONT") else {
@@ -188,6 +193,7 @@ impl FrontEnd {
             align: on("align"),
             thin: on("thin"),
             slide: on("slide"),
+            exposure: on("exposure"),
             depth: on("depth"),
             edges: on("edges"),
             trim: on("trim"),
@@ -494,6 +500,11 @@ pub fn fuse_views(views: &mut [View], profile: &Profile, voxel: f64, front: &Fro
     }
     if front.slide {
         crate::silhouette::align(views);
+    }
+    // On the aligned poses, so that two cameras' readings of one point
+    // are compared.
+    if front.exposure {
+        crate::exposure::balance(views);
     }
     if front.thin {
         crate::thin::recover(views, &spreading);

@@ -16,6 +16,8 @@
 //! - [`batch`]: a batch of recordings into the library, one input at a time.
 //! - [`alignment`]: the cameras' relative extrinsics refined on the scene
 //!   they share.
+//! - [`exposure`]: the cameras' colours brought to one exposure and white
+//!   balance on the surfaces they share.
 //! - [`silhouette`]: the cameras' slide along the table, from the parts'
 //!   masks.
 //! - [`grid`]: a hash grid for fixed-radius neighbours.
@@ -40,6 +42,7 @@ pub mod batch;
 pub mod cdr;
 pub mod clouds;
 pub mod demos;
+pub mod exposure;
 pub mod foxglove;
 pub mod grid;
 pub mod gripper_mesh;
