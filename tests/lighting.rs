@@ -6,11 +6,11 @@
 
 use mp_datasets::defects::Defects;
 use mp_datasets::session::{Options, generate};
-use mp_ingest::clouds::observe_frames;
+use mp_ingest::clouds::{FrontEnd, observe_frames_with};
 use mp_ingest::demos::observation_times;
 use mp_ingest::{Profile, Session, keyframes};
 
-fn frames(lighting: f64, dir: &std::path::Path) -> Vec<mp_ingest::clouds::CameraFrame> {
+fn frames(lighting: f64, front: &FrontEnd, dir: &std::path::Path) -> Vec<mp_ingest::clouds::CameraFrame> {
     let _ = std::fs::remove_dir_all(dir);
     let task = mp_datasets::tasks::task("mug-on-coaster").unwrap();
     let opts = Options {
@@ -27,19 +27,17 @@ fn frames(lighting: f64, dir: &std::path::Path) -> Vec<mp_ingest::clouds::Camera
     let s = Session::open(&log, &profile).unwrap();
     let (steps, _) = keyframes(&s, &profile).unwrap();
     let times = observation_times(&s, &steps);
-    let (_, mut frames) = observe_frames(&s, &profile, &times[..1], 0.004, &mut Vec::new());
+    let (_, mut frames) = observe_frames_with(&s, &profile, &times[..1], 0.004, front, &mut Vec::new());
     let _ = std::fs::remove_dir_all(dir);
     frames.remove(0)
 }
 
-#[test]
-fn a_lit_session_differs_in_colour_alone_and_its_cameras_are_brought_to_one_exposure() {
-    let root = std::path::Path::new(env!("CARGO_TARGET_TMPDIR"));
-    let plain = frames(0.0, &root.join("lighting-plain"));
-    let lit = frames(0.3, &root.join("lighting-lit"));
+/// Each camera's gain per channel of `lit` over `plain`, checking that
+/// nothing but the colours moved and that each channel is one gain.
+fn gains(plain: &[mp_ingest::clouds::CameraFrame], lit: &[mp_ingest::clouds::CameraFrame]) -> Vec<[f64; 3]> {
     assert_eq!(plain.len(), 3);
     let mut per_camera = Vec::new();
-    for (p, l) in plain.iter().zip(&lit) {
+    for (p, l) in plain.iter().zip(lit) {
         assert_eq!(p.camera, l.camera);
         assert_eq!(p.depth, l.depth, "{}: depth moved", p.camera);
         assert_eq!(p.ids, l.ids, "{}: ids moved", p.camera);
@@ -72,18 +70,41 @@ fn a_lit_session_differs_in_colour_alone_and_its_cameras_are_brought_to_one_expo
         );
         per_camera.push(gain);
     }
-    // The front end brings the cameras to one exposure (ingest's
-    // `exposure`): each channel's gain is now one for the rig. Recorded,
-    // the three differed by up to 20 % (`MP_FRONT` without `exposure`).
-    for k in 0..3 {
-        let v: Vec<f64> = per_camera.iter().map(|g| g[k]).collect();
-        let spread = v.iter().cloned().fold(f64::MIN, f64::max) - v.iter().cloned().fold(f64::MAX, f64::min);
-        assert!(spread < 0.015, "channel {k}: {per_camera:?}");
-    }
+    per_camera
+}
+
+/// The largest spread of one channel's gain across the cameras.
+fn spread(per_camera: &[[f64; 3]]) -> f64 {
+    (0..3)
+        .map(|k| {
+            let v: Vec<f64> = per_camera.iter().map(|g| g[k]).collect();
+            v.iter().cloned().fold(f64::MIN, f64::max) - v.iter().cloned().fold(f64::MAX, f64::min)
+        })
+        .fold(0.0, f64::max)
+}
+
+#[test]
+fn a_lit_session_differs_in_colour_alone_and_its_cameras_are_brought_to_one_exposure() {
+    let root = std::path::Path::new(env!("CARGO_TARGET_TMPDIR"));
+    // As recorded: the cameras settle apart.
+    let raw = FrontEnd {
+        exposure: false,
+        ..FrontEnd::default()
+    };
+    let recorded = gains(
+        &frames(0.0, &raw, &root.join("lighting-plain-raw")),
+        &frames(0.3, &raw, &root.join("lighting-lit-raw")),
+    );
+    assert!(spread(&recorded) > 0.05, "{recorded:?}");
+    // Through the front end (ingest's `exposure`), each channel's gain is
+    // one for the rig.
+    let front = FrontEnd::default();
+    let balanced = gains(
+        &frames(0.0, &front, &root.join("lighting-plain")),
+        &frames(0.3, &front, &root.join("lighting-lit")),
+    );
+    assert!(spread(&balanced) < 0.015, "{balanced:?}");
     // Only their disagreement is taken out: the scene's own exposure,
     // common to the cameras, stays.
-    assert!(
-        per_camera[0].iter().any(|g| (g - 1.0).abs() > 0.05),
-        "{per_camera:?}"
-    );
+    assert!(balanced[0].iter().any(|g| (g - 1.0).abs() > 0.05), "{balanced:?}");
 }

@@ -329,6 +329,19 @@ pub fn observe_frames(
     (clouds, frames)
 }
 
+/// [`observe_frames`] with a chosen set of front-end stages.
+pub fn observe_frames_with(
+    session: &Session,
+    profile: &Profile,
+    times: &[Nanos],
+    voxel: f64,
+    front: &FrontEnd,
+    warnings: &mut Vec<String>,
+) -> (Vec<BTreeMap<u32, PointCloud>>, Vec<Vec<CameraFrame>>) {
+    let (clouds, frames, _) = observed(session, profile, times, voxel, front, warnings, true);
+    (clouds, frames)
+}
+
 /// Per time: the clouds by instance, the cameras' frames (when kept) and
 /// the split of an unmasked scene.
 type Observed = (Vec<BTreeMap<u32, PointCloud>>, Vec<Vec<CameraFrame>>, Vec<Split>);

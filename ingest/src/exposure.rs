@@ -14,18 +14,21 @@
 //! table, the parts) gives it, and a least-squares solve over the pairs
 //! gives each camera's gain. Only the cameras' disagreement is
 //! observable, not the rig's exposure as a whole, so the mean gain is
-//! kept. Cameras that agree within [`SAME`] are left as recorded, so a rig
-//! of matched cameras reads as before.
+//! kept. Cameras that agree within [`MATCHED`] are left as recorded, so a
+//! rig of matched cameras reads as before. The gains are read anew at
+//! every observation, from what that scene shows.
 
 use nalgebra::{DMatrix, DVector};
 
 use crate::perception::View;
 
-/// Pixel stride of the points compared.
+/// Pixel stride of the points compared: every third pixel still gives
+/// thousands of shared points per pair at 320 × 240, at a third of the
+/// cost.
 const STRIDE: usize = 3;
-/// Two readings this close (metres, along the other camera's ray) are of
-/// one surface point.
-const SURFACE: f32 = 0.004;
+/// A point and the other camera's reading at its pixel this close in
+/// that camera's depth (metres) are one surface point, not an occluder.
+const SAME_POINT: f32 = 0.004;
 /// Shared points below which a pair of cameras says nothing.
 const MIN_SHARED: usize = 200;
 /// Channel values outside these are too dark to hold a ratio or clipped.
@@ -34,10 +37,10 @@ const BRIGHT: u8 = 240;
 /// Log gains under this, on every camera and channel, are a matched rig:
 /// what the cameras' own views of one surface differ by (its texture
 /// sampled at other pixels, the noise) when their gains are equal.
-const SAME: f64 = 0.04;
+const MATCHED: f64 = 0.04;
 /// Log gains over this are not an exposure (a factor of e): the views
 /// disagree for another reason, and are left as recorded.
-const MAX: f64 = 1.0;
+const MAX_LOG_GAIN: f64 = 1.0;
 
 /// Median log ratios per channel of `a`'s colours over `b`'s at the points
 /// both see, if they share enough.
@@ -51,7 +54,7 @@ fn pair_ratio(a: &View, b: &View) -> Option<[f64; 3]> {
         let (Some(&zb), Some(x), Some(y)) = (b.depth.get(j), ca.get(i), cb.get(j)) else {
             continue;
         };
-        if zb <= 0.0 || (zb - zp).abs() > SURFACE {
+        if zb <= 0.0 || (zb - zp).abs() > SAME_POINT {
             continue;
         }
         if (0..3).any(|k| !(DARK..=BRIGHT).contains(&x[k]) || !(DARK..=BRIGHT).contains(&y[k])) {
@@ -71,17 +74,19 @@ fn pair_ratio(a: &View, b: &View) -> Option<[f64; 3]> {
 }
 
 /// Each camera's log gain per channel against the rig's mean, from the
-/// pairs that share points; `None` where the cameras are not linked by
-/// shared points into one rig.
+/// pairs that share points. A camera without colours has none to balance
+/// (its gain is left at zero) and no say in the others'. `None` where the
+/// coloured cameras are not linked by shared points into one rig.
 pub fn gains(views: &[View]) -> Option<Vec<[f64; 3]>> {
-    let n = views.len();
+    let coloured: Vec<usize> = (0..views.len()).filter(|&i| views[i].rgb.is_some()).collect();
+    let n = coloured.len();
     if n < 2 {
         return None;
     }
     let mut pairs = Vec::new();
     for a in 0..n {
         for b in a + 1..n {
-            if let Some(d) = pair_ratio(&views[a], &views[b]) {
+            if let Some(d) = pair_ratio(&views[coloured[a]], &views[coloured[b]]) {
                 pairs.push((a, b, d));
             }
         }
@@ -109,17 +114,17 @@ pub fn gains(views: &[View]) -> Option<Vec<[f64; 3]>> {
         m[(a, b)] -= 1.0;
         m[(b, a)] -= 1.0;
     }
-    let lu = m.lu();
-    let mut out = vec![[0.0; 3]; n];
+    let chol = m.cholesky()?;
+    let mut out = vec![[0.0; 3]; views.len()];
     for k in 0..3 {
         let mut rhs = DVector::<f64>::zeros(n);
         for &(a, b, d) in &pairs {
             rhs[a] += d[k];
             rhs[b] -= d[k];
         }
-        let l = lu.solve(&rhs)?;
-        for (o, x) in out.iter_mut().zip(l.iter()) {
-            o[k] = *x;
+        let l = chol.solve(&rhs);
+        for (&i, x) in coloured.iter().zip(l.iter()) {
+            out[i][k] = *x;
         }
     }
     Some(out)
@@ -132,7 +137,7 @@ pub fn gains(views: &[View]) -> Option<Vec<[f64; 3]>> {
 pub fn balance(views: &mut [View]) -> Option<Vec<[f64; 3]>> {
     let g = gains(views)?;
     let worst = g.iter().flatten().fold(0.0f64, |m, x| m.max(x.abs()));
-    if !(SAME..=MAX).contains(&worst) {
+    if !(MATCHED..=MAX_LOG_GAIN).contains(&worst) {
         return None;
     }
     for (v, l) in views.iter_mut().zip(&g) {
@@ -210,6 +215,34 @@ mod tests {
                 .fold((255u8, 0u8), |(lo, hi), c| (lo.min(c[k]), hi.max(c[k])));
             assert!((hi as f64) <= (lo as f64) * 1.03 + 1.0, "channel {k}: {red:?}");
         }
+    }
+
+    #[test]
+    fn a_camera_without_colours_is_left_out_and_unlinked_or_wild_gains_change_nothing() {
+        let recorded = [[1.25, 1.2, 1.1], [0.85, 0.9, 1.0], [1.0, 0.95, 0.8]];
+        // Without the third camera's colours the other two are balanced
+        // between themselves.
+        let mut views = coloured(&recorded);
+        views[2].rgb = None;
+        let g = balance(&mut views).expect("two cameras still share the table");
+        assert_eq!(g[2], [0.0; 3]);
+        let want = (1.25f64 / 0.85).ln() / 2.0;
+        assert!((g[0][0] - want).abs() < 0.02, "{g:?}");
+        // A camera that sees none of what the others see links nothing.
+        let mut views = coloured(&recorded);
+        views[1].pose =
+            mp_library::Pose::from_parts(nalgebra::Translation3::new(5.0, 5.0, 0.4), views[1].pose.rotation);
+        let before: Vec<_> = views.iter().map(|v| v.rgb.clone()).collect();
+        assert!(gains(&views).is_none());
+        assert!(balance(&mut views).is_none());
+        assert_eq!(before, views.iter().map(|v| v.rgb.clone()).collect::<Vec<_>>());
+        // Gains past a factor of e are not an exposure: left as recorded
+        // (a camera at a fifth of the others' is 1.07 under their mean).
+        let mut views = coloured(&[[1.0; 3], [0.2; 3], [1.0; 3]]);
+        let before: Vec<_> = views.iter().map(|v| v.rgb.clone()).collect();
+        assert!(gains(&views).is_some_and(|g| g.iter().flatten().any(|x| x.abs() > 1.0)));
+        assert!(balance(&mut views).is_none());
+        assert_eq!(before, views.iter().map(|v| v.rgb.clone()).collect::<Vec<_>>());
     }
 
     #[test]
