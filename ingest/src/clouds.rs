@@ -317,16 +317,7 @@ pub fn observe_frames(
     voxel: f64,
     warnings: &mut Vec<String>,
 ) -> (Vec<BTreeMap<u32, PointCloud>>, Vec<Vec<CameraFrame>>) {
-    let (clouds, frames, _) = observed(
-        session,
-        profile,
-        times,
-        voxel,
-        &FrontEnd::from_env(),
-        warnings,
-        true,
-    );
-    (clouds, frames)
+    observe_frames_with(session, profile, times, voxel, &FrontEnd::from_env(), warnings)
 }
 
 /// [`observe_frames`] with a chosen set of front-end stages.
