@@ -108,3 +108,48 @@ fn a_lit_session_differs_in_colour_alone_and_its_cameras_are_brought_to_one_expo
     // common to the cameras, stays.
     assert!(balanced[0].iter().any(|g| (g - 1.0).abs() > 0.05), "{balanced:?}");
 }
+
+/// A scene lit anew since its demo (`--scene-exposure`: one gain for all
+/// its cameras), recorded without masks: the identity reads each part's
+/// colour through the pair's one exposure, so the charger is told from a
+/// teal toy of its size that comes out nearer in RGB (test seed 103 on
+/// main before it: the pick went 276 mm off, onto the toy), and its socket
+/// from a look-alike (seed 105: refused, margin 0.025).
+#[test]
+fn a_scene_lit_anew_since_its_demo_is_told_apart_by_its_parts_together() {
+    let root = std::path::Path::new(env!("CARGO_TARGET_TMPDIR")).join("lighting-scene");
+    let _ = std::fs::remove_dir_all(&root);
+    let task = mp_datasets::tasks::task("plug-charger").unwrap();
+    let opts = Options {
+        no_masks: true,
+        defects: Defects {
+            scene_exposure: 0.6,
+            ..Defects::default()
+        },
+        ..Options::default()
+    };
+    let profile = Profile::default();
+    let demo = generate(&task, 0, &opts, &root.join("demo")).unwrap();
+    let s = Session::open(&demo, &profile).unwrap();
+    let name = demo.display().to_string();
+    let samples = mp_ingest::demos::demonstration(&s, &profile, None, &name, &name, 0)
+        .unwrap()
+        .samples;
+    let cfg = mp_infer::policy::PolicyConfig::default();
+    let bank = mp_infer::policy::DemoBank::new(samples, &cfg);
+    for seed in [103, 105] {
+        let test = generate(&task, seed, &opts, &root.join("test")).unwrap();
+        let ep = mp_cli::infer_log(&test, &profile, &bank, &cfg, None).unwrap();
+        assert_eq!(ep.predictions.len(), 3, "seed {seed}");
+        for p in &ep.predictions {
+            let (Some(tcp), Some(expert)) = (p.tcp, p.expert) else {
+                panic!("seed {seed} {:?}: {:?}", p.phase, p.error)
+            };
+            // The charger turns a half turn into its socket alike, so the
+            // position is the test: a distractor is centimetres away.
+            let off = (tcp.translation.vector - expert.translation.vector).norm();
+            assert!(off < 0.01, "seed {seed} {:?}: {:.1} mm", p.phase, off * 1e3);
+        }
+    }
+    let _ = std::fs::remove_dir_all(&root);
+}

@@ -30,6 +30,9 @@ pub struct Defects {
     /// Exposure and white balance per camera and episode, up to this share
     /// off (0: every camera sees the scene's true colours).
     pub lighting: f64,
+    /// The scene's exposure, one gain for all its cameras, up to this
+    /// share off per episode (0: as the scene is lit for every episode).
+    pub scene_exposure: f64,
 }
 
 impl Defects {
@@ -74,6 +77,14 @@ pub fn camera_gains(share: f64, rng: &mut Rng) -> [f64; 3] {
     let exposure = rng.range(-share, share).exp();
     let balance = share / 3.0;
     [0, 1, 2].map(|_| exposure * rng.range(-balance, balance).exp())
+}
+
+/// One episode's exposure, common to all its cameras: a room lit anew
+/// between the demos and a test (the day's light, the lamps), or a rig
+/// whose auto exposure follows the scene; a gain up to `share` off
+/// (e^±share), which no balancing of the cameras against each other sees.
+pub fn scene_gain(share: f64, rng: &mut Rng) -> f64 {
+    rng.range(-share, share).exp()
 }
 
 /// `color` as recorded by a camera of these gains.

@@ -357,9 +357,15 @@ fn record(
     let mut calib_rng = Rng::new(seed ^ 0xCA11_B8A7_E000_0001);
     // Each camera's exposure and white balance, from its own stream.
     let mut light_rng = Rng::new(seed ^ 0x0119_47E5_0000_0001);
+    // The scene's exposure, common to the cameras, from a stream of its own
+    // too: with it, the cameras' own gains are the ones drawn without it.
+    let scene = defects::scene_gain(
+        opts.defects.scene_exposure,
+        &mut Rng::new(seed ^ 0x05CE_E000_0000_0001),
+    );
     let gains: Vec<[f64; 3]> = cameras
         .iter()
-        .map(|_| defects::camera_gains(opts.defects.lighting, &mut light_rng))
+        .map(|_| defects::camera_gains(opts.defects.lighting, &mut light_rng).map(|g| g * scene))
         .collect();
     let statics: Vec<(String, Pose)> = cameras
         .iter()
@@ -573,7 +579,7 @@ fn record(
                         &mut srng,
                     );
                 }
-                if opts.defects.lighting > 0.0 {
+                if opts.defects.lighting > 0.0 || opts.defects.scene_exposure > 0.0 {
                     defects::expose(&mut frame.color, gains[c]);
                 }
                 if opts.defects.mask_bleed > 0.0 {

@@ -7,7 +7,9 @@
 //! differs in, colour what a second mug of another colour does; both are
 //! read in a way a part's turn on the table does not change: the spread
 //! across the table (the two principal extents in the plane) and the
-//! height, and the median colour.
+//! height, and the median colour. A scene lit otherwise than its demos
+//! changes every part's colour by one gain, so a pair's colours are also
+//! read against a demo's pair through that gain (`exposure_free_colour`).
 
 use std::collections::BTreeMap;
 
@@ -66,21 +68,64 @@ impl Look {
         })
     }
 
-    /// How unlike `other` this is: the summed log ratios of the extents
-    /// (floored at 1 cm, so a flat part's height does not dominate) plus
-    /// the colour distance as a share of full scale.
+    /// How unlike `other` this is: [`Look::size_cost`] plus the colour
+    /// distance as a share of full scale, counted twice.
     pub fn cost(&self, other: &Look) -> f64 {
-        let size: f64 = (0..3)
-            .map(|k| (self.extent[k].max(0.01) / other.extent[k].max(0.01)).ln().abs())
-            .sum();
         let colour = match (self.colour, other.colour) {
             (Some(a), Some(b)) => {
                 ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt() / 255.0
             }
             _ => 0.0,
         };
-        size + 2.0 * colour
+        self.size_cost(other) + 2.0 * colour
     }
+
+    /// The summed log ratios of the extents (floored at 1 cm, so a flat
+    /// part's height does not dominate).
+    pub fn size_cost(&self, other: &Look) -> f64 {
+        (0..3)
+            .map(|k| (self.extent[k].max(0.01) / other.extent[k].max(0.01)).ln().abs())
+            .sum()
+    }
+}
+
+/// Log colour, offset so that a dark channel's sensor noise does not
+/// swing it: what a camera's gain multiplies, it shifts.
+fn log_colour(c: [f64; 3]) -> [f64; 3] {
+    c.map(|v| (v + DARK).ln())
+}
+
+/// Counts added to each channel before its log (of 255).
+const DARK: f64 = 8.0;
+
+/// How far a scene's exposure may stand from its demo's, per channel,
+/// before it costs: a factor of 2.5, what auto exposure settles to
+/// between a dim and a bright room.
+const EXPOSURE_SLACK: f64 = 0.92;
+
+/// How unlike a demo's object and placement (`demo`) a candidate pair
+/// (`pair`) is in colour, read through the one exposure the pair's scene
+/// had: each part's colour against its demo's, as log ratios per channel,
+/// should differ by the same gain for both parts of a scene. The cost is
+/// how far the two parts' ratios disagree, plus the common gain past
+/// [`EXPOSURE_SLACK`]. `None` where a colour is missing.
+///
+/// Why: a scene recorded under another exposure than its demos (auto
+/// exposure settling anew) moves every part's colour alike, and the
+/// distance in RGB may then find a distractor nearer than the part (a
+/// grey charger 1.8× brighter than its demo's, beside a teal toy). The
+/// placement carries the same exposure as the object, so their ratios
+/// take it out; a distractor of another colour does not move with it.
+fn exposure_free_colour(pair: (&Look, &Look), demo: (&Look, &Look)) -> Option<f64> {
+    let (lo, lp) = (log_colour(pair.0.colour?), log_colour(pair.1.colour?));
+    let (d_o, d_p) = (log_colour(demo.0.colour?), log_colour(demo.1.colour?));
+    let (mut disagree, mut past) = (0.0, 0.0);
+    for k in 0..3 {
+        let (ro, rp) = (lo[k] - d_o[k], lp[k] - d_p[k]);
+        disagree += (ro - rp).powi(2);
+        past += (0.5 * (ro + rp)).abs().max(EXPOSURE_SLACK) - EXPOSURE_SLACK;
+    }
+    Some(disagree.sqrt() + 2.0 * past)
 }
 
 /// The chosen instances of one step, and how sure the choice is.
@@ -117,15 +162,22 @@ pub enum ChoiceError {
 /// Below this margin the two best pairs cannot be told apart.
 pub const MIN_MARGIN: f64 = 0.08;
 
-/// The demos' looks of a step's object (its pick samples' part b) and
-/// placement (its place samples' part a).
+/// The demos' looks of a step: its object's (the pick samples' part b),
+/// its placement's (the place samples' part a), and both of one demo
+/// side by side, which share that demo's exposure.
+struct DemoLooks {
+    object: Vec<Look>,
+    placement: Vec<Look>,
+    pairs: Vec<(Look, Look)>,
+}
+
 fn demo_looks(
     bank: &DemoBank,
     task: &str,
     step: u32,
     object: &str,
     placement: &str,
-) -> Result<(Vec<Look>, Vec<Look>), ChoiceError> {
+) -> Result<DemoLooks, ChoiceError> {
     let (mut obj, mut pl) = (Vec::new(), Vec::new());
     for (phase, out, part_a) in [(Phase::Pick, &mut obj, false), (Phase::Place, &mut pl, true)] {
         let key = mp_library::key_for(phase, object, placement);
@@ -138,7 +190,7 @@ fn demo_looks(
             } else {
                 &d.sample.part_b
             };
-            out.extend(Look::of(c));
+            out.extend(Look::of(c).map(|l| (d.sample.episode.as_str(), l)));
         }
     }
     if obj.is_empty() || pl.is_empty() {
@@ -148,7 +200,15 @@ fn demo_looks(
             placement: placement.to_owned(),
         });
     }
-    Ok((obj, pl))
+    let pairs = obj
+        .iter()
+        .filter_map(|(e, o)| pl.iter().find(|(f, _)| f == e).map(|(_, p)| (*o, *p)))
+        .collect();
+    Ok(DemoLooks {
+        object: obj.into_iter().map(|(_, l)| l).collect(),
+        placement: pl.into_iter().map(|(_, l)| l).collect(),
+        pairs,
+    })
 }
 
 /// The demos' looks of a step's object and placement as one part, where
@@ -206,7 +266,7 @@ pub fn choose(
     placement: &str,
     instances: &BTreeMap<u32, PointCloud>,
 ) -> Result<Choice, ChoiceError> {
-    let (obj, pl) = demo_looks(bank, task, step, object, placement)?;
+    let demos = demo_looks(bank, task, step, object, placement)?;
     let looks: Vec<(u32, Look)> = instances
         .iter()
         .filter_map(|(id, c)| Look::of(c).map(|l| (*id, l)))
@@ -217,7 +277,7 @@ pub fn choose(
     if looks.len() < 2 {
         return Err(ChoiceError::TooFew { found: looks.len() });
     }
-    pair_up(&obj, &pl, &looks, &looks, &unions, object, placement)
+    pair_up(&demos, &looks, &looks, &unions, object, placement)
 }
 
 /// The best (object, placement) pair of `objects` x `placements` by the
@@ -225,8 +285,7 @@ pub fn choose(
 /// a candidate only where the demos' placement held their object
 /// (`unions`).
 fn pair_up(
-    obj: &[Look],
-    pl: &[Look],
+    demos: &DemoLooks,
     objects: &[(u32, Look)],
     placements: &[(u32, Look)],
     unions: &[Look],
@@ -234,11 +293,25 @@ fn pair_up(
     placement: &str,
 ) -> Result<Choice, ChoiceError> {
     let best_of = |l: &Look, demos: &[Look]| demos.iter().map(|d| l.cost(d)).fold(f64::INFINITY, f64::min);
+    // Each part against the demos' as recorded, or the pair against one
+    // demo's pair through the scene's own exposure, whichever is nearer:
+    // a scene under its demos' exposure is judged as before.
+    let exposure_free = |lo: &Look, lp: &Look| {
+        demos
+            .pairs
+            .iter()
+            .filter_map(|(d_o, d_p)| {
+                let colour = exposure_free_colour((lo, lp), (d_o, d_p))?;
+                Some(lo.size_cost(d_o) + lp.size_cost(d_p) + colour)
+            })
+            .fold(f64::INFINITY, f64::min)
+    };
     let mut pairs: Vec<(f64, u32, u32)> = Vec::new();
     for (o, lo) in objects {
         for (p, lp) in placements {
             if o != p {
-                pairs.push((best_of(lo, obj) + best_of(lp, pl), *o, *p));
+                let as_recorded = best_of(lo, &demos.object) + best_of(lp, &demos.placement);
+                pairs.push((as_recorded.min(exposure_free(lo, lp)), *o, *p));
             } else if !unions.is_empty() {
                 // Two roles' worth of cost, as a pair of instances has.
                 pairs.push((2.0 * best_of(lo, unions), *o, *o));
@@ -332,15 +405,14 @@ pub fn by_label(
             choice: None,
         });
     }
-    let (obj, pl) = demo_looks(bank, task, step, object, placement)?;
+    let demos = demo_looks(bank, task, step, object, placement)?;
     let looks = |ids: &[u32]| -> Vec<(u32, Look)> {
         ids.iter()
             .filter_map(|id| Some((*id, Look::of(instances.get(id)?)?)))
             .collect()
     };
     let c = pair_up(
-        &obj,
-        &pl,
+        &demos,
         &looks(&objects),
         &looks(&placements),
         &[],
@@ -391,5 +463,66 @@ mod tests {
         assert!(la.cost(&Look::of(&bigger).expect("look")) > 0.5);
         let blue = block([0.0, 0.0, 0.02], [0.04, 0.02, 0.02], [20, 20, 200]);
         assert!(la.cost(&Look::of(&blue).expect("look")) > 0.5);
+    }
+
+    fn look(c: [f32; 3], half: [f32; 3], rgb: [u8; 3]) -> Look {
+        Look::of(&block(c, half, rgb)).expect("look")
+    }
+
+    fn exposed(rgb: [u8; 3], gain: f64) -> [u8; 3] {
+        rgb.map(|v| (v as f64 * gain).min(255.0) as u8)
+    }
+
+    /// The plug-charger case: a grey charger under 1.8× its demo's
+    /// exposure is nearer in RGB to a teal toy of its size, yet the
+    /// charger and its socket have moved by one gain, so the pair is
+    /// chosen through it.
+    #[test]
+    fn a_scene_under_another_exposure_than_its_demo_is_chosen_through_it() {
+        let (part, socket) = ([0.012, 0.012, 0.03], [0.04, 0.04, 0.02]);
+        let (grey, tan) = ([73, 72, 73], [120, 110, 100]);
+        let demos = DemoLooks {
+            object: vec![look([0.0; 3], part, grey)],
+            placement: vec![look([0.2, 0.0, 0.0], socket, tan)],
+            pairs: vec![(look([0.0; 3], part, grey), look([0.2, 0.0, 0.0], socket, tan))],
+        };
+        let charger = look([0.0, 0.1, 0.0], part, exposed(grey, 1.8));
+        let teal = look([0.1, 0.1, 0.0], part, [26, 91, 81]);
+        let scene = vec![
+            (1, charger),
+            (2, teal),
+            (3, look([0.3, 0.1, 0.0], socket, exposed(tan, 1.8))),
+        ];
+        assert!(
+            teal.cost(&demos.object[0]) < charger.cost(&demos.object[0]),
+            "as recorded, the toy looks nearer"
+        );
+        let c = pair_up(&demos, &scene, &scene, &[], "charger", "socket").expect("a choice");
+        assert_eq!((c.object, c.placement), (1, 3));
+        assert!(c.margin > MIN_MARGIN, "{}", c.margin);
+    }
+
+    /// The other way round: one scene's exposure does not excuse a part of
+    /// another colour. A grey mug beside the white one, with the plate
+    /// under the demo's exposure, is not the demo's white mug.
+    #[test]
+    fn a_darker_look_alike_is_not_excused_as_an_exposure() {
+        let (mug, plate) = ([0.04, 0.04, 0.05], [0.1, 0.1, 0.01]);
+        let (white, blue) = ([230, 228, 225], [40, 60, 170]);
+        let demos = DemoLooks {
+            object: vec![look([0.0; 3], mug, white)],
+            placement: vec![look([0.3, 0.0, 0.0], plate, blue)],
+            pairs: vec![(look([0.0; 3], mug, white), look([0.3, 0.0, 0.0], plate, blue))],
+        };
+        for gain in [1.0, 0.6] {
+            let scene = vec![
+                (1, look([0.0, 0.2, 0.0], mug, exposed([120, 119, 118], gain))),
+                (2, look([0.1, 0.2, 0.0], mug, exposed(white, gain))),
+                (3, look([0.3, 0.2, 0.0], plate, exposed(blue, gain))),
+            ];
+            let c = pair_up(&demos, &scene, &scene, &[], "mug", "plate").expect("a choice");
+            assert_eq!((c.object, c.placement), (2, 3), "at a gain of {gain}");
+            assert!(c.margin > MIN_MARGIN, "{}", c.margin);
+        }
     }
 }

@@ -129,6 +129,12 @@ enum Command {
         /// balance settle on a real rig (at most 1). Example: --lighting 0.3
         #[arg(long, value_name = "F", default_value_t = 0.0)]
         lighting: f64,
+        /// Light each episode's scene anew: one exposure for all its cameras,
+        /// drawn per episode up to F off (gain e^±F, bright surfaces clipped),
+        /// as a room lit differently on the day of the demos and of a test.
+        /// Combines with --lighting (at most 1). Example: --scene-exposure 0.6
+        #[arg(long, value_name = "F", default_value_t = 0.0)]
+        scene_exposure: f64,
         /// Record image_transport's compressed topics instead of raw images:
         /// jpeg colour at quality 90 on <cam>/color/image_raw/compressed,
         /// png masks on <cam>/mask/compressed, and compressed_depth's png
@@ -274,6 +280,7 @@ fn main() -> anyhow::Result<()> {
             stereo_depth,
             size_jitter,
             lighting,
+            scene_exposure,
             compressed,
             foxglove,
         } => {
@@ -282,6 +289,9 @@ fn main() -> anyhow::Result<()> {
             }
             if !(0.0..=1.0).contains(&lighting) {
                 anyhow::bail!("--lighting must be 0 to 1, got {lighting}");
+            }
+            if !(0.0..=1.0).contains(&scene_exposure) {
+                anyhow::bail!("--scene-exposure must be 0 to 1, got {scene_exposure}");
             }
             let t = mp_datasets::tasks::task(&task).ok_or_else(|| {
                 anyhow::anyhow!("unknown task '{task}'; `mp-datasets list` shows the tasks")
@@ -311,6 +321,7 @@ fn main() -> anyhow::Result<()> {
                     flying_pixels,
                     stereo: stereo_depth.then(mp_datasets::stereo::Stereo::default),
                     lighting,
+                    scene_exposure,
                 },
                 size_jitter,
                 compressed,
