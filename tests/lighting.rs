@@ -112,9 +112,9 @@ fn a_lit_session_differs_in_colour_alone_and_its_cameras_are_brought_to_one_expo
 /// A scene lit anew since its demo (`--scene-exposure`: one gain for all
 /// its cameras), recorded without masks: the identity reads each part's
 /// colour through the pair's one exposure, so the charger is told from a
-/// teal toy of its size that comes out nearer in RGB (test seed 103 on
-/// main before it: the pick went 276 mm off, onto the toy), and its socket
-/// from a look-alike (seed 105: refused, margin 0.025).
+/// teal toy of its size that comes out nearer in RGB (test seed 103), and
+/// its socket from a look-alike (seed 105). With the colours as recorded
+/// alone (main before it), this fails.
 #[test]
 fn a_scene_lit_anew_since_its_demo_is_told_apart_by_its_parts_together() {
     let root = std::path::Path::new(env!("CARGO_TARGET_TMPDIR")).join("lighting-scene");

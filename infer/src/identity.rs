@@ -89,18 +89,22 @@ impl Look {
     }
 }
 
-/// Log colour, offset so that a dark channel's sensor noise does not
-/// swing it: what a camera's gain multiplies, it shifts.
+/// Log colour, in which a camera's gain is a shift, offset by [`DARK`].
 fn log_colour(c: [f64; 3]) -> [f64; 3] {
     c.map(|v| (v + DARK).ln())
 }
 
-/// Counts added to each channel before its log (of 255).
+/// Counts added to each channel before its log (of 255): a dark
+/// channel's few counts of sensor noise would swing its log ratio by
+/// tenths. The shift it reads is then a little short of the gain's (0.45
+/// for 0.59 on a channel of 20), alike for both parts of a pair.
 const DARK: f64 = 8.0;
 
 /// How far a scene's exposure may stand from its demo's, per channel,
-/// before it costs: a factor of 2.5, what auto exposure settles to
-/// between a dim and a bright room.
+/// before it costs: ln 2.5, what auto exposure settles to between a dim
+/// and a bright room. Per channel, so that a white balance settling anew
+/// is an exposure too; the price is that a hue shift the object and the
+/// placement share goes free (see `pair_up`).
 const EXPOSURE_SLACK: f64 = 0.92;
 
 /// How unlike a demo's object and placement (`demo`) a candidate pair
@@ -294,8 +298,16 @@ fn pair_up(
 ) -> Result<Choice, ChoiceError> {
     let best_of = |l: &Look, demos: &[Look]| demos.iter().map(|d| l.cost(d)).fold(f64::INFINITY, f64::min);
     // Each part against the demos' as recorded, or the pair against one
-    // demo's pair through the scene's own exposure, whichever is nearer:
-    // a scene under its demos' exposure is judged as before.
+    // demo's pair through the scene's own exposure, whichever is nearer.
+    // The exposure reading lowers a wrong pair's cost too, where both its
+    // parts differ from the demo's by one gain per channel: a second
+    // object and placement, both dimmer than the first (or both of a
+    // shared tint), come out alike and the step is refused. A gate on the
+    // colours as recorded (read the exposure only where no pair looks like
+    // the demos'), and one gain for the three channels, each lost a
+    // stack-blocks episode on the own benchmark (docs/benchmarks.md #11).
+    // Where the bank keeps a step's pick and place from different demos
+    // (`--demos N`), no demo pair is left and the reading is off.
     let exposure_free = |lo: &Look, lp: &Look| {
         demos
             .pairs
@@ -470,7 +482,7 @@ mod tests {
     }
 
     fn exposed(rgb: [u8; 3], gain: f64) -> [u8; 3] {
-        rgb.map(|v| (v as f64 * gain).min(255.0) as u8)
+        rgb.map(|v| (v as f64 * gain).round().min(255.0) as u8)
     }
 
     /// The plug-charger case: a grey charger under 1.8× its demo's
@@ -503,8 +515,8 @@ mod tests {
     }
 
     /// The other way round: one scene's exposure does not excuse a part of
-    /// another colour. A grey mug beside the white one, with the plate
-    /// under the demo's exposure, is not the demo's white mug.
+    /// another colour. A grey mug beside the white one, the plate under the
+    /// mugs' light (the demo's, or 0.6 of it), is not the demo's white mug.
     #[test]
     fn a_darker_look_alike_is_not_excused_as_an_exposure() {
         let (mug, plate) = ([0.04, 0.04, 0.05], [0.1, 0.1, 0.01]);
