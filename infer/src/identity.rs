@@ -485,6 +485,15 @@ mod tests {
         rgb.map(|v| (v as f64 * gain).round().min(255.0) as u8)
     }
 
+    /// One demo's object and placement, as `demo_looks` gives them.
+    fn one_demo(object: Look, placement: Look) -> DemoLooks {
+        DemoLooks {
+            object: vec![object],
+            placement: vec![placement],
+            pairs: vec![(object, placement)],
+        }
+    }
+
     /// The plug-charger case: a grey charger under 1.8× its demo's
     /// exposure is nearer in RGB to a teal toy of its size, yet the
     /// charger and its socket have moved by one gain, so the pair is
@@ -493,11 +502,7 @@ mod tests {
     fn a_scene_under_another_exposure_than_its_demo_is_chosen_through_it() {
         let (part, socket) = ([0.012, 0.012, 0.03], [0.04, 0.04, 0.02]);
         let (grey, tan) = ([73, 72, 73], [120, 110, 100]);
-        let demos = DemoLooks {
-            object: vec![look([0.0; 3], part, grey)],
-            placement: vec![look([0.2, 0.0, 0.0], socket, tan)],
-            pairs: vec![(look([0.0; 3], part, grey), look([0.2, 0.0, 0.0], socket, tan))],
-        };
+        let demos = one_demo(look([0.0; 3], part, grey), look([0.2, 0.0, 0.0], socket, tan));
         let charger = look([0.0, 0.1, 0.0], part, exposed(grey, 1.8));
         let teal = look([0.1, 0.1, 0.0], part, [26, 91, 81]);
         let scene = vec![
@@ -521,11 +526,7 @@ mod tests {
     fn a_darker_look_alike_is_not_excused_as_an_exposure() {
         let (mug, plate) = ([0.04, 0.04, 0.05], [0.1, 0.1, 0.01]);
         let (white, blue) = ([230, 228, 225], [40, 60, 170]);
-        let demos = DemoLooks {
-            object: vec![look([0.0; 3], mug, white)],
-            placement: vec![look([0.3, 0.0, 0.0], plate, blue)],
-            pairs: vec![(look([0.0; 3], mug, white), look([0.3, 0.0, 0.0], plate, blue))],
-        };
+        let demos = one_demo(look([0.0; 3], mug, white), look([0.3, 0.0, 0.0], plate, blue));
         for gain in [1.0, 0.6] {
             let scene = vec![
                 (1, look([0.0, 0.2, 0.0], mug, exposed([120, 119, 118], gain))),
