@@ -62,8 +62,9 @@ struct Args {
     /// recording is run against the demos of all the others.
     #[arg(long)]
     holdout: bool,
-    /// Task name for every log, overriding each log's /task: how a log
-    /// recorded without one (a robot's own bag) finds its demos.
+    /// Task name for every log, overriding each log's task topic (`/task`
+    /// by default): how a log recorded without one (a robot's own bag)
+    /// finds its demos.
     #[arg(long)]
     task: Option<String>,
     /// Session profile (TOML) for every log. Without it, each log's own
